@@ -1,0 +1,56 @@
+# beamcal: the two commands are `make demo` and `make test`. See README.md.
+SHELL := /bin/bash
+PY := .venv/bin/python
+JOBS ?= 2
+CMAKE_COMMON := -G Ninja -Wno-dev
+DEMO_OUT ?= out/demo
+
+.PHONY: all setup build build-release build-sanitize build-gcc test test-c test-python demo fuzz bench clean protocol
+
+all: build
+
+setup:
+	@tools/setup.sh
+
+# Release build (clang, the one that vectorises the kernel): binaries in build/bin/.
+build-release: setup
+	@cmake -S . -B build $(CMAKE_COMMON) -DCMAKE_C_COMPILER=clang -DCMAKE_BUILD_TYPE=Release >/dev/null
+	@cmake --build build -j $(JOBS)
+
+# ASan + UBSan, with the same tests.
+build-sanitize: setup
+	@cmake -S . -B build-sanitize $(CMAKE_COMMON) -DCMAKE_C_COMPILER=clang -DCMAKE_BUILD_TYPE=Debug -DBEAMCAL_SANITIZE=address,undefined >/dev/null
+	@cmake --build build-sanitize -j $(JOBS)
+
+# gcc with -Werror, so both compilers stay warning-free.
+build-gcc: setup
+	@cmake -S . -B build-gcc $(CMAKE_COMMON) -DCMAKE_C_COMPILER=gcc -DCMAKE_BUILD_TYPE=RelWithDebInfo >/dev/null
+	@cmake --build build-gcc -j $(JOBS)
+
+build: build-release
+
+protocol:
+	@$(PY) tools/gen_protocol.py
+
+test-c: build-release build-sanitize build-gcc
+	@$(PY) tools/gen_protocol.py --check
+	ctest --test-dir build --output-on-failure -j $(JOBS)
+	ctest --test-dir build-sanitize --output-on-failure -j $(JOBS)
+	ctest --test-dir build-gcc --output-on-failure -j $(JOBS)
+
+test-python: build-release
+	BEAMCAL_BUILD=$(CURDIR)/build $(PY) -m pytest -q tests/python
+
+test: test-c test-python
+
+demo: build-release
+	@tools/demo.sh $(DEMO_OUT)
+
+fuzz: setup
+	@tools/fuzz.sh $(FUZZ_SECONDS)
+
+bench: build-release
+	build/bin/beamcal-bench kernel
+
+clean:
+	rm -rf build build-sanitize build-gcc out

@@ -1,0 +1,49 @@
+/* The correction kernel: Eq. (1) (or the factory model) applied with precomputed tables. */
+#ifndef BC_CORRECT_H
+#define BC_CORRECT_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#include "beamcal/bc_error.h"
+#include "beamcal/bc_packet.h"
+#include "beamcal/bc_table.h"
+
+/* Everything precomputed at table load. Large (~300 KB): allocate once, never in the hot path. */
+typedef struct bc_kernel bc_kernel;
+size_t bc_kernel_size(void);
+/* memory: caller-owned, bc_kernel_size() bytes, aligned to 64. */
+bc_status bc_kernel_init(void *memory, const bc_table *table, bc_kernel **kernel);
+uint32_t bc_kernel_table_id(const bc_kernel *kernel);
+
+/* Caller-owned structure-of-arrays output; every array has `capacity` elements. */
+typedef struct bc_points {
+    float *x_m, *y_m, *z_m;          /* sensor frame of Eq. (1) */
+    uint8_t *intensity;
+    uint8_t *laser_id;
+    uint16_t *time_offset_100ns;     /* firing time after the packet's GPS timestamp */
+    uint16_t *azimuth_cdeg;          /* optional (may be NULL): encoder angle epsilon */
+    uint16_t *range_raw;             /* optional (may be NULL) */
+    uint8_t *block;                  /* optional (may be NULL) */
+    size_t capacity;
+    size_t count;                    /* points written by the last call */
+} bc_points;
+
+typedef struct bc_correct_counters {
+    uint64_t packets;
+    uint64_t points;
+    uint64_t no_return;         /* zero-range slots skipped */
+    uint64_t disabled_laser;    /* returns of lasers flagged disabled */
+    uint64_t malformed[BC_STATUS_COUNT]; /* rejected packets by reason */
+} bc_correct_counters;
+
+/* Decode + correct one datagram; appends nothing on error (counted in counters->malformed).
+ * out->capacity must be >= BC_PKT_POINTS_PER_PACKET. */
+bc_status bc_correct_packet(const bc_kernel *kernel, const uint8_t *bytes, size_t length,
+                            bc_points *out, bc_correct_counters *counters);
+
+/* Correct an already decoded packet (the benchmark's inner loop). */
+bc_status bc_correct_decoded(const bc_kernel *kernel, const bc_decoded_packet *packet,
+                             bc_points *out, bc_correct_counters *counters);
+
+#endif

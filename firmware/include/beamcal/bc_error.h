@@ -1,0 +1,33 @@
+/* Error codes of every beamcal C function. */
+#ifndef BC_ERROR_H
+#define BC_ERROR_H
+
+typedef enum bc_status {
+    BC_OK = 0,
+    BC_ERR_NULL_ARGUMENT,
+    BC_ERR_BUFFER_TOO_SMALL,
+    /* calibration table (.bcal) */
+    BC_ERR_TABLE_TOO_SHORT,
+    BC_ERR_TABLE_MAGIC,
+    BC_ERR_TABLE_VERSION,      /* major version newer than this reader */
+    BC_ERR_TABLE_LAYOUT,       /* header_bytes / record_bytes smaller than v1.0 */
+    BC_ERR_TABLE_LASER_COUNT,
+    BC_ERR_TABLE_SIZE,         /* file size disagrees with header */
+    BC_ERR_TABLE_CRC,
+    BC_ERR_TABLE_MODEL,        /* unknown model_id or sensor_model_id */
+    BC_ERR_TABLE_NOT_FINITE,   /* NaN or infinity in a parameter */
+    BC_ERR_TABLE_OUT_OF_RANGE, /* parameter outside protocol.json limits (wrong units?) */
+    BC_ERR_TABLE_SCALE_NOT_ONE,/* factory_two_point table with dist_scale != 1 */
+    /* sensor packet */
+    BC_ERR_PACKET_LENGTH,
+    BC_ERR_PACKET_BLOCK_ID,
+    BC_ERR_PACKET_ROTATION,
+    /* I/O around the library (apps, daemon) */
+    BC_ERR_IO,
+    BC_STATUS_COUNT
+} bc_status;
+
+/* Static, human-readable text for a status; never NULL. */
+const char *bc_strerror(bc_status status);
+
+#endif

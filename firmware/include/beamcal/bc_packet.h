@@ -1,0 +1,29 @@
+/* HDL-64E S2 data packet (protocol/sensor-packet.md): validation and decoding to arrays. */
+#ifndef BC_PACKET_H
+#define BC_PACKET_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#include "beamcal/bc_error.h"
+#include "beamcal/bc_protocol.h"
+
+/* One decoded packet as structure of arrays, BC_PKT_POINTS_PER_PACKET slots in wire order
+ * (block-major). Slot i is block i/32, position i%32. range_raw == 0 means no return. */
+typedef struct bc_decoded_packet {
+    uint16_t range_raw[BC_PKT_POINTS_PER_PACKET];     /* [2 mm] */
+    uint16_t azimuth_cdeg[BC_PKT_POINTS_PER_PACKET];  /* encoder angle epsilon [0.01 deg], 0..35999 */
+    uint16_t time_offset_100ns[BC_PKT_POINTS_PER_PACKET]; /* firing time t(b, j) [0.1 us] */
+    uint8_t intensity[BC_PKT_POINTS_PER_PACKET];
+    uint8_t laser_id[BC_PKT_POINTS_PER_PACKET];       /* 0..63 */
+    uint8_t emit[BC_PKT_POINTS_PER_PACKET];           /* 1 if this slot is a point */
+    uint32_t gps_timestamp_us;
+    uint8_t status_type, status_value;
+    uint8_t dual_return;
+    uint16_t no_return_count;                         /* slots with range 0 (or duplicate dual) */
+} bc_decoded_packet;
+
+/* Validate (length, block ids, rotations) and decode; never reads past length. */
+bc_status bc_packet_decode(const uint8_t *bytes, size_t length, bc_decoded_packet *out);
+
+#endif
