@@ -1,0 +1,79 @@
+"""Plain-data containers passed between I/O, the simulator, the adjustment and the report.
+
+The adjustment sees only these arrays, never pcaps: one row per laser return.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+import numpy as np
+
+from .model import CalibrationTable
+
+
+@dataclasses.dataclass
+class ScanInfo:
+    """One static scan (one pcap) as the manifest describes it (approximate values)."""
+    name: str
+    pcap: str = ""
+    station: str = ""
+    azimuth_deg: float = 0.0
+    tilt_deg: float = 0.0
+
+
+@dataclasses.dataclass
+class Baseline:
+    """A measured distance between two stations (taped / total station), for the scale datum."""
+    station_a: str
+    station_b: str
+    distance_m: float
+    sigma_m: float = 0.001
+
+
+@dataclasses.dataclass
+class Observations:
+    """Laser returns of all scans. range_m is the raw range R (2 mm units × 0.002), encoder_rad
+    the encoder angle ε of protocol/sensor-packet.md in radians."""
+    scan: np.ndarray          # (N,) int, index into scans
+    laser: np.ndarray         # (N,) int, 0..63
+    range_m: np.ndarray       # (N,) float64
+    encoder_rad: np.ndarray   # (N,) float64
+    plane: np.ndarray         # (N,) int, plane label, -1 = none
+    intensity: np.ndarray     # (N,) uint8
+    scans: list               # [ScanInfo]
+    baselines: list = dataclasses.field(default_factory=list)  # [Baseline]
+
+    def __len__(self) -> int:
+        return len(self.range_m)
+
+    def subset(self, mask: np.ndarray) -> "Observations":
+        pick = {f: getattr(self, f)[mask] for f in ("scan", "laser", "range_m", "encoder_rad", "plane", "intensity")}
+        return Observations(scans=self.scans, baselines=self.baselines, **pick)
+
+
+@dataclasses.dataclass
+class AdjustmentResult:
+    """Everything the report needs. Angles in radians, lengths in metres."""
+    table: CalibrationTable            # adjusted, model eq1
+    poses: np.ndarray                  # (S, 6) geometry.POSE_NAMES order
+    planes: np.ndarray                 # (P, 4) unit normal n and d
+    variance_factor: float             # a-posteriori σ̂0²
+    redundancy: int                    # r = m − u + c (as the paper counts)
+    counts: dict                       # {"m", "n", "u", "c", "r", ...}
+    iterations: int
+    converged: bool
+    parameter_names: list              # names of covariance rows, e.g. "laser12.dist_offset_m", "scan3.omega_rad"
+    covariance: np.ndarray             # (q, q) of the laser and pose parameters, scaled by σ̂0²
+    correlation: np.ndarray            # (q, q)
+    used: np.ndarray                   # (N,) bool, observation kept (incidence, robust rejection)
+    weight: np.ndarray                 # (N,) final robust weight factor (1 = full)
+    residual_range_m: np.ndarray       # (N,) v of the range observations (NaN where not used)
+    residual_encoder_rad: np.ndarray   # (N,) v of the encoder observations
+    misclosure_before_m: np.ndarray    # (N,) point-to-plane with the factory table, adjusted poses
+    misclosure_after_m: np.ndarray     # (N,) point-to-plane with the adjusted table, same poses
+    incidence_rad: np.ndarray          # (N,) incidence angle on its plane
+    datum: str                         # description of the datum used
+    datum_defects: list                # [str] null-space directions found numerically
+    variance_components: Optional[dict] = None  # {"range_m": σ̂, "encoder_rad": σ̂} if estimated
+    log: list = dataclasses.field(default_factory=list)  # per-iteration lines
