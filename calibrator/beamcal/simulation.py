@@ -1,0 +1,370 @@
+"""Calibration-site simulator: static scans of the courtyard of beamcal.site by an HDL-64E S2
+with a known ("true") Eq. (1) table, producing the raw packet fields of real sensor packets.
+
+Per scan (one station, one nominal azimuth κ and tilt ω): the head spins at ~600 rpm; each packet
+holds 6 firing columns 48 µs apart; the block rotation is the head angle at the column's first
+firing quantised to 0.01°; the decoded encoder angle ε comes from beamcal.packets.encoder_angle_cdeg
+(the firmware's rule); the true beam direction is ε + encoder noise. Laser i fires from its Eq. (1)
+origin (−H cosθ, H sinθ, V) along (cosδ sinθ, cosδ cosθ, sinδ), θ = ε − β, mapped to the site by the
+scan pose r = R(ω, φ, κ)·l + t. The raw range is R = (ρ − D)/s plus noise (σ grows with the
+incidence angle past a knee), quantised to 2 mm; no return (0) where nothing is hit within range.
+
+Truth: the true table is eq1 with s; the factory table (what db.xml says) is the truth minus
+corrections drawn with the magnitudes of Table 6 of the paper, with s = 1 and no two-point terms
+(Dx = Dy = D, so every reader's factory model gives exactly Eq. (1) with s = 1).
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+import sys
+from typing import Optional
+
+import numpy as np
+
+from . import geometry, packets
+from . import protocol_constants as pc
+from .model import CalibrationTable
+from .observations import Baseline, Observations, ScanInfo
+from .site import REFLECTIVITY, Site, SiteConfig, build_site
+
+_P = pc.SENSOR_PACKET
+DISTANCE_UNIT_M = _P["distance_unit_m"]
+BLOCKS = _P["block_count"]
+POSITIONS = _P["lasers_per_block"]
+COLUMNS = BLOCKS // 2
+PACKET_PERIOD_US = 1e6 / _P["packets_per_second"]
+CDEG_TO_RAD = np.pi / 18000.0
+#: first unix time of the simulated field day (2010-06-01 10:00:00 UTC), scans 5 min apart
+START_UNIX_S = 1275386400.0
+SCAN_INTERVAL_S = 300.0
+
+#: Table 6 of the paper: (minimum, maximum, average) correction, SI units (rad, m, 1)
+TABLE6_CORRECTIONS = {
+    "vert_correction_rad": tuple(np.deg2rad([-0.1299, 0.3967, 0.1118])),
+    "rot_correction_rad": tuple(np.deg2rad([-0.1941, 0.1703, -0.0517])),
+    "dist_offset_m": (-0.0140, 0.1640, 0.0657),
+    "horiz_offset_m": (-0.0238, 0.0351, -0.0006),
+    "vert_offset_m": (-0.0203, 0.0601, 0.0223),
+    "dist_scale": (-0.0022, 0.0009, -0.0006),
+}
+
+#: station positions as fractions of the courtyard half-size (x east, y north); the first
+#: ``station_count`` are used
+STATION_LAYOUT = (("A", -0.35, -0.20), ("B", 0.30, 0.25), ("C", 0.25, -0.35), ("D", -0.30, 0.35),
+                  ("E", 0.0, 0.0), ("F", -0.5, 0.5))
+
+
+def _default_factory_path() -> str:
+    here = pathlib.Path(__file__).resolve()
+    candidates = [os.environ.get("BEAMCAL_FACTORY_TABLE", "")]
+    for parent in here.parents:
+        candidates.append(str(parent / "data" / "factory" / "64e_s2.1-sztaki.yaml"))
+        candidates.append(str(parent / "shared" / "data" / "factory" / "64e_s2.1-sztaki.yaml"))
+    for c in candidates:
+        if c and pathlib.Path(c).is_file():
+            return c
+    return "/work/shared/data/factory/64e_s2.1-sztaki.yaml"
+
+
+@dataclasses.dataclass
+class SimulationConfig:
+    """Everything that defines a simulated campaign except the random seed."""
+    site: SiteConfig = dataclasses.field(default_factory=SiteConfig)
+    station_count: int = 2
+    station_height_m: float = 1.7          # scanner origin above the ground, level set-up
+    station_jitter_m: float = 0.2          # true station = layout position + N(0, this)
+    azimuths_deg: tuple = (0.0, 90.0, 180.0, 270.0)   # nominal κ of the scans
+    tilts_deg: tuple = (0.0, 30.0)         # nominal ω (tilt about the scanner x axis)
+    tilt_hinge_m: float = 0.12             # origin height above the tilt hinge
+    levelling_sigma_deg: float = 0.2       # true ω, φ deviate from nominal by this
+    azimuth_sigma_deg: float = 1.0         # true κ deviates from nominal by this
+    revolutions: float = 1.0               # recorded per scan
+    packet_stride: int = 1                 # keep every n-th packet (decimation; 1 = all)
+    rpm: float = 600.0
+    rpm_sigma: float = 3.0                 # per-scan spin rate deviation
+    max_range_m: float = 120.0             # ρ beyond this: no return
+    min_range_m: float = 2.0               # ρ below this: no return
+    range_sigma_m: float = 0.015
+    range_sigma_knee_deg: float = 65.0     # σ(α) = σ·max(1, cos(knee)/cos α)^growth
+    range_sigma_growth: float = 1.0        # 0 = constant σ
+    encoder_sigma_rad: float = float(np.deg2rad(0.026))
+    dropout: float = 0.0                   # probability that a hit gives no return
+    baseline_sigma_m: float = 0.002        # taped distance between stations
+    min_plane_points: int = 30             # a plane keeps its labels if it has at least this
+    min_plane_scans: int = 2               # many points in at least this many scans
+    factory_path: str = dataclasses.field(default_factory=_default_factory_path)
+    corrections: dict = dataclasses.field(default_factory=lambda: dict(TABLE6_CORRECTIONS))
+
+    @classmethod
+    def paper(cls, **changes) -> "SimulationConfig":
+        """The paper's network: 2 stations × 4 azimuths × level/30°, 16 scans, every 2nd packet of
+        one revolution: ≈ 1 M points, ranges up to ≈ 50 m."""
+        return dataclasses.replace(cls(packet_stride=2), **changes)
+
+    @classmethod
+    def small(cls, **changes) -> "SimulationConfig":
+        """Same network, every 24th packet of one revolution: ≈ 85 k points, under a second."""
+        return dataclasses.replace(cls(packet_stride=24), **changes)
+
+    @classmethod
+    def preset(cls, name: str, **changes) -> "SimulationConfig":
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset {name!r} (expected one of {', '.join(PRESETS)})")
+        return getattr(cls, name)(**changes)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["corrections"] = {k: list(map(float, v)) for k, v in self.corrections.items()}
+        return _plain(d)
+
+
+PRESETS = ("paper", "small")
+
+
+def _plain(value):
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+@dataclasses.dataclass
+class ScanData:
+    """Raw packet fields of one scan, in packet order (what the pcap holds)."""
+    info: ScanInfo
+    rotation: np.ndarray          # (P, 12) uint16
+    range_raw: np.ndarray         # (P, 12, 32) uint16
+    intensity: np.ndarray         # (P, 12, 32) uint8
+    gps_timestamp_us: np.ndarray  # (P,) uint32
+    timestamps_s: np.ndarray      # (P,) float64 unix capture time of each datagram
+    plane: np.ndarray             # (P, 12, 32) int16 plane label of the slot (-1 none)
+
+    def payloads(self) -> np.ndarray:
+        return packets.encode_packets(self.range_raw, self.intensity, self.rotation,
+                                      self.gps_timestamp_us)
+
+    def labels(self) -> np.ndarray:
+        """Plane label of every return, in the order decode_packets emits them."""
+        return self.plane[self.range_raw > 0].astype(np.int16)
+
+
+@dataclasses.dataclass
+class SimulatedSite:
+    config: SimulationConfig
+    seed: int
+    site: Site
+    observations: Observations     # every return of every scan, plane labels (-1 = none)
+    true_table: CalibrationTable   # eq1 with s
+    factory_table: CalibrationTable  # eq1-equivalent, s = 1, Dx = Dy = D, no two-point
+    true_poses: np.ndarray         # (S, 6) geometry.POSE_NAMES
+    true_planes: np.ndarray        # (P, 4) unit normal n and d
+    plane_names: list
+    stations: dict                 # name -> true (3,) origin of its level scans
+    scans: list                    # [ScanData]
+    incidence_rad: np.ndarray      # (N,) of each observation on its surface
+    range_true_m: np.ndarray       # (N,) (ρ − D)/s without noise or quantisation
+    encoder_true_rad: np.ndarray   # (N,) true beam angle ε + encoder noise
+    dropped_planes: list           # plane ids whose points were relabelled -1 (too few points)
+
+    @property
+    def baselines(self) -> list:
+        return self.observations.baselines
+
+
+def perturbed_table(factory: CalibrationTable, corrections: dict, rng) -> CalibrationTable:
+    """True table = factory + per-laser corrections; each correction is triangular on
+    [min, max] with its mode chosen so that its mean is the Table 6 average."""
+    n = factory.laser_count
+    params = {}
+    for name, (lo, hi, mean) in corrections.items():
+        mode = float(np.clip(3.0 * mean - lo - hi, lo, hi))
+        params[name] = getattr(factory, name) + rng.triangular(lo, mode, hi, size=n)
+    return factory.copy(model="eq1", two_point=np.zeros(n, bool), label="simulated truth",
+                        dist_correction_x_m=params["dist_offset_m"],
+                        dist_correction_y_m=params["dist_offset_m"], **params)
+
+
+def factory_table_from(path: str) -> CalibrationTable:
+    """The starting table: the factory file as an Eq. (1) table with s = 1 and Dx = Dy = D."""
+    from . import calfiles
+    table = calfiles.read_calibration(path)
+    n = table.laser_count
+    return table.copy(model="eq1", dist_scale=np.ones(n), two_point=np.zeros(n, bool),
+                      dist_correction_x_m=table.dist_offset_m.copy(),
+                      dist_correction_y_m=table.dist_offset_m.copy(),
+                      disabled=np.zeros(n, bool), label="simulated factory")
+
+
+def scan_poses(config: SimulationConfig, rng) -> tuple:
+    """(scan infos, true poses (S, 6), true station origins {name: (3,)})."""
+    half = config.site.courtyard_m * config.site.scale / 2.0
+    layout = STATION_LAYOUT[:config.station_count]
+    if len(layout) < config.station_count:
+        raise ValueError(f"at most {len(STATION_LAYOUT)} stations are laid out")
+    tilts = sorted(set(float(t) for t in config.tilts_deg))
+    infos, poses, stations = [], [], {}
+    lev = np.deg2rad(config.levelling_sigma_deg)
+    for name, fx, fy in layout:
+        xy = np.array([fx * half, fy * half]) + rng.normal(0, config.station_jitter_m, 2)
+        gx, gy = config.site.ground_slope
+        origin = np.array([xy[0], xy[1], gx * xy[0] + gy * xy[1] + config.station_height_m])
+        stations[name] = origin
+        for tilt in tilts:
+            for az in config.azimuths_deg:
+                omega = np.deg2rad(tilt) + rng.normal(0, lev)
+                phi = rng.normal(0, lev)
+                kappa = np.deg2rad(az) + rng.normal(0, np.deg2rad(config.azimuth_sigma_deg))
+                rot = geometry.rotation_matrix(omega, phi, kappa)
+                hinge = np.array([0.0, 0.0, config.tilt_hinge_m])
+                # the tilt wedge turns the head about a hinge below the origin; the levelled
+                # head turns about its own axis, so level scans of a station share the origin
+                if tilt != 0.0:
+                    level = geometry.rotation_matrix(0.0, 0.0, kappa)
+                    t = origin + rot @ hinge - level @ hinge
+                else:
+                    t = origin.copy()
+                poses.append(np.r_[omega, phi, kappa, t])
+                infos.append(ScanInfo(name=f"scan{len(infos):02d}", pcap=f"scan{len(infos):02d}.pcap",
+                                      station=name, azimuth_deg=float(az), tilt_deg=float(tilt)))
+    return infos, np.array(poses), stations
+
+
+def range_sigma(config: SimulationConfig, incidence_rad: np.ndarray) -> np.ndarray:
+    """σ of the range for an incidence angle: constant up to the knee, then ∝ 1/cos α."""
+    knee = np.cos(np.deg2rad(config.range_sigma_knee_deg))
+    growth = np.maximum(1.0, knee / np.maximum(np.cos(incidence_rad), 1e-3))
+    return config.range_sigma_m * growth ** config.range_sigma_growth
+
+
+def _simulate_scan(config, site, table, pose, info, scan_index, rng):
+    """Raw packet fields of one scan plus per-slot truth."""
+    rpm = config.rpm + rng.normal(0, config.rpm_sigma)
+    rate_cdeg_per_us = rpm * 36000.0 / 60e6
+    packets_per_rev = 36000.0 / (rate_cdeg_per_us * PACKET_PERIOD_US)
+    n_total = int(np.ceil(config.revolutions * packets_per_rev))
+    keep = np.arange(0, n_total, max(1, int(config.packet_stride)))
+    start_cdeg = rng.uniform(0, 36000)
+    start_us = rng.uniform(0, 3.0e9)                  # µs past the hour of the first packet
+    packet_us = keep * PACKET_PERIOD_US                 # first firing of each kept packet
+    column_us = packet_us[:, None] + packets.COLUMN_US * np.arange(COLUMNS)[None, :]
+    angle_cdeg = start_cdeg + rate_cdeg_per_us * column_us
+    rotation_col = np.mod(np.rint(angle_cdeg), 36000).astype(np.uint16)   # (P, 6)
+    rotation = np.repeat(rotation_col, 2, axis=1)                         # (P, 12)
+    n_packets = len(keep)
+    eps_cdeg = packets.encoder_angle_cdeg(rotation, np.zeros(n_packets, bool))  # (P, 12, 32)
+
+    laser = (np.arange(POSITIONS)[None, :] + POSITIONS * (np.arange(BLOCKS)[:, None] % 2))
+    laser = np.broadcast_to(laser, eps_cdeg.shape).reshape(-1)
+    eps_rad = eps_cdeg.reshape(-1) * CDEG_TO_RAD
+    true_rad = eps_rad + rng.normal(0, config.encoder_sigma_rad, eps_rad.shape)
+    theta = true_rad - table.rot_correction_rad[laser]
+    delta = table.vert_correction_rad[laser]
+    h, v = table.horiz_offset_m[laser], table.vert_offset_m[laser]
+    origin_l = np.stack([-h * np.cos(theta), h * np.sin(theta), v], axis=1)
+    dir_l = np.stack([np.cos(delta) * np.sin(theta), np.cos(delta) * np.cos(theta),
+                      np.sin(delta)], axis=1)
+    rot = geometry.rotation_matrix(*pose[:3])
+    hits = site.intersect(origin_l @ rot.T + pose[3:], dir_l @ rot.T,
+                          max_range_m=config.max_range_m, min_range_m=config.min_range_m)
+    rho = hits.distance_m
+    s, d = table.dist_scale[laser], table.dist_offset_m[laser]
+    range_true = (rho - d) / s
+    hit = hits.hit
+    if config.dropout > 0:
+        hit &= rng.random(hit.shape) >= config.dropout
+    sigma = range_sigma(config, np.where(hit, hits.incidence_rad, 0.0))
+    noisy = range_true + rng.normal(0.0, 1.0, rho.shape) * sigma
+    with np.errstate(invalid="ignore"):
+        raw = np.where(hit, np.rint(noisy / DISTANCE_UNIT_M), 0.0)
+    raw = np.where((raw >= 1) & (raw <= 65535), raw, 0).astype(np.uint16)
+    valid = raw > 0
+    reflect = np.array([REFLECTIVITY[p.material] for p in site.patches] + [0.0])[hits.patch]
+    with np.errstate(invalid="ignore"):
+        inten = reflect * 255.0 * np.sqrt(np.cos(np.where(valid, hits.incidence_rad, 0.0)))
+    inten = inten * (1.0 + 0.1 * rng.standard_normal(inten.shape))
+    intensity = np.where(valid, np.clip(np.rint(inten), 1, 255), 0).astype(np.uint8)
+    shape = (n_packets, BLOCKS, POSITIONS)
+    gps = (np.rint(start_us + packet_us) % 3.6e9).astype(np.uint32)
+    timestamps = START_UNIX_S + SCAN_INTERVAL_S * scan_index + (start_us + packet_us) * 1e-6
+    data = ScanData(info=info, rotation=rotation, range_raw=raw.reshape(shape),
+                    intensity=intensity.reshape(shape), gps_timestamp_us=gps,
+                    timestamps_s=timestamps,
+                    plane=np.where(valid, hits.plane, -1).astype(np.int16).reshape(shape))
+    truth = {"laser": laser[valid], "eps_rad": eps_rad[valid], "true_rad": true_rad[valid],
+             "range_true_m": range_true[valid], "incidence_rad": hits.incidence_rad[valid]}
+    return data, truth
+
+
+def simulate_site(config: Optional[SimulationConfig] = None, seed: int = 0,
+                  progress=None) -> SimulatedSite:
+    """Simulate the whole campaign. Deterministic for a given (config, seed).
+
+    progress: optional callable(str) called once per scan (e.g. print to stderr)."""
+    config = config or SimulationConfig.small()
+    rng = np.random.default_rng(seed)
+    site = build_site(dataclasses.replace(config.site))
+    factory = factory_table_from(config.factory_path)
+    truth_table = perturbed_table(factory, config.corrections, rng)
+    infos, poses, stations = scan_poses(config, rng)
+    scans, parts = [], []
+    for j, (info, pose) in enumerate(zip(infos, poses)):
+        scan_rng = np.random.default_rng([seed, j])
+        data, truth = _simulate_scan(config, site, truth_table, pose, info, j, scan_rng)
+        scans.append(data)
+        parts.append(truth)
+        if progress:
+            progress(f"scan {j + 1}/{len(infos)} {info.name}: station {info.station} "
+                     f"azimuth {info.azimuth_deg:g}° tilt {info.tilt_deg:g}°, "
+                     f"{len(data.rotation)} packets, {len(truth['laser'])} returns")
+    dropped = _drop_thin_planes(config, scans, site.plane_count)
+    plane = np.concatenate([s.labels() for s in scans])
+    obs = Observations(
+        scan=np.concatenate([np.full(len(p["laser"]), j, np.int32) for j, p in enumerate(parts)]),
+        laser=np.concatenate([p["laser"] for p in parts]).astype(np.int32),
+        range_m=np.concatenate([s.range_raw[s.range_raw > 0] for s in scans]) * DISTANCE_UNIT_M,
+        encoder_rad=np.concatenate([p["eps_rad"] for p in parts]),
+        plane=plane.astype(np.int32),
+        intensity=np.concatenate([s.intensity[s.range_raw > 0] for s in scans]),
+        scans=infos, baselines=_baselines(config, stations, rng))
+    return SimulatedSite(
+        config=config, seed=seed, site=site, observations=obs, true_table=truth_table,
+        factory_table=factory, true_poses=poses, true_planes=site.planes.copy(),
+        plane_names=list(site.plane_names), stations=stations, scans=scans,
+        incidence_rad=np.concatenate([p["incidence_rad"] for p in parts]),
+        range_true_m=np.concatenate([p["range_true_m"] for p in parts]),
+        encoder_true_rad=np.concatenate([p["true_rad"] for p in parts]),
+        dropped_planes=dropped)
+
+
+def _drop_thin_planes(config, scans, plane_count) -> list:
+    """Relabel (-1) the points of planes that are not seen well enough to be used."""
+    counts = np.zeros((len(scans), plane_count), np.int64)
+    for j, s in enumerate(scans):
+        lab = s.plane[s.plane >= 0]
+        counts[j] = np.bincount(lab, minlength=plane_count)
+    good = (counts >= config.min_plane_points).sum(axis=0) >= config.min_plane_scans
+    dropped = [int(k) for k in np.nonzero(~good)[0]]
+    if dropped:
+        for s in scans:
+            s.plane[np.isin(s.plane, dropped)] = -1
+    return dropped
+
+
+def _baselines(config, stations, rng) -> list:
+    names = list(stations)
+    out = []
+    for a, b in zip(names[:-1], names[1:]):
+        true = float(np.linalg.norm(stations[a] - stations[b]))
+        out.append(Baseline(station_a=a, station_b=b,
+                            distance_m=true + rng.normal(0, config.baseline_sigma_m),
+                            sigma_m=config.baseline_sigma_m))
+    return out
+
+
+def stderr_progress(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
