@@ -1,0 +1,256 @@
+"""The office calibration job: scans → adjustment → table (.bcal + .yaml + db.xml) → report.
+
+    calibrate.py run site/manifest.yaml --factory site/factory.xml --labels site/labels \\
+        --out calibrated.bcal --report report/
+
+Input is a manifest.yaml (scans with station / azimuth / tilt, measured baselines, labels
+directory; see beamcal.manifest) or a list of pcaps. Progress per stage goes to stderr. No table
+is written from a failed or non-converged adjustment (exit status 1; bad input: 2).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from ..cli import UserError
+
+HELP = "calibrate the laser from static scans of planes (the paper's self-calibration) and report"
+
+
+def configure(parser) -> None:
+    parser.add_argument("inputs", nargs="+", metavar="MANIFEST_OR_PCAPS",
+                        help="manifest.yaml, or one or more pcap/pcapng files")
+    parser.add_argument("--factory", required=True, metavar="FILE",
+                        help="starting (factory) table: db.xml, .yaml or .bcal")
+    parser.add_argument("--out", required=True, metavar="TABLE.bcal",
+                        help="calibrated table; .yaml and .xml exports are written next to it")
+    parser.add_argument("--report", metavar="DIR", help="report directory (default: TABLE_report/)")
+    parser.add_argument("--labels", metavar="DIR", help="per-point plane labels (the simulator's labels/)")
+    parser.add_argument("--datum", choices=("minimal", "paper"), default="minimal",
+                        help="minimal (default): scan 1 pose, one laser's β and V, scale from a "
+                             "measured baseline; paper: as Glennie & Lichti fixed it")
+    parser.add_argument("--max-incidence", type=float, default=65.0, metavar="DEG",
+                        help="reject points with a larger incidence angle (default 65)")
+    parser.add_argument("--incidence-weighting", action="store_true",
+                        help="down-weight by incidence angle instead of rejecting only")
+    parser.add_argument("--robust", choices=("huber",), default=None, help="robust reweighting (IRLS)")
+    parser.add_argument("--variance-components", action="store_true",
+                        help="estimate separate variance components for range and encoder")
+    parser.add_argument("--range-sigma", type=float, default=0.015, metavar="M",
+                        help="a-priori σ of a range [m] (default 0.015)")
+    parser.add_argument("--encoder-sigma", type=float, default=0.026, metavar="DEG",
+                        help="a-priori σ of an encoder angle [deg] (default 0.026)")
+    parser.add_argument("--max-iterations", type=int, default=None, metavar="N")
+    parser.add_argument("--tolerance", type=float, default=None,
+                        help="convergence tolerance (the adjustment's default if not given)")
+    parser.add_argument("--min-planar-points", type=int, default=None, metavar="N",
+                        help="refuse a scan with fewer labelled points (default 200)")
+
+
+class _Progress:
+    """Stage headers and lines on stderr, with elapsed time."""
+
+    def __init__(self, stream=None):
+        self.stream = stream or sys.stderr
+        self.start = time.monotonic()
+        self.stage_start = self.start
+
+    def stage(self, number: int, total: int, title: str) -> None:
+        self.stage_start = time.monotonic()
+        self.line(f"[{number}/{total}] {title}")
+
+    def line(self, message: str) -> None:
+        print(f"{time.monotonic() - self.start:7.1f}s {message}", file=self.stream, flush=True)
+
+    def __call__(self, *args, **kwargs) -> None:
+        """Progress callback of the adjustment: a message, or (iteration, fields...) / keywords."""
+        if len(args) == 1 and isinstance(args[0], str) and not kwargs:
+            self.line("  " + args[0])
+            return
+        if len(args) == 1 and isinstance(args[0], dict):
+            kwargs, args = args[0], ()
+        parts = [str(a) for a in args] + [f"{k} {_fmt(v)}" for k, v in kwargs.items()]
+        self.line("  " + ", ".join(parts))
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return str(value)
+
+
+def _options(args, progress):
+    from .. import adjustment
+    values = dict(range_sigma_m=args.range_sigma, encoder_sigma_rad=math.radians(args.encoder_sigma),
+                  datum=args.datum, max_incidence_deg=args.max_incidence,
+                  incidence_weighting=bool(args.incidence_weighting), robust=args.robust,
+                  estimate_variance_components=bool(args.variance_components), progress=progress)
+    if args.max_iterations is not None:
+        values["max_iterations"] = args.max_iterations
+    if args.tolerance is not None:
+        values["tolerance"] = args.tolerance
+    known = {f.name for f in dataclasses.fields(adjustment.AdjustmentOptions)}
+    missing = [k for k in values if k not in known and k != "progress"]
+    if missing:
+        raise UserError(f"this adjustment does not support: {', '.join(missing)}")
+    return adjustment.AdjustmentOptions(**{k: v for k, v in values.items() if k in known})
+
+
+def run(args) -> int:
+    from .. import calfiles, manifest as manifest_io, report, table_io
+    from ..model import CalibrationTable
+    progress = _Progress()
+    out = pathlib.Path(args.out)
+    report_dir = pathlib.Path(args.report) if args.report else out.with_name(out.stem + "_report")
+    if out.suffix.lower() != ".bcal":
+        raise UserError(f"--out {out}: the calibrated table is a .bcal file (exports are written next to it)")
+    if not out.parent.exists():
+        raise UserError(f"--out {out}: directory {out.parent} does not exist")
+    total = 6
+
+    progress.stage(1, total, "loading scans")
+    try:
+        job_manifest = manifest_io.read_inputs(args.inputs)
+        factory = calfiles.read_calibration(args.factory)
+    except manifest_io.ManifestError as error:
+        raise UserError(str(error)) from None
+    except (calfiles.CalibrationFileError, ValueError, OSError) as error:
+        raise UserError(f"--factory {args.factory}: {error}") from None
+    progress.line(f"  factory table {args.factory}: {factory.laser_count} lasers, model {factory.model}")
+    progress.line(f"  {len(job_manifest.scans)} scans, {len(job_manifest.baselines)} measured baselines"
+                  + (f", stations {', '.join(sorted({s.station for s in job_manifest.scans}))}"))
+    kwargs = {}
+    if args.min_planar_points is not None:
+        kwargs["min_planar_points"] = args.min_planar_points
+    try:
+        job = manifest_io.load_job(job_manifest, args.labels, progress=progress.line, **kwargs)
+    except manifest_io.ManifestError as error:
+        raise UserError(str(error)) from None
+    obs = job.observations
+    if int(obs.laser.max()) >= factory.laser_count:
+        raise UserError(f"laser {int(obs.laser.max())} in the scans but the factory table has "
+                        f"{factory.laser_count} lasers")
+    progress.line(f"  {len(obs)} labelled points on {len(job.plane_ids)} planes in {len(obs.scans)} scans")
+    single = _planes_seen_once(obs)
+    if single:
+        names = ", ".join(f"plane {job.plane_ids[k]} (scan {obs.scans[j].name})" for k, j in single[:5])
+        progress.line(f"  warning: {len(single)} plane(s) seen by one scan only: {names}"
+                      + (" …" if len(single) > 5 else ""))
+
+    progress.stage(2, total, "initial poses and planes")
+    initial_table = factory.as_eq1() if factory.model != "eq1" else factory.copy()
+    prior = manifest_io.prior_poses(job_manifest)
+    poses0, rms = manifest_io.register_scans(obs, factory, prior, progress=progress.line)
+    progress.line(f"  plane registration: point-to-plane RMS per scan {np.nanmin(rms):.4f} … "
+                  f"{np.nanmax(rms):.4f} m (factory table)")
+    from .. import adjustment
+    planes0 = _initial_planes(adjustment, obs, initial_table, poses0)
+    progress.line(f"  {len(planes0)} initial planes fitted")
+
+    progress.stage(3, total, f"adjustment (datum {args.datum}, incidence ≤ {args.max_incidence:g}°"
+                   + (", huber" if args.robust else "") + (", variance components" if args.variance_components else "") + ")")
+    options = _options(args, progress)
+    try:
+        result = adjustment.adjust(obs, initial_table, poses0, planes0, options)
+    except adjustment.AdjustmentError as error:
+        progress.line(f"  adjustment failed: {error}")
+        print(f"calibrate.py run: error: adjustment failed: {error}; no table written", file=sys.stderr)
+        return 1
+    progress.line(f"  {result.iterations} iterations, converged {result.converged}, "
+                  f"variance factor {result.variance_factor:.4f}, redundancy {result.redundancy}")
+    if result.variance_components:
+        progress.line("  variance components: " + ", ".join(f"{k} {v:.6g}" for k, v in result.variance_components.items()))
+
+    progress.stage(4, total, "covariance and correlations")
+    from ..report import max_abs_correlation
+    if len(result.parameter_names):
+        sigma = np.sqrt(np.clip(np.diag(result.covariance), 0, None))
+        top = max_abs_correlation(result.parameter_names, result.correlation)
+        progress.line(f"  {len(result.parameter_names)} laser and pose parameters, largest |ρ| "
+                      f"{top['value']:.3f} ({' / '.join(top['parameters'])}); median σ {np.median(sigma):.3g}")
+    for defect in result.datum_defects:
+        progress.line(f"  datum defect: {defect}")
+
+    truth = _versus_truth(job_manifest, obs, factory, result, progress) if job_manifest.truth_path else None
+    meta = {"inputs": [str(p) for p in args.inputs], "factory": str(args.factory),
+            "options": {"datum": args.datum, "max_incidence_deg": args.max_incidence,
+                        "incidence_weighting": bool(args.incidence_weighting), "robust": args.robust,
+                        "variance_components": bool(args.variance_components),
+                        "range_sigma_m": args.range_sigma, "encoder_sigma_deg": args.encoder_sigma},
+            "max_incidence_deg": args.max_incidence,
+            "baselines": [dataclasses.asdict(b) for b in obs.baselines],
+            "scan_loads": [dataclasses.asdict(load) for load in job.loads],
+            "registration_rms_m": [float(x) for x in rms],
+            "plane_ids": [int(x) for x in job.plane_ids]}
+
+    if not result.converged:
+        progress.stage(5, total, "table NOT written: the adjustment did not converge")
+        meta["table_out"] = "not written (adjustment did not converge)"
+        progress.stage(6, total, f"report {report_dir}")
+        report.write_report(report_dir, obs, result, initial_table, poses0, meta=meta, truth=truth)
+        print(f"calibrate.py run: error: the adjustment did not converge after {result.iterations} "
+              f"iterations; no table written (report in {report_dir})", file=sys.stderr)
+        return 1
+
+    progress.stage(5, total, f"writing table {out}")
+    table: CalibrationTable = result.table.copy(label="beamcal run", variance_factor=float(result.variance_factor),
+                                                created_unix_s=int(time.time()))
+    try:
+        table_id = table_io.write_table(table, out)
+        exports = [out.with_suffix(".yaml"), out.with_suffix(".xml")]
+        for path in exports:
+            calfiles.write_calibration(table, path)
+    except (table_io.TableError, calfiles.CalibrationFileError, OSError) as error:
+        raise UserError(f"cannot write the table: {error}") from None
+    progress.line(f"  table id 0x{table_id:08x}; exports {exports[0].name}, {exports[1].name}")
+    meta["table_out"] = str(out)
+    meta["table_id"] = f"0x{table_id:08x}"
+
+    progress.stage(6, total, f"report {report_dir}")
+    summary = report.write_report(report_dir, obs, result, initial_table, poses0, meta=meta, truth=truth)
+    progress.line(f"  misclosure RMSE {summary['misclosure_rmse_before_m']:.4f} m → "
+                  f"{summary['misclosure_rmse_after_m']:.4f} m; variance factor {summary['variance_factor']:.4f}")
+    progress.line(f"  {report_dir / 'index.html'}, {report_dir / 'summary.json'}")
+    return 0
+
+
+def _planes_seen_once(obs) -> list:
+    """[(plane, scan)] of planes whose labelled points all come from one scan."""
+    lab = obs.plane >= 0
+    if not np.any(lab):
+        return []
+    pairs = np.unique(np.stack([obs.plane[lab], obs.scan[lab]], axis=1), axis=0)
+    planes, first, counts = np.unique(pairs[:, 0], return_index=True, return_counts=True)
+    return [(int(planes[i]), int(pairs[first[i], 1])) for i in np.flatnonzero(counts == 1)]
+
+
+def _initial_planes(adjustment, obs, table, poses) -> np.ndarray:
+    return np.asarray(adjustment.initial_planes_from_points(obs, table, poses), dtype=np.float64)
+
+
+def _versus_truth(job_manifest, obs, factory, result, progress):
+    """Point error of the factory and the calibrated table against the simulator's truth."""
+    try:
+        from .. import evaluation
+    except ImportError:
+        return None
+    path = job_manifest.truth_path
+    base = path.parent
+    truth_yaml = base / "truth.yaml"
+    if not truth_yaml.exists():
+        return None
+    try:
+        from .. import calfiles
+        true_table = calfiles.read_calibration(truth_yaml)
+        out = evaluation.compare_tables(true_table, factory, result.table)
+    except Exception as error:  # truth is optional: never fail the job on it
+        progress.line(f"  versus truth: skipped ({type(error).__name__}: {error})")
+        return None
+    progress.line("  versus truth: " + json.dumps({k: v for k, v in out.items() if isinstance(v, (int, float))}))
+    return out
