@@ -33,9 +33,15 @@ typedef struct bc_correct_counters {
     uint64_t packets;
     uint64_t points;
     uint64_t no_return;         /* zero-range slots skipped */
-    uint64_t disabled_laser;    /* returns of lasers flagged disabled */
+    uint64_t disabled_laser;    /* returns of lasers flagged disabled (or beyond laser_count) */
+    uint64_t dual_duplicate;    /* last returns equal to the strongest, emitted once */
     uint64_t malformed[BC_STATUS_COUNT]; /* rejected packets by reason */
 } bc_correct_counters;
+
+/* Accounting invariant: points + no_return + dual_duplicate + disabled_laser
+ * == BC_PKT_POINTS_PER_PACKET * packets (packets counts accepted datagrams only).
+ * counters may be NULL. Only x_m, y_m, z_m are required in bc_points; every other array may be
+ * NULL. Points are written in wire (slot) order. */
 
 /* Decode + correct one datagram; appends nothing on error (counted in counters->malformed).
  * out->capacity must be >= BC_PKT_POINTS_PER_PACKET. */

@@ -21,9 +21,20 @@ typedef struct bc_decoded_packet {
     uint8_t status_type, status_value;
     uint8_t dual_return;
     uint16_t no_return_count;                         /* slots with range 0 (or duplicate dual) */
+    uint16_t dual_duplicate_count;   /* of those: last returns equal to the strongest (not emitted) */
+    uint16_t block_rotation[BC_PKT_BLOCK_COUNT];      /* raw rotation of each block [0.01 deg] */
 } bc_decoded_packet;
+/* Invariants after BC_OK: laser_id[i] == i % 64 (banks alternate upper, lower); emit[i] == 0
+ * exactly for range 0 and dual duplicates; azimuth_cdeg < 36000. */
 
 /* Validate (length, block ids, rotations) and decode; never reads past length. */
 bc_status bc_packet_decode(const uint8_t *bytes, size_t length, bc_decoded_packet *out);
+
+/* Only the checks of bc_packet_decode (length, block ids, rotations), no decoding. */
+bc_status bc_packet_validate(const uint8_t *bytes, size_t length);
+
+/* The encoder angle rule of protocol/sensor-packet.md for one firing: block rotation, packet
+ * rotation rate [0.01 deg/s] and in-column firing offset dt [s], all binary32. */
+uint16_t bc_packet_encoder_angle(uint16_t rotation, float rate, float dt_s);
 
 #endif

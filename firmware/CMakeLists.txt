@@ -1,0 +1,67 @@
+# beamcal firmware: the static library `beamcal` (every src/*.c), the apps and the fuzz harnesses.
+option(BEAMCAL_NATIVE "compile the library and apps with -march=native" ON)
+if(BEAMCAL_FUZZ)
+  add_compile_options(-fsanitize=fuzzer-no-link)
+endif()
+string(TOUPPER "${CMAKE_BUILD_TYPE}" BEAMCAL_BUILD_TYPE_UPPER)
+
+file(GLOB BEAMCAL_LIB_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/src/*.c)
+add_library(beamcal STATIC ${BEAMCAL_LIB_SOURCES})
+target_include_directories(beamcal PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
+                                   PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
+# The encoder angle epsilon is defined in binary32 without fused multiply-add
+# (protocol/sensor-packet.md); -march=native keeps it bit-exact only with contraction off.
+target_compile_options(beamcal PUBLIC -ffp-contract=off)
+if(BEAMCAL_NATIVE)
+  target_compile_options(beamcal PUBLIC -march=native)
+  set(BEAMCAL_ARCH_FLAG " -march=native")
+endif()
+target_link_libraries(beamcal PUBLIC PkgConfig::PCAP m)
+
+set(BEAMCAL_APPS ${CMAKE_CURRENT_SOURCE_DIR}/apps)
+add_executable(beamcal-correct ${BEAMCAL_APPS}/beamcal-correct.c)
+target_link_libraries(beamcal-correct PRIVATE beamcal)
+
+file(GLOB BEAMCAL_BENCH_SOURCES CONFIGURE_DEPENDS ${BEAMCAL_APPS}/bench_*.c)
+add_executable(beamcal-bench ${BEAMCAL_BENCH_SOURCES})
+target_include_directories(beamcal-bench PRIVATE ${BEAMCAL_APPS})
+target_compile_definitions(beamcal-bench PRIVATE
+  BEAMCAL_SOURCE_DIR="${CMAKE_SOURCE_DIR}" BEAMCAL_C_COMPILER="${CMAKE_C_COMPILER_ID} ${CMAKE_C_COMPILER_VERSION}"
+  BEAMCAL_C_FLAGS="${CMAKE_C_FLAGS} ${CMAKE_C_FLAGS_${BEAMCAL_BUILD_TYPE_UPPER}} -ffp-contract=off${BEAMCAL_ARCH_FLAG}")
+find_package(Threads)
+target_link_libraries(beamcal-bench PRIVATE beamcal Threads::Threads)
+
+# beamcald: every apps/beamcald/*.c, once one of them defines main() (work in progress before)
+file(GLOB BEAMCALD_SOURCES CONFIGURE_DEPENDS ${BEAMCAL_APPS}/beamcald/*.c)
+set(BEAMCALD_HAS_MAIN OFF)
+foreach(src ${BEAMCALD_SOURCES})
+  file(STRINGS ${src} main_lines REGEX "^int[ \t]+main[ \t]*\\(")
+  if(main_lines)
+    set(BEAMCALD_HAS_MAIN ON)
+  endif()
+endforeach()
+if(BEAMCALD_HAS_MAIN)
+  add_executable(beamcald ${BEAMCALD_SOURCES})
+  target_include_directories(beamcald PRIVATE ${BEAMCAL_APPS}/beamcald)
+  find_package(Threads REQUIRED)
+  target_link_libraries(beamcald PRIVATE beamcal Threads::Threads)
+endif()
+
+if(EXISTS ${BEAMCAL_APPS}/beamcal-replay.c)
+  add_executable(beamcal-replay ${BEAMCAL_APPS}/beamcal-replay.c)
+  target_link_libraries(beamcal-replay PRIVATE beamcal)
+endif()
+
+if(BEAMCAL_FUZZ)
+  if(NOT CMAKE_C_COMPILER_ID MATCHES "Clang")
+    message(FATAL_ERROR "BEAMCAL_FUZZ=ON needs clang (libFuzzer)")
+  endif()
+  file(GLOB BEAMCAL_FUZZERS CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/fuzz/fuzz_*.c)
+  foreach(src ${BEAMCAL_FUZZERS})
+    get_filename_component(name ${src} NAME_WE)
+    add_executable(${name} ${src})
+    target_compile_options(${name} PRIVATE -fsanitize=fuzzer)
+    target_link_options(${name} PRIVATE -fsanitize=fuzzer)
+    target_link_libraries(${name} PRIVATE beamcal)
+  endforeach()
+endif()

@@ -1,0 +1,340 @@
+/* beamcal-bench kernel: correction throughput per core on valid synthetic HDL-64E S2 packets,
+ * decode + correct and correct-on-decoded, for both models, and velodyne-decoder on the same
+ * packets (tools/bench_velodyne_decoder.py, run as a subprocess). Last line: one JSON object. */
+#define _POSIX_C_SOURCE 200809L
+#include <errno.h>
+#include <math.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+#include <unistd.h>
+
+#include "beamcal/bc_correct.h"
+#include "bench.h"
+
+#ifndef BEAMCAL_SOURCE_DIR
+#define BEAMCAL_SOURCE_DIR "."
+#endif
+#ifndef BEAMCAL_C_COMPILER
+#define BEAMCAL_C_COMPILER "unknown"
+#endif
+#ifndef BEAMCAL_C_FLAGS
+#define BEAMCAL_C_FLAGS ""
+#endif
+
+#define NPTS BC_PKT_POINTS_PER_PACKET
+
+static double now_s(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+static uint64_t rng_state = 0x9E3779B97F4A7C15u;
+static uint32_t rng(void)
+{
+    rng_state ^= rng_state << 13;
+    rng_state ^= rng_state >> 7;
+    rng_state ^= rng_state << 17;
+    return (uint32_t)(rng_state >> 16);
+}
+
+/* A plausible HDL-64E S2 table (magnitudes of ../shared/notes/formats.md). */
+static void make_table(bc_table *t, uint8_t model)
+{
+    memset(t, 0, sizeof *t);
+    t->laser_count = 64;
+    t->model_id = model;
+    t->sensor_model_id = BC_SENSOR_MODEL_HDL64E_S2;
+    snprintf(t->label, sizeof t->label, "beamcal-bench synthetic");
+    const double deg = 3.14159265358979323846 / 180.0;
+    for (int l = 0; l < 64; l++) {
+        t->dist_scale[l] = model == BC_MODEL_EQ1 ? 1.0 + 0.001 * ((l % 7) - 3) : 1.0;
+        t->dist_offset_m[l] = 1.2 + 0.005 * (l % 11);
+        t->vert_correction_rad[l] = (2.0 - 26.9 * l / 63.0) * deg;
+        t->rot_correction_rad[l] = (-7.0 + 9.0 * ((l * 37) % 64) / 63.0) * deg;
+        t->horiz_offset_m[l] = (l % 2) ? -0.026 : 0.026;
+        t->vert_offset_m[l] = l < 32 ? 0.20 : 0.13;
+        t->dist_correction_x_m[l] = t->dist_offset_m[l] + 0.03;
+        t->dist_correction_y_m[l] = t->dist_offset_m[l] + 0.02;
+        t->flags[l] = BC_TABLE_RECORD_FLAG_TWO_POINT;
+    }
+}
+
+static void put16(uint8_t *p, unsigned v)
+{
+    p[0] = (uint8_t)v;
+    p[1] = (uint8_t)(v >> 8);
+}
+
+/* Valid single-return packets at 600 rpm; every return non-zero (zero_permille of them 0). */
+static void make_packets(uint8_t *buf, size_t count, unsigned zero_permille)
+{
+    double rot = 0.0;
+    const double per_column = 36000.0 * 10.0 * 48e-6; /* 600 rpm */
+    for (size_t k = 0; k < count; k++) {
+        uint8_t *p = buf + k * BC_PKT_PACKET_BYTES;
+        for (unsigned b = 0; b < 12; b++) {
+            uint8_t *blk = p + 100 * b;
+            put16(blk, (b & 1) ? BC_PKT_BLOCK_ID_LOWER : BC_PKT_BLOCK_ID_UPPER);
+            put16(blk + 2, (unsigned)lround(fmod(rot + per_column * (b / 2), 36000.0)) % 36000u);
+            for (unsigned j = 0; j < 32; j++) {
+                unsigned range = 450u + rng() % 65000u; /* 0.9 .. 130.9 m */
+                if (zero_permille && rng() % 1000u < zero_permille)
+                    range = 0;
+                put16(blk + 4 + 3 * j, range);
+                blk[6 + 3 * j] = (uint8_t)rng();
+            }
+        }
+        const uint32_t gps = (uint32_t)(k * 288u);
+        for (int i = 0; i < 4; i++)
+            p[1200 + i] = (uint8_t)(gps >> (8 * i));
+        p[1204] = 'T';
+        p[1205] = 40;
+        rot = fmod(rot + 6 * per_column, 36000.0);
+    }
+}
+
+typedef struct result {
+    double decode_correct_mpts, correct_mpts;
+    double checksum;
+} result;
+
+static volatile double sink;
+
+static int run_model(const bc_table *table, const uint8_t *packets, size_t count,
+                     double seconds, result *res)
+{
+    void *mem = aligned_alloc(64, (bc_kernel_size() + 63u) & ~(size_t)63u);
+    bc_decoded_packet *dec = malloc(count * sizeof *dec);
+    bc_kernel *k = NULL;
+    if (mem == NULL || dec == NULL || bc_kernel_init(mem, table, &k) != BC_OK) {
+        free(mem);
+        free(dec);
+        return -1;
+    }
+    _Alignas(64) static float x[NPTS], y[NPTS], z[NPTS];
+    static uint8_t in[NPTS], id[NPTS];
+    static uint16_t to[NPTS];
+    bc_points out = {x, y, z, in, id, to, NULL, NULL, NULL, NPTS, 0};
+    bc_correct_counters cnt;
+    for (size_t i = 0; i < count; i++)
+        if (bc_packet_decode(packets + i * BC_PKT_PACKET_BYTES, BC_PKT_PACKET_BYTES, &dec[i]))
+            return -1;
+    double acc = 0.0;
+    for (int mode = 0; mode < 2; mode++) {
+        memset(&cnt, 0, sizeof cnt);
+        uint64_t points = 0;
+        double t0 = now_s(), t1 = t0;
+        size_t rounds = 0;
+        while (t1 - t0 < seconds) {
+            for (size_t i = 0; i < count; i++) {
+                if (mode == 0)
+                    bc_correct_packet(k, packets + i * BC_PKT_PACKET_BYTES, BC_PKT_PACKET_BYTES,
+                                      &out, &cnt);
+                else
+                    bc_correct_decoded(k, &dec[i], &out, &cnt);
+                acc += (double)x[i % NPTS];
+            }
+            rounds++;
+            t1 = now_s();
+        }
+        points = cnt.points;
+        const double mpts = (double)points / (t1 - t0) / 1e6;
+        if (mode == 0)
+            res->decode_correct_mpts = mpts;
+        else
+            res->correct_mpts = mpts;
+        (void)rounds;
+    }
+    res->checksum = acc;
+    sink = acc;
+    free(mem);
+    free(dec);
+    return 0;
+}
+
+static int write_yaml(const char *path, const bc_table *t)
+{
+    FILE *f = fopen(path, "w");
+    if (f == NULL)
+        return -1;
+    fprintf(f, "distance_resolution: 0.002\nnum_lasers: %u\nlasers:\n", t->laser_count);
+    for (int l = 0; l < t->laser_count; l++)
+        fprintf(f,
+                "- {laser_id: %d, dist_correction: %.17g, dist_correction_x: %.17g, "
+                "dist_correction_y: %.17g, focal_distance: 0.0, focal_slope: 0.0, "
+                "horiz_offset_correction: %.17g, max_intensity: 255, min_intensity: 0, "
+                "rot_correction: %.17g, two_pt_correction_available: %s, "
+                "vert_correction: %.17g, vert_offset_correction: %.17g}\n",
+                l, t->dist_offset_m[l], t->dist_correction_x_m[l], t->dist_correction_y_m[l],
+                t->horiz_offset_m[l], t->rot_correction_rad[l],
+                (t->flags[l] & BC_TABLE_RECORD_FLAG_TWO_POINT) ? "true" : "false",
+                t->vert_correction_rad[l], t->vert_offset_m[l]);
+    return fclose(f);
+}
+
+/* Runs the velodyne-decoder script; returns points/s or -1 with a reason. */
+static double run_velodyne_decoder(const char *bin, const char *yaml, double seconds,
+                                   char *reason, size_t reason_len)
+{
+    const char *py = getenv("BEAMCAL_PYTHON");
+    char script[1024], cmd[4096];
+    snprintf(script, sizeof script, "%s/tools/bench_velodyne_decoder.py", BEAMCAL_SOURCE_DIR);
+    char pybuf[1024];
+    if (py == NULL || py[0] == '\0') {
+        snprintf(pybuf, sizeof pybuf, "%s/.venv/bin/python", BEAMCAL_SOURCE_DIR);
+        py = pybuf;
+    }
+    if (access(script, R_OK) != 0) {
+        snprintf(reason, reason_len, "%s not found", script);
+        return -1;
+    }
+    snprintf(cmd, sizeof cmd, "'%s' '%s' --packets '%s' --calibration '%s' --seconds %g 2>&1",
+             py, script, bin, yaml, seconds);
+    FILE *p = popen(cmd, "r");
+    if (p == NULL) {
+        snprintf(reason, reason_len, "cannot start %s: %s", py, strerror(errno));
+        return -1;
+    }
+    char line[4096], last[4096] = "";
+    while (fgets(line, sizeof line, p))
+        if (line[0] != '\n')
+            snprintf(last, sizeof last, "%s", line);
+    const int rc = pclose(p);
+    last[strcspn(last, "\r\n")] = '\0';
+    const char *key = strstr(last, "\"points_per_s\"");
+    double v = -1;
+    if (rc != 0 || key == NULL || sscanf(strchr(key, ':') + 1, "%lf", &v) != 1 || !(v > 0)) {
+        snprintf(reason, reason_len, "bench_velodyne_decoder.py failed (exit %d): %.300s", rc,
+                 last);
+        for (char *c = reason; *c; c++)
+            if (*c == '"' || *c == '\\')
+                *c = '\'';
+        return -1;
+    }
+    return v;
+}
+
+static void usage(FILE *f)
+{
+    fprintf(f, "usage: beamcal-bench kernel [--packets N] [--seconds S] [--zero-permille Z]\n"
+               "                            [--no-velodyne-decoder] [--keep DIR]\n"
+               "  --packets N        synthetic packets in the working set (default 1000)\n"
+               "  --seconds S        per measurement (default 2)\n"
+               "  --zero-permille Z  fraction of no-return slots, per mille (default 0)\n"
+               "  --keep DIR         write packets.bin and calibration.yaml there and keep them\n");
+}
+
+int bc_bench_kernel_main(int argc, char **argv)
+{
+    size_t count = 1000;
+    double seconds = 2.0;
+    unsigned zero_permille = 0;
+    int run_vd = 1;
+    const char *keep = NULL;
+    for (int i = 1; i < argc; i++) {
+        if (strcmp(argv[i], "--packets") == 0 && i + 1 < argc)
+            count = strtoul(argv[++i], NULL, 10);
+        else if (strcmp(argv[i], "--seconds") == 0 && i + 1 < argc)
+            seconds = atof(argv[++i]);
+        else if (strcmp(argv[i], "--zero-permille") == 0 && i + 1 < argc)
+            zero_permille = (unsigned)strtoul(argv[++i], NULL, 10);
+        else if (strcmp(argv[i], "--no-velodyne-decoder") == 0)
+            run_vd = 0;
+        else if (strcmp(argv[i], "--keep") == 0 && i + 1 < argc)
+            keep = argv[++i];
+        else if (strcmp(argv[i], "--help") == 0) {
+            usage(stdout);
+            return 0;
+        } else {
+            fprintf(stderr, "beamcal-bench kernel: unknown option '%s'\n", argv[i]);
+            usage(stderr);
+            return 2;
+        }
+    }
+    if (count == 0 || count > 1000000 || !(seconds > 0) || zero_permille > 1000) {
+        fprintf(stderr, "beamcal-bench kernel: bad --packets/--seconds/--zero-permille\n");
+        return 2;
+    }
+    uint8_t *packets = malloc(count * BC_PKT_PACKET_BYTES);
+    if (packets == NULL)
+        return 1;
+    make_packets(packets, count, zero_permille);
+
+    bc_table factory, eq1;
+    make_table(&factory, BC_MODEL_FACTORY_TWO_POINT);
+    make_table(&eq1, BC_MODEL_EQ1);
+    result rf, re;
+    if (run_model(&factory, packets, count, seconds, &rf) || run_model(&eq1, packets, count, seconds, &re)) {
+        fprintf(stderr, "beamcal-bench kernel: setup failed\n");
+        return 1;
+    }
+    const double sensor = BC_PKT_POINTS_PER_SECOND;
+    printf("beamcal-bench kernel: %zu packets (%zu points, %u/1000 no-return), %.1f s each, 1 core\n",
+           count, count * NPTS, zero_permille, seconds);
+    printf("  factory_two_point  decode+correct %8.1f Mpts/s (%6.0f x sensor)   correct only %8.1f Mpts/s\n",
+           rf.decode_correct_mpts, rf.decode_correct_mpts * 1e6 / sensor, rf.correct_mpts);
+    printf("  eq1                decode+correct %8.1f Mpts/s (%6.0f x sensor)   correct only %8.1f Mpts/s\n",
+           re.decode_correct_mpts, re.decode_correct_mpts * 1e6 / sensor, re.correct_mpts);
+
+    /* velodyne-decoder on the same packets with the same (factory) table */
+    char dir[512], bin[600], yaml[600], reason[700] = "";
+    double vd = -1;
+    if (run_vd) {
+        if (keep)
+            snprintf(dir, sizeof dir, "%s", keep);
+        else {
+            snprintf(dir, sizeof dir, "/tmp/beamcal-bench-XXXXXX");
+            if (mkdtemp(dir) == NULL) {
+                snprintf(reason, sizeof reason, "mkdtemp: %s", strerror(errno));
+                dir[0] = '\0';
+            }
+        }
+        if (dir[0]) {
+            snprintf(bin, sizeof bin, "%s/packets.bin", dir);
+            snprintf(yaml, sizeof yaml, "%s/calibration.yaml", dir);
+            FILE *f = fopen(bin, "wb");
+            const int ok = f && fwrite(packets, BC_PKT_PACKET_BYTES, count, f) == count;
+            if (f)
+                fclose(f);
+            if (!ok || write_yaml(yaml, &factory) != 0)
+                snprintf(reason, sizeof reason, "cannot write %s", dir);
+            else
+                vd = run_velodyne_decoder(bin, yaml, seconds, reason, sizeof reason);
+            if (!keep) {
+                unlink(bin);
+                unlink(yaml);
+                rmdir(dir);
+            }
+        }
+    } else {
+        snprintf(reason, sizeof reason, "--no-velodyne-decoder");
+    }
+    const double headline = rf.decode_correct_mpts;
+    if (vd > 0)
+        printf("  velodyne-decoder   %8.1f Mpts/s on the same packets and table -> beamcal factory "
+               "decode+correct is %.1f x faster\n", vd / 1e6, headline * 1e6 / vd);
+    else
+        printf("  velodyne-decoder   not measured: %s\n", reason);
+    printf("{\"mode\": \"kernel\", \"mpts_per_s\": %.1f, \"model\": \"factory_two_point\", "
+           "\"measure\": \"decode+correct\", \"correct_only_mpts_per_s\": %.1f, "
+           "\"eq1_mpts_per_s\": %.1f, \"eq1_correct_only_mpts_per_s\": %.1f, "
+           "\"x_sensor_rate\": %.1f, ",
+           headline, rf.correct_mpts, re.decode_correct_mpts, re.correct_mpts,
+           headline * 1e6 / sensor);
+    if (vd > 0)
+        printf("\"velodyne_decoder_mpts_per_s\": %.2f, \"x_velodyne_decoder\": %.1f, ", vd / 1e6,
+               headline * 1e6 / vd);
+    else
+        printf("\"velodyne_decoder_mpts_per_s\": null, \"x_velodyne_decoder\": null, "
+               "\"velodyne_decoder_error\": \"%s\", ", reason);
+    printf("\"packets\": %zu, \"zero_permille\": %u, \"seconds\": %g, \"threads\": 1, "
+           "\"compiler\": \"%s\", \"flags\": \"%s\"}\n",
+           count, zero_permille, seconds, BEAMCAL_C_COMPILER, BEAMCAL_C_FLAGS);
+    free(packets);
+    return 0;
+}

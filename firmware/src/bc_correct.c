@@ -1,0 +1,275 @@
+/* The correction kernel: per-laser and encoder-grid tables precomputed at init, Eq. (1) or the
+ * factory two-point model applied by angle addition over structure-of-arrays data.
+ *
+ * Vectorisation (checked with clang -O3 -march=native -Rpass=loop-vectorize and gcc
+ * -fopt-info-vec): see the report in bc_kernel_loop_* below; the inner loops run over the 64
+ * lasers of one firing column (slot = 64*column + laser, guaranteed by bc_packet_decode), so the
+ * per-laser parameters are contiguous loads and only the sin/cos lookups are gathers.
+ * The encoder angle epsilon is NOT computed here (bc_packet.c owns it, bit-exact binary32). */
+#include "beamcal/bc_correct.h"
+
+#include <math.h>
+#include <string.h>
+
+
+#define BC_NSLOT BC_PKT_POINTS_PER_PACKET
+#define BC_NLASER BC_PKT_LASER_COUNT
+#define BC_NCOLUMN (BC_NSLOT / BC_NLASER)
+#define BC_PI 3.14159265358979323846
+
+#if defined(__clang__)
+#define BC_VECTORIZE _Pragma("clang loop vectorize(enable) interleave(enable)")
+#elif defined(__GNUC__)
+#define BC_VECTORIZE _Pragma("GCC ivdep")
+#else
+#define BC_VECTORIZE
+#endif
+
+struct bc_kernel {
+    _Alignas(64) float cos_eps[BC_PKT_ROTATION_UNITS_PER_REV];
+    _Alignas(64) float sin_eps[BC_PKT_ROTATION_UNITS_PER_REV];
+    _Alignas(64) float cos_d[BC_NLASER];
+    _Alignas(64) float sin_d[BC_NLASER];
+    _Alignas(64) float cos_b[BC_NLASER];
+    _Alignas(64) float sin_b[BC_NLASER];
+    _Alignas(64) float range_scale[BC_NLASER]; /* s * 0.002 m */
+    _Alignas(64) float dist_m[BC_NLASER];      /* D */
+    _Alignas(64) float horiz_m[BC_NLASER];     /* H */
+    _Alignas(64) float vert_m[BC_NLASER];      /* V */
+    _Alignas(64) float dx_m[BC_NLASER];        /* Dx */
+    _Alignas(64) float dy_m[BC_NLASER];        /* Dy */
+    _Alignas(64) float d_minus_dx[BC_NLASER];  /* D - Dx */
+    _Alignas(64) float d_minus_dy[BC_NLASER];  /* D - Dy */
+    _Alignas(64) uint32_t near_raw[BC_NLASER]; /* two-point region: range_raw < near_raw */
+    uint8_t enabled[BC_NLASER];
+    int all_enabled;
+    uint32_t table_id;
+    uint8_t model_id;
+};
+
+size_t bc_kernel_size(void)
+{
+    return sizeof(bc_kernel);
+}
+
+uint32_t bc_kernel_table_id(const bc_kernel *kernel)
+{
+    return kernel ? kernel->table_id : 0;
+}
+
+bc_status bc_kernel_init(void *memory, const bc_table *table, bc_kernel **kernel)
+{
+    if (memory == NULL || table == NULL || kernel == NULL)
+        return BC_ERR_NULL_ARGUMENT;
+    if (((uintptr_t)memory & 63u) != 0)
+        return BC_ERR_BUFFER_TOO_SMALL;
+    if (table->laser_count == 0 || table->laser_count > BC_NLASER)
+        return BC_ERR_TABLE_LASER_COUNT;
+    if (table->model_id != BC_MODEL_EQ1 && table->model_id != BC_MODEL_FACTORY_TWO_POINT)
+        return BC_ERR_TABLE_MODEL;
+    bc_kernel *k = memory;
+    memset(k, 0, sizeof *k);
+    for (unsigned a = 0; a < BC_PKT_ROTATION_UNITS_PER_REV; a++) {
+        const double rad = (double)a * (BC_PI / 18000.0);
+        k->cos_eps[a] = (float)cos(rad);
+        k->sin_eps[a] = (float)sin(rad);
+    }
+    /* two-point region R < 25.04 m with R = raw * 0.002 in float64, as the reference does it */
+    uint32_t near_raw = 0;
+    while ((double)near_raw * BC_PKT_DISTANCE_UNIT_M < BC_TABLE_TWO_POINT_FAR_M)
+        near_raw++;
+    k->all_enabled = 1;
+    for (unsigned l = 0; l < BC_NLASER; l++) {
+        const int present = l < table->laser_count;
+        const int disabled = !present || (table->flags[l] & BC_TABLE_RECORD_FLAG_DISABLED);
+        const double s = table->model_id == BC_MODEL_EQ1 ? table->dist_scale[l] : 1.0;
+        k->enabled[l] = (uint8_t)!disabled;
+        k->all_enabled &= !disabled;
+        k->cos_d[l] = (float)cos(table->vert_correction_rad[l]);
+        k->sin_d[l] = (float)sin(table->vert_correction_rad[l]);
+        k->cos_b[l] = (float)cos(table->rot_correction_rad[l]);
+        k->sin_b[l] = (float)sin(table->rot_correction_rad[l]);
+        k->range_scale[l] = (float)(s * BC_PKT_DISTANCE_UNIT_M);
+        k->dist_m[l] = (float)table->dist_offset_m[l];
+        k->horiz_m[l] = (float)table->horiz_offset_m[l];
+        k->vert_m[l] = (float)table->vert_offset_m[l];
+        k->dx_m[l] = (float)table->dist_correction_x_m[l];
+        k->dy_m[l] = (float)table->dist_correction_y_m[l];
+        k->d_minus_dx[l] = (float)(table->dist_offset_m[l] - table->dist_correction_x_m[l]);
+        k->d_minus_dy[l] = (float)(table->dist_offset_m[l] - table->dist_correction_y_m[l]);
+        const int two_point = present && (table->flags[l] & BC_TABLE_RECORD_FLAG_TWO_POINT);
+        k->near_raw[l] = (table->model_id == BC_MODEL_FACTORY_TWO_POINT && two_point) ? near_raw : 0;
+    }
+    k->table_id = table->table_id;
+    k->model_id = table->model_id;
+    *kernel = k;
+    return BC_OK;
+}
+
+/* Eq. (1) for the 64 lasers of one firing column. */
+static void bc_kernel_loop_eq1(const bc_kernel *restrict k, const uint16_t *restrict range_raw,
+                               const uint16_t *restrict azimuth, float *restrict x,
+                               float *restrict y, float *restrict z)
+{
+    const float *restrict cos_eps = k->cos_eps;
+    const float *restrict sin_eps = k->sin_eps;
+    const float *restrict cd = k->cos_d, *restrict sd = k->sin_d;
+    const float *restrict cb = k->cos_b, *restrict sb = k->sin_b;
+    const float *restrict ks = k->range_scale, *restrict dd = k->dist_m;
+    const float *restrict hh = k->horiz_m, *restrict vv = k->vert_m;
+    BC_VECTORIZE
+    for (unsigned l = 0; l < BC_NLASER; l++) {
+        const unsigned a = azimuth[l];
+        const float ce = cos_eps[a], se = sin_eps[a];
+        const float ct = ce * cb[l] + se * sb[l]; /* cos(eps - beta) */
+        const float st = se * cb[l] - ce * sb[l]; /* sin(eps - beta) */
+        const float r = (float)range_raw[l] * ks[l] + dd[l];
+        const float rc = r * cd[l];
+        x[l] = rc * st - hh[l] * ct;
+        y[l] = rc * ct + hh[l] * st;
+        z[l] = r * sd[l] + vv[l];
+    }
+}
+
+/* The factory two-point model (velodyne-decoder 3.1) for the 64 lasers of one firing column. */
+static void bc_kernel_loop_factory(const bc_kernel *restrict k,
+                                   const uint16_t *restrict range_raw,
+                                   const uint16_t *restrict azimuth, float *restrict x,
+                                   float *restrict y, float *restrict z)
+{
+    const float *restrict cos_eps = k->cos_eps;
+    const float *restrict sin_eps = k->sin_eps;
+    const float *restrict cd = k->cos_d, *restrict sd = k->sin_d;
+    const float *restrict cb = k->cos_b, *restrict sb = k->sin_b;
+    const float *restrict dd = k->dist_m, *restrict hh = k->horiz_m, *restrict vv = k->vert_m;
+    const float *restrict dx = k->dx_m, *restrict dy = k->dy_m;
+    const float *restrict ddx = k->d_minus_dx, *restrict ddy = k->d_minus_dy;
+    const uint32_t *restrict near_raw = k->near_raw;
+    const float unit = (float)BC_PKT_DISTANCE_UNIT_M;
+    const float near_x = (float)BC_TABLE_TWO_POINT_NEAR_X_M;
+    const float near_y = (float)BC_TABLE_TWO_POINT_NEAR_Y_M;
+    const float inv_x = (float)(1.0 / (BC_TABLE_TWO_POINT_FAR_M - BC_TABLE_TWO_POINT_NEAR_X_M));
+    const float inv_y = (float)(1.0 / (BC_TABLE_TWO_POINT_FAR_M - BC_TABLE_TWO_POINT_NEAR_Y_M));
+    BC_VECTORIZE
+    for (unsigned l = 0; l < BC_NLASER; l++) {
+        const unsigned a = azimuth[l];
+        const float ce = cos_eps[a], se = sin_eps[a];
+        const float ct = ce * cb[l] + se * sb[l];
+        const float st = se * cb[l] - ce * sb[l];
+        const float rr = (float)range_raw[l] * unit;
+        const float xy = (rr + dd[l]) * cd[l];
+        const float kx = (fabsf(xy * st) - near_x) * inv_x;
+        const float ky = (fabsf(xy * ct) - near_y) * inv_y;
+        const int near = (uint32_t)range_raw[l] < near_raw[l];
+        const float cx = near ? dx[l] + kx * ddx[l] : dd[l]; /* kx*D + (1-kx)*Dx */
+        const float cy = near ? dy[l] + ky * ddy[l] : dd[l];
+        const float cz = near ? 0.5f * (cx + cy) : dd[l];
+        x[l] = (rr + cx) * cd[l] * st - hh[l] * ct;
+        y[l] = (rr + cy) * cd[l] * ct + hh[l] * st;
+        z[l] = (rr + cz) * sd[l] + vv[l];
+    }
+}
+
+/* laser_id[i] == i % 64 for every decoded packet (banks alternate upper, lower). */
+static const uint8_t bc_slot_laser[BC_NSLOT] = {
+#define BC_L8(n) (n), (n) + 1, (n) + 2, (n) + 3, (n) + 4, (n) + 5, (n) + 6, (n) + 7
+#define BC_L64 BC_L8(0), BC_L8(8), BC_L8(16), BC_L8(24), BC_L8(32), BC_L8(40), BC_L8(48), BC_L8(56)
+    BC_L64, BC_L64, BC_L64, BC_L64, BC_L64, BC_L64
+#undef BC_L64
+#undef BC_L8
+};
+
+bc_status bc_correct_decoded(const bc_kernel *kernel, const bc_decoded_packet *packet,
+                             bc_points *out, bc_correct_counters *counters)
+{
+    if (kernel == NULL || packet == NULL || out == NULL || out->x_m == NULL ||
+        out->y_m == NULL || out->z_m == NULL)
+        return BC_ERR_NULL_ARGUMENT;
+    out->count = 0;
+    if (out->capacity < BC_NSLOT)
+        return BC_ERR_BUFFER_TOO_SMALL;
+    if (memcmp(packet->laser_id, bc_slot_laser, BC_NSLOT) != 0)
+        return BC_ERR_PACKET_BLOCK_ID;
+
+    float *restrict x = out->x_m, *restrict y = out->y_m, *restrict z = out->z_m;
+    for (unsigned c = 0; c < BC_NCOLUMN; c++) {
+        const unsigned o = c * BC_NLASER;
+        if (kernel->model_id == BC_MODEL_EQ1)
+            bc_kernel_loop_eq1(kernel, packet->range_raw + o, packet->azimuth_cdeg + o, x + o,
+                               y + o, z + o);
+        else
+            bc_kernel_loop_factory(kernel, packet->range_raw + o, packet->azimuth_cdeg + o,
+                                   x + o, y + o, z + o);
+    }
+
+    size_t n = BC_NSLOT;
+    unsigned disabled = 0;
+    if (packet->no_return_count == 0 && kernel->all_enabled) {
+        if (out->intensity)
+            memcpy(out->intensity, packet->intensity, BC_NSLOT);
+        if (out->laser_id)
+            memcpy(out->laser_id, packet->laser_id, BC_NSLOT);
+        if (out->time_offset_100ns)
+            memcpy(out->time_offset_100ns, packet->time_offset_100ns, sizeof(uint16_t) * BC_NSLOT);
+        if (out->azimuth_cdeg)
+            memcpy(out->azimuth_cdeg, packet->azimuth_cdeg, sizeof(uint16_t) * BC_NSLOT);
+        if (out->range_raw)
+            memcpy(out->range_raw, packet->range_raw, sizeof(uint16_t) * BC_NSLOT);
+        if (out->block)
+            for (unsigned i = 0; i < BC_NSLOT; i++)
+                out->block[i] = (uint8_t)(i / BC_PKT_LASERS_PER_BLOCK);
+    } else {
+        /* compact in place (n <= i), keeping wire order */
+        n = 0;
+        for (unsigned i = 0; i < BC_NSLOT; i++) {
+            const unsigned l = i % BC_NLASER;
+            if (!packet->emit[i])
+                continue;
+            if (!kernel->enabled[l]) {
+                disabled++;
+                continue;
+            }
+            x[n] = x[i];
+            y[n] = y[i];
+            z[n] = z[i];
+            if (out->intensity)
+                out->intensity[n] = packet->intensity[i];
+            if (out->laser_id)
+                out->laser_id[n] = (uint8_t)l;
+            if (out->time_offset_100ns)
+                out->time_offset_100ns[n] = packet->time_offset_100ns[i];
+            if (out->azimuth_cdeg)
+                out->azimuth_cdeg[n] = packet->azimuth_cdeg[i];
+            if (out->range_raw)
+                out->range_raw[n] = packet->range_raw[i];
+            if (out->block)
+                out->block[n] = (uint8_t)(i / BC_PKT_LASERS_PER_BLOCK);
+            n++;
+        }
+    }
+    out->count = n;
+    if (counters) {
+        counters->packets++;
+        counters->points += n;
+        counters->no_return += (uint64_t)(packet->no_return_count - packet->dual_duplicate_count);
+        counters->dual_duplicate += packet->dual_duplicate_count;
+        counters->disabled_laser += disabled;
+    }
+    return BC_OK;
+}
+
+bc_status bc_correct_packet(const bc_kernel *kernel, const uint8_t *bytes, size_t length,
+                            bc_points *out, bc_correct_counters *counters)
+{
+    if (out)
+        out->count = 0;
+    if (kernel == NULL || out == NULL)
+        return BC_ERR_NULL_ARGUMENT;
+    bc_decoded_packet packet;
+    bc_status st = bc_packet_decode(bytes, length, &packet);
+    if (st == BC_OK)
+        st = bc_correct_decoded(kernel, &packet, out, counters);
+    if (st != BC_OK && counters && st < BC_STATUS_COUNT)
+        counters->malformed[st]++;
+    return st;
+}

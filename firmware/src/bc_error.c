@@ -1,0 +1,33 @@
+#include "beamcal/bc_error.h"
+
+const char *bc_strerror(bc_status status)
+{
+    switch (status) {
+    case BC_OK: return "ok";
+    case BC_ERR_NULL_ARGUMENT: return "null argument";
+    case BC_ERR_BUFFER_TOO_SMALL: return "buffer too small";
+    case BC_ERR_TABLE_TOO_SHORT: return "calibration table truncated (shorter than header + CRC)";
+    case BC_ERR_TABLE_MAGIC: return "not a calibration table (magic is not BCAL)";
+    case BC_ERR_TABLE_VERSION:
+        return "calibration table format major version is newer than this reader (1.x)";
+    case BC_ERR_TABLE_LAYOUT:
+        return "calibration table header_bytes < 64 or record_bytes < 72";
+    case BC_ERR_TABLE_LASER_COUNT: return "calibration table laser_count not in 1..64";
+    case BC_ERR_TABLE_SIZE:
+        return "calibration table size differs from header_bytes + laser_count*record_bytes + 4";
+    case BC_ERR_TABLE_CRC: return "calibration table CRC-32 mismatch (corrupted file)";
+    case BC_ERR_TABLE_MODEL: return "calibration table has an unknown model_id or sensor_model_id";
+    case BC_ERR_TABLE_NOT_FINITE: return "calibration parameter is NaN or infinite";
+    case BC_ERR_TABLE_OUT_OF_RANGE:
+        return "calibration parameter outside its plausible range (wrong units?)";
+    case BC_ERR_TABLE_SCALE_NOT_ONE:
+        return "factory_two_point table must have dist_scale == 1 exactly";
+    case BC_ERR_PACKET_LENGTH: return "bad_length: sensor datagram is not 1206 bytes";
+    case BC_ERR_PACKET_BLOCK_ID:
+        return "bad_block_id: block id not 0xEEFF/0xDDFF or banks not alternating upper/lower";
+    case BC_ERR_PACKET_ROTATION: return "bad_rotation: block rotation >= 36000";
+    case BC_ERR_IO: return "input/output error";
+    case BC_STATUS_COUNT: break;
+    }
+    return "unknown status";
+}

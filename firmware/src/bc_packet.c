@@ -1,0 +1,109 @@
+/* HDL-64E S2 datagram validation and decoding, and the encoder angle rule.
+ * The encoder angle must be bit-exact binary32 without contraction into FMA: the project builds
+ * with -ffp-contract=off, and clang additionally gets the pragma. */
+#ifdef __clang__
+#pragma STDC FP_CONTRACT OFF
+#endif
+
+#include "beamcal/bc_packet.h"
+
+#include <string.h>
+
+#include "bc_firing.h"
+#include "bc_le.h"
+
+#define BC_REV BC_PKT_ROTATION_UNITS_PER_REV
+
+/* lround(a + 36000.0f) mod 36000. a >= 0 here (rotation >= 0, rate >= 0, dt >= 0) and
+ * a < 36000 + 3.8e8 * 46e-6 < 2^17, so x = a + 36000 lies in [2^15, 2^18): there 0.5 is a
+ * multiple of the ulp, x + 0.5f is exact, and truncation equals lround (half away from zero). */
+static inline uint16_t bc_encoder_angle(uint16_t rotation, float rate, float dt)
+{
+    const float step = rate * dt;
+    const float a = (float)rotation + step;
+    const float x = a + 36000.0f;
+    const float xh = x + 0.5f;
+    uint32_t v = (uint32_t)xh;
+    v -= (v >= 2u * BC_REV) ? 2u * BC_REV : 0u;
+    v -= (v >= BC_REV) ? BC_REV : 0u;
+    return (uint16_t)v;
+}
+
+uint16_t bc_packet_encoder_angle(uint16_t rotation, float rate, float dt_s)
+{
+    return bc_encoder_angle(rotation, rate, dt_s);
+}
+
+bc_status bc_packet_validate(const uint8_t *bytes, size_t length)
+{
+    if (bytes == NULL)
+        return BC_ERR_NULL_ARGUMENT;
+    if (length != BC_PKT_PACKET_BYTES)
+        return BC_ERR_PACKET_LENGTH;
+    for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
+        const uint16_t id = bc_le_u16(bytes + b * BC_PKT_BLOCK_BYTES);
+        if (id != ((b & 1u) ? BC_PKT_BLOCK_ID_LOWER : BC_PKT_BLOCK_ID_UPPER))
+            return BC_ERR_PACKET_BLOCK_ID;
+    }
+    for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
+        if (bc_le_u16(bytes + b * BC_PKT_BLOCK_BYTES + 2) >= BC_REV)
+            return BC_ERR_PACKET_ROTATION;
+    }
+    return BC_OK;
+}
+
+bc_status bc_packet_decode(const uint8_t *bytes, size_t length, bc_decoded_packet *out)
+{
+    if (out == NULL)
+        return BC_ERR_NULL_ARGUMENT;
+    const bc_status st = bc_packet_validate(bytes, length);
+    if (st != BC_OK)
+        return st;
+
+    uint16_t rot[BC_PKT_BLOCK_COUNT];
+    for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++)
+        rot[b] = bc_le_u16(bytes + b * BC_PKT_BLOCK_BYTES + 2);
+    memcpy(out->block_rotation, rot, sizeof rot);
+    const int dual = rot[0] == rot[2];
+    out->dual_return = (uint8_t)dual;
+
+    const uint32_t diff = ((uint32_t)rot[11] + BC_REV - rot[0]) % BC_REV;
+    const float duration = dual ? bc_firing_t_s[2][0] - bc_firing_t_s[0][0]
+                                : bc_firing_t_s[5][0] - bc_firing_t_s[0][0];
+    const float rate = (float)diff / duration;
+
+    unsigned zero = 0, dup = 0;
+    for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
+        const unsigned column = dual ? b / 4u : b / 2u;
+        /* dual: blocks 4q+2, 4q+3 (last) use the rotation of 4q, 4q+1 (strongest) */
+        const uint16_t rb = dual ? rot[(b / 4u) * 4u + (b & 1u)] : rot[b];
+        const int last_of_dual = dual && (b % 4u) >= 2u;
+        const float *restrict t = bc_firing_t_s[column];
+        const uint8_t *restrict p = bytes + b * BC_PKT_BLOCK_BYTES + 4;
+        const unsigned base = b * BC_PKT_LASERS_PER_BLOCK;
+        const uint8_t bank = (uint8_t)((b & 1u) * BC_PKT_LASERS_PER_BLOCK);
+        for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++) {
+            const unsigned i = base + j;
+            const uint16_t range = bc_le_u16(p + 3u * j);
+            const float dt = t[j] - t[0];
+            out->range_raw[i] = range;
+            out->intensity[i] = p[3u * j + 2u];
+            out->azimuth_cdeg[i] = bc_encoder_angle(rb, rate, dt);
+            out->time_offset_100ns[i] = bc_firing_t_100ns(column, j);
+            out->laser_id[i] = (uint8_t)(bank + j);
+            int emit = range != 0;
+            if (last_of_dual && emit && range == out->range_raw[i - 2u * BC_PKT_LASERS_PER_BLOCK]) {
+                emit = 0;
+                dup++;
+            }
+            zero += range == 0;
+            out->emit[i] = (uint8_t)emit;
+        }
+    }
+    out->gps_timestamp_us = bc_le_u32(bytes + BC_PKT_GPS_TIMESTAMP_OFFSET);
+    out->status_type = bytes[BC_PKT_STATUS_TYPE_OFFSET];
+    out->status_value = bytes[BC_PKT_STATUS_VALUE_OFFSET];
+    out->no_return_count = (uint16_t)(zero + dup);
+    out->dual_duplicate_count = (uint16_t)dup;
+    return BC_OK;
+}
