@@ -1,0 +1,374 @@
+/* beamcald: HDL-64E S2 data packets in (UDP or pcap), corrected-point stream out. Single thread:
+ * receive a batch, correct and pack every packet, send the batch, account. */
+#define _GNU_SOURCE
+#include <errno.h>
+#include <poll.h>
+#include <signal.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+#include <unistd.h>
+
+#include "beamcal/bc_correct.h"
+#include "beamcal/bc_pcap_reader.h"
+#include "beamcal/bc_stream.h"
+#include "net.h"
+#include "options.h"
+#include "pcap_out.h"
+#include "reload.h"
+#include "stats.h"
+
+#define MAX_PENDING 16384u
+
+static volatile sig_atomic_t g_stop, g_hup;
+
+static void on_signal(int sig)
+{
+    if (sig == SIGHUP)
+        g_hup = 1;
+    else
+        g_stop = sig;
+}
+
+typedef struct daemon_state {
+    bcd_options opt;
+    bcd_tables tables;
+    bcd_counters c, c_prev;
+    bcd_latency lat_interval, lat_total;
+    bcd_rotation rotation;
+    bc_stream_encoder enc;
+    bc_points pts;
+    bcd_tx tx, tx_pos;
+    bcd_rx rx, rx_pos;
+    int have_pos;
+    bcd_pcap_out *pcap_out;
+    uint64_t pending_t0[MAX_PENDING];   /* latency start of packets not yet sent */
+    size_t npending;
+    uint64_t start_ns, last_stats_ns, last_watch_ns;
+    bcd_rx_msg msgs[BCD_MAX_BATCH];
+} daemon_state;
+
+static daemon_state S;  /* large (histograms): static, not on the stack */
+
+static uint64_t now_ns(clockid_t clock)
+{
+    struct timespec ts;
+    clock_gettime(clock, &ts);
+    return (uint64_t)ts.tv_sec * 1000000000u + (uint64_t)ts.tv_nsec;
+}
+
+static uint16_t le16(const uint8_t *p) { return (uint16_t)(p[0] | p[1] << 8); }
+static uint32_t le32(const uint8_t *p)
+{
+    return (uint32_t)p[0] | (uint32_t)p[1] << 8 | (uint32_t)p[2] << 16 | (uint32_t)p[3] << 24;
+}
+
+static void flush(daemon_state *s)
+{
+    bc_stream_close(&s->enc);
+    if (s->enc.done) {
+        bcd_tx_send_stream(&s->tx, &s->enc, &s->c);
+        if (s->pcap_out)
+            bcd_pcap_out_write(s->pcap_out, &s->enc, &s->c);
+    }
+    s->c.datagrams_out = s->enc.datagrams_closed;
+    s->c.points_out = s->enc.points_encoded;
+    bc_stream_reset(&s->enc);
+    if (s->npending) {
+        uint64_t t = now_ns(CLOCK_REALTIME);
+        for (size_t i = 0; i < s->npending; i++) {
+            uint64_t d = t > s->pending_t0[i] ? t - s->pending_t0[i] : 0;
+            bcd_latency_add(&s->lat_interval, d);
+        }
+        s->npending = 0;
+    }
+}
+
+/* One datagram from the data port. rx_ns goes into the stream header, t0_ns starts the latency. */
+static void process(daemon_state *s, const uint8_t *data, size_t length, uint64_t rx_ns, uint64_t t0_ns)
+{
+    s->c.datagrams_in++;
+    s->c.bytes_in += length;
+    const bc_kernel *k = bcd_tables_active(&s->tables);
+    s->pts.count = 0;
+    if (bc_correct_packet(k, data, length, &s->pts, &s->c.correct) != BC_OK)
+        return;
+    uint16_t rot0 = le16(data + 2);
+    bcd_rotation_update(&s->rotation, rot0, &s->c);
+    int dual = rot0 == le16(data + 2 * BC_PKT_BLOCK_BYTES + 2);
+    uint32_t gps = le32(data + BC_PKT_GPS_TIMESTAMP_OFFSET);
+    if (bc_stream_free_slots(&s->enc) < bc_stream_slots_needed(&s->enc, s->pts.count) ||
+        s->npending == MAX_PENDING)
+        flush(s);
+    bc_stream_encode_packet(&s->enc, &s->pts, bc_kernel_table_id(k), rx_ns, gps, dual);
+    s->pending_t0[s->npending++] = t0_ns;
+}
+
+static void print_stats(daemon_state *s, const char *kind)
+{
+    uint64_t t = now_ns(CLOCK_MONOTONIC);
+    s->c.datagrams_out = s->enc.datagrams_closed;
+    s->c.points_out = s->enc.points_encoded;
+    bcd_latency_merge(&s->lat_total, &s->lat_interval);
+    double interval = (double)(t - s->last_stats_ns) * 1e-9;
+    bcd_stats_print(stdout, kind, (double)(t - s->start_ns) * 1e-9, interval, &s->c, &s->c_prev,
+                    &s->lat_interval, &s->lat_total, bc_kernel_table_id(bcd_tables_active(&s->tables)),
+                    s->opt.table_path);
+    bcd_latency_clear(&s->lat_interval);
+    s->c_prev = s->c;
+    s->last_stats_ns = t;
+}
+
+static void reload(daemon_state *s, const char *why)
+{
+    flush(s);  /* the old table's points leave before the swap */
+    if (bcd_tables_load(&s->tables, why) == 0)
+        s->c.table_reloads++;
+    else
+        s->c.table_reload_failures++;
+}
+
+/* Signals, stats, file watch, time limit. Returns 1 to stop. */
+static int housekeeping(daemon_state *s)
+{
+    if (g_hup) {
+        g_hup = 0;
+        reload(s, "SIGHUP");
+    }
+    uint64_t t = now_ns(CLOCK_MONOTONIC);
+    if (s->opt.watch_table && t - s->last_watch_ns > 1000000000u) {
+        s->last_watch_ns = t;
+        if (bcd_tables_changed(&s->tables))
+            reload(s, "file changed");
+    }
+    if (s->opt.stats_interval_s > 0 && (double)(t - s->last_stats_ns) * 1e-9 >= s->opt.stats_interval_s) {
+        flush(s);
+        print_stats(s, "stats");
+    }
+    if (s->opt.max_seconds > 0 && (double)(t - s->start_ns) * 1e-9 >= s->opt.max_seconds)
+        return 1;
+    return g_stop != 0;
+}
+
+static void handle_batch(daemon_state *s, int n)
+{
+    for (int i = 0; i < n; i++) {
+        const bcd_rx_msg *m = &s->msgs[i];
+        if (m->segment && m->length > m->segment) {
+            for (size_t off = 0; off < m->length; off += m->segment) {
+                size_t len = m->length - off < m->segment ? m->length - off : m->segment;
+                process(s, m->data + off, len, m->rx_ns, m->rx_ns);
+            }
+        } else {
+            process(s, m->data, m->length, m->rx_ns, m->rx_ns);
+        }
+    }
+    flush(s);
+}
+
+static void forward_position(daemon_state *s, int n)
+{
+    s->c.position_in += (uint64_t)n;
+    uint64_t errors = 0;
+    s->c.position_forwarded += bcd_tx_send_raw(&s->tx_pos, s->msgs, (size_t)n, &errors);
+    s->c.position_dropped += errors;
+}
+
+static int run_network(daemon_state *s)
+{
+    if (bcd_rx_open(&s->rx, &s->opt.listen, s->opt.batch, s->opt.gro, s->opt.rcvbuf_bytes, 0.1) != 0)
+        return 1;
+    fprintf(stderr, "beamcald: listening on %s (SO_RCVBUF %d bytes, batch %u%s)\n", s->opt.listen.text,
+            s->rx.rcvbuf_bytes, s->rx.batch, s->opt.gro ? ", GRO" : "");
+    if (s->opt.forward_position) {
+        if (bcd_rx_open(&s->rx_pos, &s->opt.position_listen, 32, 0, 1u << 20, 0.1) != 0)
+            return 1;
+        s->have_pos = 1;
+        fprintf(stderr, "beamcald: position packets from %s forwarded to port %u\n",
+                s->opt.position_listen.text, s->opt.position_port);
+    }
+    for (;;) {
+        if (housekeeping(s))
+            break;
+        if (!s->have_pos) {
+            int n = bcd_rx_recv(&s->rx, MSG_WAITFORONE, s->msgs, &s->c);
+            if (n > 0)
+                handle_batch(s, n);
+            continue;
+        }
+        struct pollfd fds[2] = {{s->rx.fd, POLLIN, 0}, {s->rx_pos.fd, POLLIN, 0}};
+        if (poll(fds, 2, 100) <= 0)
+            continue;
+        if (fds[1].revents & POLLIN) {
+            int n = bcd_rx_recv(&s->rx_pos, MSG_DONTWAIT, s->msgs, &s->c);
+            if (n > 0)
+                forward_position(s, n);
+        }
+        if (fds[0].revents & POLLIN) {
+            int n = bcd_rx_recv(&s->rx, MSG_DONTWAIT, s->msgs, &s->c);
+            if (n > 0)
+                handle_batch(s, n);
+        }
+    }
+    flush(s);
+    return 0;
+}
+
+static void sleep_until(uint64_t target_mono_ns)
+{
+    struct timespec ts = {(time_t)(target_mono_ns / 1000000000u), (long)(target_mono_ns % 1000000000u)};
+    clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL);  /* EINTR: housekeeping decides */
+}
+
+static int run_pcap(daemon_state *s)
+{
+    char err[BC_PCAP_ERRBUF_SIZE] = "";
+    bc_pcap_reader *r = bc_pcap_open(s->opt.pcap_in, err);
+    if (!r) {
+        fprintf(stderr, "beamcald: --pcap %s: %s\n", s->opt.pcap_in, err);
+        return 1;
+    }
+    if (!s->opt.forward_position)
+        bc_pcap_set_port_filter(r, BC_PKT_DATA_PORT);
+    int rc = 0, in_batch = 0;
+    uint64_t first_ts = 0, start = now_ns(CLOCK_MONOTONIC);
+    int have_first = 0;
+    for (;;) {
+        if (housekeeping(s))
+            break;
+        const uint8_t *payload;
+        size_t length;
+        uint64_t ts;
+        uint16_t port;
+        int got = bc_pcap_next(r, &payload, &length, &ts, &port);
+        if (got == 0)
+            break;
+        if (got < 0) {
+            fprintf(stderr, "beamcald: --pcap %s: %s\n", s->opt.pcap_in, bc_pcap_error(r));
+            rc = 1;
+            break;
+        }
+        if (!have_first) {
+            have_first = 1;
+            first_ts = ts;
+        }
+        if (s->opt.speed > 0 && ts > first_ts) {
+            uint64_t target = start + (uint64_t)((double)(ts - first_ts) / s->opt.speed);
+            if (target > now_ns(CLOCK_MONOTONIC) + 20000u) {
+                flush(s);
+                in_batch = 0;
+                for (int guard = 0; guard < 1000 && !g_stop && now_ns(CLOCK_MONOTONIC) < target; guard++)
+                    sleep_until(target);
+            }
+        }
+        if (port == BC_PKT_POSITION_PORT && s->opt.forward_position) {
+            bcd_rx_msg m = {payload, length, ts, 0};
+            s->msgs[0] = m;
+            forward_position(s, 1);
+            continue;
+        }
+        if (port != BC_PKT_DATA_PORT)
+            continue;
+        process(s, payload, length, ts, now_ns(CLOCK_REALTIME));
+        if (++in_batch == 64) {
+            flush(s);
+            in_batch = 0;
+        }
+    }
+    flush(s);
+    const bc_pcap_counters *pc = bc_pcap_get_counters(r);
+    s->c.pcap_in_frames = pc->frames;
+    s->c.pcap_in_skipped = pc->skipped;
+    s->c.pcap_in_malformed = pc->malformed;
+    if (!s->opt.forward_position)
+        s->c.pcap_in_skipped = pc->skipped;
+    bc_pcap_close(r);
+    return rc;
+}
+
+static int alloc_points(bc_points *p)
+{
+    size_t n = BC_PKT_POINTS_PER_PACKET;
+    memset(p, 0, sizeof *p);
+    p->x_m = aligned_alloc(64, n * sizeof(float));
+    p->y_m = aligned_alloc(64, n * sizeof(float));
+    p->z_m = aligned_alloc(64, n * sizeof(float));
+    p->intensity = aligned_alloc(64, n);
+    p->laser_id = aligned_alloc(64, n);
+    p->time_offset_100ns = aligned_alloc(64, n * sizeof(uint16_t));
+    p->capacity = n;
+    return p->x_m && p->y_m && p->z_m && p->intensity && p->laser_id && p->time_offset_100ns ? 0 : -1;
+}
+
+int main(int argc, char **argv)
+{
+    daemon_state *s = &S;
+    s->rx.fd = s->rx_pos.fd = -1;
+    int prc = bcd_parse_options(argc, argv, &s->opt);
+    if (prc)
+        return prc == 1 ? 0 : 2;
+    setvbuf(stdout, NULL, _IOLBF, 0);
+    if (bcd_tables_init(&s->tables, s->opt.table_path) != 0) {
+        fprintf(stderr, "beamcald: out of memory\n");
+        return 1;
+    }
+    if (bcd_tables_load(&s->tables, "start") != 0) {
+        fprintf(stderr, "beamcald: refusing to start without a valid table\n");
+        return 1;
+    }
+    size_t max_points = bc_stream_points_per_datagram(s->opt.datagram_bytes);
+    size_t slots = (s->opt.batch * BC_PKT_POINTS_PER_PACKET) / max_points + 8;
+    if (slots > BCD_MAX_BATCH)
+        slots = BCD_MAX_BATCH;
+    uint8_t *arena = aligned_alloc(64, ((slots * s->opt.datagram_bytes + 63) / 64) * 64);
+    uint32_t *lengths = calloc(slots, sizeof *lengths);
+    if (!arena || !lengths || alloc_points(&s->pts) != 0 ||
+        bc_stream_encoder_init(&s->enc, arena, lengths, slots, s->opt.datagram_bytes, 0) != BC_OK) {
+        fprintf(stderr, "beamcald: out of memory\n");
+        return 1;
+    }
+    memset(arena, 0, slots * s->opt.datagram_bytes);
+    if (bcd_tx_open(&s->tx, s->opt.forward, s->opt.forward_count, 0, s->opt.gso, s->opt.datagram_bytes,
+                    s->opt.multicast_ttl) != 0)
+        return 1;
+    if (s->opt.forward_position &&
+        bcd_tx_open(&s->tx_pos, s->opt.forward, s->opt.forward_count, s->opt.position_port, 0, 512,
+                    s->opt.multicast_ttl) != 0)
+        return 1;
+    if (s->opt.pcap_out) {
+        s->pcap_out = bcd_pcap_out_open(s->opt.pcap_out, s->opt.forward_count ? &s->opt.forward[0] : NULL);
+        if (!s->pcap_out)
+            return 1;
+    }
+    for (size_t i = 0; i < s->opt.forward_count; i++)
+        fprintf(stderr, "beamcald: forwarding to %s (%zu-byte datagrams, %zu points%s)\n", s->opt.forward[i].text,
+                s->opt.datagram_bytes, max_points, s->tx.max_segments > 1 ? ", UDP GSO" : "");
+
+    struct sigaction sa;
+    memset(&sa, 0, sizeof sa);
+    sa.sa_handler = on_signal;  /* no SA_RESTART: a blocked receive returns */
+    sigemptyset(&sa.sa_mask);
+    sigaction(SIGINT, &sa, NULL);
+    sigaction(SIGTERM, &sa, NULL);
+    sigaction(SIGHUP, &sa, NULL);
+    signal(SIGPIPE, SIG_IGN);
+
+    s->start_ns = s->last_stats_ns = s->last_watch_ns = now_ns(CLOCK_MONOTONIC);
+    int rc = s->opt.pcap_in ? run_pcap(s) : run_network(s);
+    print_stats(s, "final");
+    if (g_stop)
+        fprintf(stderr, "beamcald: %s, exiting\n", g_stop == SIGINT ? "SIGINT" : "SIGTERM");
+    bcd_pcap_out_close(s->pcap_out);
+    bcd_tx_close(&s->tx);
+    bcd_tx_close(&s->tx_pos);
+    bcd_rx_close(&s->rx);
+    if (s->have_pos)
+        bcd_rx_close(&s->rx_pos);
+    bcd_tables_free(&s->tables);
+    free(arena);
+    free(lengths);
+    free(s->pts.x_m); free(s->pts.y_m); free(s->pts.z_m);
+    free(s->pts.intensity); free(s->pts.laser_id); free(s->pts.time_offset_100ns);
+    return rc;
+}

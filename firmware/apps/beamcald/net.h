@@ -1,0 +1,72 @@
+/* beamcald network I/O: batched receive with kernel timestamps and drop counts, batched/GSO send. */
+#ifndef BCD_NET_H
+#define BCD_NET_H
+
+#include <stddef.h>
+#include <stdint.h>
+#include <sys/socket.h>
+
+#include "beamcal/bc_stream.h"
+#include "options.h"
+#include "stats.h"
+
+#define BCD_MAX_BATCH 256u
+#define BCD_CONTROL_BYTES 128u
+
+typedef struct bcd_rx {
+    int fd;
+    unsigned batch;
+    size_t buffer_bytes;         /* per message: 2048, or 65536 with GRO */
+    uint8_t *buffers;
+    struct mmsghdr msgs[BCD_MAX_BATCH];
+    struct iovec iov[BCD_MAX_BATCH];
+    uint8_t control[BCD_MAX_BATCH][BCD_CONTROL_BYTES];
+    uint32_t last_ovfl;          /* SO_RXQ_OVFL is cumulative per socket */
+    int have_ovfl;
+    int rcvbuf_bytes;            /* effective, as reported by getsockopt */
+} bcd_rx;
+
+/* One received message after recv: data, length, kernel time, GRO segment size (0: single). */
+typedef struct bcd_rx_msg {
+    const uint8_t *data;
+    size_t length;
+    uint64_t rx_ns;
+    size_t segment;
+} bcd_rx_msg;
+
+int bcd_rx_open(bcd_rx *rx, const bcd_addr *addr, unsigned batch, int gro, unsigned rcvbuf_bytes,
+                double timeout_s);
+void bcd_rx_close(bcd_rx *rx);
+/* Receive up to rx->batch datagrams; blocks until one arrives or the timeout (returns 0), or a
+ * signal (returns 0). flags: MSG_WAITFORONE or MSG_DONTWAIT. Fills out[]; kernel drops into c. */
+int bcd_rx_recv(bcd_rx *rx, int flags, bcd_rx_msg *out, bcd_counters *c);
+
+typedef struct bcd_tx_dest {
+    int fd;
+    int family;
+    bcd_addr addr;
+    int gso;                     /* UDP_SEGMENT usable on this socket */
+    uint64_t errors;
+} bcd_tx_dest;
+
+typedef struct bcd_tx {
+    bcd_tx_dest dest[BCD_MAX_FORWARD];
+    size_t count;
+    size_t max_segments;         /* datagrams per GSO send */
+    struct mmsghdr msgs[BCD_MAX_BATCH];
+    struct iovec iov[BCD_MAX_BATCH];
+    uint8_t control[BCD_MAX_BATCH][CMSG_SPACE(sizeof(uint16_t))];
+    uint32_t points[BCD_MAX_BATCH];   /* points in each message */
+    uint32_t dgrams[BCD_MAX_BATCH];   /* datagrams in each message */
+} bcd_tx;
+
+/* Open one connected UDP socket per destination (port overridden if port != 0). */
+int bcd_tx_open(bcd_tx *tx, const bcd_addr *dests, size_t count, unsigned port_override, int gso,
+                size_t datagram_bytes, unsigned multicast_ttl);
+void bcd_tx_close(bcd_tx *tx);
+/* Send every closed datagram of enc to every destination; account in c. */
+void bcd_tx_send_stream(bcd_tx *tx, const bc_stream_encoder *enc, bcd_counters *c);
+/* Send raw datagrams (position packets) untouched; returns datagrams sent over all destinations. */
+size_t bcd_tx_send_raw(bcd_tx *tx, const bcd_rx_msg *msgs, size_t n, uint64_t *errors);
+
+#endif

@@ -1,0 +1,295 @@
+/* beamcald command line parsing. */
+#define _GNU_SOURCE
+#include "options.h"
+
+#include <arpa/inet.h>
+#include <getopt.h>
+#include <netinet/in.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "beamcal/bc_protocol.h"
+
+static const char USAGE[] =
+    "usage: beamcald --table PATH --forward ADDR:PORT [--forward ADDR:PORT ...]\n"
+    "                [--listen ADDR:PORT] [--datagram-bytes B] [--stats-interval S]\n"
+    "                [--pcap IN.pcap [--speed N | --max]] [--out-pcap OUT.pcap]\n"
+    "                [--forward-position] [--position-listen ADDR:PORT] [--position-port P]\n"
+    "                [--watch-table] [--gro] [--no-gso] [--batch N] [--multicast-ttl N]\n"
+    "                [--rcvbuf BYTES] [--max-seconds S] [--help]\n"
+    "\n"
+    "Receives HDL-64E S2 data packets (UDP, default 0.0.0.0:2368; IPv6 as [::]:2368), corrects\n"
+    "every point with the table and forwards the corrected-point stream (protocol/point-stream.md)\n"
+    "to every --forward destination (unicast or multicast). SIGHUP reloads the table (validated\n"
+    "first; a bad table is refused and the old one keeps running). Stats: one JSON line on stdout\n"
+    "per --stats-interval and at exit (SIGINT/SIGTERM). Logs go to stderr.\n"
+    "\n"
+    "  --table PATH          calibration table (.bcal); refused at start if invalid\n"
+    "  --listen ADDR:PORT    receive address (default 0.0.0.0:2368)\n"
+    "  --forward ADDR:PORT   destination of the corrected stream (repeatable, up to 8)\n"
+    "  --datagram-bytes B    output UDP payload size, 48..65507 (default 1472)\n"
+    "  --stats-interval S    seconds between stats lines (default 0: only at exit)\n"
+    "  --pcap IN             read sensor packets from a pcap/pcapng instead of the network\n"
+    "  --speed N             pcap at N times the recorded timing (default 1)\n"
+    "  --max                 pcap as fast as possible\n"
+    "  --out-pcap OUT        also write the corrected stream to OUT (pcap, UDP/IPv4)\n"
+    "  --forward-position    forward position packets (UDP 8308) untouched to the destinations'\n"
+    "                        hosts at --position-port (default 8308)\n"
+    "  --watch-table         also reload when the table file changes (checked every second)\n"
+    "  --gro                 UDP_GRO on the receive socket (coalesced receives)\n"
+    "  --no-gso              one send per datagram (sendmmsg) instead of UDP_SEGMENT\n"
+    "  --batch N             datagrams per recvmmsg, 1..256 (default 64)\n"
+    "  --max-seconds S       stop after S seconds (default: run until a signal)\n";
+
+void bcd_format_addr(const struct sockaddr *sa, char *out, size_t cap)
+{
+    char host[INET6_ADDRSTRLEN] = "?";
+    if (sa->sa_family == AF_INET) {
+        const struct sockaddr_in *a = (const struct sockaddr_in *)(const void *)sa;
+        inet_ntop(AF_INET, &a->sin_addr, host, sizeof host);
+        snprintf(out, cap, "%s:%u", host, ntohs(a->sin_port));
+    } else if (sa->sa_family == AF_INET6) {
+        const struct sockaddr_in6 *a = (const struct sockaddr_in6 *)(const void *)sa;
+        inet_ntop(AF_INET6, &a->sin6_addr, host, sizeof host);
+        snprintf(out, cap, "[%s]:%u", host, ntohs(a->sin6_port));
+    } else {
+        snprintf(out, cap, "?");
+    }
+}
+
+int bcd_parse_addr(const char *text, unsigned default_port, bcd_addr *out)
+{
+    char host[64];
+    const char *port_text = NULL;
+    memset(out, 0, sizeof *out);
+    if (!text || !*text)
+        return -1;
+    if (text[0] == '[') {
+        const char *end = strchr(text, ']');
+        if (!end || (size_t)(end - text - 1) >= sizeof host)
+            return -1;
+        memcpy(host, text + 1, (size_t)(end - text - 1));
+        host[end - text - 1] = 0;
+        if (end[1] == ':')
+            port_text = end + 2;
+        else if (end[1] != 0)
+            return -1;
+    } else {
+        const char *colon = strrchr(text, ':');
+        size_t n = colon ? (size_t)(colon - text) : strlen(text);
+        if (n >= sizeof host || (colon && strchr(text, ':') != colon))
+            return -1;
+        memcpy(host, text, n);
+        host[n] = 0;
+        if (colon)
+            port_text = colon + 1;
+    }
+    unsigned long port = default_port;
+    if (port_text) {
+        char *e;
+        port = strtoul(port_text, &e, 10);
+        if (!*port_text || *e || port > 65535)
+            return -1;
+    }
+    struct sockaddr_in *a4 = (struct sockaddr_in *)(void *)&out->ss;
+    struct sockaddr_in6 *a6 = (struct sockaddr_in6 *)(void *)&out->ss;
+    if (inet_pton(AF_INET, host, &a4->sin_addr) == 1) {
+        a4->sin_family = AF_INET;
+        a4->sin_port = htons((uint16_t)port);
+        out->len = sizeof *a4;
+    } else if (inet_pton(AF_INET6, host, &a6->sin6_addr) == 1) {
+        a6->sin6_family = AF_INET6;
+        a6->sin6_port = htons((uint16_t)port);
+        out->len = sizeof *a6;
+    } else {
+        return -1;
+    }
+    bcd_format_addr((const struct sockaddr *)&out->ss, out->text, sizeof out->text);
+    return 0;
+}
+
+static int parse_double(const char *s, double lo, double hi, double *out)
+{
+    char *e;
+    double v = strtod(s, &e);
+    if (!*s || *e || !(v >= lo && v <= hi))
+        return -1;
+    *out = v;
+    return 0;
+}
+
+int bcd_parse_options(int argc, char **argv, bcd_options *opt)
+{
+    enum { O_TABLE = 256, O_LISTEN, O_FORWARD, O_DGRAM, O_STATS, O_PCAP, O_SPEED, O_MAX, O_OUT_PCAP,
+           O_FWD_POS, O_POS_LISTEN, O_POS_PORT, O_WATCH, O_GRO, O_NO_GSO, O_BATCH, O_TTL, O_RCVBUF,
+           O_MAX_SECONDS, O_HELP };
+    static const struct option longopts[] = {
+        {"table", required_argument, 0, O_TABLE},
+        {"listen", required_argument, 0, O_LISTEN},
+        {"forward", required_argument, 0, O_FORWARD},
+        {"datagram-bytes", required_argument, 0, O_DGRAM},
+        {"stats-interval", required_argument, 0, O_STATS},
+        {"pcap", required_argument, 0, O_PCAP},
+        {"speed", required_argument, 0, O_SPEED},
+        {"max", no_argument, 0, O_MAX},
+        {"out-pcap", required_argument, 0, O_OUT_PCAP},
+        {"forward-position", no_argument, 0, O_FWD_POS},
+        {"position-listen", required_argument, 0, O_POS_LISTEN},
+        {"position-port", required_argument, 0, O_POS_PORT},
+        {"watch-table", no_argument, 0, O_WATCH},
+        {"gro", no_argument, 0, O_GRO},
+        {"no-gso", no_argument, 0, O_NO_GSO},
+        {"batch", required_argument, 0, O_BATCH},
+        {"multicast-ttl", required_argument, 0, O_TTL},
+        {"rcvbuf", required_argument, 0, O_RCVBUF},
+        {"max-seconds", required_argument, 0, O_MAX_SECONDS},
+        {"help", no_argument, 0, O_HELP},
+        {0, 0, 0, 0},
+    };
+    memset(opt, 0, sizeof *opt);
+    opt->datagram_bytes = BC_STREAM_DEFAULT_DATAGRAM_BYTES;
+    opt->speed = 1.0;
+    opt->gso = 1;
+    opt->batch = 64;
+    opt->multicast_ttl = 1;
+    opt->rcvbuf_bytes = 8u << 20;
+    opt->position_port = BC_PKT_POSITION_PORT;
+    bcd_parse_addr("0.0.0.0", BC_PKT_DATA_PORT, &opt->listen);
+    int have_pos_listen = 0, have_speed = 0, have_max = 0;
+    double v;
+    opterr = 0;
+    optind = 1;
+    for (;;) {
+        int c = getopt_long(argc, argv, "h", longopts, NULL);
+        if (c == -1)
+            break;
+        const char *arg = optarg;
+        switch (c) {
+        case O_TABLE: opt->table_path = arg; break;
+        case O_LISTEN:
+            if (bcd_parse_addr(arg, BC_PKT_DATA_PORT, &opt->listen)) {
+                fprintf(stderr, "beamcald: --listen %s: expected ADDR:PORT or [IPv6]:PORT\n", arg);
+                return 2;
+            }
+            break;
+        case O_FORWARD:
+            if (opt->forward_count == BCD_MAX_FORWARD) {
+                fprintf(stderr, "beamcald: at most %d --forward destinations\n", BCD_MAX_FORWARD);
+                return 2;
+            }
+            if (bcd_parse_addr(arg, BC_STREAM_DEFAULT_PORT, &opt->forward[opt->forward_count])) {
+                fprintf(stderr, "beamcald: --forward %s: expected ADDR:PORT or [IPv6]:PORT\n", arg);
+                return 2;
+            }
+            opt->forward_count++;
+            break;
+        case O_DGRAM:
+            if (parse_double(arg, BC_STREAM_HEADER_BYTES + BC_STREAM_POINT_BYTES, BC_STREAM_MAX_DATAGRAM_BYTES, &v)) {
+                fprintf(stderr, "beamcald: --datagram-bytes %s: must be %u..%u\n", arg,
+                        BC_STREAM_HEADER_BYTES + BC_STREAM_POINT_BYTES, BC_STREAM_MAX_DATAGRAM_BYTES);
+                return 2;
+            }
+            opt->datagram_bytes = (size_t)v;
+            break;
+        case O_STATS:
+            if (parse_double(arg, 0.0, 86400.0, &opt->stats_interval_s)) {
+                fprintf(stderr, "beamcald: --stats-interval %s: must be 0..86400 seconds\n", arg);
+                return 2;
+            }
+            break;
+        case O_PCAP: opt->pcap_in = arg; break;
+        case O_SPEED:
+            if (parse_double(arg, 1e-3, 1e6, &opt->speed)) {
+                fprintf(stderr, "beamcald: --speed %s: must be 0.001..1e6\n", arg);
+                return 2;
+            }
+            have_speed = 1;
+            break;
+        case O_MAX: have_max = 1; break;
+        case O_OUT_PCAP: opt->pcap_out = arg; break;
+        case O_FWD_POS: opt->forward_position = 1; break;
+        case O_POS_LISTEN:
+            if (bcd_parse_addr(arg, BC_PKT_POSITION_PORT, &opt->position_listen)) {
+                fprintf(stderr, "beamcald: --position-listen %s: expected ADDR:PORT\n", arg);
+                return 2;
+            }
+            have_pos_listen = 1;
+            break;
+        case O_POS_PORT:
+            if (parse_double(arg, 1, 65535, &v)) {
+                fprintf(stderr, "beamcald: --position-port %s: must be 1..65535\n", arg);
+                return 2;
+            }
+            opt->position_port = (unsigned)v;
+            break;
+        case O_WATCH: opt->watch_table = 1; break;
+        case O_GRO: opt->gro = 1; break;
+        case O_NO_GSO: opt->gso = 0; break;
+        case O_BATCH:
+            if (parse_double(arg, 1, 256, &v)) {
+                fprintf(stderr, "beamcald: --batch %s: must be 1..256\n", arg);
+                return 2;
+            }
+            opt->batch = (unsigned)v;
+            break;
+        case O_TTL:
+            if (parse_double(arg, 0, 255, &v)) {
+                fprintf(stderr, "beamcald: --multicast-ttl %s: must be 0..255\n", arg);
+                return 2;
+            }
+            opt->multicast_ttl = (unsigned)v;
+            break;
+        case O_RCVBUF:
+            if (parse_double(arg, 4096, 1 << 30, &v)) {
+                fprintf(stderr, "beamcald: --rcvbuf %s: must be 4096..2^30\n", arg);
+                return 2;
+            }
+            opt->rcvbuf_bytes = (unsigned)v;
+            break;
+        case O_MAX_SECONDS:
+            if (parse_double(arg, 0, 1e9, &opt->max_seconds)) {
+                fprintf(stderr, "beamcald: --max-seconds %s: must be >= 0\n", arg);
+                return 2;
+            }
+            break;
+        case 'h':
+        case O_HELP: fputs(USAGE, stdout); return 1;
+        default:
+            fprintf(stderr, "beamcald: unknown or incomplete option '%s'\n%s", argv[optind - 1], USAGE);
+            return 2;
+        }
+    }
+    if (optind < argc) {
+        fprintf(stderr, "beamcald: unexpected argument '%s'\n", argv[optind]);
+        return 2;
+    }
+    if (!opt->table_path) {
+        fprintf(stderr, "beamcald: --table PATH is required\n");
+        return 2;
+    }
+    if (opt->forward_count == 0 && !opt->pcap_out) {
+        fprintf(stderr, "beamcald: at least one --forward ADDR:PORT (or --out-pcap) is required\n");
+        return 2;
+    }
+    if (have_speed && have_max) {
+        fprintf(stderr, "beamcald: --speed and --max exclude each other\n");
+        return 2;
+    }
+    if ((have_speed || have_max) && !opt->pcap_in) {
+        fprintf(stderr, "beamcald: --speed/--max only apply to --pcap input\n");
+        return 2;
+    }
+    if (have_max)
+        opt->speed = 0.0;
+    if (!have_pos_listen) {
+        opt->position_listen = opt->listen;
+        struct sockaddr *sa = (struct sockaddr *)&opt->position_listen.ss;
+        if (sa->sa_family == AF_INET)
+            ((struct sockaddr_in *)(void *)sa)->sin_port = htons(BC_PKT_POSITION_PORT);
+        else
+            ((struct sockaddr_in6 *)(void *)sa)->sin6_port = htons(BC_PKT_POSITION_PORT);
+        bcd_format_addr(sa, opt->position_listen.text, sizeof opt->position_listen.text);
+    }
+    return 0;
+}

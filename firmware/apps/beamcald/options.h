@@ -1,0 +1,45 @@
+/* beamcald command line. */
+#ifndef BCD_OPTIONS_H
+#define BCD_OPTIONS_H
+
+#include <stddef.h>
+#include <sys/socket.h>
+
+#define BCD_MAX_FORWARD 8
+
+typedef struct bcd_addr {
+    struct sockaddr_storage ss;
+    socklen_t len;
+    char text[80];
+} bcd_addr;
+
+typedef struct bcd_options {
+    const char *table_path;
+    bcd_addr listen;
+    bcd_addr forward[BCD_MAX_FORWARD];
+    size_t forward_count;
+    size_t datagram_bytes;
+    double stats_interval_s;     /* 0: only at exit */
+    const char *pcap_in;
+    double speed;                /* pcap: 1 = recorded timing; 0 = as fast as possible (--max) */
+    const char *pcap_out;
+    int forward_position;
+    bcd_addr position_listen;    /* default: listen address, port 8308 */
+    unsigned position_port;      /* destination port of forwarded position packets (8308) */
+    int watch_table;             /* reload also when the file's mtime/size/inode change */
+    int gro;                     /* UDP_GRO on the receive socket */
+    int gso;                     /* UDP_SEGMENT on sends (default on) */
+    unsigned batch;              /* recvmmsg batch (datagrams) */
+    unsigned multicast_ttl;
+    unsigned rcvbuf_bytes;
+    double max_seconds;          /* 0: until a signal */
+} bcd_options;
+
+/* Parse "A.B.C.D:PORT", "[v6]:PORT" (and "HOST" with default_port if no colon). 0 on success. */
+int bcd_parse_addr(const char *text, unsigned default_port, bcd_addr *out);
+void bcd_format_addr(const struct sockaddr *sa, char *out, size_t cap);
+
+/* 0: run; 1: exit 0 (help printed); 2: usage error (message printed to stderr). */
+int bcd_parse_options(int argc, char **argv, bcd_options *opt);
+
+#endif

@@ -1,0 +1,275 @@
+/* Corrected-point stream encoder and decoder (protocol/point-stream.md). */
+#include "beamcal/bc_stream.h"
+
+#include <math.h>
+#include <string.h>
+
+#define HOUR_US 3600000000u
+#define MAX_TIME_OFFSET 65535u
+
+static void put_u16(uint8_t *p, uint16_t v)
+{
+    p[0] = (uint8_t)v;
+    p[1] = (uint8_t)(v >> 8);
+}
+
+static void put_u32(uint8_t *p, uint32_t v)
+{
+    for (int i = 0; i < 4; i++)
+        p[i] = (uint8_t)(v >> (8 * i));
+}
+
+static void put_u64(uint8_t *p, uint64_t v)
+{
+    for (int i = 0; i < 8; i++)
+        p[i] = (uint8_t)(v >> (8 * i));
+}
+
+static void put_f32(uint8_t *p, float f)
+{
+    uint32_t v;
+    memcpy(&v, &f, sizeof v);
+    put_u32(p, v);
+}
+
+static uint16_t get_u16(const uint8_t *p)
+{
+    return (uint16_t)(p[0] | (p[1] << 8));
+}
+
+static uint32_t get_u32(const uint8_t *p)
+{
+    return (uint32_t)p[0] | ((uint32_t)p[1] << 8) | ((uint32_t)p[2] << 16) | ((uint32_t)p[3] << 24);
+}
+
+static uint64_t get_u64(const uint8_t *p)
+{
+    return (uint64_t)get_u32(p) | ((uint64_t)get_u32(p + 4) << 32);
+}
+
+static float get_f32(const uint8_t *p)
+{
+    uint32_t v = get_u32(p);
+    float f;
+    memcpy(&f, &v, sizeof f);
+    return f;
+}
+
+const char *bc_stream_strerror(bc_stream_status status)
+{
+    switch (status) {
+    case BC_STREAM_OK: return "ok";
+    case BC_STREAM_ERR_NULL_ARGUMENT: return "null argument";
+    case BC_STREAM_ERR_SHORT: return "datagram shorter than the stream header";
+    case BC_STREAM_ERR_MAGIC: return "bad magic (not BCPT)";
+    case BC_STREAM_ERR_VERSION: return "unsupported stream major version";
+    case BC_STREAM_ERR_LAYOUT: return "header_bytes or point_bytes smaller than version 1.0";
+    case BC_STREAM_ERR_LENGTH: return "datagram length disagrees with point_count";
+    case BC_STREAM_ERR_LASER_ID: return "point with laser_id >= 64";
+    case BC_STREAM_ERR_NOT_FINITE: return "point with non-finite coordinates";
+    case BC_STREAM_ERR_CAPACITY: return "point buffer too small";
+    case BC_STREAM_STATUS_COUNT: break;
+    }
+    return "unknown stream status";
+}
+
+size_t bc_stream_points_per_datagram(size_t datagram_bytes)
+{
+    if (datagram_bytes < BC_STREAM_HEADER_BYTES + BC_STREAM_POINT_BYTES ||
+        datagram_bytes > BC_STREAM_MAX_DATAGRAM_BYTES)
+        return 0;
+    size_t n = (datagram_bytes - BC_STREAM_HEADER_BYTES) / BC_STREAM_POINT_BYTES;
+    return n > UINT16_MAX ? UINT16_MAX : n;
+}
+
+void bc_stream_write_header(const bc_stream_header *h, uint8_t out[BC_STREAM_HEADER_BYTES])
+{
+    memcpy(out + BC_STREAM_HEADER_MAGIC_OFFSET, BC_STREAM_MAGIC, 4);
+    out[BC_STREAM_HEADER_VERSION_MAJOR_OFFSET] = h->version_major;
+    out[BC_STREAM_HEADER_VERSION_MINOR_OFFSET] = h->version_minor;
+    put_u16(out + BC_STREAM_HEADER_HEADER_BYTES_OFFSET, h->header_bytes);
+    put_u32(out + BC_STREAM_HEADER_SEQUENCE_OFFSET, h->sequence);
+    put_u32(out + BC_STREAM_HEADER_TABLE_ID_OFFSET, h->table_id);
+    put_u64(out + BC_STREAM_HEADER_RECEIVE_TIME_NS_OFFSET, h->receive_time_ns);
+    put_u32(out + BC_STREAM_HEADER_SENSOR_TIME_US_OFFSET, h->sensor_time_us);
+    put_u16(out + BC_STREAM_HEADER_POINT_COUNT_OFFSET, h->point_count);
+    out[BC_STREAM_HEADER_POINT_BYTES_OFFSET] = h->point_bytes;
+    out[BC_STREAM_HEADER_FLAGS_OFFSET] = h->flags;
+}
+
+bc_stream_status bc_stream_decode_header(const uint8_t *bytes, size_t length, bc_stream_header *h)
+{
+    if (!bytes || !h)
+        return BC_STREAM_ERR_NULL_ARGUMENT;
+    memset(h, 0, sizeof *h);
+    if (length < BC_STREAM_HEADER_BYTES)
+        return BC_STREAM_ERR_SHORT;
+    if (memcmp(bytes + BC_STREAM_HEADER_MAGIC_OFFSET, BC_STREAM_MAGIC, 4) != 0)
+        return BC_STREAM_ERR_MAGIC;
+    h->version_major = bytes[BC_STREAM_HEADER_VERSION_MAJOR_OFFSET];
+    h->version_minor = bytes[BC_STREAM_HEADER_VERSION_MINOR_OFFSET];
+    h->header_bytes = get_u16(bytes + BC_STREAM_HEADER_HEADER_BYTES_OFFSET);
+    h->sequence = get_u32(bytes + BC_STREAM_HEADER_SEQUENCE_OFFSET);
+    h->table_id = get_u32(bytes + BC_STREAM_HEADER_TABLE_ID_OFFSET);
+    h->receive_time_ns = get_u64(bytes + BC_STREAM_HEADER_RECEIVE_TIME_NS_OFFSET);
+    h->sensor_time_us = get_u32(bytes + BC_STREAM_HEADER_SENSOR_TIME_US_OFFSET);
+    h->point_count = get_u16(bytes + BC_STREAM_HEADER_POINT_COUNT_OFFSET);
+    h->point_bytes = bytes[BC_STREAM_HEADER_POINT_BYTES_OFFSET];
+    h->flags = bytes[BC_STREAM_HEADER_FLAGS_OFFSET];
+    if (h->version_major != BC_STREAM_VERSION_MAJOR)
+        return BC_STREAM_ERR_VERSION;
+    if (h->header_bytes < BC_STREAM_HEADER_BYTES || h->point_bytes < BC_STREAM_POINT_BYTES)
+        return BC_STREAM_ERR_LAYOUT;
+    if ((uint64_t)h->header_bytes + (uint64_t)h->point_count * h->point_bytes != length)
+        return BC_STREAM_ERR_LENGTH;
+    return BC_STREAM_OK;
+}
+
+bc_stream_status bc_stream_decode(const uint8_t *bytes, size_t length, bc_stream_header *h,
+                                  bc_stream_point *points, size_t capacity)
+{
+    bc_stream_status st = bc_stream_decode_header(bytes, length, h);
+    if (st != BC_STREAM_OK)
+        return st;
+    if (h->point_count > 0 && !points)
+        return BC_STREAM_ERR_NULL_ARGUMENT;
+    if (h->point_count > capacity)
+        return BC_STREAM_ERR_CAPACITY;
+    for (size_t i = 0; i < h->point_count; i++) {
+        const uint8_t *p = bytes + h->header_bytes + i * h->point_bytes;
+        bc_stream_point *o = &points[i];
+        o->x_m = get_f32(p + BC_STREAM_POINT_X_M_OFFSET);
+        o->y_m = get_f32(p + BC_STREAM_POINT_Y_M_OFFSET);
+        o->z_m = get_f32(p + BC_STREAM_POINT_Z_M_OFFSET);
+        o->intensity = p[BC_STREAM_POINT_INTENSITY_OFFSET];
+        o->laser_id = p[BC_STREAM_POINT_LASER_ID_OFFSET];
+        o->time_offset_100ns = get_u16(p + BC_STREAM_POINT_TIME_OFFSET_100NS_OFFSET);
+        if (o->laser_id >= BC_PKT_LASER_COUNT)
+            return BC_STREAM_ERR_LASER_ID;
+        if (!isfinite(o->x_m) || !isfinite(o->y_m) || !isfinite(o->z_m))
+            return BC_STREAM_ERR_NOT_FINITE;
+    }
+    return BC_STREAM_OK;
+}
+
+bc_status bc_stream_encoder_init(bc_stream_encoder *enc, uint8_t *arena, uint32_t *lengths,
+                                 size_t slot_count, size_t datagram_bytes, uint32_t first_sequence)
+{
+    if (!enc || !arena || !lengths)
+        return BC_ERR_NULL_ARGUMENT;
+    size_t max_points = bc_stream_points_per_datagram(datagram_bytes);
+    if (max_points == 0 || slot_count == 0)
+        return BC_ERR_BUFFER_TOO_SMALL;
+    memset(enc, 0, sizeof *enc);
+    enc->arena = arena;
+    enc->lengths = lengths;
+    enc->slot_count = slot_count;
+    enc->datagram_bytes = datagram_bytes;
+    enc->max_points = max_points;
+    enc->next_sequence = first_sequence;
+    return BC_OK;
+}
+
+size_t bc_stream_free_slots(const bc_stream_encoder *enc)
+{
+    return enc->slot_count - enc->done;
+}
+
+size_t bc_stream_slots_needed(const bc_stream_encoder *enc, size_t n_points)
+{
+    /* the open slot may be closed first, then n points can start at most one extra slot for a
+     * time-offset wrap */
+    return (n_points + enc->max_points - 1) / enc->max_points + 2;
+}
+
+void bc_stream_close(bc_stream_encoder *enc)
+{
+    if (enc->open_points == 0)
+        return;
+    uint8_t *d = bc_stream_datagram(enc, enc->done);
+    bc_stream_header h = {
+        .version_major = BC_STREAM_VERSION_MAJOR,
+        .version_minor = BC_STREAM_VERSION_MINOR,
+        .header_bytes = BC_STREAM_HEADER_BYTES,
+        .sequence = enc->next_sequence++,
+        .table_id = enc->open_table_id,
+        .receive_time_ns = enc->open_receive_time_ns,
+        .sensor_time_us = enc->open_sensor_time_us,
+        .point_count = (uint16_t)enc->open_points,
+        .point_bytes = BC_STREAM_POINT_BYTES,
+        .flags = enc->open_flags,
+    };
+    bc_stream_write_header(&h, d);
+    enc->lengths[enc->done] = (uint32_t)(BC_STREAM_HEADER_BYTES + enc->open_points * BC_STREAM_POINT_BYTES);
+    enc->done++;
+    enc->open_points = 0;
+    enc->datagrams_closed++;
+}
+
+void bc_stream_reset(bc_stream_encoder *enc)
+{
+    bc_stream_close(enc);
+    enc->done = 0;
+}
+
+static void open_datagram(bc_stream_encoder *enc, uint32_t table_id, uint64_t receive_time_ns,
+                          uint32_t gps_timestamp_us, uint8_t dual_flag)
+{
+    enc->open_table_id = table_id;
+    enc->open_receive_time_ns = receive_time_ns;
+    enc->open_sensor_time_us = gps_timestamp_us;
+    enc->open_flags = dual_flag;
+}
+
+bc_status bc_stream_encode_packet(bc_stream_encoder *enc, const bc_points *points, uint32_t table_id,
+                                  uint64_t receive_time_ns, uint32_t gps_timestamp_us, int dual_return)
+{
+    if (!enc || !points)
+        return BC_ERR_NULL_ARGUMENT;
+    size_t n = points->count;
+    if (n == 0)
+        return BC_OK;
+    if (!points->x_m || !points->y_m || !points->z_m || !points->intensity || !points->laser_id ||
+        !points->time_offset_100ns)
+        return BC_ERR_NULL_ARGUMENT;
+    if (bc_stream_free_slots(enc) < bc_stream_slots_needed(enc, n))
+        return BC_ERR_BUFFER_TOO_SMALL;
+    const uint8_t dual_flag = dual_return ? BC_STREAM_FLAG_DUAL_RETURN : 0;
+    if (enc->open_points &&
+        (enc->open_table_id != table_id || (enc->open_flags & BC_STREAM_FLAG_DUAL_RETURN) != dual_flag))
+        bc_stream_close(enc);
+    /* time of this packet after the open datagram's first packet, [0.1 us], modulo the hour */
+    uint64_t base = 0;
+    if (enc->open_points) {
+        uint64_t d_us = ((uint64_t)gps_timestamp_us + HOUR_US - enc->open_sensor_time_us % HOUR_US) % HOUR_US;
+        base = d_us * 10u;
+        if (base > MAX_TIME_OFFSET)
+            bc_stream_close(enc);
+    }
+    if (enc->open_points == 0) {
+        open_datagram(enc, table_id, receive_time_ns, gps_timestamp_us, dual_flag);
+        base = 0;
+    }
+    enc->open_flags &= (uint8_t)~BC_STREAM_FLAG_END_OF_PACKET;
+    for (size_t i = 0; i < n; i++) {
+        uint64_t off = base + points->time_offset_100ns[i];
+        if (enc->open_points == enc->max_points || (off > MAX_TIME_OFFSET && enc->open_points)) {
+            bc_stream_close(enc);
+            open_datagram(enc, table_id, receive_time_ns, gps_timestamp_us, dual_flag);
+            base = 0;
+            off = points->time_offset_100ns[i];
+        }
+        uint8_t *p = bc_stream_datagram(enc, enc->done) + BC_STREAM_HEADER_BYTES +
+                     enc->open_points * BC_STREAM_POINT_BYTES;
+        put_f32(p + BC_STREAM_POINT_X_M_OFFSET, points->x_m[i]);
+        put_f32(p + BC_STREAM_POINT_Y_M_OFFSET, points->y_m[i]);
+        put_f32(p + BC_STREAM_POINT_Z_M_OFFSET, points->z_m[i]);
+        p[BC_STREAM_POINT_INTENSITY_OFFSET] = points->intensity[i];
+        p[BC_STREAM_POINT_LASER_ID_OFFSET] = points->laser_id[i];
+        put_u16(p + BC_STREAM_POINT_TIME_OFFSET_100NS_OFFSET, (uint16_t)(off > MAX_TIME_OFFSET ? MAX_TIME_OFFSET : off));
+        enc->open_points++;
+    }
+    enc->open_flags |= BC_STREAM_FLAG_END_OF_PACKET;
+    enc->points_encoded += n;
+    return BC_OK;
+}
