@@ -200,6 +200,10 @@ def factory_table_from(path: str) -> CalibrationTable:
                       disabled=np.zeros(n, bool), label="simulated factory")
 
 
+def scan_name(station: str, azimuth_deg: float, tilt_deg: float) -> str:
+    return f"{station}_az{int(round(azimuth_deg)) % 360:03d}_tilt{int(round(tilt_deg)):02d}"
+
+
 def scan_poses(config: SimulationConfig, rng) -> tuple:
     """(scan infos, true poses (S, 6), true station origins {name: (3,)})."""
     half = config.site.courtyard_m * config.site.scale / 2.0
@@ -229,8 +233,9 @@ def scan_poses(config: SimulationConfig, rng) -> tuple:
                 else:
                     t = origin.copy()
                 poses.append(np.r_[omega, phi, kappa, t])
-                infos.append(ScanInfo(name=f"scan{len(infos):02d}", pcap=f"scan{len(infos):02d}.pcap",
-                                      station=name, azimuth_deg=float(az), tilt_deg=float(tilt)))
+                label = scan_name(name, az, tilt)
+                infos.append(ScanInfo(name=label, pcap=f"scans/{label}.pcap", station=name,
+                                      azimuth_deg=float(az), tilt_deg=float(tilt)))
     return infos, np.array(poses), stations
 
 
@@ -368,3 +373,109 @@ def _baselines(config, stations, rng) -> list:
 
 def stderr_progress(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
+
+
+# ----------------------------------------------------------------------------- output files
+
+LABELS_FORMAT = ("labels/NAME.npy: int16 plane id of every return of scan NAME, in the order "
+                 "beamcal.packets.decode_packets emits the returns of scans/NAME.pcap (packet, "
+                 "block, position; distance-0 slots skipped); -1 = not on a calibration plane "
+                 "(window glass, or a plane seen too little); ids index truth.json planes")
+
+
+def write_campaign(result: SimulatedSite, out_dir, preset: str = "", progress=None) -> dict:
+    """Write the pcaps, labels, factory.xml, truth.yaml, truth.json and manifest.yaml of a
+    simulated campaign into out_dir; returns the manifest as a dict."""
+    import json
+    import yaml
+    from . import calfiles, pcap
+
+    say = progress or (lambda message: None)
+    out = pathlib.Path(out_dir)
+    (out / "scans").mkdir(parents=True, exist_ok=True)
+    (out / "labels").mkdir(parents=True, exist_ok=True)
+    obs = result.observations
+    for j, data in enumerate(result.scans):
+        info = data.info
+        pcap.write_pcap(out / info.pcap, data.payloads(), data.timestamps_s)
+        np.save(out / "labels" / f"{info.name}.npy", data.labels())
+        say(f"wrote scan {j + 1}/{len(result.scans)} {info.pcap}: {len(data.rotation)} packets, "
+            f"{int(np.count_nonzero(data.range_raw))} returns, "
+            f"{int(np.count_nonzero(data.labels() >= 0))} labelled")
+    calfiles.write_calibration(result.factory_table, str(out / "factory.xml"))
+    calfiles.write_calibration(result.true_table, str(out / "truth.yaml"))
+    truth = truth_document(result, preset)
+    (out / "truth.json").write_text(json.dumps(truth, indent=1) + "\n", encoding="utf-8")
+    manifest = manifest_document(result, preset)
+    text = "# Simulated calibration campaign (beamcal simulate): a field book of the scans.\n" + \
+        yaml.safe_dump(manifest, sort_keys=False, default_flow_style=None, allow_unicode=True)
+    (out / "manifest.yaml").write_text(text, encoding="utf-8")
+    say(f"wrote {out / 'manifest.yaml'}: {len(result.scans)} scans, {len(obs)} returns, "
+        f"{int(np.count_nonzero(obs.plane >= 0))} labelled on "
+        f"{len(np.unique(obs.plane[obs.plane >= 0]))} planes")
+    return manifest
+
+
+def manifest_document(result: SimulatedSite, preset: str = "") -> dict:
+    """manifest.yaml in the layout beamcal.manifest reads; approximate values only."""
+    cfg = result.config
+    half = cfg.site.courtyard_m * cfg.site.scale / 2.0
+    layout = {name: (fx * half, fy * half) for name, fx, fy in STATION_LAYOUT}
+    stations = {}
+    for name, origin in result.stations.items():
+        x, y = layout[name]      # the field book knows where the tripod was meant to stand
+        stations[name] = {"x_m": round(float(x), 1), "y_m": round(float(y), 1),
+                          "z_m": round(float(cfg.station_height_m), 1)}
+    return {
+        "sensor": "hdl64e_s2",
+        "generator": {"command": "calibrate.py simulate", "preset": preset, "seed": result.seed},
+        "note": ("azimuth_deg is the nominal κ and tilt_deg the nominal ω of "
+                 "r = Rz(κ)·Ry(φ)·Rx(ω)·l + t (true values differ by ~1° and ~0.2°); station "
+                 "positions are the planned ones (true within ~0.3 m); the level scans of a "
+                 "station share one origin, tilted scans are turned about a hinge "
+                 f"{cfg.tilt_hinge_m} m below it"),
+        "stations": stations,
+        "scans": [{"name": s.info.name, "pcap": s.info.pcap, "station": s.info.station,
+                   "azimuth_deg": float(s.info.azimuth_deg), "tilt_deg": float(s.info.tilt_deg)}
+                  for s in result.scans],
+        "baselines": [{"station_a": b.station_a, "station_b": b.station_b,
+                       "distance_m": round(float(b.distance_m), 4), "sigma_m": float(b.sigma_m),
+                       "between": "Eq. (1) origins of the level scans of the two stations"}
+                      for b in result.baselines],
+        "labels": "labels",
+        "labels_format": LABELS_FORMAT,
+        "factory": "factory.xml",
+        "truth": {"table": "truth.yaml", "poses_planes": "truth.json"},
+    }
+
+
+def truth_document(result: SimulatedSite, preset: str = "") -> dict:
+    obs = result.observations
+    labelled = obs.plane >= 0
+    counts = np.bincount(obs.plane[labelled], minlength=len(result.true_planes))
+    poses = [dict(zip(("name",) + geometry.POSE_NAMES, (s.info.name, *map(float, p))))
+             for s, p in zip(result.scans, result.true_poses)]
+    params = result.true_table.parameters()
+    from .model import PARAMETER_NAMES
+    return {
+        "seed": result.seed,
+        "preset": preset,
+        "pose_convention": "r = Rz(kappa)·Ry(phi)·Rx(omega)·l + t, angles in radians, t in metres",
+        "plane_convention": "n·r + d = 0, |n| = 1, n toward the side the scanner sees",
+        "poses": poses,
+        "planes": [{"id": k, "name": name, "normal": list(map(float, g[:3])), "d_m": float(g[3]),
+                    "points": int(counts[k]), "used": k not in result.dropped_planes}
+                   for k, (name, g) in enumerate(zip(result.plane_names, result.true_planes))],
+        "stations": {k: list(map(float, v)) for k, v in result.stations.items()},
+        "baselines_true_m": {f"{b.station_a}-{b.station_b}":
+                             float(np.linalg.norm(result.stations[b.station_a] - result.stations[b.station_b]))
+                             for b in result.baselines},
+        "true_table": {name: list(map(float, params[:, k])) for k, name in enumerate(PARAMETER_NAMES)},
+        "factory_table": {name: list(map(float, result.factory_table.parameters()[:, k]))
+                          for k, name in enumerate(PARAMETER_NAMES)},
+        "counts": {"scans": len(result.scans), "returns": len(obs),
+                   "labelled": int(np.count_nonzero(labelled)),
+                   "planes_used": int(np.count_nonzero(counts)),
+                   "incidence_over_65deg": int(np.count_nonzero(result.incidence_rad > np.deg2rad(65)))},
+        "config": result.config.to_dict(),
+    }
