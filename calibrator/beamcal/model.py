@@ -7,6 +7,7 @@ float64; the firmware's float32 kernel is tested against these functions.
 from __future__ import annotations
 
 import dataclasses
+from typing import Optional
 
 import numpy as np
 
@@ -46,6 +47,9 @@ class CalibrationTable:
     label: str = ""
     variance_factor: float = 0.0
     created_unix_s: int = 0
+    #: optional per-laser intensity terms of the vendor files, kept for conversions only:
+    #: {"focal_distance_m", "focal_slope", "min_intensity", "max_intensity"} -> (n,) arrays
+    intensity_params: Optional[dict] = None
 
     def __post_init__(self):
         if self.model not in MODELS:
@@ -70,7 +74,7 @@ class CalibrationTable:
 
     def copy(self, **changes) -> "CalibrationTable":
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        fields = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in fields.items()}
+        fields = {k: (v.copy() if isinstance(v, (np.ndarray, dict)) else v) for k, v in fields.items()}
         fields.update(changes)
         return CalibrationTable(**fields)
 
@@ -139,3 +143,16 @@ def sensor_points(table: CalibrationTable, laser, range_raw, azimuth_cdeg) -> np
     if table.model == "eq1":
         return eq1_points(table, laser, range_m, encoder_rad)
     return factory_points(table, laser, range_m, encoder_rad)
+
+
+def decoded_points(table: CalibrationTable, decoded) -> tuple:
+    """Reference points of decoded returns (beamcal.packets.DecodedPoints) as the firmware emits
+    them: returns of disabled lasers (or lasers beyond the table) are dropped.
+
+    Returns (keep, xyz): keep (N,) bool over the decoded returns, xyz (keep.sum(), 3)."""
+    laser = np.asarray(decoded.laser, dtype=np.intp)
+    keep = laser < table.laser_count
+    keep[keep] = ~table.disabled[laser[keep]]
+    xyz = sensor_points(table, laser[keep], np.asarray(decoded.range_raw)[keep],
+                        np.asarray(decoded.azimuth_cdeg)[keep])
+    return keep, xyz
