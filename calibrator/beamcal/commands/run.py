@@ -177,7 +177,7 @@ def run(args) -> int:
     for defect in result.datum_defects:
         progress.line(f"  datum defect: {defect}")
 
-    truth = _versus_truth(job_manifest, obs, factory, result, progress) if job_manifest.truth_path else None
+    truth = _versus_truth(job_manifest, job, factory, result, progress) if job_manifest.truth_path else None
     meta = {"inputs": [str(p) for p in args.inputs], "factory": str(args.factory),
             "options": {"datum": args.datum, "max_incidence_deg": args.max_incidence,
                         "incidence_weighting": bool(args.incidence_weighting), "robust": args.robust,
@@ -234,23 +234,61 @@ def _initial_planes(adjustment, obs, table, poses) -> np.ndarray:
     return np.asarray(adjustment.initial_planes_from_points(obs, table, poses), dtype=np.float64)
 
 
-def _versus_truth(job_manifest, obs, factory, result, progress):
-    """Point error of the factory and the calibrated table against the simulator's truth."""
-    try:
-        from .. import evaluation
-    except ImportError:
-        return None
-    path = job_manifest.truth_path
-    base = path.parent
+def _versus_truth(job_manifest, job, factory, result, progress):
+    """The simulator's truth beside the manifest: point error of the factory and the calibrated
+    table (one rigid alignment, beamcal.evaluation), parameters within 3σ in the adjustment's
+    datum, and the misclosure noise floor. Optional: never fails the job."""
+    base = job_manifest.truth_path.parent
     truth_yaml = base / "truth.yaml"
     if not truth_yaml.exists():
         return None
     try:
-        from .. import calfiles
+        from .. import calfiles, evaluation
         true_table = calfiles.read_calibration(truth_yaml)
-        out = evaluation.compare_tables(true_table, factory, result.table)
-    except Exception as error:  # truth is optional: never fail the job on it
+        before = evaluation.point_error(factory, true_table)
+        after = evaluation.point_error(result.table, true_table)
+        out = {"point_error_rms_factory_m": before["rms_m"], "point_error_rms_calibrated_m": after["rms_m"],
+               "point_error_max_calibrated_m": after["max_m"],
+               "point_error_improvement": before["rms_m"] / after["rms_m"] if after["rms_m"] > 0 else None}
+        poses, planes = _truth_poses_planes(base / "truth.json", job)
+        if poses is not None:
+            check = evaluation.parameter_check(result, true_table, poses)
+            out["laser_parameters_within_3sigma"] = check["laser_within"]
+            out["pose_parameters_within_3sigma"] = check["pose_within"]
+            if planes is not None:
+                out["misclosure_rmse_true_table_m"] = evaluation.misclosure_floor(
+                    job.observations, true_table, poses, planes, mask=np.asarray(result.used, bool))
+    except Exception as error:  # noqa: BLE001 — the truth is optional, report why it is missing
         progress.line(f"  versus truth: skipped ({type(error).__name__}: {error})")
         return None
-    progress.line("  versus truth: " + json.dumps({k: v for k, v in out.items() if isinstance(v, (int, float))}))
+    progress.line("  versus truth: " + ", ".join(f"{k} {v:.4g}" for k, v in out.items() if isinstance(v, float)))
     return out
+
+
+def _truth_poses_planes(path, job):
+    """True poses (in the job's scan order) and planes (in its plane numbering) from truth.json."""
+    if not path.exists():
+        return None, None
+    data = json.loads(path.read_text())
+    poses = data.get("poses")
+    if isinstance(poses, dict):
+        poses = [poses.get(s.name) for s in job.observations.scans]
+    elif isinstance(poses, list) and poses and isinstance(poses[0], dict):
+        by_name = {p.get("name"): p for p in poses}
+        poses = [by_name.get(s.name) for s in job.observations.scans]
+    if not poses or any(p is None for p in poses):
+        return None, None
+    from ..geometry import POSE_NAMES
+    poses = np.array([[p[k] for k in POSE_NAMES] if isinstance(p, dict) else p for p in poses], dtype=np.float64)
+    planes = data.get("planes")
+    if isinstance(planes, list) and planes:
+        if isinstance(planes[0], dict):
+            by_id = {int(p.get("id", k)): p for k, p in enumerate(planes)}
+            planes = [by_id[int(i)] for i in job.plane_ids]
+            planes = np.array([list(p["normal"]) + [p.get("d_m", p.get("d"))] if "normal" in p else [p["nx"], p["ny"], p["nz"], p["d"]]
+                               for p in planes], dtype=np.float64)
+        else:
+            planes = np.asarray(planes, dtype=np.float64)[job.plane_ids]
+    else:
+        planes = None
+    return poses, planes
