@@ -80,8 +80,8 @@ class SimulationConfig:
     tilt_hinge_m: float = 0.12             # origin height above the tilt hinge
     levelling_sigma_deg: float = 0.2       # true ω, φ deviate from nominal by this
     azimuth_sigma_deg: float = 1.0         # true κ deviates from nominal by this
-    revolutions: float = 1.0               # recorded per scan
-    packet_stride: int = 1                 # keep every n-th packet (decimation; 1 = all)
+    revolutions: float = 4.0               # recorded per scan
+    packet_stride: int = 8                 # keep every n-th packet (decimation; 1 = all)
     rpm: float = 600.0
     rpm_sigma: float = 3.0                 # per-scan spin rate deviation
     max_range_m: float = 120.0             # ρ beyond this: no return
@@ -99,14 +99,14 @@ class SimulationConfig:
 
     @classmethod
     def paper(cls, **changes) -> "SimulationConfig":
-        """The paper's network: 2 stations × 4 azimuths × level/30°, 16 scans, every 2nd packet of
-        one revolution: ≈ 1 M points, ranges up to ≈ 50 m."""
-        return dataclasses.replace(cls(packet_stride=2), **changes)
+        """The paper's network: 2 stations × 4 azimuths × level/30°, 16 scans of 4 revolutions
+        with every 8th packet kept: ≈ 1 M returns, ranges up to ≈ 50 m."""
+        return dataclasses.replace(cls(revolutions=4.0, packet_stride=8), **changes)
 
     @classmethod
     def small(cls, **changes) -> "SimulationConfig":
-        """Same network, every 24th packet of one revolution: ≈ 85 k points, under a second."""
-        return dataclasses.replace(cls(packet_stride=24), **changes)
+        """Same network, one revolution with every 24th packet: ≈ 85 k returns, < 1 s."""
+        return dataclasses.replace(cls(revolutions=1.0, packet_stride=24), **changes)
 
     @classmethod
     def preset(cls, name: str, **changes) -> "SimulationConfig":
@@ -174,6 +174,10 @@ class SimulatedSite:
     @property
     def baselines(self) -> list:
         return self.observations.baselines
+
+    def payloads(self) -> list:
+        """(P, 1206) uint8 sensor payloads of every scan (what each pcap holds)."""
+        return [s.payloads() for s in self.scans]
 
 
 def perturbed_table(factory: CalibrationTable, corrections: dict, rng) -> CalibrationTable:

@@ -36,9 +36,10 @@ def configure(parser) -> None:
     parser.add_argument("--max-range", type=float, metavar="M", help="maximum range [m] (default 120)")
     parser.add_argument("--site-scale", type=float, metavar="K",
                         help="scale the courtyard horizontally (longer ranges), default 1")
-    parser.add_argument("--revolutions", type=float, help="head revolutions recorded per scan")
+    parser.add_argument("--revolutions", type=float,
+                        help="head revolutions recorded per scan (paper 4, small 1)")
     parser.add_argument("--packet-stride", type=int, metavar="N",
-                        help="keep every N-th packet (paper 2, small 24)")
+                        help="keep every N-th packet (paper 8, small 24)")
     parser.add_argument("--range-sigma", type=float, metavar="M", help="range noise σ [m] (0.015)")
     parser.add_argument("--range-sigma-growth", type=float, metavar="P",
                         help="σ·max(1, cos 65°/cos α)^P beyond the knee (default 1, 0 = constant)")
