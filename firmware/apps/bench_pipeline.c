@@ -1,12 +1,686 @@
-/* Placeholder until the daemon engineer's pipeline benchmark lands (it overwrites this file). */
+/* beamcal-bench pipeline: generator thread -> real beamcald process -> sink thread, over loopback.
+ * The generator sends synthetic HDL-64E S2 packets at N x 3472.17 packets/s; the sink checks the
+ * corrected stream (sequence, counts, table id, every point of a sample of datagrams against the
+ * library's own correction of the same packet) and measures end-to-end latency. */
+#define _GNU_SOURCE
+#include <errno.h>
+#include <getopt.h>
+#include <math.h>
+#include <netinet/in.h>
+#include <netinet/udp.h>
+#include <pthread.h>
+#include <signal.h>
+#include <stdatomic.h>
+#include <stdint.h>
 #include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/socket.h>
+#include <sys/wait.h>
+#include <time.h>
+#include <unistd.h>
 
+#include "beamcal/bc_correct.h"
+#include "beamcal/bc_stream.h"
+#include "beamcal/bc_table.h"
 #include "bench.h"
+
+#ifndef UDP_SEGMENT
+#define UDP_SEGMENT 103
+#endif
+#ifndef UDP_GRO
+#define UDP_GRO 104
+#endif
+
+#define TEMPLATES 16u
+#define GPS_STEP_US 288u            /* synthetic sensor clock: one packet per 288 us */
+#define ROT_STEP_CDEG 104u          /* ~600 rpm */
+#define GEN_SEGMENTS 48u
+#define SINK_BATCH 32u
+#define SINK_BUF 65536u
+#define LAT_BUCKETS 20000u          /* 1 us buckets */
+#define SAMPLE_EVERY 32u            /* verify every point of one datagram in 32 */
+
+typedef struct bench_config {
+    double multiplier, seconds;
+    size_t datagram_bytes;
+    int find_max, daemon_gro, gen_gso, verbose;
+    const char *daemon_path;
+} bench_config;
+
+typedef struct run_result {
+    double multiplier, input_pps, target_pps, points_per_s, cpu_percent;
+    uint64_t sent, daemon_in, daemon_points, kernel_drops, daemon_malformed, received_dgrams, received_points;
+    uint64_t seq_gaps, seq_reorder, table_errors, decode_errors, verified, mismatched;
+    int64_t lost_packets, lost_points;
+    double lat_p50, lat_p99, lat_p999, lat_max, d_p50, d_p99, d_p999;
+    int daemon_ok;
+} run_result;
+
+static uint8_t g_templates[TEMPLATES][BC_PKT_PACKET_BYTES];
+static uint8_t g_table_file[8192];
+static size_t g_table_len;
+static bc_table g_table;
+static bc_kernel *g_kernel;
+static uint32_t g_table_id;
+
+typedef struct shared {
+    double rate;
+    double seconds;
+    int dport, gso;
+    uint64_t *sent_ns;              /* CLOCK_REALTIME send time per packet */
+    uint64_t capacity;
+    _Atomic uint64_t sent;
+    _Atomic int gen_done, sink_stop;
+    int sink_fd;
+    uint64_t lat[LAT_BUCKETS + 1];
+    uint64_t lat_count, lat_max_ns;
+    uint64_t dgrams, points, seq_gaps, reorder, table_errors, decode_errors, verified, mismatched;
+} shared;
+
+static uint64_t now_ns(clockid_t c)
+{
+    struct timespec ts;
+    clock_gettime(c, &ts);
+    return (uint64_t)ts.tv_sec * 1000000000u + (uint64_t)ts.tv_nsec;
+}
+
+static void put16(uint8_t *p, uint32_t v) { p[0] = (uint8_t)v; p[1] = (uint8_t)(v >> 8); }
+static void put32(uint8_t *p, uint32_t v) { for (int i = 0; i < 4; i++) p[i] = (uint8_t)(v >> (8 * i)); }
+
+static void make_table(void)
+{
+    memset(&g_table, 0, sizeof g_table);
+    g_table.laser_count = 64;
+    g_table.model_id = BC_MODEL_EQ1;
+    g_table.sensor_model_id = BC_SENSOR_MODEL_HDL64E_S2;
+    g_table.variance_factor = 1.0;
+    snprintf(g_table.label, sizeof g_table.label, "beamcal-bench pipeline");
+    for (int i = 0; i < 64; i++) {
+        g_table.dist_scale[i] = 1.0 + 0.0005 * (double)((i % 5) - 2);
+        g_table.dist_offset_m[i] = 1.2 + 0.004 * (double)i;
+        g_table.vert_correction_rad[i] = (2.0 - 26.9 * (double)i / 63.0) * M_PI / 180.0;
+        g_table.rot_correction_rad[i] = (-5.0 + 0.1 * (double)i) * M_PI / 180.0;
+        g_table.horiz_offset_m[i] = (i % 2) ? 0.026 : -0.026;
+        g_table.vert_offset_m[i] = i < 32 ? 0.2 : 0.13;
+    }
+}
+
+static void make_templates(void)
+{
+    for (unsigned t = 0; t < TEMPLATES; t++) {
+        uint8_t *p = g_templates[t];
+        memset(p, 0, BC_PKT_PACKET_BYTES);
+        for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
+            put16(p + b * BC_PKT_BLOCK_BYTES, (b % 2) ? BC_PKT_BLOCK_ID_LOWER : BC_PKT_BLOCK_ID_UPPER);
+            for (unsigned j = 0; j < 32; j++) {
+                uint8_t *s = p + b * BC_PKT_BLOCK_BYTES + 4 + 3 * j;
+                put16(s, 450u + ((t * 7919u + b * 613u + j * 97u) * 37u) % 40000u);  /* 0.9 .. 81 m */
+                s[2] = (uint8_t)(t * 13u + j);
+            }
+        }
+        p[BC_PKT_STATUS_TYPE_OFFSET] = 'H';
+    }
+}
+
+/* Packet k: template k % 16 with rotation and GPS time of packet k. */
+static void make_packet(uint64_t k, uint8_t *out)
+{
+    memcpy(out, g_templates[k % TEMPLATES], BC_PKT_PACKET_BYTES);
+    uint32_t rot = (uint32_t)((k * ROT_STEP_CDEG) % 36000u);
+    for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++)
+        put16(out + b * BC_PKT_BLOCK_BYTES + 2, (rot + (b / 2) * 17u) % 36000u);
+    put32(out + BC_PKT_GPS_TIMESTAMP_OFFSET, (uint32_t)((k * GPS_STEP_US) % 3600000000u));
+}
+
+static void *generator(void *arg)
+{
+    shared *sh = arg;
+    int fd = socket(AF_INET, SOCK_DGRAM, 0);
+    struct sockaddr_in dst = {.sin_family = AF_INET, .sin_port = htons((uint16_t)sh->dport),
+                              .sin_addr.s_addr = htonl(INADDR_LOOPBACK)};
+    int sndbuf = 8 << 20;
+    setsockopt(fd, SOL_SOCKET, SO_SNDBUFFORCE, &sndbuf, sizeof sndbuf);
+    connect(fd, (struct sockaddr *)&dst, sizeof dst);
+    static uint8_t buf[GEN_SEGMENTS * BC_PKT_PACKET_BYTES];
+    static struct mmsghdr msgs[GEN_SEGMENTS];
+    static struct iovec iov[GEN_SEGMENTS];
+    uint8_t control[CMSG_SPACE(sizeof(uint16_t))];
+    double burst = sh->rate * 100e-6;  /* at most ~100 us of packets per send */
+    unsigned chunk_max = burst < 1 ? 1 : (burst > GEN_SEGMENTS ? GEN_SEGMENTS : (unsigned)burst);
+    uint64_t t0 = now_ns(CLOCK_MONOTONIC), end = t0 + (uint64_t)(sh->seconds * 1e9);
+    uint64_t k = 0;
+    for (uint64_t guard = 0; guard < 100000000u; guard++) {
+        uint64_t t = now_ns(CLOCK_MONOTONIC);
+        if (t >= end || k >= sh->capacity)
+            break;
+        uint64_t due = (uint64_t)((double)(t - t0) * 1e-9 * sh->rate) + 1;
+        if (due <= k) {
+            uint64_t next = t0 + (uint64_t)((double)(k) / sh->rate * 1e9);
+            if (next > t + 30000u) {
+                struct timespec ts = {(time_t)(next / 1000000000u), (long)(next % 1000000000u)};
+                clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL);
+            }
+            continue;
+        }
+        unsigned n = (unsigned)(due - k > chunk_max ? chunk_max : due - k);
+        if (k + n > sh->capacity)
+            n = (unsigned)(sh->capacity - k);
+        for (unsigned i = 0; i < n; i++)
+            make_packet(k + i, buf + i * BC_PKT_PACKET_BYTES);
+        uint64_t stamp = now_ns(CLOCK_REALTIME);
+        for (unsigned i = 0; i < n; i++)
+            sh->sent_ns[k + i] = stamp;
+        int ok;
+        if (sh->gso && n > 1) {
+            struct iovec v = {buf, n * BC_PKT_PACKET_BYTES};
+            struct msghdr h = {.msg_iov = &v, .msg_iovlen = 1, .msg_control = control,
+                               .msg_controllen = sizeof control};
+            struct cmsghdr *cm = CMSG_FIRSTHDR(&h);
+            cm->cmsg_level = SOL_UDP;
+            cm->cmsg_type = UDP_SEGMENT;
+            cm->cmsg_len = CMSG_LEN(sizeof(uint16_t));
+            uint16_t seg = BC_PKT_PACKET_BYTES;
+            memcpy(CMSG_DATA(cm), &seg, sizeof seg);
+            ok = sendmsg(fd, &h, 0) == (ssize_t)v.iov_len;
+        } else {
+            for (unsigned i = 0; i < n; i++) {
+                iov[i].iov_base = buf + i * BC_PKT_PACKET_BYTES;
+                iov[i].iov_len = BC_PKT_PACKET_BYTES;
+                memset(&msgs[i].msg_hdr, 0, sizeof msgs[i].msg_hdr);
+                msgs[i].msg_hdr.msg_iov = &iov[i];
+                msgs[i].msg_hdr.msg_iovlen = 1;
+            }
+            ok = sendmmsg(fd, msgs, n, 0) == (int)n;
+        }
+        if (!ok) {
+            if (sh->gso) {
+                sh->gso = 0;  /* no GSO here: fall back to sendmmsg and resend this chunk */
+                continue;
+            }
+            break;
+        }
+        k += n;
+        atomic_store(&sh->sent, k);
+    }
+    close(fd);
+    atomic_store(&sh->gen_done, 1);
+    return NULL;
+}
+
+/* Per-thread reference cache for the sampled checks. */
+typedef struct reference {
+    uint64_t k;
+    int valid;
+    float x[BC_PKT_POINTS_PER_PACKET], y[BC_PKT_POINTS_PER_PACKET], z[BC_PKT_POINTS_PER_PACKET];
+    uint8_t intensity[BC_PKT_POINTS_PER_PACKET], laser[BC_PKT_POINTS_PER_PACKET];
+    uint16_t toff[BC_PKT_POINTS_PER_PACKET];
+    size_t count;
+} reference;
+
+static int reference_for(reference *r, uint64_t k)
+{
+    if (r->valid && r->k == k)
+        return 0;
+    uint8_t pkt[BC_PKT_PACKET_BYTES];
+    make_packet(k, pkt);
+    bc_points p = {.x_m = r->x, .y_m = r->y, .z_m = r->z, .intensity = r->intensity, .laser_id = r->laser,
+                   .time_offset_100ns = r->toff, .capacity = BC_PKT_POINTS_PER_PACKET};
+    bc_correct_counters c;
+    memset(&c, 0, sizeof c);
+    if (bc_correct_packet(g_kernel, pkt, sizeof pkt, &p, &c) != BC_OK || p.count != BC_PKT_POINTS_PER_PACKET)
+        return -1;
+    r->k = k;
+    r->valid = 1;
+    r->count = p.count;
+    return 0;
+}
+
+static void sink_datagram(shared *sh, const uint8_t *d, size_t len, uint64_t rx_ns, uint32_t *expect_seq,
+                          int *have_seq, reference *ref, bc_stream_point *pts)
+{
+    bc_stream_header h;
+    if (bc_stream_decode_header(d, len, &h) != BC_STREAM_OK) {
+        sh->decode_errors++;
+        return;
+    }
+    sh->dgrams++;
+    sh->points += h.point_count;
+    if (h.table_id != g_table_id)
+        sh->table_errors++;
+    if (*have_seq && h.sequence != *expect_seq) {
+        uint32_t ahead = h.sequence - *expect_seq;
+        if (ahead < 0x80000000u)
+            sh->seq_gaps += ahead;
+        else
+            sh->reorder++;
+    }
+    *have_seq = 1;
+    *expect_seq = h.sequence + 1;
+    if (h.point_count == 0)
+        return;
+    uint64_t k0 = h.sensor_time_us / GPS_STEP_US;
+    const uint8_t *last = d + h.header_bytes + (size_t)(h.point_count - 1) * h.point_bytes;
+    uint64_t k_last = k0 + (uint16_t)(last[14] | last[15] << 8) / (GPS_STEP_US * 10u);
+    if (k_last < sh->capacity && sh->sent_ns[k_last] && rx_ns > sh->sent_ns[k_last]) {
+        uint64_t l = rx_ns - sh->sent_ns[k_last];
+        sh->lat[l / 1000u < LAT_BUCKETS ? l / 1000u : LAT_BUCKETS]++;
+        sh->lat_count++;
+        if (l > sh->lat_max_ns)
+            sh->lat_max_ns = l;
+    }
+    if (sh->dgrams % SAMPLE_EVERY != 1)
+        return;
+    if (bc_stream_decode(d, len, &h, pts, 4096) != BC_STREAM_OK) {
+        sh->decode_errors++;
+        return;
+    }
+    for (size_t i = 0; i < h.point_count; i++) {
+        const bc_stream_point *p = &pts[i];
+        uint64_t k = k0 + p->time_offset_100ns / (GPS_STEP_US * 10u);
+        unsigned t = p->time_offset_100ns % (GPS_STEP_US * 10u);
+        unsigned column = t / 480u, bank = p->laser_id / 32u, j = p->laser_id % 32u;
+        size_t slot = (2u * column + bank) * 32u + j;
+        sh->verified++;
+        if (column > 5 || reference_for(ref, k) != 0 || slot >= ref->count) {
+            sh->mismatched++;
+            continue;
+        }
+        if (fabsf(p->x_m - ref->x[slot]) > 1e-6f || fabsf(p->y_m - ref->y[slot]) > 1e-6f ||
+            fabsf(p->z_m - ref->z[slot]) > 1e-6f || p->intensity != ref->intensity[slot] ||
+            p->laser_id != ref->laser[slot] || t != ref->toff[slot])
+            sh->mismatched++;
+    }
+}
+
+static void *sink(void *arg)
+{
+    shared *sh = arg;
+    static uint8_t bufs[SINK_BATCH][SINK_BUF];
+    static uint8_t control[SINK_BATCH][128];
+    static struct mmsghdr msgs[SINK_BATCH];
+    static struct iovec iov[SINK_BATCH];
+    static reference ref;
+    static bc_stream_point pts[4096];
+    uint32_t expect = 0;
+    int have_seq = 0;
+    uint64_t quiet_since = 0;
+    for (uint64_t guard = 0; guard < 1000000000u; guard++) {
+        for (unsigned i = 0; i < SINK_BATCH; i++) {
+            iov[i].iov_base = bufs[i];
+            iov[i].iov_len = SINK_BUF;
+            memset(&msgs[i].msg_hdr, 0, sizeof msgs[i].msg_hdr);
+            msgs[i].msg_hdr.msg_iov = &iov[i];
+            msgs[i].msg_hdr.msg_iovlen = 1;
+            msgs[i].msg_hdr.msg_control = control[i];
+            msgs[i].msg_hdr.msg_controllen = sizeof control[i];
+        }
+        int n = recvmmsg(sh->sink_fd, msgs, SINK_BATCH, MSG_WAITFORONE, NULL);
+        if (n <= 0) {
+            if (atomic_load(&sh->sink_stop)) {
+                uint64_t t = now_ns(CLOCK_MONOTONIC);
+                if (!quiet_since)
+                    quiet_since = t;
+                if (t - quiet_since > 300000000u)
+                    break;
+            }
+            continue;
+        }
+        quiet_since = 0;
+        for (int m = 0; m < n; m++) {
+            struct msghdr *h = &msgs[m].msg_hdr;
+            uint64_t rx = 0;
+            size_t seg = 0, len = msgs[m].msg_len;
+            for (struct cmsghdr *cm = CMSG_FIRSTHDR(h); cm; cm = CMSG_NXTHDR(h, cm)) {
+                if (cm->cmsg_level == SOL_SOCKET && cm->cmsg_type == SCM_TIMESTAMPNS) {
+                    struct timespec ts;
+                    memcpy(&ts, CMSG_DATA(cm), sizeof ts);
+                    rx = (uint64_t)ts.tv_sec * 1000000000u + (uint64_t)ts.tv_nsec;
+                } else if (cm->cmsg_level == SOL_UDP && cm->cmsg_type == UDP_GRO) {
+                    int s;
+                    memcpy(&s, CMSG_DATA(cm), sizeof s);
+                    seg = s > 0 ? (size_t)s : 0;
+                }
+            }
+            if (!rx)
+                rx = now_ns(CLOCK_REALTIME);
+            if (!seg || seg >= len)
+                seg = len;
+            for (size_t off = 0; off < len; off += seg)
+                sink_datagram(sh, bufs[m] + off, len - off < seg ? len - off : seg, rx, &expect, &have_seq, &ref, pts);
+        }
+    }
+    return NULL;
+}
+
+static double lat_percentile(const shared *sh, double p)
+{
+    if (!sh->lat_count)
+        return 0;
+    uint64_t rank = (uint64_t)(p * (double)sh->lat_count), seen = 0;
+    if (rank >= sh->lat_count)
+        rank = sh->lat_count - 1;
+    for (unsigned i = 0; i <= LAT_BUCKETS; i++) {
+        seen += sh->lat[i];
+        if (seen > rank)
+            return i < LAT_BUCKETS ? (double)(i + 1) : (double)sh->lat_max_ns / 1000.0;
+    }
+    return (double)sh->lat_max_ns / 1000.0;
+}
+
+static int free_udp_port(void)
+{
+    int fd = socket(AF_INET, SOCK_DGRAM, 0);
+    struct sockaddr_in a = {.sin_family = AF_INET, .sin_addr.s_addr = htonl(INADDR_LOOPBACK)};
+    socklen_t l = sizeof a;
+    bind(fd, (struct sockaddr *)&a, sizeof a);
+    getsockname(fd, (struct sockaddr *)&a, &l);
+    close(fd);
+    return ntohs(a.sin_port);
+}
+
+static uint64_t proc_cpu_ticks(pid_t pid)
+{
+    char path[64], line[2048];
+    snprintf(path, sizeof path, "/proc/%d/stat", (int)pid);
+    FILE *f = fopen(path, "r");
+    if (!f)
+        return 0;
+    size_t n = fread(line, 1, sizeof line - 1, f);
+    fclose(f);
+    line[n] = 0;
+    char *p = strrchr(line, ')');
+    if (!p)
+        return 0;
+    unsigned long long ut = 0, st = 0;
+    /* after ")": state(3) ... utime is field 14, stime 15 */
+    if (sscanf(p + 2, "%*c %*d %*d %*d %*d %*d %*u %*u %*u %*u %*u %llu %llu", &ut, &st) != 2)
+        return 0;
+    return ut + st;
+}
+
+static double json_number(const char *json, const char *key)
+{
+    char pat[96];
+    snprintf(pat, sizeof pat, "\"%s\":", key);
+    const char *p = strstr(json, pat);
+    return p ? strtod(p + strlen(pat), NULL) : -1;
+}
+
+static double json_nested(const char *json, const char *object, const char *key)
+{
+    char pat[96];
+    snprintf(pat, sizeof pat, "\"%s\":{", object);
+    const char *p = strstr(json, pat);
+    return p ? json_number(p, key) : -1;
+}
+
+static int run_once(const bench_config *cfg, double multiplier, run_result *r)
+{
+    static shared sh;
+    memset(&sh, 0, sizeof sh);
+    memset(r, 0, sizeof *r);
+    r->multiplier = multiplier;
+    sh.rate = multiplier * BC_PKT_PACKETS_PER_SECOND;
+    sh.seconds = cfg->seconds;
+    sh.gso = cfg->gen_gso;
+    sh.capacity = (uint64_t)(sh.rate * cfg->seconds * 1.05) + 1000u;
+    sh.sent_ns = calloc(sh.capacity, sizeof *sh.sent_ns);
+    if (!sh.sent_ns)
+        return -1;
+    sh.dport = free_udp_port();
+
+    sh.sink_fd = socket(AF_INET, SOCK_DGRAM, 0);
+    int one = 1, rcvbuf = 32 << 20;
+    if (setsockopt(sh.sink_fd, SOL_SOCKET, SO_RCVBUFFORCE, &rcvbuf, sizeof rcvbuf) != 0)
+        setsockopt(sh.sink_fd, SOL_SOCKET, SO_RCVBUF, &rcvbuf, sizeof rcvbuf);
+    setsockopt(sh.sink_fd, SOL_SOCKET, SO_TIMESTAMPNS, &one, sizeof one);
+    setsockopt(sh.sink_fd, SOL_UDP, UDP_GRO, &one, sizeof one);
+    struct timeval tv = {0, 100000};
+    setsockopt(sh.sink_fd, SOL_SOCKET, SO_RCVTIMEO, &tv, sizeof tv);
+    struct sockaddr_in sa = {.sin_family = AF_INET, .sin_addr.s_addr = htonl(INADDR_LOOPBACK)};
+    socklen_t sl = sizeof sa;
+    bind(sh.sink_fd, (struct sockaddr *)&sa, sizeof sa);
+    getsockname(sh.sink_fd, (struct sockaddr *)&sa, &sl);
+
+    char table_path[] = "/tmp/beamcal-bench-XXXXXX";
+    int tfd = mkstemp(table_path);
+    if (tfd < 0 || write(tfd, g_table_file, g_table_len) != (ssize_t)g_table_len) {
+        fprintf(stderr, "beamcal-bench pipeline: cannot write the table\n");
+        return -1;
+    }
+    close(tfd);
+    char listen_arg[64], fwd_arg[64], dgram_arg[32];
+    snprintf(listen_arg, sizeof listen_arg, "127.0.0.1:%d", sh.dport);
+    snprintf(fwd_arg, sizeof fwd_arg, "127.0.0.1:%u", ntohs(sa.sin_port));
+    snprintf(dgram_arg, sizeof dgram_arg, "%zu", cfg->datagram_bytes);
+    char *args[16] = {(char *)cfg->daemon_path, "--table", table_path, "--listen", listen_arg, "--forward",
+                      fwd_arg, "--datagram-bytes", dgram_arg, "--max-seconds", "3600", NULL};
+    int ai = 11;
+    if (cfg->daemon_gro)
+        args[ai++] = "--gro";
+    args[ai] = NULL;
+    int pipefd[2];
+    if (pipe(pipefd) != 0)
+        return -1;
+    pid_t pid = fork();
+    if (pid == 0) {
+        dup2(pipefd[1], 1);
+        close(pipefd[0]);
+        if (!cfg->verbose) {
+            FILE *null = freopen("/dev/null", "w", stderr);
+            (void)null;
+        }
+        execv(cfg->daemon_path, args);
+        _exit(127);
+    }
+    close(pipefd[1]);
+    usleep(300000);
+    if (waitpid(pid, NULL, WNOHANG) != 0) {
+        fprintf(stderr, "beamcal-bench pipeline: %s did not start\n", cfg->daemon_path);
+        unlink(table_path);
+        return -1;
+    }
+
+    pthread_t gen, snk;
+    pthread_create(&snk, NULL, sink, &sh);
+    uint64_t cpu0 = proc_cpu_ticks(pid), w0 = now_ns(CLOCK_MONOTONIC);
+    pthread_create(&gen, NULL, generator, &sh);
+    pthread_join(gen, NULL);
+    uint64_t w1 = now_ns(CLOCK_MONOTONIC);
+    usleep(200000);  /* let the daemon drain its queue */
+    uint64_t cpu1 = proc_cpu_ticks(pid), w2 = now_ns(CLOCK_MONOTONIC);
+    kill(pid, SIGTERM);
+    char out[65536];
+    size_t used = 0;
+    for (int guard = 0; guard < 10000; guard++) {
+        ssize_t n = read(pipefd[0], out + used, sizeof out - 1 - used);
+        if (n <= 0)
+            break;
+        used += (size_t)n;
+    }
+    out[used] = 0;
+    close(pipefd[0]);
+    int status = 0;
+    waitpid(pid, &status, 0);
+    atomic_store(&sh.sink_stop, 1);
+    pthread_join(snk, NULL);
+    close(sh.sink_fd);
+    unlink(table_path);
+
+    const char *fin = strstr(out, "{\"type\":\"final\"");
+    r->daemon_ok = fin && WIFEXITED(status) && WEXITSTATUS(status) == 0;
+    double wall = (double)(w1 - w0) * 1e-9;
+    r->sent = atomic_load(&sh.sent);
+    r->target_pps = sh.rate;
+    r->input_pps = (double)r->sent / wall;
+    r->received_dgrams = sh.dgrams;
+    r->received_points = sh.points;
+    r->points_per_s = (double)sh.points / wall;
+    r->seq_gaps = sh.seq_gaps;
+    r->seq_reorder = sh.reorder;
+    r->table_errors = sh.table_errors;
+    r->decode_errors = sh.decode_errors;
+    r->verified = sh.verified;
+    r->mismatched = sh.mismatched;
+    r->cpu_percent = (double)(cpu1 - cpu0) / (double)sysconf(_SC_CLK_TCK) / ((double)(w2 - w0) * 1e-9) * 100.0;
+    if (fin) {
+        r->daemon_in = (uint64_t)json_number(fin, "packets_in");
+        r->daemon_points = (uint64_t)json_number(fin, "points_in");
+        r->kernel_drops = (uint64_t)json_number(fin, "kernel_drops");
+        r->daemon_malformed = (uint64_t)json_number(fin, "malformed_total");
+        r->d_p50 = json_nested(fin, "latency_total_us", "p50");
+        r->d_p99 = json_nested(fin, "latency_total_us", "p99");
+        r->d_p999 = json_nested(fin, "latency_total_us", "p999");
+    }
+    r->lost_packets = (int64_t)r->sent - (int64_t)r->daemon_in;
+    r->lost_points = (int64_t)(r->sent * BC_PKT_POINTS_PER_PACKET) - (int64_t)r->received_points;
+    r->lat_p50 = lat_percentile(&sh, 0.5);
+    r->lat_p99 = lat_percentile(&sh, 0.99);
+    r->lat_p999 = lat_percentile(&sh, 0.999);
+    r->lat_max = (double)sh.lat_max_ns / 1000.0;
+    free(sh.sent_ns);
+    return 0;
+}
+
+static int lossless(const run_result *r)
+{
+    return r->daemon_ok && r->lost_packets == 0 && r->lost_points == 0 && r->kernel_drops == 0 &&
+           r->seq_gaps == 0 && r->mismatched == 0 && r->table_errors == 0 && r->decode_errors == 0 &&
+           r->input_pps >= 0.97 * r->target_pps;
+}
+
+static void print_human(const run_result *r, size_t dgram)
+{
+    printf("pipeline x%.0f: input %.0f pkt/s (target %.0f), %llu sent, daemon in %llu, kernel drops %llu, "
+           "lost packets %lld, lost points %lld\n",
+           r->multiplier, r->input_pps, r->target_pps, (unsigned long long)r->sent,
+           (unsigned long long)r->daemon_in, (unsigned long long)r->kernel_drops, (long long)r->lost_packets,
+           (long long)r->lost_points);
+    printf("  output %.2f Mpts/s in %llu datagrams of <= %zu B, sequence gaps %llu, table-id errors %llu, "
+           "verified %llu points, mismatched %llu\n",
+           r->points_per_s / 1e6, (unsigned long long)r->received_dgrams, dgram, (unsigned long long)r->seq_gaps,
+           (unsigned long long)r->table_errors, (unsigned long long)r->verified, (unsigned long long)r->mismatched);
+    printf("  daemon CPU %.1f %% of one core (single thread), daemon rx->send latency p50/p99/p99.9 %.0f/%.0f/%.0f us, "
+           "end-to-end p50/p99/p99.9 %.0f/%.0f/%.0f us (max %.0f)  %s\n",
+           r->cpu_percent, r->d_p50, r->d_p99, r->d_p999, r->lat_p50, r->lat_p99, r->lat_p999, r->lat_max,
+           lossless(r) ? "LOSSLESS" : "LOSS");
+    fflush(stdout);
+}
+
+static void print_json(const run_result *r, const bench_config *cfg, int with_max, double max_lossless)
+{
+    printf("{\"mode\":\"pipeline\",\"multiplier\":%.1f,\"seconds\":%.1f,\"datagram_bytes\":%zu,"
+           "\"target_rate_pps\":%.0f,\"input_rate_pps\":%.0f,\"packets_sent\":%llu,\"daemon_packets_in\":%llu,"
+           "\"lost_packets\":%lld,\"lost_points\":%lld,\"kernel_drops\":%llu,\"datagrams_received\":%llu,"
+           "\"sequence_gaps\":%llu,\"table_id_errors\":%llu,\"verified_points\":%llu,\"mismatched_points\":%llu,"
+           "\"output_points_per_s\":%.0f,\"daemon_cpu_percent\":%.2f,"
+           "\"daemon_latency_p50_us\":%.0f,\"daemon_latency_p99_us\":%.0f,\"daemon_latency_p999_us\":%.0f,"
+           "\"latency_p50_us\":%.0f,\"latency_p99_us\":%.0f,\"latency_p999_us\":%.0f,\"lossless\":%s,"
+           "\"daemon_gro\":%s,\"generator_gso\":%s",
+           r->multiplier, cfg->seconds, cfg->datagram_bytes, r->target_pps, r->input_pps,
+           (unsigned long long)r->sent, (unsigned long long)r->daemon_in, (long long)r->lost_packets,
+           (long long)r->lost_points, (unsigned long long)r->kernel_drops, (unsigned long long)r->received_dgrams,
+           (unsigned long long)r->seq_gaps, (unsigned long long)r->table_errors, (unsigned long long)r->verified,
+           (unsigned long long)r->mismatched, r->points_per_s, r->cpu_percent, r->d_p50, r->d_p99, r->d_p999,
+           r->lat_p50, r->lat_p99, r->lat_p999, lossless(r) ? "true" : "false", cfg->daemon_gro ? "true" : "false",
+           cfg->gen_gso ? "true" : "false");
+    if (with_max)
+        printf(",\"max_lossless_multiplier\":%.1f", max_lossless);
+    printf("}\n");
+    fflush(stdout);
+}
+
+static const char USAGE[] =
+    "usage: beamcal-bench pipeline [--multiplier N] [--seconds S] [--datagram-bytes B] [--find-max]\n"
+    "                              [--daemon PATH] [--daemon-gro] [--no-generator-gso] [--verbose]\n"
+    "Generator -> beamcald -> sink over 127.0.0.1 at N x 3472.17 packets/s for S seconds.\n"
+    "--find-max raises N (10, 20, 30, 50, 70, 100, ...) until loss and prints the largest lossless N.\n";
 
 int bc_bench_pipeline_main(int argc, char **argv)
 {
-    (void)argc;
-    (void)argv;
-    fprintf(stderr, "beamcal-bench pipeline: not built yet\n");
-    return 2;
+    bench_config cfg = {.multiplier = 1, .seconds = 5, .datagram_bytes = BC_STREAM_DEFAULT_DATAGRAM_BYTES,
+                        .gen_gso = 1};
+    static char daemon_default[4096];
+    enum { O_MULT = 256, O_SEC, O_DGRAM, O_FIND, O_DAEMON, O_GRO, O_NOGSO, O_VERBOSE, O_HELP };
+    static const struct option longopts[] = {
+        {"multiplier", required_argument, 0, O_MULT}, {"seconds", required_argument, 0, O_SEC},
+        {"datagram-bytes", required_argument, 0, O_DGRAM}, {"find-max", no_argument, 0, O_FIND},
+        {"daemon", required_argument, 0, O_DAEMON}, {"daemon-gro", no_argument, 0, O_GRO},
+        {"no-generator-gso", no_argument, 0, O_NOGSO}, {"verbose", no_argument, 0, O_VERBOSE},
+        {"help", no_argument, 0, O_HELP}, {0, 0, 0, 0}};
+    optind = 1;
+    for (;;) {
+        int c = getopt_long(argc, argv, "", longopts, NULL);
+        if (c == -1)
+            break;
+        switch (c) {
+        case O_MULT: cfg.multiplier = atof(optarg); break;
+        case O_SEC: cfg.seconds = atof(optarg); break;
+        case O_DGRAM: cfg.datagram_bytes = (size_t)atol(optarg); break;
+        case O_FIND: cfg.find_max = 1; break;
+        case O_DAEMON: cfg.daemon_path = optarg; break;
+        case O_GRO: cfg.daemon_gro = 1; break;
+        case O_NOGSO: cfg.gen_gso = 0; break;
+        case O_VERBOSE: cfg.verbose = 1; break;
+        case O_HELP: fputs(USAGE, stdout); return 0;
+        default: fputs(USAGE, stderr); return 2;
+        }
+    }
+    if (!(cfg.multiplier > 0 && cfg.multiplier <= 2000) || !(cfg.seconds > 0 && cfg.seconds <= 600) ||
+        bc_stream_points_per_datagram(cfg.datagram_bytes) == 0) {
+        fprintf(stderr, "beamcal-bench pipeline: need 0 < multiplier <= 2000, 0 < seconds <= 600, "
+                        "48 <= datagram-bytes <= 65507\n");
+        return 2;
+    }
+    if (!cfg.daemon_path) {
+        ssize_t n = readlink("/proc/self/exe", daemon_default, sizeof daemon_default - 16);
+        if (n <= 0)
+            return 2;
+        daemon_default[n] = 0;
+        char *slash = strrchr(daemon_default, '/');
+        strcpy(slash ? slash + 1 : daemon_default, "beamcald");
+        cfg.daemon_path = daemon_default;
+    }
+    if (access(cfg.daemon_path, X_OK) != 0) {
+        fprintf(stderr, "beamcal-bench pipeline: daemon %s not found (build it, or --daemon PATH)\n", cfg.daemon_path);
+        return 2;
+    }
+    make_table();
+    bc_status st = bc_table_serialize(&g_table, g_table_file, sizeof g_table_file, &g_table_len);
+    void *mem = aligned_alloc(64, (bc_kernel_size() + 63) & ~(size_t)63);
+    if (st != BC_OK || !mem || bc_kernel_init(mem, &g_table, &g_kernel) != BC_OK) {
+        fprintf(stderr, "beamcal-bench pipeline: synthetic table: %s\n", bc_strerror(st));
+        return 1;
+    }
+    g_table_id = bc_kernel_table_id(g_kernel);
+    make_templates();
+    signal(SIGPIPE, SIG_IGN);
+    printf("beamcal-bench pipeline: generator -> %s -> sink on 127.0.0.1, %ld CPUs, table %08x, "
+           "%zu-byte datagrams (%zu points)\n", cfg.daemon_path, sysconf(_SC_NPROCESSORS_ONLN), g_table_id,
+           cfg.datagram_bytes, bc_stream_points_per_datagram(cfg.datagram_bytes));
+    run_result r, best;
+    memset(&best, 0, sizeof best);
+    if (!cfg.find_max) {
+        if (run_once(&cfg, cfg.multiplier, &r) != 0)
+            return 1;
+        print_human(&r, cfg.datagram_bytes);
+        print_json(&r, &cfg, 0, 0);
+        free(mem);
+        return 0;
+    }
+    static const double steps[] = {10, 20, 30, 50, 70, 100, 130, 160, 200, 250, 300, 400, 500};
+    double max_ok = 0;
+    for (size_t i = 0; i < sizeof steps / sizeof steps[0]; i++) {
+        if (run_once(&cfg, steps[i], &r) != 0)
+            return 1;
+        print_human(&r, cfg.datagram_bytes);
+        if (!lossless(&r))
+            break;
+        max_ok = steps[i];
+        best = r;
+    }
+    print_json(max_ok > 0 ? &best : &r, &cfg, 1, max_ok);
+    free(mem);
+    return 0;
 }
