@@ -1,0 +1,98 @@
+"""beamcal.stream: corrected-point datagram decoding and the check against the float64 reference."""
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "calibrator"))
+
+from beamcal import model, packets, pcap, stream  # noqa: E402
+from beamcal import protocol_constants as pc  # noqa: E402
+
+
+def test_header_layout_matches_protocol_json():
+    spec = pc.POINT_STREAM
+    data = stream.encode_datagram(np.zeros(3, stream.POINT_DTYPE), sequence=7, table_id=0xDEADBEEF,
+                                  receive_time_ns=123456789, sensor_time_us=42, flags=2)
+    assert len(data) == spec["header_bytes"] + 3 * spec["point_bytes"]
+    off = {f["name"]: f["offset"] for f in spec["header"]}
+    assert data[:4] == b"BCPT"
+    assert int.from_bytes(data[off["sequence"]:off["sequence"] + 4], "little") == 7
+    assert int.from_bytes(data[off["table_id"]:off["table_id"] + 4], "little") == 0xDEADBEEF
+    assert int.from_bytes(data[off["point_count"]:off["point_count"] + 2], "little") == 3
+    d = stream.decode_datagram(data)
+    assert (d.sequence, d.table_id, d.receive_time_ns, d.sensor_time_us, d.flags) == (7, 0xDEADBEEF, 123456789, 42, 2)
+
+
+def test_readers_honour_larger_header_and_points():
+    pts = np.zeros(2, stream.POINT_DTYPE)
+    pts["x_m"] = [1.5, -2.0]
+    pts["laser_id"] = [3, 63]
+    data = bytearray(stream.encode_datagram(pts))
+    # rebuild with header 40 B and points 20 B
+    body = b"".join(bytes(data[32 + 16 * i:48 + 16 * i]) + b"\0" * 4 for i in range(2))
+    data = bytearray(data[:32]) + b"\0" * 8 + body
+    data[6:8] = (40).to_bytes(2, "little")
+    data[30] = 20
+    d = stream.decode_datagram(bytes(data))
+    assert d.points["x_m"].tolist() == [1.5, -2.0] and d.points["laser_id"].tolist() == [3, 63]
+
+
+@pytest.mark.parametrize("data, message", [
+    (b"BCPT", "shorter"), (b"XXXX" + bytes(28), "bad magic"),
+    (b"BCPT\x02\x00" + bytes(26), "unsupported stream version"),
+])
+def test_malformed_datagrams(data, message):
+    with pytest.raises(stream.StreamError, match=message):
+        stream.decode_datagram(data)
+    good = bytearray(stream.encode_datagram(np.zeros(4, stream.POINT_DTYPE)))
+    with pytest.raises(stream.StreamError, match="too short"):
+        stream.decode_datagram(bytes(good[:-1]))
+
+
+def test_sequence_gaps_with_wrap():
+    assert stream.sequence_gaps([1, 2, 3]) == 0
+    assert stream.sequence_gaps([1, 2, 5]) == 2
+    assert stream.sequence_gaps([2**32 - 2, 2**32 - 1, 0, 2]) == 1
+
+
+def _capture(tmp_path, n=12):
+    rng = np.random.default_rng(5)
+    rng_raw = rng.integers(0, 20000, (n, 12, 32)).astype(np.uint16)
+    rotation = (np.arange(n)[:, None] * 120 + np.arange(12)[None, :] // 2 * 20) % 36000
+    payloads = packets.encode_packets(rng_raw, rng.integers(0, 255, (n, 12, 32)).astype(np.uint8),
+                                      rotation.astype(np.uint16), (1000 + np.arange(n) * 288).astype(np.uint32))
+    path = tmp_path / "in.pcap"
+    pcap.write_pcap(path, payloads)
+    return path
+
+
+def _stream_of(table, path, perturb=0.0, drop=0):
+    """What a correct daemon would send: points in wire order, 90 per datagram, float32."""
+    decoded = packets.decode_packets(pcap.read_udp_payloads(path).payloads)
+    xyz = model.sensor_points(table, decoded.laser, decoded.range_raw, decoded.azimuth_cdeg)
+    t_100ns = decoded.gps_timestamp_us[decoded.packet].astype(np.int64) * 10 + np.round(decoded.time_offset_us * 10).astype(np.int64)
+    out = []
+    for seq, start in enumerate(range(0, len(xyz), 90)):
+        sl = slice(start, start + 90)
+        base = int(decoded.gps_timestamp_us[decoded.packet[start]])   # first contributing packet
+        pts = np.zeros(len(xyz[sl]), stream.POINT_DTYPE)
+        pts["x_m"], pts["y_m"], pts["z_m"] = (xyz[sl] + perturb).T
+        pts["laser_id"] = decoded.laser[sl]
+        pts["time_offset_100ns"] = t_100ns[sl] - base * 10
+        out.append(stream.decode_datagram(stream.encode_datagram(pts, sequence=seq, table_id=0x1234, sensor_time_us=base)))
+    return out[drop:]
+
+
+def test_verify_a_correct_stream(tmp_path):
+    path = _capture(tmp_path)
+    table = model.CalibrationTable.identity(64)
+    table.dist_offset_m[:] = 1.3
+    table.vert_correction_rad[:] = np.radians(np.linspace(2, -24.8, 64))
+    r = stream.verify(_stream_of(table, path), table, path, table_id=0x1234)
+    assert r["lost_points"] == 0 and r["points_unmatched"] == 0 and r["table_id_ok"]
+    assert r["points_checked"] == r["points_out"] and r["max_diff_m"] < 1e-5
+    bad = stream.verify(_stream_of(table, path, perturb=1e-3, drop=2), table, path, table_id=0x9999)
+    assert bad["lost_points"] == 180 and not bad["table_id_ok"]
+    assert bad["max_diff_m"] == pytest.approx(np.sqrt(3) * 1e-3, rel=1e-2)
