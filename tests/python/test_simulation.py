@@ -229,3 +229,23 @@ def test_config_presets_and_noise_options():
     cfg = dataclasses.replace(small, range_sigma_growth=0.0)
     np.testing.assert_allclose(simulation.range_sigma(cfg, np.deg2rad([0.0, 85.0])), 0.015)
     assert json.dumps(small.to_dict())
+
+
+def test_an_independent_decoder_reads_the_pcaps(written, small, tmp_path):
+    """velodyne-decoder (a peer implementation) decodes the same points from our pcap."""
+    vd = pytest.importorskip("velodyne_decoder")
+    from scipy.spatial import cKDTree
+    factory = calfiles.read_calibration(str(written / "factory.xml"))
+    calfiles.write_calibration(factory, str(tmp_path / "factory.yaml"))
+    config = vd.Config(model=vd.Model.HDL64E_S2,
+                       calibration=vd.Calibration.read(str(tmp_path / "factory.yaml")))
+    config.min_range, config.max_range = 0.0, 200.0
+    info = small.observations.scans[5]
+    clouds = [cloud for _, cloud in vd.read_pcap(str(written / info.pcap), config)]
+    theirs = np.concatenate(clouds)[:, :3].astype(np.float64)
+    obs = small.observations.subset(small.observations.scan == 5)
+    mine = model.factory_points(factory, obs.laser, obs.range_m, obs.encoder_rad)
+    mine_ros = np.c_[mine[:, 1], -mine[:, 0], mine[:, 2]]      # velodyne-decoder's ROS frame
+    assert len(theirs) == len(mine_ros)
+    distance, _ = cKDTree(theirs).query(mine_ros)
+    assert distance.max() < 1e-4
