@@ -60,7 +60,7 @@ bc_status bc_table_parse(const uint8_t *bytes, size_t length, bc_table *table,
     if (bytes == NULL || table == NULL)
         return BC_ERR_NULL_ARGUMENT;
     if (length < BC_TABLE_HEADER_BYTES + BC_TABLE_CRC_BYTES)
-        return bc_fail(diagnostic, BC_ERR_TABLE_TOO_SHORT, -1, "file");
+        return bc_fail(diagnostic, BC_ERR_TABLE_TOO_SHORT, -1, NULL);
     if (memcmp(bytes + BC_TABLE_HEADER_MAGIC_OFFSET, BC_TABLE_MAGIC, 4) != 0)
         return bc_fail(diagnostic, BC_ERR_TABLE_MAGIC, -1, "magic");
     const uint16_t major = bc_le_u16(bytes + BC_TABLE_HEADER_VERSION_MAJOR_OFFSET);
@@ -78,10 +78,10 @@ bc_status bc_table_parse(const uint8_t *bytes, size_t length, bc_table *table,
     /* At most 65535 + 64 * 65535 + 4 bytes: no overflow in size_t. */
     const size_t expected = header_bytes + count * record_bytes + BC_TABLE_CRC_BYTES;
     if (length != expected)
-        return bc_fail(diagnostic, BC_ERR_TABLE_SIZE, -1, "file size");
+        return bc_fail(diagnostic, BC_ERR_TABLE_SIZE, -1, NULL);
     const uint32_t crc = bc_crc32(bytes, length - BC_TABLE_CRC_BYTES);
     if (crc != bc_le_u32(bytes + length - BC_TABLE_CRC_BYTES))
-        return bc_fail(diagnostic, BC_ERR_TABLE_CRC, -1, "crc32");
+        return bc_fail(diagnostic, BC_ERR_TABLE_CRC, -1, NULL);
     const uint8_t model = bytes[BC_TABLE_HEADER_MODEL_ID_OFFSET];
     if (model != BC_MODEL_EQ1 && model != BC_MODEL_FACTORY_TWO_POINT)
         return bc_fail(diagnostic, BC_ERR_TABLE_MODEL, -1, "model_id");

@@ -199,7 +199,7 @@ static void test_size_and_crc(void **state)
     }
     buf[len - 1] ^= 1;
     assert_int_equal(parse(&d), BC_ERR_TABLE_CRC);
-    assert_string_equal(d.field, "crc32");
+    assert_null(d.field);
 }
 
 static void test_model_ids(void **state)
