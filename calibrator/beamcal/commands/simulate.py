@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import pathlib
+import sys
 import time
 
 from ..cli import UserError
@@ -63,6 +64,8 @@ def build_config(args):
     import numpy as np
     from ..simulation import STATION_LAYOUT, SimulationConfig
     changes = {}
+    if not 0 <= args.seed < 2 ** 63:
+        raise UserError(f"--seed must be a non-negative integer, not {args.seed}")
     if args.stations is not None:
         if not 1 <= args.stations <= len(STATION_LAYOUT):
             raise UserError(f"--stations must be 1 … {len(STATION_LAYOUT)}, not {args.stations}")
@@ -119,6 +122,11 @@ def run(args) -> int:
         simulation.write_campaign(result, out, preset=args.preset, progress=say)
     except OSError as error:
         raise UserError(f"cannot write into {out}: {error}") from None
+    stale = sorted(set(p.name for p in (out / "scans").glob("*.pcap"))
+                   - {pathlib.Path(s.info.pcap).name for s in result.scans})
+    if stale:
+        print(f"calibrate.py simulate: note: {out / 'scans'} also holds {len(stale)} pcaps of an "
+              f"earlier run that manifest.yaml does not list (e.g. {stale[0]})", file=sys.stderr)
     say(f"simulated {len(result.observations)} returns in {simulated:.1f} s, wrote {out} in "
         f"{time.perf_counter() - start - simulated:.1f} s")
     return 0
