@@ -156,11 +156,12 @@ static void *generator(void *arg)
             break;
         uint64_t due = (uint64_t)((double)(t - t0) * 1e-9 * sh->rate) + 1;
         if (due <= k) {
-            uint64_t next = t0 + (uint64_t)((double)(k) / sh->rate * 1e9);
-            if (next > t + 30000u) {
-                struct timespec ts = {(time_t)(next / 1000000000u), (long)(next % 1000000000u)};
-                clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL);
-            }
+            /* never spin: sleep until a whole chunk is due (the daemon needs the CPU) */
+            uint64_t next = t0 + (uint64_t)((double)(k + chunk_max - 1) / sh->rate * 1e9);
+            if (next > end)
+                next = end;
+            struct timespec ts = {(time_t)(next / 1000000000u), (long)(next % 1000000000u)};
+            clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL);
             continue;
         }
         unsigned n = (unsigned)(due - k > chunk_max ? chunk_max : due - k);
