@@ -232,7 +232,7 @@ def _versus_incidence(path, incidence_deg, enc_deg, range_m, limit_deg):
         ax.set_xlabel("incidence angle [deg]")
         ax.set_ylabel(f"{label} [{unit}]")
         ax.set_title(f"({'ab'[row]}) {label}")
-        ax.legend(loc="upper left", fontsize=8, markerscale=20)
+        _legend(ax, "upper left", "residual (sample)")
     return _save(fig, path)
 
 
@@ -254,8 +254,17 @@ def _per_laser(path, laser, range_res, laser_count):
     ax.set_ylabel("range residual [m]")
     ax.set_title(f"Fig. 7 — range residuals versus laser (incidence < {INCIDENCE_LIMIT_DEG:g}°), "
                  "red line = mean")
-    ax.legend(loc="upper right", fontsize=8, markerscale=20)
+    _legend(ax, "upper right", "range residual (sample)")
     return _save(fig, path)
+
+
+def _legend(ax, loc, sample_label):
+    """Legend with a visible marker for the pixel-sized scatter points."""
+    from matplotlib.lines import Line2D
+    handles, labels = ax.get_legend_handles_labels()
+    handles = [Line2D([], [], ls="", marker="o", ms=4, color="tab:blue") if lab == sample_label else h
+               for h, lab in zip(handles, labels)]
+    ax.legend(handles, labels, loc=loc, fontsize=8)
 
 
 def _per_laser_mean(laser, values, laser_count):
@@ -553,7 +562,18 @@ Created {e(s['created_utc'])}.</p>"""]
                                                    for k, v in truth.items()]))
     counts = s.get("counts") or {}
     parts.append("<h2>Table 2 — adjustment quantities</h2>")
-    parts.append(_table(["quantity", "value"], [[e(_COUNT_LABELS.get(k, k)), e(str(v))] for k, v in counts.items()]))
+    def count_text(v):
+        if isinstance(v, (list, tuple)):
+            head = ", ".join(str(x) for x in v[:8])
+            return f"{len(v)}: {head}" + (" …" if len(v) > 8 else "")
+        return _f(v) if isinstance(v, float) else str(v)
+    parts.append(_table(["quantity", "value"], [[e(_COUNT_LABELS.get(k, k)), e(count_text(v))]
+                                                for k, v in counts.items()]))
+    dropped = meta.get("dropped_planes") or []
+    if dropped:
+        parts.append(f"<p>{len(dropped)} labelled plane(s) dropped before the adjustment:</p><ul>"
+                     + "".join(f"<li>plane {e(str(d['plane']))}: {e(d['reason'])}</li>" for d in dropped)
+                     + "</ul>")
     if s["datum_defects"]:
         parts.append("<p>Datum defects found numerically (null space of the normal matrix):</p><ul>"
                      + "".join(f"<li>{e(str(d))}</li>" for d in s["datum_defects"]) + "</ul>")

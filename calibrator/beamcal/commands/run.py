@@ -49,6 +49,9 @@ def configure(parser) -> None:
     parser.add_argument("--max-iterations", type=int, default=None, metavar="N")
     parser.add_argument("--tolerance", type=float, default=None,
                         help="convergence tolerance (the adjustment's default if not given)")
+    parser.add_argument("--strict-planes", action="store_true",
+                        help="refuse planes that are unusable (seen by one scan only, or too few points "
+                             "below the incidence limit) instead of dropping them with a warning")
     parser.add_argument("--min-planar-points", type=int, default=None, metavar="N",
                         help="refuse a scan with fewer labelled points (default 200)")
 
@@ -137,11 +140,6 @@ def run(args) -> int:
         raise UserError(f"laser {int(obs.laser.max())} in the scans but the factory table has "
                         f"{factory.laser_count} lasers")
     progress.line(f"  {len(obs)} labelled points on {len(job.plane_ids)} planes in {len(obs.scans)} scans")
-    single = _planes_seen_once(obs)
-    if single:
-        names = ", ".join(f"plane {job.plane_ids[k]} (scan {obs.scans[j].name})" for k, j in single[:5])
-        progress.line(f"  warning: {len(single)} plane(s) seen by one scan only: {names}"
-                      + (" …" if len(single) > 5 else ""))
 
     progress.stage(2, total, "initial poses and planes")
     initial_table = factory.as_eq1() if factory.model != "eq1" else factory.copy()
@@ -152,6 +150,16 @@ def run(args) -> int:
     from .. import adjustment
     planes0 = _initial_planes(adjustment, obs, initial_table, poses0)
     progress.line(f"  {len(planes0)} initial planes fitted")
+    dropped = []
+    if not args.strict_planes:
+        min_points = getattr(adjustment.AdjustmentOptions, "min_points_per_plane", 20)
+        obs, job.plane_ids, planes0, dropped = _drop_weak_planes(
+            adjustment, obs, job.plane_ids, planes0, initial_table, poses0, args.max_incidence, min_points)
+        job.observations = obs
+        for plane_id, reason in dropped:
+            progress.line(f"  warning: plane {plane_id} dropped: {reason}")
+        if dropped:
+            progress.line(f"  {len(planes0)} planes kept, {len(obs)} labelled points")
 
     progress.stage(3, total, f"adjustment (datum {args.datum}, incidence ≤ {args.max_incidence:g}°"
                    + (", huber" if args.robust else "") + (", variance components" if args.variance_components else "") + ")")
@@ -159,8 +167,9 @@ def run(args) -> int:
     try:
         result = adjustment.adjust(obs, initial_table, poses0, planes0, options)
     except adjustment.AdjustmentError as error:
-        progress.line(f"  adjustment failed: {error}")
-        print(f"calibrate.py run: error: adjustment failed: {error}; no table written", file=sys.stderr)
+        message = _label_planes(str(error), job.plane_ids)
+        progress.line(f"  adjustment failed: {message}")
+        print(f"calibrate.py run: error: adjustment failed: {message}; no table written", file=sys.stderr)
         return 1
     progress.line(f"  {result.iterations} iterations, converged {result.converged}, "
                   f"variance factor {result.variance_factor:.4f}, redundancy {result.redundancy}")
@@ -174,8 +183,6 @@ def run(args) -> int:
         top = max_abs_correlation(result.parameter_names, result.correlation)
         progress.line(f"  {len(result.parameter_names)} laser and pose parameters, largest |ρ| "
                       f"{top['value']:.3f} ({' / '.join(top['parameters'])}); median σ {np.median(sigma):.3g}")
-    for defect in result.datum_defects:
-        progress.line(f"  datum defect: {defect}")
 
     truth = _versus_truth(job_manifest, job, factory, result, progress) if job_manifest.truth_path else None
     meta = {"inputs": [str(p) for p in args.inputs], "factory": str(args.factory),
@@ -187,7 +194,8 @@ def run(args) -> int:
             "baselines": [dataclasses.asdict(b) for b in obs.baselines],
             "scan_loads": [dataclasses.asdict(load) for load in job.loads],
             "registration_rms_m": [float(x) for x in rms],
-            "plane_ids": [int(x) for x in job.plane_ids]}
+            "plane_ids": [int(x) for x in job.plane_ids],
+            "dropped_planes": [{"plane": k, "reason": r} for k, r in dropped]}
 
     if not result.converged:
         progress.stage(5, total, "table NOT written: the adjustment did not converge")
@@ -220,14 +228,53 @@ def run(args) -> int:
     return 0
 
 
-def _planes_seen_once(obs) -> list:
-    """[(plane, scan)] of planes whose labelled points all come from one scan."""
-    lab = obs.plane >= 0
-    if not np.any(lab):
-        return []
-    pairs = np.unique(np.stack([obs.plane[lab], obs.scan[lab]], axis=1), axis=0)
-    planes, first, counts = np.unique(pairs[:, 0], return_index=True, return_counts=True)
-    return [(int(planes[i]), int(pairs[first[i], 1])) for i in np.flatnonzero(counts == 1)]
+def _drop_weak_planes(adjustment, obs, plane_ids, planes, table, poses, max_incidence_deg, min_points):
+    """Relabel (−1) the points of planes the adjustment cannot use — fewer than min_points below
+    the incidence limit, or seen by one scan only — and renumber. Returns (obs, plane_ids, planes,
+    [(plane id, reason)])."""
+    dropped = []
+    labelled = obs.plane >= 0
+    incidence = adjustment.incidence_angles(obs, table, poses, planes, labelled)
+    usable = labelled & (np.isfinite(incidence) & (incidence <= math.radians(max_incidence_deg))
+                         if max_incidence_deg is not None else True)
+    n_planes = len(planes)
+    while True:
+        n_used = np.bincount(obs.plane[usable], minlength=n_planes)
+        pairs = np.unique(obs.plane[usable] * len(obs.scans) + obs.scan[usable])
+        scans_per_plane = np.bincount(pairs // len(obs.scans), minlength=n_planes)
+        present = np.bincount(obs.plane[labelled], minlength=n_planes) > 0
+        weak = present & ((n_used < min_points) | (scans_per_plane < 2))
+        if not np.any(weak):
+            break
+        for k in np.flatnonzero(weak):
+            if n_used[k] < min_points:
+                reason = (f"only {n_used[k]} of its {int(np.count_nonzero(obs.plane == k))} points have an "
+                          f"incidence angle ≤ {max_incidence_deg:g}° (at least {min_points} needed)")
+            else:
+                j = int(pairs[pairs // len(obs.scans) == k][0] % len(obs.scans))
+                reason = f"seen by scan {obs.scans[j].name} only (a plane must tie at least two scans)"
+            dropped.append((int(plane_ids[k]), reason))
+        kill = weak[np.maximum(obs.plane, 0)] & labelled
+        labelled &= ~kill
+        usable &= ~kill
+    if not dropped:
+        return obs, plane_ids, planes, dropped
+    keep = np.bincount(obs.plane[labelled], minlength=n_planes) > 0
+    new_index = np.cumsum(keep) - 1
+    obs = obs.subset(labelled)
+    obs.plane = new_index[obs.plane]
+    return obs, np.asarray(plane_ids)[keep], planes[keep], dropped
+
+
+def _label_planes(message: str, plane_ids) -> str:
+    """'plane 5' of the adjustment (renumbered index) → 'plane 5 (label 7)' when they differ."""
+    import re
+    ids = np.asarray(plane_ids)
+
+    def sub(m):
+        k = int(m.group(1))
+        return f"plane {k} (label {ids[k]})" if k < len(ids) and ids[k] != k else m.group(0)
+    return re.sub(r"\bplane (\d+)", sub, message)
 
 
 def _initial_planes(adjustment, obs, table, poses) -> np.ndarray:
