@@ -34,7 +34,7 @@ class SiteConfig:
     window_pitch_m: float = 3.0
     window_sill_m: float = 1.0          # sill height above each floor
     window_recess_m: float = 0.15       # glass behind the facade
-    recess_positions: tuple = (0.3, 0.72)  # entrance recesses (loggias): centre / building_length
+    recess_positions: tuple = (0.53, 0.8)  # entrance recesses (loggias): centre / building_length
     recess_width_m: float = 4.0
     recess_depth_m: float = 1.5
     recess_height_m: float = 3.5
