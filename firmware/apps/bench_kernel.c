@@ -190,14 +190,14 @@ static double run_velodyne_decoder(const char *bin, const char *yaml, double sec
         py = pybuf;
     }
     if (access(script, R_OK) != 0) {
-        snprintf(reason, reason_len, "%s not found", script);
+        snprintf(reason, reason_len, "%.400s not found", script);
         return -1;
     }
     snprintf(cmd, sizeof cmd, "'%s' '%s' --packets '%s' --calibration '%s' --seconds %g 2>&1",
              py, script, bin, yaml, seconds);
     FILE *p = popen(cmd, "r");
     if (p == NULL) {
-        snprintf(reason, reason_len, "cannot start %s: %s", py, strerror(errno));
+        snprintf(reason, reason_len, "cannot start %.200s: %.200s", py, strerror(errno));
         return -1;
     }
     char line[4096], last[4096] = "";

@@ -101,13 +101,15 @@ static inline void t_make_packet(uint8_t *p, unsigned rot0, unsigned step, unsig
 static inline unsigned t_ref_azimuth(const uint8_t *p, unsigned b, unsigned j)
 {
     static const double pattern[4] = {0., 1.26, 2.46, 3.66};
-    float timing[12][32];
-    for (unsigned bi = 0; bi < 12; bi++)
+    static float timing[12][32];
+    static int ready;
+    for (unsigned bi = 0; bi < 12 && !ready; bi++)
         for (unsigned li = 0; li < 32; li++) {
             double offset = 48.0 * (bi / 2) + 6.0 * (li / 4) + pattern[li % 4];
             offset *= 1e-6;
             timing[bi][li] = (float)offset;
         }
+    ready = 1;
     const unsigned r0 = t_get16(p + 2), r2 = t_get16(p + 202), r11 = t_get16(p + 1102);
     const int dual = r0 == r2;
     const unsigned diff = (unsigned)(((int)r11 - (int)r0 + 36000) % 36000);
@@ -186,6 +188,7 @@ static inline void t_points_init(t_points *tp)
 
 static inline uint8_t *t_read_file(const char *path, size_t *size)
 {
+    *size = 0;
     FILE *f = fopen(path, "rb");
     if (f == NULL)
         return NULL;

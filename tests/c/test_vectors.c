@@ -117,7 +117,7 @@ static int setup(void **state)
 {
     (void)state;
     char path[1024];
-    size_t n;
+    size_t n = 0;
     path_of(path, sizeof path, "manifest.json");
     uint8_t *m = t_read_file(path, &n);
     if (m == NULL) {
@@ -140,7 +140,7 @@ static int teardown(void **state)
 static int load_table(const char *rel, bc_table *t, bc_table_diagnostic *d)
 {
     char path[1024];
-    size_t n;
+    size_t n = 0;
     path_of(path, sizeof path, rel);
     uint8_t *b = t_read_file(path, &n);
     if (b == NULL)
@@ -232,7 +232,7 @@ static void test_malformed_datagrams(void **state)
         get_str(s, e, "packets", file, sizeof file);
         get_str(s, e, "error", error, sizeof error);
         path_of(path, sizeof path, file);
-        size_t n;
+        size_t n = 0;
         uint8_t *b = t_read_file(path, &n);
         assert_non_null(b);
         assert_int_equal(n, get_int(s, e, "bytes", -1));
@@ -353,7 +353,7 @@ static void test_cases(void **state)
         }
         if (bin[0]) { /* and the .bin the same payloads */
             char path[1024];
-            size_t n;
+            size_t n = 0;
             path_of(path, sizeof path, bin);
             uint8_t *b = t_read_file(path, &n);
             assert_non_null(b);
