@@ -1,0 +1,611 @@
+"""Planar-feature self-calibration: the iterated Gauss-Helmert adjustment (paper section 3).
+
+Condition per point (laser l, scan j, plane k):  f = n_k·(R_j·l(R, ε; laser l) + t_j) + d_k = 0,
+two observations per point (R, ε) with a-priori σ, unknowns: 6 per laser, 6 per scan, 4 per plane
+with the constraint |n_k| = 1 (solved in the tangent space of each normal, which is the same
+constrained solution; counts are reported the paper's way, u with 4 per plane and c = P).
+
+Gauss-Helmert iteration: linearise at the adjusted observations l0 = l + v and current x0,
+
+    A·dx + B·v + w = 0,   w = f(x0, l0) + B·(l − l0),
+
+each condition has its own two observations, so the equivalent weight is the scalar
+W_i = 1 / (B_i·Q_i·B_iᵀ). The normal equations are accumulated per (laser, scan, plane) group,
+the plane blocks (3×3 each) are eliminated by Schur complement, and the reduced laser+pose system
+(dense, 6L + 6S, whose inverse is the wanted covariance anyway) is solved with the datum.
+Then k = −W·(A·dx + w), v = Q·Bᵀ·k. Cost per iteration is linear in the number of points.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Callable, Optional
+
+import numpy as np
+
+from . import datum as datum_mod
+from . import jacobians as jac
+from .datum import AdjustmentError
+from .model import CalibrationTable, PARAMETER_NAMES
+from .observations import AdjustmentResult, Observations
+
+__all__ = ["AdjustmentOptions", "AdjustmentError", "adjust", "initial_planes_from_points", "misclosures",
+           "incidence_angles", "site_points"]
+
+NG = 15  # columns per point: 6 laser, 6 pose, 3 plane (tangent a, b and d)
+
+
+@dataclasses.dataclass
+class AdjustmentOptions:
+    range_sigma_m: float = 0.015
+    encoder_sigma_rad: float = math.radians(0.026)
+    datum: str = "minimal"                 # "minimal" | "paper"
+    datum_laser: Optional[int] = None      # laser whose β, V (paper: δ, β, H, V) are fixed; None = first used
+    max_incidence_deg: Optional[float] = 65.0   # reject points above; None = keep all
+    incidence_weighting: bool = False      # range σ / cos(incidence) instead of (or with) rejection
+    robust: Optional[str] = None           # None | "huber"
+    huber_k: float = 2.0                   # in robust σ units (MAD of the normalised misclosures)
+    estimate_variance_components: bool = False
+    max_iterations: int = 30
+    tolerance: float = 1e-3                # converged when every |dx| < tolerance·σ(x)
+    vce_tolerance: float = 0.01            # variance-component factors within 1 ± this
+    min_points_per_plane: int = 20
+    min_points_per_scan: int = 100
+    raise_on_nonconvergence: bool = True
+    chunk_points: int = 131072
+    progress: Optional[Callable[[str], None]] = None
+
+
+# --- helpers usable without an adjustment -------------------------------------------------
+
+def _table_points(table, laser, range_m, encoder_rad):
+    from .evaluation import table_points
+    return table_points(table, laser, range_m, encoder_rad)
+
+
+def site_points(observations: Observations, table: CalibrationTable, poses: np.ndarray,
+                mask: Optional[np.ndarray] = None) -> np.ndarray:
+    """Site-frame points (N, 3) of the observations (NaN outside mask), the table's own model."""
+    n = len(observations)
+    mask = np.ones(n, bool) if mask is None else mask
+    out = np.full((n, 3), np.nan)
+    rot, _ = jac.rotations(poses)
+    for j in np.unique(observations.scan[mask]):
+        sel = np.flatnonzero(mask & (observations.scan == j))
+        l = _table_points(table, observations.laser[sel], observations.range_m[sel], observations.encoder_rad[sel])
+        out[sel] = l @ rot[j].T + poses[j, 3:6]
+    return out
+
+
+def fit_planes(points: np.ndarray, label: np.ndarray, n_planes: int) -> np.ndarray:
+    """Least-squares planes (P, 4) per label (NaN rows for labels with < 3 points)."""
+    ok = (label >= 0) & np.all(np.isfinite(points), axis=1)
+    p, lab = points[ok], label[ok]
+    cnt = np.bincount(lab, minlength=n_planes).astype(float)
+    c = np.stack([np.bincount(lab, p[:, k], n_planes) for k in range(3)], 1) / np.maximum(cnt, 1)[:, None]
+    d = p - c[lab]
+    cov = np.empty((n_planes, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            cov[:, a, b] = cov[:, b, a] = np.bincount(lab, d[:, a] * d[:, b], n_planes)
+    good = cnt >= 3
+    out = np.full((n_planes, 4), np.nan)
+    if np.any(good):
+        _, vec = np.linalg.eigh(cov[good])
+        normal = vec[:, :, 0]
+        out[good, :3] = normal
+        out[good, 3] = -np.einsum("pi,pi->p", normal, c[good])
+    return out
+
+
+def initial_planes_from_points(observations: Observations, table: CalibrationTable, poses: np.ndarray,
+                               mask: Optional[np.ndarray] = None, n_planes: Optional[int] = None) -> np.ndarray:
+    """Plane (n, d) per label fitted to the points of the initial table and poses (NaN if < 3)."""
+    label = observations.plane
+    if n_planes is None:
+        n_planes = int(label.max()) + 1 if np.any(label >= 0) else 0
+    keep = label >= 0 if mask is None else (mask & (label >= 0))
+    pts = site_points(observations, table, poses, keep)
+    return fit_planes(pts, np.where(keep, label, -1), n_planes)
+
+
+def misclosures(observations: Observations, table: CalibrationTable, poses: np.ndarray,
+                planes: Optional[np.ndarray] = None, mask: Optional[np.ndarray] = None) -> np.ndarray:
+    """Point-to-plane distance per observation (NaN if unlabelled); planes refitted if None."""
+    label = observations.plane
+    keep = label >= 0 if mask is None else (mask & (label >= 0))
+    pts = site_points(observations, table, poses, keep)
+    if planes is None:
+        planes = fit_planes(pts, np.where(keep, label, -1), int(label.max()) + 1 if np.any(keep) else 0)
+    out = np.full(len(observations), np.nan)
+    sel = np.flatnonzero(keep)
+    pl = planes[label[sel]]
+    out[sel] = np.einsum("ni,ni->n", pts[sel], pl[:, :3]) + pl[:, 3]
+    return out
+
+
+def incidence_angles(observations: Observations, table: CalibrationTable, poses: np.ndarray,
+                     planes: np.ndarray, mask: Optional[np.ndarray] = None) -> np.ndarray:
+    """Angle between each beam and its plane's normal [rad] (NaN if unlabelled)."""
+    label = observations.plane
+    keep = (label >= 0) if mask is None else (mask & (label >= 0))
+    keep &= np.all(np.isfinite(planes[np.maximum(label, 0)]), axis=1)
+    sel = np.flatnonzero(keep)
+    out = np.full(len(observations), np.nan)
+    if len(sel):
+        rot, _ = jac.rotations(poses)
+        m = np.einsum("sji,pj->spi", rot, np.nan_to_num(planes[:, :3])).reshape(-1, 3)
+        laser = observations.laser[sel]
+        delta = table.vert_correction_rad[laser]
+        theta = observations.encoder_rad[sel] - table.rot_correction_rad[laser]
+        mm = m[observations.scan[sel] * len(planes) + label[sel]]
+        cos_inc = np.abs(np.cos(delta) * (mm[:, 0] * np.sin(theta) + mm[:, 1] * np.cos(theta))
+                         + mm[:, 2] * np.sin(delta))
+        out[sel] = np.arccos(np.clip(cos_inc, 0.0, 1.0))
+    return out
+
+
+# --- the adjustment ------------------------------------------------------------------------
+
+def _scan_name(obs, j):
+    return f"scan {j} ({obs.scans[j].name!r})" if obs.scans[j].name else f"scan {j}"
+
+
+def _check_structure(obs, labelled, used, n_planes, opt, inc_rejected):
+    plane, scan = obs.plane, obs.scan
+    n_lab = np.bincount(plane[labelled], minlength=n_planes)
+    n_used = np.bincount(plane[used], minlength=n_planes)
+    n_rej = np.bincount(plane[labelled & inc_rejected], minlength=n_planes)
+    for k in np.flatnonzero((n_lab > 0) & (n_used < opt.min_points_per_plane)):
+        why = f"; {n_rej[k]} rejected by incidence > {opt.max_incidence_deg:g}°" if n_rej[k] else ""
+        raise AdjustmentError(f"plane {k} has only {n_used[k]} usable points of {n_lab[k]} labelled{why} "
+                              f"(at least {opt.min_points_per_plane} needed): drop its labels or relax the limits")
+    pairs = np.unique(plane[used] * len(obs.scans) + scan[used])
+    scans_per_plane = np.bincount(pairs // len(obs.scans), minlength=n_planes)
+    for k in np.flatnonzero((n_used > 0) & (scans_per_plane < 2)):
+        j = int(pairs[pairs // len(obs.scans) == k][0] % len(obs.scans))
+        raise AdjustmentError(f"plane {k} is seen by {_scan_name(obs, j)} only; a plane must be seen by at "
+                              "least two scans to tie them (drop its labels or add a scan that sees it)")
+    n_scan = np.bincount(scan[used], minlength=len(obs.scans))
+    for j in np.flatnonzero(n_scan < opt.min_points_per_scan):
+        raise AdjustmentError(f"{_scan_name(obs, j)} has only {n_scan[j]} usable planar points "
+                              f"(at least {opt.min_points_per_scan} needed)")
+    planes_per_scan = np.bincount(pairs % len(obs.scans), minlength=len(obs.scans))
+    for j in np.flatnonzero(planes_per_scan < 3):
+        raise AdjustmentError(f"{_scan_name(obs, j)} sees only {planes_per_scan[j]} labelled plane(s); at least 3 "
+                              "non-parallel planes are needed to fix its pose")
+
+
+class _Solver:
+    """State of one Gauss-Helmert adjustment on the used points (sorted by group)."""
+
+    def __init__(self, obs, idx, params, poses, planes, datum, opt, range_var_factor):
+        self.opt = opt
+        self.L, self.S, self.P = len(params), len(obs.scans), len(planes)
+        self.q = 6 * self.L + 6 * self.S
+        self.params, self.poses, self.planes = params, poses, planes
+        self.datum = datum
+        key = (obs.plane[idx].astype(np.int64) * self.S + obs.scan[idx]) * self.L + obs.laser[idx]
+        order = np.argsort(key, kind="stable")
+        self.idx = idx[order]
+        key = key[order]
+        gkeys, self.gid = np.unique(key, return_inverse=True)
+        self.gid = self.gid.astype(np.intp).ravel()
+        self.G = len(gkeys)
+        self.g_laser = (gkeys % self.L).astype(np.intp)
+        self.g_scan = ((gkeys // self.L) % self.S).astype(np.intp)
+        self.g_plane = (gkeys // (self.L * self.S)).astype(np.intp)
+        self.laser = obs.laser[self.idx].astype(np.intp)
+        self.scan = obs.scan[self.idx].astype(np.intp)
+        self.plane = obs.plane[self.idx].astype(np.intp)
+        self.range_m = obs.range_m[self.idx].astype(np.float64)
+        self.enc = obs.encoder_rad[self.idx].astype(np.float64)
+        self.rvf = range_var_factor[self.idx]
+        n = len(self.idx)
+        self.v_r = np.zeros(n)
+        self.v_e = np.zeros(n)
+        self.rw = np.ones(n)
+        self.Y = np.empty((n, 9))
+        self.w = np.empty(n)
+        self.W = np.empty(n)
+        self.b = np.empty((n, 2))
+        self.c_r = np.empty(n)
+        self.var_r = opt.range_sigma_m ** 2
+        self.var_e = opt.encoder_sigma_rad ** 2
+        # column indices per group: laser and pose columns into x (q), plane columns into p (3P)
+        self.cols_x = np.concatenate([6 * self.g_laser[:, None] + np.arange(6),
+                                      6 * self.L + 6 * self.g_scan[:, None] + np.arange(6)], axis=1)
+        self.cols_p = 3 * self.g_plane[:, None] + np.arange(3)
+        seg = np.flatnonzero(np.r_[True, self.gid[1:] != self.gid[:-1]])
+        self.seg_start = seg
+
+    def group_tables(self):
+        """Per group (laser, scan, plane) the map T_g (9 → 15) from the point basis
+        y = (m·∂l/∂s, ∂D, ∂δ, ∂β, ∂H, l_x, l_y, l_z, 1) to the 15 columns of A: all columns but the
+        five laser ones are linear in l with coefficients constant in the group."""
+        self.tangent = jac.tangent_basis(self.planes[:, :3])
+        tab = jac.pair_tables(self.poses, self.planes, self.tangent)
+        pair = self.g_scan * self.P + self.g_plane
+        t = np.zeros((self.G, 9, NG))
+        t[:, np.arange(5), np.arange(5)] = 1.0
+        m = tab.m[pair]
+        t[:, 8, 5] = m[:, 2]
+        t[:, 5:8, 6:9] = np.transpose(tab.dm[pair], (0, 2, 1))
+        t[:, 8, 9:12] = self.planes[self.g_plane, :3]
+        t[:, 5:8, 12:14] = np.transpose(tab.te[pair], (0, 2, 1))
+        t[:, 8, 12:14] = tab.te0[pair]
+        t[:, 8, 14] = 1.0
+        self.T = t
+        return m, tab.c0[pair]
+
+    # one pass: linearise, misclosures, weights, accumulated normal blocks
+    def accumulate(self, with_components: bool):
+        m_g, c0_g = self.group_tables()
+        m = np.zeros((self.G, 9, 9))
+        rhs = np.zeros((self.G, 9))
+        mr = np.zeros((self.G, 9, 9)) if with_components else None
+        n = len(self.idx)
+        step = self.opt.chunk_points
+        for c0 in range(0, n, step):
+            sl = slice(c0, min(n, c0 + step))
+            gid = self.gid[sl]
+            l, ml, b, a, _ = jac.point_partials(self.params, self.laser[sl], self.range_m[sl] + self.v_r[sl],
+                                                self.enc[sl] + self.v_e[sl], m_g[gid])
+            w = ml + c0_g[gid] - b[:, 0] * self.v_r[sl] - b[:, 1] * self.v_e[sl]
+            qr = self.var_r * self.rvf[sl] * b[:, 0] ** 2
+            qq = qr + self.var_e * b[:, 1] ** 2
+            W = self.rw[sl] / qq
+            y = self.Y[sl]
+            y[:, :5] = a[:, :5]
+            y[:, 5:8] = l
+            y[:, 8] = 1.0
+            self.w[sl], self.W[sl], self.b[sl], self.c_r[sl] = w, W, b, qr / qq
+            seg = np.flatnonzero(np.r_[True, gid[1:] != gid[:-1]])
+            ids = gid[seg]
+            yw = y * W[:, None]
+            outer = np.einsum("ni,nj->nij", yw, y)
+            m[ids] += np.add.reduceat(outer, seg, axis=0)
+            rhs[ids] += np.add.reduceat(yw * w[:, None], seg, axis=0)
+            if with_components:
+                outer *= self.c_r[sl][:, None, None]
+                mr[ids] += np.add.reduceat(outer, seg, axis=0)
+        tt = np.transpose(self.T, (0, 2, 1))
+        m = tt @ m @ self.T
+        rhs = np.einsum("gji,gj->gi", self.T, rhs)
+        if with_components:
+            mr = tt @ mr @ self.T
+        return m, rhs, mr
+
+    def misclosure_after_step(self, dx, dp):
+        """A·dx + w per point, with A·dx = y·(T_g·dx_g)."""
+        dxg = np.concatenate([dx[self.cols_x], dp[self.g_plane]], axis=1)
+        tdx = np.einsum("gij,gj->gi", self.T, dxg)
+        return np.einsum("ni,ni->n", self.Y, tdx[self.gid]) + self.w
+
+    def assemble(self, m):
+        q, P3 = self.q, 3 * self.P
+        cx, cp = self.cols_x, self.cols_p
+        nxx = np.bincount((cx[:, :, None] * q + cx[:, None, :]).ravel(), m[:, :12, :12].ravel(),
+                          minlength=q * q).reshape(q, q)
+        nxp = np.bincount((cx[:, :, None] * P3 + cp[:, None, :]).ravel(), m[:, :12, 12:].ravel(),
+                          minlength=q * P3).reshape(q, P3)
+        npp = np.bincount((self.g_plane[:, None] * 9 + np.arange(9)).ravel(), m[:, 12:, 12:].reshape(-1, 9).ravel(),
+                          minlength=self.P * 9).reshape(self.P, 3, 3)
+        return nxx, nxp, npp
+
+    def assemble_rhs(self, rhs):
+        bx = np.bincount(self.cols_x.ravel(), rhs[:, :12].ravel(), minlength=self.q)
+        bp = np.bincount(self.cols_p.ravel(), rhs[:, 12:].ravel(), minlength=3 * self.P).reshape(self.P, 3)
+        return bx, bp
+
+    def baseline_terms(self):
+        """Normal-equation terms of the baseline distance observations (on scan positions)."""
+        nb = np.zeros((self.q, self.q))
+        bb = np.zeros(self.q)
+        omega = 0.0
+        rows = []
+        p0 = 6 * self.L
+        for sa, sb, dist, sigma, label in self.datum.baselines:
+            ta, tb = self.poses[sa, 3:6].mean(0), self.poses[sb, 3:6].mean(0)
+            diff = tb - ta
+            rho = float(np.linalg.norm(diff))
+            u = diff / rho
+            a = np.zeros(self.q)
+            for j in sa:
+                a[p0 + 6 * j + 3:p0 + 6 * j + 6] -= u / len(sa)
+            for j in sb:
+                a[p0 + 6 * j + 3:p0 + 6 * j + 6] += u / len(sb)
+            wb = 1.0 / sigma ** 2
+            nb += wb * np.outer(a, a)
+            bb += wb * a * (rho - dist)
+            rows.append((a, rho - dist, wb, label))
+        return nb, bb, rows
+
+    def constraint(self):
+        if self.datum.mean_scale_lasers is None:
+            return None, None
+        c = np.zeros((1, self.q))
+        c[0, 6 * self.datum.mean_scale_lasers] = 1.0
+        rhs = np.array([self.datum.mean_scale_value - self.params[self.datum.mean_scale_lasers, 0].sum()])
+        return c, rhs
+
+
+def _reduce(nxx, nxp, npp, bx, bp, P, active_planes):
+    npp[~active_planes] = np.eye(3)       # planes without points take no part (dp = 0)
+    cond = np.linalg.cond(npp)
+    bad = np.flatnonzero(~np.isfinite(cond) | (cond > 1e12))
+    if len(bad):
+        raise AdjustmentError(f"plane {int(bad[0])}: its points do not determine the plane (they are (nearly) "
+                              "collinear or from a single laser line); drop its labels")
+    inv = np.linalg.inv(npp)
+    q = len(nxx)
+    z = np.einsum("pij,qpj->qpi", inv, nxp.reshape(q, P, 3)).reshape(q, 3 * P)   # Nxp·Npp⁻¹
+    nred = nxx - z @ nxp.T
+    bred = bx - z @ bp.ravel()
+    return nred, bred, inv, z
+
+
+def adjust(observations: Observations, initial_table: CalibrationTable, initial_poses: Optional[np.ndarray],
+           initial_planes: Optional[np.ndarray] = None, options: Optional[AdjustmentOptions] = None) -> AdjustmentResult:
+    """Adjust laser parameters, poses and planes; see the module docstring and AdjustmentOptions."""
+    opt = options or AdjustmentOptions()
+    say = opt.progress or (lambda message: None)
+    log = []
+
+    def note(message):
+        log.append(message)
+        say(message)
+
+    t_start = time.perf_counter()
+    obs = observations
+    n_obs, n_scans, n_lasers = len(obs), len(obs.scans), initial_table.laser_count
+    if opt.datum not in datum_mod.DATUMS:
+        raise AdjustmentError(f"unknown datum {opt.datum!r} (expected one of {', '.join(datum_mod.DATUMS)})")
+    if opt.robust not in (None, "huber"):
+        raise AdjustmentError(f"unknown robust method {opt.robust!r} (expected None or 'huber')")
+    if not (opt.range_sigma_m > 0 and opt.encoder_sigma_rad > 0):
+        raise AdjustmentError("the a-priori σ of range and encoder must be positive")
+    if n_scans == 0 or n_obs == 0:
+        raise AdjustmentError("no observations")
+    if initial_poses is None:
+        raise AdjustmentError("initial poses are needed (rough station, azimuth and tilt per scan will do)")
+    poses = np.array(initial_poses, dtype=np.float64).reshape(-1, 6).copy()
+    if len(poses) != n_scans:
+        raise AdjustmentError(f"{len(poses)} initial poses for {n_scans} scans")
+    for name, arr in (("scan", obs.scan), ("laser", obs.laser), ("plane", obs.plane)):
+        if len(arr) != n_obs:
+            raise AdjustmentError(f"observations: {name} has {len(arr)} entries for {n_obs} ranges")
+    if np.any((obs.scan < 0) | (obs.scan >= n_scans)):
+        raise AdjustmentError(f"observations: scan index outside 0..{n_scans - 1}")
+    if np.any((obs.laser < 0) | (obs.laser >= n_lasers)):
+        raise AdjustmentError(f"observations: laser index outside 0..{n_lasers - 1} of the initial table")
+    if initial_table.model != "eq1" and np.any(initial_table.two_point):
+        note("initial table is a factory two-point table: its near-range terms are dropped, "
+             "s, D, δ, β, H, V start the Eq. (1) adjustment")
+    params = initial_table.parameters().copy()
+    labelled = ((obs.plane >= 0) & ~initial_table.disabled[obs.laser] & np.isfinite(obs.range_m)
+                & (obs.range_m > 0) & np.isfinite(obs.encoder_rad))
+    if not np.any(labelled):
+        raise AdjustmentError("no observation carries a plane label")
+    n_planes = int(obs.plane[labelled].max()) + 1
+    if initial_planes is None:
+        planes = initial_planes_from_points(obs, initial_table.as_eq1(), poses, labelled, n_planes)
+    else:
+        planes = np.array(initial_planes, dtype=np.float64).reshape(-1, 4).copy()
+        if len(planes) < n_planes:
+            raise AdjustmentError(f"{len(planes)} initial planes but labels up to {n_planes - 1}")
+        n_planes = len(planes)
+    seen = np.bincount(obs.plane[labelled], minlength=n_planes) > 0
+    bad = np.flatnonzero(seen & ~np.all(np.isfinite(planes), axis=1))
+    if len(bad):
+        raise AdjustmentError(f"plane {bad[0]}: no initial plane could be fitted (fewer than 3 points)")
+    planes[~seen] = [0.0, 0.0, 1.0, 0.0]
+    planes /= np.linalg.norm(planes[:, :3], axis=1, keepdims=True)
+
+    eq1_initial = initial_table.as_eq1()
+    inc0 = incidence_angles(obs, eq1_initial, poses, planes, labelled)
+    rejected = np.zeros(n_obs, bool)
+    if opt.max_incidence_deg is not None:
+        rejected = labelled & (inc0 > math.radians(opt.max_incidence_deg))
+    used = labelled & ~rejected
+    rvf = np.ones(n_obs)
+    if opt.incidence_weighting:
+        rvf = 1.0 / np.maximum(np.cos(np.nan_to_num(inc0)), 0.2) ** 2
+    _check_structure(obs, labelled, used, n_planes, opt, rejected)
+    active_planes = np.bincount(obs.plane[used], minlength=n_planes) > 0
+    laser_active = np.bincount(obs.laser[used], minlength=n_lasers) > 0
+    for l in np.flatnonzero(~laser_active & ~initial_table.disabled):
+        note(f"laser {l} has no usable planar points: its parameters stay at the initial values")
+    dat = datum_mod.build_datum(opt.datum, obs, params, laser_active, opt.datum_laser)
+    note(dat.description)
+    for line in dat.notes:
+        note(line)
+    names = datum_mod.parameter_names(n_lasers, n_scans)
+    idx = np.flatnonzero(used)
+    solver = _Solver(obs, idx, params, poses, planes, dat, opt, rvf)
+    q = solver.q
+    free = ~dat.fixed
+    fidx = np.flatnonzero(free)
+    active_x = np.ones(q, bool)
+    for l in np.flatnonzero(~laser_active):
+        active_x[6 * l:6 * l + 6] = False
+    n_points = len(idx)
+    n_pl = int(active_planes.sum())
+    n_b = len(dat.baselines)
+    u = len(fidx) + 4 * n_pl
+    c = n_pl + dat.n_constraints
+    m_cond = n_points + n_b
+    counts = {"m": m_cond, "n": 2 * n_points + n_b, "u": u, "c": c, "r": m_cond - u + c,
+              "points": n_points, "planes": n_pl, "scans": n_scans, "lasers": int(laser_active.sum()),
+              "baselines": n_b, "labelled": int(labelled.sum()), "rejected_incidence": int(rejected.sum()),
+              "downweighted": 0, "fixed_parameters": [names[i] for i in np.flatnonzero(dat.fixed & active_x)],
+              **dat.info}
+    if opt.datum == "paper":
+        u_paper = 6 * (n_scans - 1) - 3 + 6 * (counts["lasers"] - 1) + 2 + 4 * n_pl
+        counts["u_table2"] = u_paper
+        note(f"Table 2: m = I = {n_points}, u = 6(S−1) − 3 + 6(L−1) + 2 + 4P = 6·{n_scans - 1} − 3 + "
+             f"6·{counts['lasers'] - 1} + 2 + 4·{n_pl} = {u_paper}, n = 2I = {2 * n_points}, c = P = {n_pl}, "
+             f"r = I − u + c = {n_points - u_paper + n_pl}")
+        if u_paper != u:
+            raise AdjustmentError(f"internal: paper datum has {u} unknowns, Table 2 says {u_paper}")
+    if counts["r"] <= 0:
+        raise AdjustmentError(f"no redundancy: {m_cond} conditions for {u - c} free unknowns")
+    note(f"{n_points} points on {n_pl} planes, {n_scans} scans, {counts['lasers']} lasers; "
+         f"{counts['rejected_incidence']} rejected by incidence; u = {u}, c = {c}, r = {counts['r']}")
+
+    defects = []
+    converged = False
+    robust_on = False
+    vce_rounds = 0
+    variance_components = None
+    it = 0
+    qxx_full = np.zeros((q, q))
+    step_sigma = float("inf")
+    omega = float("nan")
+    while it < opt.max_iterations:
+        it += 1
+        m, rhs, mr = solver.accumulate(opt.estimate_variance_components)
+        nxx, nxp, npp = solver.assemble(m)
+        bx, bp = solver.assemble_rhs(rhs)
+        nb, bb, brows = solver.baseline_terms()
+        nxx += nb
+        bx += bb
+        nred, bred, npp_inv, z = _reduce(nxx, nxp, npp, bx, bp, solver.P, active_planes)
+        cmat, crhs = solver.constraint()
+        last_n = (nred - nb, solver.params.copy(), solver.poses.copy())
+        if it == 1:
+            pats = datum_mod.defect_patterns(solver.params, solver.poses)
+            check = datum_mod.null_space(nred, free & active_x, names, pats,
+                                         None if cmat is None else cmat)
+            if check.vectors.shape[1]:
+                raise AdjustmentError(f"the datum ({opt.datum}) leaves the network singular: "
+                                      + "; ".join(check.descriptions))
+        nf = len(fidx)
+        kmat = nred[np.ix_(fidx, fidx)]
+        rhs_f = -bred[fidx]
+        if cmat is not None:
+            cf = cmat[:, fidx]
+            kmat = np.block([[kmat, cf.T], [cf, np.zeros((len(cf), len(cf)))]])
+            rhs_f = np.concatenate([rhs_f, crhs])
+        try:
+            kinv = np.linalg.inv(kmat)
+        except np.linalg.LinAlgError as error:
+            raise AdjustmentError(f"the reduced normal equations are singular ({error}); check the datum") from None
+        sol = kinv @ rhs_f
+        dx = np.zeros(q)
+        dx[fidx] = sol[:nf]
+        qxx_full[:] = 0.0
+        qxx_full[np.ix_(fidx, fidx)] = kinv[:nf, :nf]
+        dp = -np.einsum("pij,pj->pi", npp_inv, bp + (nxp.T @ dx).reshape(solver.P, 3))
+        # observation corrections from this linearisation
+        e = solver.misclosure_after_step(dx, dp)
+        k = -solver.W * e
+        solver.v_r = solver.var_r * solver.rvf * solver.b[:, 0] * k
+        solver.v_e = solver.var_e * solver.b[:, 1] * k
+        omega = float(np.sum(solver.W * e ** 2))
+        omega_b = sum(wb * (a @ dx + mis) ** 2 for a, mis, wb, _ in brows)
+        omega += omega_b
+        if not np.isfinite(omega):
+            raise AdjustmentError(f"iteration {it}: the adjustment diverged (non-finite residuals)")
+        sig = np.sqrt(np.maximum(np.diag(qxx_full)[fidx], 1e-300))
+        step_sigma = float(np.max(np.abs(dx[fidx]) / sig)) if nf else 0.0
+        # update the unknowns
+        solver.params += dx[:6 * n_lasers].reshape(n_lasers, 6)
+        solver.poses += dx[6 * n_lasers:].reshape(n_scans, 6)
+        nn = solver.planes[:, :3] + np.einsum("pa,pai->pi", dp[:, :2], solver.tangent)
+        dd = solver.planes[:, 3] + dp[:, 2]
+        norm = np.linalg.norm(nn, axis=1)
+        solver.planes[:, :3] = nn / norm[:, None]
+        solver.planes[:, 3] = dd / norm
+        vf = omega / counts["r"]
+        note(f"iteration {it}: max step {step_sigma:.3g}σ, variance factor {vf:.4f}")
+        weights_changed = 0.0
+        if opt.robust == "huber" and (robust_on or step_sigma < 1.0 or it >= 3):
+            robust_on = True
+            zn = e * np.sqrt(solver.W / solver.rw)
+            scale = 1.4826 * np.median(np.abs(zn))
+            new = np.minimum(1.0, opt.huber_k * scale / np.maximum(np.abs(zn), 1e-300))
+            weights_changed = float(np.max(np.abs(new - solver.rw)))
+            solver.rw = new
+        done = step_sigma < opt.tolerance and (opt.robust is None or (robust_on and weights_changed < 1e-2))
+        if done and opt.estimate_variance_components:
+            fr, fe, rr, re = _variance_components(solver, qxx_full, z, npp_inv, mr, nxx - nb, nxp, npp)
+            vce_rounds += 1
+            note(f"variance components (round {vce_rounds}): range factor {fr:.4f} (r = {rr:.1f}), "
+                 f"encoder factor {fe:.4f} (r = {re:.1f}) → σ_R = {math.sqrt(solver.var_r * fr) * 1000:.2f} mm, "
+                 f"σ_ε = {math.degrees(math.sqrt(solver.var_e * fe)):.4f}°")
+            variance_components = {"range_m": math.sqrt(solver.var_r * fr),
+                                   "encoder_rad": math.sqrt(solver.var_e * fe),
+                                   "range_redundancy": rr, "encoder_redundancy": re, "rounds": vce_rounds}
+            if max(abs(fr - 1), abs(fe - 1)) > opt.vce_tolerance and vce_rounds < 20:
+                solver.var_r *= fr
+                solver.var_e *= fe
+                done = False
+                if it >= opt.max_iterations:
+                    it -= 1   # give the re-weighted adjustment its iterations
+        if done:
+            converged = True
+            break
+    if converged:
+        # the scale defect is exact only where the conditions hold: at the GH solution (x̂, l + v̂)
+        n_last, p_last, q_last = last_n
+        ns = datum_mod.null_space(n_last, active_x, names, datum_mod.defect_patterns(p_last, q_last))
+        defects = [f"{ns.vectors.shape[1]} datum defect(s) found numerically in the network "
+                   f"(null space of the reduced normal matrix without any datum)"] + ns.descriptions
+        for line in defects:
+            note(line)
+    elapsed = time.perf_counter() - t_start
+    vf = omega / counts["r"]
+    note(f"{'converged' if converged else 'NOT converged'} after {it} iterations, {elapsed:.2f} s, "
+         f"variance factor {vf:.4f}")
+
+    # results in the caller's order
+    table = initial_table.as_eq1().with_parameters(solver.params)
+    table.variance_factor = float(vf)
+    cov = vf * qxx_full
+    sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = np.where(np.outer(sd, sd) > 0, cov / np.outer(sd, sd), 0.0)
+    weight = np.zeros(n_obs)
+    weight[solver.idx] = solver.rw
+    res_r = np.full(n_obs, np.nan)
+    res_e = np.full(n_obs, np.nan)
+    res_r[solver.idx] = solver.v_r
+    res_e[solver.idx] = solver.v_e
+    counts["downweighted"] = int(np.sum(solver.rw < 1.0)) if opt.robust else 0
+    counts["iterations"] = it
+    counts["seconds"] = elapsed
+    counts["omega"] = omega
+    mis_before = misclosures(obs, initial_table, solver.poses, None, labelled)
+    mis_after = misclosures(obs, table, solver.poses, solver.planes, labelled)
+    inc = incidence_angles(obs, table, solver.poses, solver.planes, labelled)
+    result = AdjustmentResult(
+        table=table, poses=solver.poses.copy(), planes=solver.planes.copy(), variance_factor=float(vf),
+        redundancy=int(counts["r"]), counts=counts, iterations=it, converged=converged, parameter_names=names,
+        covariance=cov, correlation=corr, used=used, weight=weight, residual_range_m=res_r,
+        residual_encoder_rad=res_e, misclosure_before_m=mis_before, misclosure_after_m=mis_after,
+        incidence_rad=inc, datum=dat.description, datum_defects=defects,
+        variance_components=variance_components, log=log)
+    if not converged and opt.raise_on_nonconvergence:
+        raise AdjustmentError(f"the adjustment did not converge in {it} iterations (last step {step_sigma:.3g}σ "
+                              f"of the parameters); check the initial poses and the plane labels", result)
+    return result
+
+
+def _variance_components(solver, qxx, z, npp_inv, mr, nxx_points, nxp, npp):
+    """Factors σ̂²/σ² for range and encoder (Förstner): Ω_c / r_c with r_c the sum of the redundancy
+    numbers of component c, r_c = Σ_i c_i − tr(Q·N_c), c_i = σ_c²·b_c²/(B Q Bᵀ)_i the component's share
+    of condition i and N_c the normal matrix accumulated with weights c_i·W_i."""
+    nr_xx, nr_xp, nr_pp = solver.assemble(mr)
+    qxp = -qxx @ z                                    # Q_xp = −Q_xx·N_xp·N_pp⁻¹
+    zb = z.reshape(len(z), solver.P, 3)
+    # diagonal plane blocks of Q_pp = N_pp⁻¹ + (N_pp⁻¹ N_px) Q_xx (N_xp N_pp⁻¹)
+    qpp = npp_inv + np.einsum("xpi,xy,ypj->pij", zb, qxx, zb, optimize=True)
+    tr_r = float(np.sum(qxx * nr_xx) + 2 * np.sum(qxp * nr_xp) + np.sum(qpp * nr_pp))
+    tr_all = float(np.sum(qxx * nxx_points) + 2 * np.sum(qxp * nxp) + np.sum(qpp * npp))
+    r_r = float(np.sum(solver.c_r) - tr_r)
+    r_e = float(np.sum(1.0 - solver.c_r) - (tr_all - tr_r))
+    om_r = float(np.sum(solver.rw * solver.v_r ** 2 / (solver.var_r * solver.rvf)))
+    om_e = float(np.sum(solver.rw * solver.v_e ** 2 / solver.var_e))
+    return om_r / r_r, om_e / r_e, r_r, r_e
