@@ -143,6 +143,15 @@ class ScanData:
     gps_timestamp_us: np.ndarray  # (P,) uint32
     timestamps_s: np.ndarray      # (P,) float64 unix capture time of each datagram
     plane: np.ndarray             # (P, 12, 32) int16 plane label of the slot (-1 none)
+    start_cdeg: float = 0.0       # head angle at the first firing of packet 0 [0.01°]
+    rate_cdeg_per_us: float = 0.0  # spin rate
+    packet_us: np.ndarray = None  # (P,) first firing of each packet after packet 0 [µs]
+
+    def head_angle_cdeg(self) -> np.ndarray:
+        """(P, 12, 32) true head angle at every firing (packets.firing_time_us), unwrapped."""
+        t = self.packet_us[:, None, None] + packets.firing_time_us(
+            np.arange(BLOCKS)[:, None], np.arange(POSITIONS)[None, :])[None]
+        return self.start_cdeg + self.rate_cdeg_per_us * t
 
     def payloads(self) -> np.ndarray:
         return packets.encode_packets(self.range_raw, self.intensity, self.rotation,
@@ -260,10 +269,10 @@ def _simulate_scan(config, site, table, pose, info, scan_index, rng):
     start_cdeg = rng.uniform(0, 36000)
     start_us = rng.uniform(0, 3.0e9)                  # µs past the hour of the first packet
     packet_us = keep * PACKET_PERIOD_US                 # first firing of each kept packet
-    column_us = packet_us[:, None] + packets.COLUMN_US * np.arange(COLUMNS)[None, :]
-    angle_cdeg = start_cdeg + rate_cdeg_per_us * column_us
-    rotation_col = np.mod(np.rint(angle_cdeg), 36000).astype(np.uint16)   # (P, 6)
-    rotation = np.repeat(rotation_col, 2, axis=1)                         # (P, 12)
+    # each block reports the encoder at its column's first firing (both banks fire together)
+    block_us = packet_us[:, None] + packets.firing_time_us(np.arange(BLOCKS), 0)[None, :]
+    angle_cdeg = start_cdeg + rate_cdeg_per_us * block_us
+    rotation = np.mod(np.rint(angle_cdeg), 36000).astype(np.uint16)       # (P, 12)
     n_packets = len(keep)
     eps_cdeg = packets.encoder_angle_cdeg(rotation, np.zeros(n_packets, bool))  # (P, 12, 32)
 
@@ -303,7 +312,8 @@ def _simulate_scan(config, site, table, pose, info, scan_index, rng):
     data = ScanData(info=info, rotation=rotation, range_raw=raw.reshape(shape),
                     intensity=intensity.reshape(shape), gps_timestamp_us=gps,
                     timestamps_s=timestamps,
-                    plane=np.where(valid, hits.plane, -1).astype(np.int16).reshape(shape))
+                    plane=np.where(valid, hits.plane, -1).astype(np.int16).reshape(shape),
+                    start_cdeg=start_cdeg, rate_cdeg_per_us=rate_cdeg_per_us, packet_us=packet_us)
     truth = {"laser": laser[valid], "eps_rad": eps_rad[valid], "true_rad": true_rad[valid],
              "range_true_m": range_true[valid], "incidence_rad": hits.incidence_rad[valid]}
     return data, truth

@@ -136,6 +136,12 @@ def test_encoder_angles_follow_the_firmware_rule(small):
     np.testing.assert_array_equal(scan.rotation[:, 0::2], scan.rotation[:, 1::2])
     step = np.diff(scan.rotation[:, 0::2].astype(int), axis=1) % 36000
     assert np.all((step >= 16) & (step <= 19))
+    # ε interpolates the quantised block rotations to each firing instant (packets.firing_time_us):
+    # it is the head angle at that instant to within the roundings of the block rotation and of
+    # ε (0.5 each) and of the rate (±1 over 240 µs, times ≤ 45.66 µs) [0.01°]
+    diff = (eps - scan.head_angle_cdeg() + 18000.0) % 36000.0 - 18000.0
+    assert np.max(np.abs(diff)) <= 1.0 + 45.66 / 240.0 + 1e-3
+    assert np.sqrt(np.mean(diff ** 2)) < 0.5
 
 
 def test_pcap_round_trip_reproduces_the_observations(written, small):
