@@ -15,7 +15,7 @@ void bcd_rotation_update(bcd_rotation *r, uint16_t rotation, bcd_counters *c)
     c->rotation_cdeg += step;
     if (step == 0)
         return;  /* stopped head or duplicate */
-    if (r->samples >= 16 && step > 1.5 * r->step_avg + 2.0) {
+    if (r->samples >= 8 && step > 1.5 * r->step_avg + 2.0) {
         /* a gap: count it, estimate the missing packets, do not learn from it */
         c->rotation_gaps++;
         double missing = (double)step / r->step_avg - 1.0;

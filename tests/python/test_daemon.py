@@ -1,0 +1,284 @@
+"""The real beamcald over loopback: correctness with malformed traffic, reload under load, refusal
+of bad tables, clean exit under load, refused forward destinations, IPv6."""
+import shutil
+import signal
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from _daemon import (Daemon, Sink, VECTORS, assert_matches, binary, check_accounting, expected_rows,
+                     packets, slot_lut, table_id)
+from beamcal.pcap import write_pcap
+
+TABLES = VECTORS / "tables"
+REASONS = {"bad_length": ["short_1205", "long_1207", "empty", "position_512"],
+           "bad_block_id": ["unknown_block_id", "bank_order"],
+           "bad_rotation": ["rotation_36000", "rotation_65535"]}
+
+
+def _concat(datagrams):
+    ordered = sorted(datagrams, key=lambda d: d.sequence)
+    return np.concatenate([d.points for d in ordered]) if ordered else np.zeros(0)
+
+
+@pytest.mark.parametrize("pset,table", [("single_all_lasers", "perturbed_eq1"),
+                                        ("encoder_wrap", "factory_sztaki"),
+                                        ("dual_return", "identity")])
+def test_malformed_mixed_into_valid_traffic(pset, table):
+    sink = Sink()
+    d = Daemon(TABLES / f"{table}.bcal", sink.addr)
+    valid = packets(pset)
+    bad = {name: (VECTORS / "malformed" / f"{name}.bin").read_bytes()
+           for names in REASONS.values() for name in names}
+    sent = {reason: 0 for reason in REASONS}
+    for rep in range(3):
+        for i, p in enumerate(valid):
+            d.send([p])
+            for reason, names in REASONS.items():
+                d.send([bad[names[(rep + i) % len(names)]]])
+                sent[reason] += 1
+        time.sleep(0.01)
+    sink.drain()
+    rc, stats, err, _ = d.stop()
+    sink.close()
+    assert rc == 0, err
+    check_accounting(stats)
+    assert stats["packets_in"] == 3 * len(valid)
+    for reason, n in sent.items():
+        assert stats["malformed"][reason] == n, (reason, stats["malformed"])
+    assert stats["malformed"]["other"] == 0
+    assert stats["kernel_drops"] == 0
+    rows = expected_rows(f"{pset}__{table}")
+    want = np.concatenate([rows[k] for k in sorted(rows)] * 3)
+    got = _concat(sink.datagrams)
+    assert stats["points_sent"] == len(got) == len(want)
+    assert all(dg.table_id == table_id(TABLES / f"{table}.bcal") for dg in sink.datagrams)
+    assert (got["laser_id"] == want["laser"]).all()
+    assert (got["intensity"] == want["intensity"]).all()
+    for axis in "xyz":
+        assert np.abs(got[f"{axis}_m"].astype(np.float64) - want[axis]).max() <= 1e-4
+    seqs = sorted(dg.sequence for dg in sink.datagrams)
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+
+
+def _one_packet_pcap(tmp_path, copies):
+    pkt = packets("single_all_lasers")[0]
+    path = tmp_path / "one_packet.pcap"
+    write_pcap(path, [pkt] * copies, timestamps_s=1000.0 + np.arange(copies) / 3472.17)
+    return path
+
+
+class _Collector(threading.Thread):
+    def __init__(self, sink, stop):
+        super().__init__(daemon=True)
+        self.sink, self.stop = sink, stop
+
+    def run(self):
+        while not self.stop.is_set():
+            self.sink.drain(quiet_s=0.05, limit_s=0.5)
+        self.sink.drain(quiet_s=0.5, limit_s=10)
+
+
+def test_sighup_reload_under_10x_load(tmp_path):
+    """100 SIGHUPs alternating two tables under ~10x sensor rate; every datagram's points agree
+    with the table its id names (a datagram never mixes tables)."""
+    a, b = TABLES / "perturbed_eq1.bcal", TABLES / "identity.bcal"
+    ids = {table_id(a): expected_rows("single_all_lasers__perturbed_eq1")[0],
+           table_id(b): expected_rows("single_all_lasers__identity")[0]}
+    luts = {k: slot_lut(v) for k, v in ids.items()}
+    live = tmp_path / "live.bcal"
+    shutil.copy(a, live)
+    pcap = _one_packet_pcap(tmp_path, 3472)
+    sink = Sink()
+    d = Daemon(live, sink.addr, "--datagram-bytes", "65507")
+    stop = threading.Event()
+    col = _Collector(sink, stop)
+    col.start()
+    import subprocess
+    replay = subprocess.Popen([str(binary("beamcal-replay")), str(pcap), "--to", f"127.0.0.1:{d.port}",
+                               "--speed", "10", "--loop", "100", "--max-seconds", "6"],
+                              stdout=subprocess.PIPE, text=True)
+    time.sleep(0.3)
+    for i in range(100):
+        tmp = tmp_path / "next.bcal"
+        shutil.copy(b if i % 2 == 0 else a, tmp)
+        tmp.replace(live)  # atomic: the daemon reads either the old or the new file
+        d.send_signal(signal.SIGHUP)
+        time.sleep(0.04)
+    out, _ = replay.communicate(timeout=20)
+    stop.set()
+    col.join(timeout=20)
+    rc, stats, err, _ = d.stop()
+    sink.close()
+    assert rc == 0, err
+    check_accounting(stats)
+    assert stats["table_reload_failures"] == 0
+    assert stats["table_reloads"] >= 90, stats["table_reloads"]  # signals may coalesce, rarely
+    assert stats["packets_in"] > 30000
+    seen = set()
+    for dg in sink.datagrams:
+        assert dg.table_id in ids, f"unknown table id {dg.table_id:08x}"
+        seen.add(dg.table_id)
+        assert_matches(dg, ids[dg.table_id], luts[dg.table_id])
+    assert seen == set(ids)
+    # the Python sink cannot keep up with everything; what it got is what is checked
+    assert len(sink.datagrams) > 1000
+
+
+def test_corrupt_table_on_reload_is_refused_and_traffic_continues(tmp_path):
+    a = TABLES / "perturbed_eq1.bcal"
+    live = tmp_path / "live.bcal"
+    shutil.copy(a, live)
+    sink = Sink()
+    d = Daemon(live, sink.addr)
+    pkt = packets("single_all_lasers")[0]
+    d.send([pkt] * 20, gap_s=0.001)
+    shutil.copy(TABLES / "bad" / "bad_crc.bcal", live)
+    d.send_signal(signal.SIGHUP)
+    d.wait_for("refused", 5.0)
+    t_refused = time.monotonic()
+    d.send([pkt] * 20, gap_s=0.001)
+    live.write_bytes(b"not a table at all")
+    d.send_signal(signal.SIGHUP)
+    time.sleep(0.2)
+    d.send([pkt] * 20, gap_s=0.001)
+    sink.drain()
+    rc, stats, err, _ = d.stop()
+    sink.close()
+    assert rc == 0, err
+    assert "CRC" in err and "keeping the current table" in err
+    assert stats["table_reload_failures"] == 2 and stats["table_reloads"] == 0
+    assert stats["table_id_u32"] == table_id(a)
+    assert stats["packets_in"] == 60
+    rows = expected_rows("single_all_lasers__perturbed_eq1")[0]
+    assert all(dg.table_id == table_id(a) for dg in sink.datagrams)
+    for dg in sink.datagrams:
+        assert_matches(dg, rows)
+    assert any(t > t_refused for t in sink.arrival)
+    assert sum(len(dg.points) for dg in sink.datagrams) == 60 * len(rows)
+
+
+def test_sigterm_under_load_exits_cleanly_with_final_stats(tmp_path):
+    import subprocess
+    pcap = _one_packet_pcap(tmp_path, 2000)
+    sink = Sink()
+    d = Daemon(TABLES / "identity.bcal", sink.addr, "--stats-interval", "0.2")
+    stop = threading.Event()
+    col = _Collector(sink, stop)
+    col.start()
+    replay = subprocess.Popen([str(binary("beamcal-replay")), str(pcap), "--to", f"127.0.0.1:{d.port}",
+                               "--max", "--loop", "1000", "--max-seconds", "5"], stdout=subprocess.PIPE, text=True)
+    time.sleep(1.0)
+    t0 = time.monotonic()
+    rc, stats, err, lines = d.stop(signal.SIGTERM, timeout_s=5)
+    assert time.monotonic() - t0 < 2.0
+    replay.terminate()
+    replay.communicate(timeout=10)
+    stop.set()
+    col.join(timeout=20)
+    sink.close()
+    assert rc == 0, err
+    assert "SIGTERM" in err
+    assert stats is not None and stats["packets_in"] > 1000
+    assert any(s["type"] == "stats" for s in lines)
+    check_accounting(stats)
+    assert stats["points_sent"] + stats["forward_points_dropped"] == stats["points_out"]
+    for key in ("kernel_drops", "rotation_gaps", "forward_send_errors", "packet_rate_hz", "rpm", "latency_us"):
+        assert key in stats
+    assert stats["latency_total_us"]["samples"] == stats["packets_in"]
+
+
+def test_refusing_forward_destination_is_counted_not_fatal():
+    closed = f"127.0.0.1:{_closed_port()}"
+    sink = Sink()
+    d = Daemon(TABLES / "identity.bcal", [closed, sink.addr])
+    pkt = packets("single_all_lasers")[0]
+    d.send([pkt] * 50, gap_s=0.002)
+    sink.drain()
+    assert d.proc.poll() is None
+    rc, stats, err, _ = d.stop()
+    sink.close()
+    assert rc == 0, err
+    # each ICMP port unreachable comes back as one ECONNREFUSED on a later send: counted
+    assert stats["forward_send_errors"] > 0
+    # the live destination got every point; nothing vanished without a counter
+    assert sum(len(dg.points) for dg in sink.datagrams) == stats["points_out"]
+    assert stats["points_sent"] + stats["forward_points_dropped"] == 2 * stats["points_out"]
+
+
+def _closed_port():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def test_ipv6_listen_and_forward():
+    if not socket.has_ipv6:
+        pytest.skip("no IPv6")
+    try:
+        Sink(socket.AF_INET6).close()
+    except OSError:
+        pytest.skip("no ::1")
+    sink = Sink(socket.AF_INET6)
+    d = Daemon(TABLES / "identity.bcal", sink.addr, family=socket.AF_INET6)
+    valid = packets("single_all_lasers")
+    d.send(valid)
+    sink.drain()
+    rc, stats, err, _ = d.stop(signal.SIGINT)
+    sink.close()
+    assert rc == 0, err
+    rows = expected_rows("single_all_lasers__identity")
+    assert stats["packets_in"] == len(valid)
+    assert sum(len(dg.points) for dg in sink.datagrams) == sum(len(r) for r in rows.values())
+
+
+@pytest.mark.parametrize("bad", ["bad_crc", "nan_parameter", "degrees_as_radians", "truncated_header"])
+def test_refuses_to_start_on_invalid_table(manifest, bad):
+    import subprocess
+    entry = next(e for e in manifest["bad_tables"] if e["file"].endswith(f"/{bad}.bcal"))
+    proc = subprocess.run([str(binary("beamcald")), "--table", str(VECTORS / entry["file"]),
+                           "--listen", "127.0.0.1:0", "--forward", "127.0.0.1:9"],
+                          capture_output=True, text=True, timeout=10)
+    assert proc.returncode == 1
+    assert "refus" in proc.stderr
+    if entry["field"]:
+        assert f"field {entry['field']}" in proc.stderr
+    if entry["laser"] is not None:
+        assert f"laser {entry['laser']}" in proc.stderr
+
+
+def test_usage_errors_exit_2():
+    import subprocess
+    exe = str(binary("beamcald"))
+    for args in ([], ["--table", "x"], ["--table", "x", "--forward", "nonsense"],
+                 ["--table", "x", "--forward", "127.0.0.1:1", "--speed", "2"]):
+        proc = subprocess.run([exe] + args, capture_output=True, text=True, timeout=10)
+        assert proc.returncode == 2, args
+        assert "beamcald:" in proc.stderr
+    assert subprocess.run([exe, "--help"], capture_output=True, timeout=10).returncode == 0
+
+
+def test_missing_rotation_steps_are_counted_as_gaps():
+    """Packets of a spinning head with every 10th packet missing: rotation gaps counted."""
+    from beamcal.packets import encode_packets
+    n = 200
+    k = np.array([i for i in range(n) if i % 10 != 5])
+    rot0 = (k * 104) % 36000
+    rotation = (rot0[:, None] + (np.arange(12) // 2) * 17) % 36000
+    rng = np.random.default_rng(1)
+    ranges = rng.integers(500, 20000, size=(len(k), 12, 32))
+    payloads = encode_packets(ranges, np.zeros_like(ranges), rotation, k * 288)
+    sink = Sink()
+    d = Daemon(TABLES / "identity.bcal", sink.addr)
+    d.send([p.tobytes() for p in payloads], gap_s=0.0003)
+    sink.drain()
+    rc, stats, err, _ = d.stop()
+    sink.close()
+    assert rc == 0, err
+    assert stats["rotation_gaps"] == 19  # the gap at packet 5 comes before 8 steps were learnt
+    assert stats["missing_packets"] == 19
