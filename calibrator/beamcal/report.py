@@ -68,15 +68,17 @@ def parse_parameter_names(names) -> list:
     return out
 
 
-def correlation_table(names, correlation: np.ndarray) -> dict:
+def correlation_table(names, correlation: np.ndarray, free=None) -> dict:
     """Table 5 of the paper: mean |ρ| per parameter-type pair — pose–pose within one station,
     laser–laser within one laser, pose–laser over all stations and lasers. Returns
-    {"order": [...], "mean_abs": 12×12 list (NaN where no pair), "pairs": n per cell}."""
+    {"order": [...], "mean_abs": 12×12 list (NaN where no pair), "pairs": n per cell}.
+    ``free``: bool per row, False for parameters held fixed by the datum (they are left out)."""
     parsed = parse_parameter_names(names)
+    free = np.ones(len(parsed), bool) if free is None else np.asarray(free, bool)
     order = POSE_ORDER + LASER_ORDER
     index = {}  # (kind, param) -> {entity: row}
     for row, (kind, entity, param) in enumerate(parsed):
-        if kind is not None:
+        if kind is not None and free[row]:
             index.setdefault((kind, param), {})[entity] = row
     kind_of = {p: "scan" for p in POSE_ORDER} | {p: "laser" for p in LASER_ORDER}
     k = len(order)
@@ -125,7 +127,8 @@ def corrections_table(result: AdjustmentResult, initial_table: CalibrationTable,
     parsed = parse_parameter_names(result.parameter_names)
     sig = {}
     for row, (kind, entity, param) in enumerate(parsed):
-        sig.setdefault((kind, param), {})[entity] = sigma[row]
+        if sigma[row] > 0:          # σ = 0: held fixed by the datum
+            sig.setdefault((kind, param), {})[entity] = sigma[row]
     rows = []
     poses0 = np.asarray(initial_poses, dtype=np.float64)
     poses1 = np.asarray(result.poses, dtype=np.float64)
@@ -150,11 +153,12 @@ def _correction_row(param, delta, sigmas: dict) -> dict:
             "estimated": int(len(s)), "count": int(len(delta))}
 
 
-def laser_pair_correlations(names, correlation: np.ndarray, pa: str, pb: str, laser_count: int):
+def laser_pair_correlations(names, correlation: np.ndarray, pa: str, pb: str, laser_count: int, free=None):
     """(laser_count,) ρ between parameters pa and pb of the same laser (NaN where one is fixed)."""
     parsed = parse_parameter_names(names)
-    ia = {e: r for r, (k, e, p) in enumerate(parsed) if k == "laser" and p == pa}
-    ib = {e: r for r, (k, e, p) in enumerate(parsed) if k == "laser" and p == pb}
+    free = np.ones(len(parsed), bool) if free is None else np.asarray(free, bool)
+    ia = {e: r for r, (k, e, p) in enumerate(parsed) if k == "laser" and p == pa and free[r]}
+    ib = {e: r for r, (k, e, p) in enumerate(parsed) if k == "laser" and p == pb and free[r]}
     out = np.full(laser_count, np.nan)
     for e in set(ia) & set(ib):
         if 0 <= e < laser_count:
@@ -285,9 +289,9 @@ def _per_laser_std(laser, values, laser_count):
 def _mean_vs_delta(path, delta_deg, mean_abs_m):
     fig = Figure(figsize=(8, 4.5), layout="constrained")
     ax = fig.add_subplot(1, 1, 1)
-    ax.plot(delta_deg, mean_abs_m, "o", color="tab:blue", label="laser")
+    ax.plot(delta_deg, np.asarray(mean_abs_m) * 1e3, "o", color="tab:blue", label="laser")
     ax.set_xlabel("laser vertical angle δ [deg]")
-    ax.set_ylabel("|mean range residual| [m]")
+    ax.set_ylabel("|mean range residual| [mm]")
     ax.set_title("Fig. 8 — magnitude of mean range residual vs laser vertical angle")
     ax.set_ylim(bottom=0)
     ax.legend(loc="upper right", fontsize=8)
@@ -373,7 +377,8 @@ def build_summary(observations: Observations, result: AdjustmentResult,
     laser_std = _per_laser_std(laser[ok7], rr[ok7], laser_count)
     names = list(result.parameter_names)
     corr = np.asarray(result.correlation, dtype=np.float64)
-    t5 = correlation_table(names, corr) if len(names) else None
+    free = np.diag(np.asarray(result.covariance, dtype=np.float64)) > 0 if len(names) else None
+    t5 = correlation_table(names, corr, free) if len(names) else None
     top_pairs = []
     if t5 is not None:
         nl = len(POSE_ORDER)
@@ -465,7 +470,8 @@ def write_report(out_dir, observations: Observations, result: AdjustmentResult,
             if kind == "laser" and 0 <= entity < laser_count:
                 sigmas.setdefault(param, np.full(laser_count, np.nan))[entity] = sigma[row]
         curves = [(f"{SHORT[a]}–{SHORT[b]}",
-                   laser_pair_correlations(result.parameter_names, result.correlation, a, b, laser_count))
+                   laser_pair_correlations(result.parameter_names, result.correlation, a, b, laser_count,
+                                           np.diag(np.asarray(result.covariance)) > 0))
                   for a, b in (("vert_correction_rad", "vert_offset_m"),
                                ("rot_correction_rad", "horiz_offset_m"),
                                ("dist_offset_m", "dist_scale"))]

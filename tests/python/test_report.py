@@ -20,11 +20,16 @@ REQUIRED = ("misclosure_rmse_before_m", "misclosure_rmse_after_m", "variance_fac
 
 @pytest.fixture(scope="module")
 def written(tmp_path_factory):
-    obs, result, factory, poses0 = synthetic(n_points=30000)
+    obs, result, factory, poses0 = synthetic(n_points=8000)
     # one strong, known correlation between two laser parameters of laser 5
     names = result.parameter_names
     a, b = names.index("laser5.vert_correction_rad"), names.index("laser5.vert_offset_m")
     result.correlation[a, b] = result.correlation[b, a] = -0.97
+    # laser 0's β held fixed by the datum: zero variance, must not enter Table 5 / 6 averages
+    f = names.index("laser0.rot_correction_rad")
+    result.covariance[f, :] = result.covariance[:, f] = 0.0
+    result.correlation[f, :] = result.correlation[:, f] = 0.0
+    result.correlation[f, f] = 1.0
     out = tmp_path_factory.mktemp("report")
     summary = report.write_report(out, obs, result, factory, poses0, meta={"inputs": ["x.yaml"]},
                                   truth={"point_error_rms_calibrated_m": 0.0015})
@@ -91,6 +96,9 @@ def test_table6_corrections_against_the_tables(written):
     names = result.parameter_names
     sig = [math.sqrt(result.covariance[i, i]) for i, n in enumerate(names) if n.endswith(".dist_offset_m")]
     assert rows["dist_offset_m"]["mean_sigma"] == pytest.approx(np.mean(sig))
+    assert rows["rot_correction_rad"]["estimated"] == 63 and rows["dist_offset_m"]["estimated"] == 64
+    sig_beta = [math.sqrt(result.covariance[i, i]) for i, n in enumerate(names) if n.endswith(".rot_correction_rad")]
+    assert rows["rot_correction_rad"]["mean_sigma"] == pytest.approx(np.degrees(np.sum(sig_beta) / 63))
     x = result.poses[:, 3] - poses0[:, 3]
     assert rows["x_m"]["max"] == pytest.approx(x.max())
     assert rows["x_m"]["estimated"] == len(obs.scans) - 1      # scan 0 is the datum
@@ -114,6 +122,8 @@ def test_correlation_table_averages_as_the_paper():
     put("scan1.x_m", "laser0.vert_correction_rad", 0.4)
     put("scan2.x_m", "laser1.vert_correction_rad", -0.2)
     t = report.correlation_table(names, rho)
+    fixed = report.correlation_table(names, rho, free=[n != "laser1.vert_offset_m" for n in names])
+    assert fixed["mean_abs"][6, 10] == pytest.approx(0.9)      # δ–V of laser 0 only
     order = t["order"]
     cell = lambda a, b: t["mean_abs"][order.index(a), order.index(b)]  # noqa: E731
     assert cell("x_m", "y_m") == pytest.approx(0.3)
