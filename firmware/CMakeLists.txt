@@ -52,6 +52,10 @@ if(EXISTS ${BEAMCAL_APPS}/beamcal-replay.c)
   target_link_libraries(beamcal-replay PRIVATE beamcal)
 endif()
 
+# CAN status frames of the C encoder as candump lines (tests/python/test_can_dbc.py)
+add_executable(beamcal-can-dump ${BEAMCAL_APPS}/beamcal-can-dump.c)
+target_link_libraries(beamcal-can-dump PRIVATE beamcal)
+
 if(BEAMCAL_FUZZ)
   if(NOT CMAKE_C_COMPILER_ID MATCHES "Clang")
     message(FATAL_ERROR "BEAMCAL_FUZZ=ON needs clang (libFuzzer)")
