@@ -52,8 +52,8 @@ TABLE6_CORRECTIONS = {
 
 #: station positions as fractions of the courtyard half-size (x east, y north); the first
 #: ``station_count`` are used
-STATION_LAYOUT = (("A", -0.35, -0.20), ("B", 0.30, 0.25), ("C", 0.25, -0.35), ("D", -0.30, 0.35),
-                  ("E", 0.0, 0.0), ("F", -0.5, 0.5))
+STATION_LAYOUT = (("A", -0.50, -0.30), ("B", 0.45, 0.40), ("C", 0.40, -0.45), ("D", -0.40, 0.45),
+                  ("E", 0.0, 0.0), ("F", -0.15, 0.60))
 
 
 def _default_factory_path() -> str:
@@ -91,7 +91,7 @@ class SimulationConfig:
     range_sigma_growth: float = 1.0        # 0 = constant σ
     encoder_sigma_rad: float = float(np.deg2rad(0.026))
     dropout: float = 0.0                   # probability that a hit gives no return
-    baseline_sigma_m: float = 0.002        # taped distance between stations
+    baseline_sigma_m: float = 0.001        # total-station distance between the stations
     min_plane_points: int = 30             # a plane keeps its labels if it has at least this
     min_plane_scans: int = 2               # many points in at least this many scans
     factory_path: str = dataclasses.field(default_factory=_default_factory_path)

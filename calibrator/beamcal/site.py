@@ -2,8 +2,10 @@
 
 The site imitates Figure 3 of Glennie & Lichti (2010): a square courtyard enclosed by four
 identical buildings placed pinwheel-fashion (each one rotated by 90° about the courtyard centre,
-leaving a gap at one end of every side, closed further out by the next building's facade), facades with a regular grid of recessed windows and an
-entrance recess, a wood fence across two of the gaps, and the (slightly sloping) ground.
+leaving a gap at one end of every side, closed further out by the next building's facade). Each
+facade has a regular grid of recessed windows, two entrance recesses (back wall, side walls,
+ceiling) and a steep mansard roof above it; a wood fence of boards with narrow gaps, turned 20°,
+crosses two of the gaps; the ground slopes slightly.
 
 Site frame: x east, y north, z up, origin at the courtyard centre on the ground. Every *patch* is a
 bounded piece of a plane (a rectangle or a polygon, optionally with rectangular holes or a regular
@@ -40,6 +42,9 @@ class SiteConfig:
     recess_height_m: float = 3.5
     fence_height_m: float = 1.8
     fence_setback_m: float = 4.0        # fence across the gap, this far behind the facade line
+    fence_angle_deg: float = 20.0       # fence turned from the facade direction
+    roof_pitch_deg: float = 60.0        # mansard roof above each facade
+    roof_height_m: float = 2.5          # 0 = flat roof (no roof plane)
     fence_board_m: float = 0.14
     fence_gap_m: float = 0.02
     ground_slope: tuple = (0.004, -0.003)   # dz/dx, dz/dy of the ground plane
@@ -279,7 +284,17 @@ def build_site(config: Optional[SiteConfig] = None) -> Site:
             slits = (cfg.fence_board_m, pitch, cfg.fence_gap_m, int(gap_len / pitch) - 1,
                      -1.0, 10.0, cfg.fence_height_m + 2.0, 1)
             yf = half + cfg.fence_setback_m
-            add_plane(f"{label}.fence", [_rect(f"{label}.fence", at(xe, yf, zb), east, up,
-                                               gap_len, cfg.fence_height_m - zb, -1,
+            a = np.deg2rad(cfg.fence_angle_deg)
+            along = np.cos(a) * east + np.sin(a) * north
+            add_plane(f"{label}.fence", [_rect(f"{label}.fence", at(xe, yf, zb), along, up,
+                                               gap_len / np.cos(a), cfg.fence_height_m - zb, -1,
                                                material="wood", grid=slits)])
+        # steep (mansard) roof above the facade, facing the courtyard and the sky:
+        # n = east × (cos p·north + sin p·up) = −sin p·north + cos p·up
+        if cfg.roof_height_m > 0:
+            p = np.deg2rad(cfg.roof_pitch_deg)
+            add_plane(f"{label}.roof", [_rect(f"{label}.roof", at(x0, half, height), east,
+                                              np.cos(p) * north + np.sin(p) * up, facade_len,
+                                              cfg.roof_height_m / np.sin(p), -1,
+                                              material="concrete")])
     return Site(patches, np.array(planes), names, config=cfg)

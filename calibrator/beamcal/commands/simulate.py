@@ -46,6 +46,9 @@ def configure(parser) -> None:
                         help="σ·max(1, cos 65°/cos α)^P beyond the knee (default 1, 0 = constant)")
     parser.add_argument("--encoder-sigma", type=float, metavar="DEG",
                         help="encoder angle noise σ [deg] (0.026)")
+    parser.add_argument("--baseline-sigma", type=float, metavar="M",
+                        help="σ of the measured distance between stations [m] (0.001); the "
+                             "scale of the calibration is only as good as σ/distance")
     parser.add_argument("--factory", metavar="FILE",
                         help="factory table to start from (.yaml/.xml/.bcal; default the "
                              "HDL-64E S2.1 table 64e_s2.1-sztaki.yaml)")
@@ -81,7 +84,8 @@ def build_config(args):
             ("--max-range", args.max_range, "max_range_m", False),
             ("--revolutions", args.revolutions, "revolutions", False),
             ("--range-sigma", args.range_sigma, "range_sigma_m", True),
-            ("--range-sigma-growth", args.range_sigma_growth, "range_sigma_growth", True)):
+            ("--range-sigma-growth", args.range_sigma_growth, "range_sigma_growth", True),
+            ("--baseline-sigma", args.baseline_sigma, "baseline_sigma_m", False)):
         _positive(option, value, zero_ok)
         if value is not None:
             changes[field] = float(value)
