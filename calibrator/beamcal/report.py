@@ -559,6 +559,9 @@ Created {e(s['created_utc'])}.</p>"""]
         if key in meta:
             key_rows.append([label, e(json.dumps(meta[key]) if not isinstance(meta[key], str) else meta[key])])
     parts.append("<h2>Summary</h2>" + _table(["", "value"], key_rows))
+    if meta.get("warnings"):
+        parts.append('<p class="bad">Warnings:</p><ul>' + "".join(f"<li>{e(w)}</li>" for w in meta["warnings"])
+                     + "</ul>")
     truth = s.get("truth")
     if truth:
         parts.append("<h2>Versus truth (simulated site)</h2><p>Point error: RMS 3-D difference between the "

@@ -183,6 +183,9 @@ def run(args) -> int:
         top = max_abs_correlation(result.parameter_names, result.correlation)
         progress.line(f"  {len(result.parameter_names)} laser and pose parameters, largest |ρ| "
                       f"{top['value']:.3f} ({' / '.join(top['parameters'])}); median σ {np.median(sigma):.3g}")
+    warnings = _weak_geometry(obs, result, poses0)
+    for line in warnings:
+        progress.line(f"  warning: {line}")
 
     truth = _versus_truth(job_manifest, job, factory, result, progress) if job_manifest.truth_path else None
     meta = {"inputs": [str(p) for p in args.inputs], "factory": str(args.factory),
@@ -195,7 +198,8 @@ def run(args) -> int:
             "scan_loads": [dataclasses.asdict(load) for load in job.loads],
             "registration_rms_m": [float(x) for x in rms],
             "plane_ids": [int(x) for x in job.plane_ids],
-            "dropped_planes": [{"plane": k, "reason": r} for k, r in dropped]}
+            "dropped_planes": [{"plane": k, "reason": r} for k, r in dropped],
+            "warnings": warnings}
 
     if not result.converged:
         progress.stage(5, total, "table NOT written: the adjustment did not converge")
@@ -264,6 +268,41 @@ def _drop_weak_planes(adjustment, obs, plane_ids, planes, table, poses, max_inci
     obs = obs.subset(labelled)
     obs.plane = new_index[obs.plane]
     return obs, np.asarray(plane_ids)[keep], planes[keep], dropped
+
+
+#: σ above which an estimate is reported as weakly determined (a near-singular network)
+WEAK_SIGMA = {"dist_scale": 1e-3, "dist_offset_m": 0.02, "vert_correction_rad": math.radians(0.05),
+              "rot_correction_rad": math.radians(0.05), "horiz_offset_m": 0.02, "vert_offset_m": 0.02,
+              "x_m": 0.05, "y_m": 0.05, "z_m": 0.05, "omega_rad": math.radians(0.1),
+              "phi_rad": math.radians(0.1), "kappa_rad": math.radians(0.1)}
+MAX_POSE_SHIFT_M = 0.5
+MAX_POSE_TURN_DEG = 2.0
+
+
+def _weak_geometry(obs, result, poses0) -> list:
+    """Warnings for a converged but weakly determined solution: large σ, or a scan that moved far
+    from its plane registration (a direction its usable planes do not fix)."""
+    from ..report import parse_parameter_names
+    out = []
+    sigma = np.sqrt(np.clip(np.diag(np.asarray(result.covariance, dtype=np.float64)), 0, None))
+    worst = {}
+    for row, (kind, entity, param) in enumerate(parse_parameter_names(result.parameter_names)):
+        limit = WEAK_SIGMA.get(param)
+        if kind and limit and sigma[row] > limit and sigma[row] / limit > worst.get((kind, param), (0, 0))[0]:
+            worst[(kind, param)] = (sigma[row] / limit, entity, sigma[row])
+    for (kind, param), (_, entity, value) in sorted(worst.items()):
+        name = obs.scans[entity].name if kind == "scan" and entity < len(obs.scans) else f"{kind} {entity}"
+        shown = f"{math.degrees(value):.3g}°" if param.endswith("_rad") else f"{value:.3g}"
+        count = sum(1 for r, (k, e, p) in enumerate(parse_parameter_names(result.parameter_names))
+                    if k == kind and p == param and sigma[r] > WEAK_SIGMA[param])
+        out.append(f"{param} weakly determined: σ up to {shown} ({name}; {count} {kind}(s) above "
+                   f"{WEAK_SIGMA[param]:.3g}{' rad' if param.endswith('_rad') else ''})")
+    shift = np.linalg.norm(result.poses[:, 3:] - poses0[:, 3:], axis=1)
+    turn = np.degrees(np.abs((result.poses[:, :3] - poses0[:, :3] + np.pi) % (2 * np.pi) - np.pi)).max(axis=1)
+    for j in np.flatnonzero((shift > MAX_POSE_SHIFT_M) | (turn > MAX_POSE_TURN_DEG)):
+        out.append(f"scan {obs.scans[j].name} moved {shift[j]:.2f} m / {turn[j]:.2f}° from its plane registration: "
+                   "its usable planes may not fix its pose (check the incidence limit and its labels)")
+    return out
 
 
 def _label_planes(message: str, plane_ids) -> str:
