@@ -3,8 +3,10 @@
 
 beamcal's additions to the vendor formats (ignored by other readers):
 - YAML: per-laser ``dist_scale`` (s, default 1.0) and top-level ``model: eq1 | factory_two_point``.
-- db.xml: per-laser ``<distScale_>`` and top-level ``<beamcalModel_>``, written only when they
-  carry information (s ≠ 1, or a model the default rule below would not give).
+- db.xml: per-laser ``<distScale_>`` (written when some s ≠ 1), per-laser ``<beamcalTwoPoint_>0``
+  (two-point terms present but not to be used) and top-level ``<beamcalModel_>``
+  (always written by beamcal; it also marks the file as written by beamcal in the right units,
+  so the unit-signature checks below are skipped for it, the limits are not).
 
 Default model when a file does not name one: ``eq1`` if any s ≠ 1 (a factory table has s = 1);
 otherwise ``factory_two_point`` if any laser has two-point terms, else ``eq1`` (with s = 1 and
@@ -223,7 +225,9 @@ def read_dbxml(path) -> CalibrationTable:
                 raise CalibrationFileError(f"{path}: laser {i}: {tag} missing")
         focal[i] = [_number(path, px.findtext("focalDistance_") or 0, "focalDistance_", i),
                     _number(path, px.findtext("focalSlope_") or 0, "focalSlope_", i)]
-    _check_dbxml_units(path, raw)
+    written_by_beamcal = db.find("beamcalModel_") is not None
+    if not written_by_beamcal:
+        _check_dbxml_units(path, raw)
 
     def per_laser(tag, default, dtype):
         items = db.findall(f"{tag}/item")
@@ -237,6 +241,9 @@ def read_dbxml(path) -> CalibrationTable:
              "max_intensity": per_laser("maxIntensity_", 255, int)}
     values = {field: raw[tag] * factor for tag, field, factor in _XML_FIELDS}
     two_point = (values["dist_correction_x_m"] != 0) & (values["dist_correction_y_m"] != 0)
+    for px, i in zip(pxs, ids):
+        if (px.findtext("beamcalTwoPoint_") or "").strip() == "0":
+            two_point[i] = False
     model = (db.findtext("beamcalModel_") or "").strip() or _default_model(values["dist_scale"], two_point)
     if model not in MODELS:
         raise CalibrationFileError(f"{path}: beamcalModel_ = {model!r} (expected one of {', '.join(MODELS)})")
@@ -272,8 +279,7 @@ def write_dbxml(table: CalibrationTable, path) -> None:
     root = ET.Element("boost_serialization", signature="serialization::archive", version="4")
     db = ET.SubElement(root, "DB", class_id="0", tracking_level="1", version="0", object_id="_0")
     ET.SubElement(db, "distLSB_").text = "0.2"
-    if table.model != _default_model(table.dist_scale, table.two_point):
-        ET.SubElement(db, "beamcalModel_").text = table.model
+    ET.SubElement(db, "beamcalModel_").text = table.model
 
     def per_laser(tag, values):
         node = ET.SubElement(db, tag)
@@ -302,6 +308,8 @@ def write_dbxml(table: CalibrationTable, path) -> None:
             ET.SubElement(px, tag).text = repr(value / factor)
         ET.SubElement(px, "focalDistance_").text = repr(float(extra["focal_distance_m"][i]) * 100.0)
         ET.SubElement(px, "focalSlope_").text = repr(float(extra["focal_slope"][i]))
+        if not table.two_point[i] and table.dist_correction_x_m[i] != 0 and table.dist_correction_y_m[i] != 0:
+            ET.SubElement(px, "beamcalTwoPoint_").text = "0"
     ET.indent(root, space="\t")
     text = ('<?xml version="1.0" encoding="UTF-8" standalone="yes" ?>\n<!DOCTYPE boost_serialization>\n'
             + ET.tostring(root, encoding="unicode") + "\n")
