@@ -23,6 +23,7 @@ import time
 from typing import Callable, Optional
 
 import numpy as np
+import scipy.sparse as sp
 
 from . import datum as datum_mod
 from . import jacobians as jac
@@ -34,6 +35,11 @@ __all__ = ["AdjustmentOptions", "AdjustmentError", "adjust", "initial_planes_fro
            "incidence_angles", "site_points"]
 
 NG = 15  # columns per point: 6 laser, 6 pose, 3 plane (tangent a, b and d)
+#: a-priori σ (σ0 = 1) above which a parameter counts as not determined by the network
+WEAK_SIGMA = {"dist_scale": 0.01, "dist_offset_m": 0.1, "vert_correction_rad": math.radians(0.5),
+              "rot_correction_rad": math.radians(0.5), "horiz_offset_m": 0.1, "vert_offset_m": 0.1,
+              "omega_rad": math.radians(0.5), "phi_rad": math.radians(0.5), "kappa_rad": math.radians(0.5),
+              "x_m": 0.1, "y_m": 0.1, "z_m": 0.1}
 
 
 @dataclasses.dataclass
@@ -42,8 +48,13 @@ class AdjustmentOptions:
     encoder_sigma_rad: float = math.radians(0.026)
     datum: str = "minimal"                 # "minimal" | "paper"
     datum_laser: Optional[int] = None      # laser whose β, V (paper: δ, β, H, V) are fixed; None = first used
-    max_incidence_deg: Optional[float] = 65.0   # reject points above; None = keep all
-    incidence_weighting: bool = False      # range σ / cos(incidence) instead of (or with) rejection
+    # Incidence: by default every point is kept and the range σ grows as 1/cos α beyond the 65°
+    # knee (the paper's finding). Rejecting > 65° (max_incidence_deg=65) drops most ground points
+    # of level scans, which can leave their height undetermined (caught by the weak-parameter check).
+    max_incidence_deg: Optional[float] = None   # reject points above; None = keep all
+    incidence_weighting: bool = True       # range σ·max(1, cos(knee)/cos α)
+    incidence_knee_deg: float = 65.0
+    weak_parameter_check: bool = True      # refuse parameters the network cannot determine (WEAK_SIGMA)
     robust: Optional[str] = None           # None | "huber"
     huber_k: float = 2.0                   # in robust σ units (MAD of the normalised misclosures)
     estimate_variance_components: bool = False
@@ -53,7 +64,7 @@ class AdjustmentOptions:
     min_points_per_plane: int = 20
     min_points_per_scan: int = 100
     raise_on_nonconvergence: bool = True
-    chunk_points: int = 131072
+    chunk_points: int = 262144
     progress: Optional[Callable[[str], None]] = None
 
 
@@ -263,13 +274,19 @@ class _Solver:
             self.w[sl], self.W[sl], self.b[sl], self.c_r[sl] = w, W, b, qr / qq
             seg = np.flatnonzero(np.r_[True, gid[1:] != gid[:-1]])
             ids = gid[seg]
+            # per-group sums Σ W·y·yᵀ as sparse (group × point) products: much faster than reduceat
+            nn = len(gid)
+            cols = np.arange(nn)
+            indptr = np.r_[seg, nn]
             yw = y * W[:, None]
-            outer = np.einsum("ni,nj->nij", yw, y)
-            m[ids] += np.add.reduceat(outer, seg, axis=0)
-            rhs[ids] += np.add.reduceat(yw * w[:, None], seg, axis=0)
-            if with_components:
-                outer *= self.c_r[sl][:, None, None]
-                mr[ids] += np.add.reduceat(outer, seg, axis=0)
+            for k in range(9):
+                e = sp.csr_matrix((yw[:, k], cols, indptr), shape=(len(seg), nn))
+                m[ids, k] += e @ y
+                if with_components:
+                    e.data *= self.c_r[sl]
+                    mr[ids, k] += e @ y
+            e = sp.csr_matrix((W * w, cols, indptr), shape=(len(seg), nn))
+            rhs[ids] += e @ y
         tt = np.transpose(self.T, (0, 2, 1))
         m = tt @ m @ self.T
         rhs = np.einsum("gji,gj->gi", self.T, rhs)
@@ -329,6 +346,27 @@ class _Solver:
         c[0, 6 * self.datum.mean_scale_lasers] = 1.0
         rhs = np.array([self.datum.mean_scale_value - self.params[self.datum.mean_scale_lasers, 0].sum()])
         return c, rhs
+
+
+def _check_weak(sig, fidx, names, obs, opt):
+    limit = np.array([WEAK_SIGMA[names[i].split(".", 1)[1]] for i in fidx])
+    bad = np.flatnonzero(sig > limit)
+    if not len(bad):
+        return
+    worst = bad[np.argsort(-(sig[bad] / limit[bad]))][:4]
+    parts = []
+    for k in worst:
+        who, what = names[fidx[k]].split(".", 1)
+        if who.startswith("scan"):
+            who = _scan_name(obs, int(who[4:]))
+        else:
+            who = f"laser {who[5:]}"
+        parts.append(f"{who} {what} (σ = {sig[k]:.3g} for σ0 = 1, limit {limit[k]:.3g})")
+    hint = (" With incidence rejection > %g° most ground points of level scans are dropped;"
+            " try keeping them (max_incidence_deg=None, incidence_weighting)." % opt.max_incidence_deg
+            if opt.max_incidence_deg is not None else "")
+    raise AdjustmentError(f"the network does not determine {len(bad)} parameter(s): " + "; ".join(parts)
+                          + ". The scans need points on more (and differently oriented) planes." + hint)
 
 
 def _reduce(nxx, nxp, npp, bx, bp, P, active_planes):
@@ -411,7 +449,8 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
     used = labelled & ~rejected
     rvf = np.ones(n_obs)
     if opt.incidence_weighting:
-        rvf = 1.0 / np.maximum(np.cos(np.nan_to_num(inc0)), 0.2) ** 2
+        knee = math.cos(math.radians(opt.incidence_knee_deg))
+        rvf = np.maximum(1.0, knee / np.maximum(np.cos(np.nan_to_num(inc0)), 1e-3)) ** 2
     _check_structure(obs, labelled, used, n_planes, opt, rejected)
     active_planes = np.bincount(obs.plane[used], minlength=n_planes) > 0
     laser_active = np.bincount(obs.laser[used], minlength=n_lasers) > 0
@@ -478,6 +517,7 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
             pats = datum_mod.defect_patterns(solver.params, solver.poses)
             check = datum_mod.null_space(nred, free & active_x, names, pats,
                                          None if cmat is None else cmat)
+            counts["smallest_scaled_eigenvalues"] = check.eigenvalues[:5].tolist()
             if check.vectors.shape[1]:
                 raise AdjustmentError(f"the datum ({opt.datum}) leaves the network singular: "
                                       + "; ".join(check.descriptions))
@@ -509,6 +549,8 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
         if not np.isfinite(omega):
             raise AdjustmentError(f"iteration {it}: the adjustment diverged (non-finite residuals)")
         sig = np.sqrt(np.maximum(np.diag(qxx_full)[fidx], 1e-300))
+        if opt.weak_parameter_check:
+            _check_weak(sig, fidx, names, obs, opt)
         step_sigma = float(np.max(np.abs(dx[fidx]) / sig)) if nf else 0.0
         # update the unknowns
         solver.params += dx[:6 * n_lasers].reshape(n_lasers, 6)

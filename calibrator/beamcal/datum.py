@@ -103,9 +103,14 @@ def build_datum(kind: str, observations, laser_params: np.ndarray, laser_active:
     if kind == "minimal":
         fixed[6 * ref + 3] = fixed[6 * ref + 5] = True
         datum = Datum(kind, "", fixed, info=info, notes=notes)
-        stations = {}
+        # a station's position is that of its level scans (tilted ones turn about a hinge below
+        # the origin); without level scans, the mean of all its scans
+        stations, level = {}, {}
         for j, s in enumerate(observations.scans):
             stations.setdefault(s.station or s.name, []).append(j)
+            if abs(s.tilt_deg) < 1e-9:
+                level.setdefault(s.station or s.name, []).append(j)
+        stations = {k: level.get(k, v) for k, v in stations.items()}
         for b in observations.baselines:
             for st in (b.station_a, b.station_b):
                 if st not in stations:
