@@ -5,7 +5,7 @@ JOBS ?= 2
 CMAKE_COMMON := -G Ninja -Wno-dev
 DEMO_OUT ?= out/demo
 
-.PHONY: all setup build build-release build-sanitize build-gcc test test-c test-python demo fuzz bench clean protocol
+.PHONY: all setup build build-release build-sanitize build-gcc test test-c test-python demo fuzz test-fuzz bench clean protocol
 
 all: build
 
@@ -41,13 +41,17 @@ test-c: build-release build-sanitize build-gcc
 test-python: build-release
 	BEAMCAL_BUILD=$(CURDIR)/build $(PY) -m pytest -q tests/python
 
-test: test-c test-python
+test: test-c test-python test-fuzz
 
 demo: build-release
 	@tools/demo.sh $(DEMO_OUT)
 
 fuzz: setup
 	@tools/fuzz.sh $(FUZZ_SECONDS)
+
+# a few seconds per libFuzzer harness (part of make test)
+test-fuzz: setup
+	@tools/fuzz.sh --short
 
 bench: build-release
 	build/bin/beamcal-bench kernel
