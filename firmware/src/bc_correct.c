@@ -8,6 +8,13 @@
  * The encoder angle epsilon is NOT computed here (bc_packet.c owns it, bit-exact binary32). */
 #include "beamcal/bc_correct.h"
 
+/* The kernel's float32 arithmetic need not be bit-exact (tested to <= 0.1 mm against float64):
+ * let clang fuse multiply-adds here, also across statements even though the project builds with -ffp-contract=off for
+ * the encoder angle in bc_packet.c. gcc keeps them separate. */
+#ifdef __clang__
+#pragma clang fp contract(fast)
+#endif
+
 #include <math.h>
 #include <string.h>
 
@@ -17,8 +24,14 @@
 #define BC_NCOLUMN (BC_NSLOT / BC_NLASER)
 #define BC_PI 3.14159265358979323846
 
+#if defined(__GNUC__)
+#define BC_NOINLINE __attribute__((noinline))
+#else
+#define BC_NOINLINE
+#endif
+
 #if defined(__clang__)
-#define BC_VECTORIZE _Pragma("clang loop vectorize(enable) interleave(enable)")
+#define BC_VECTORIZE _Pragma("clang loop vectorize(enable) vectorize_width(16) interleave(enable)")
 #elif defined(__GNUC__)
 #define BC_VECTORIZE _Pragma("GCC ivdep")
 #else
@@ -26,12 +39,18 @@
 #endif
 
 struct bc_kernel {
-    _Alignas(64) float cos_eps[BC_PKT_ROTATION_UNITS_PER_REV];
-    _Alignas(64) float sin_eps[BC_PKT_ROTATION_UNITS_PER_REV];
+    /* cos and sin of the encoder grid a * 0.01 deg, float32 (computed in double, rounded),
+     * interleaved as the bits cos | sin << 32: one 64-bit gather fetches both, half the
+     * gathered elements of two float tables (1.4-1.5 vs 0.9-1.0 Gpts/s for eq1 on Zen 4). */
+    _Alignas(64) uint64_t cos_sin_eps[BC_PKT_ROTATION_UNITS_PER_REV];
     _Alignas(64) float cos_d[BC_NLASER];
     _Alignas(64) float sin_d[BC_NLASER];
     _Alignas(64) float cos_b[BC_NLASER];
     _Alignas(64) float sin_b[BC_NLASER];
+    _Alignas(64) float cd_cb[BC_NLASER];       /* cos(delta) cos(beta) */
+    _Alignas(64) float cd_sb[BC_NLASER];       /* cos(delta) sin(beta) */
+    _Alignas(64) float h_sb[BC_NLASER];        /* H sin(beta) */
+    _Alignas(64) float h_cb[BC_NLASER];        /* H cos(beta) */
     _Alignas(64) float range_scale[BC_NLASER]; /* s * 0.002 m */
     _Alignas(64) float dist_m[BC_NLASER];      /* D */
     _Alignas(64) float horiz_m[BC_NLASER];     /* H */
@@ -71,8 +90,11 @@ bc_status bc_kernel_init(void *memory, const bc_table *table, bc_kernel **kernel
     memset(k, 0, sizeof *k);
     for (unsigned a = 0; a < BC_PKT_ROTATION_UNITS_PER_REV; a++) {
         const double rad = (double)a * (BC_PI / 18000.0);
-        k->cos_eps[a] = (float)cos(rad);
-        k->sin_eps[a] = (float)sin(rad);
+        const float c = (float)cos(rad), sn = (float)sin(rad);
+        uint32_t cb32, sb32;
+        memcpy(&cb32, &c, 4);
+        memcpy(&sb32, &sn, 4);
+        k->cos_sin_eps[a] = (uint64_t)cb32 | ((uint64_t)sb32 << 32);
     }
     /* two-point region R < 25.04 m with R = raw * 0.002 in float64, as the reference does it */
     uint32_t near_raw = 0;
@@ -89,6 +111,12 @@ bc_status bc_kernel_init(void *memory, const bc_table *table, bc_kernel **kernel
         k->sin_d[l] = (float)sin(table->vert_correction_rad[l]);
         k->cos_b[l] = (float)cos(table->rot_correction_rad[l]);
         k->sin_b[l] = (float)sin(table->rot_correction_rad[l]);
+        const double cd = cos(table->vert_correction_rad[l]);
+        const double cb = cos(table->rot_correction_rad[l]), sb = sin(table->rot_correction_rad[l]);
+        k->cd_cb[l] = (float)(cd * cb);
+        k->cd_sb[l] = (float)(cd * sb);
+        k->h_sb[l] = (float)(table->horiz_offset_m[l] * sb);
+        k->h_cb[l] = (float)(table->horiz_offset_m[l] * cb);
         k->range_scale[l] = (float)(s * BC_PKT_DISTANCE_UNIT_M);
         k->dist_m[l] = (float)table->dist_offset_m[l];
         k->horiz_m[l] = (float)table->horiz_offset_m[l];
@@ -106,39 +134,53 @@ bc_status bc_kernel_init(void *memory, const bc_table *table, bc_kernel **kernel
     return BC_OK;
 }
 
-/* Eq. (1) for the 64 lasers of one firing column. */
-static void bc_kernel_loop_eq1(const bc_kernel *restrict k, const uint16_t *restrict range_raw,
-                               const uint16_t *restrict azimuth, float *restrict x,
-                               float *restrict y, float *restrict z)
+/* Eq. (1) for the 64 lasers of one firing column. Not inlined on purpose: with the table as an
+ * opaque argument clang gathers with 32-bit indices (vpgatherdq); inlined into the caller it
+ * saw the struct offsets and fell back to 64-bit-index gathers of half the width. */
+static inline float bc_f32_bits(uint32_t u)
 {
-    const float *restrict cos_eps = k->cos_eps;
-    const float *restrict sin_eps = k->sin_eps;
-    const float *restrict cd = k->cos_d, *restrict sd = k->sin_d;
-    const float *restrict cb = k->cos_b, *restrict sb = k->sin_b;
-    const float *restrict ks = k->range_scale, *restrict dd = k->dist_m;
-    const float *restrict hh = k->horiz_m, *restrict vv = k->vert_m;
+    float f;
+    memcpy(&f, &u, sizeof f);
+    return f;
+}
+
+BC_NOINLINE static void bc_kernel_loop_eq1(const bc_kernel *restrict k,
+                                           const uint64_t *restrict cos_sin_eps,
+                                           const uint16_t *restrict range_raw,
+                                           const uint16_t *restrict azimuth, float *restrict x,
+                                           float *restrict y, float *restrict z)
+{
+    /* With theta = eps - beta, P = cos(delta)cos(beta), R = cos(delta)sin(beta):
+     *   x = r cos(delta) sin(theta) - H cos(theta) = sin(eps) A - cos(eps) B
+     *   y = r cos(delta) cos(theta) + H sin(theta) = cos(eps) A + sin(eps) B
+     * where A = r P - H sin(beta), B = r R + H cos(beta): the angle addition folded into
+     * per-laser constants, 11 multiply-adds per point. */
+    const float *restrict pp = k->cd_cb, *restrict rr = k->cd_sb;
+    const float *restrict hsb = k->h_sb, *restrict hcb = k->h_cb;
+    const float *restrict sd = k->sin_d, *restrict ks = k->range_scale, *restrict dd = k->dist_m;
+    const float *restrict vv = k->vert_m;
     BC_VECTORIZE
     for (unsigned l = 0; l < BC_NLASER; l++) {
-        const unsigned a = azimuth[l];
-        const float ce = cos_eps[a], se = sin_eps[a];
-        const float ct = ce * cb[l] + se * sb[l]; /* cos(eps - beta) */
-        const float st = se * cb[l] - ce * sb[l]; /* sin(eps - beta) */
+        const int32_t a = (int32_t)azimuth[l];
+        const uint64_t cs = cos_sin_eps[a];
+        const float ce = bc_f32_bits((uint32_t)cs), se = bc_f32_bits((uint32_t)(cs >> 32));
         const float r = (float)range_raw[l] * ks[l] + dd[l];
-        const float rc = r * cd[l];
-        x[l] = rc * st - hh[l] * ct;
-        y[l] = rc * ct + hh[l] * st;
+        const float A = r * pp[l] - hsb[l];
+        const float B = r * rr[l] + hcb[l];
+        x[l] = se * A - ce * B;
+        y[l] = ce * A + se * B;
         z[l] = r * sd[l] + vv[l];
     }
 }
 
 /* The factory two-point model (velodyne-decoder 3.1) for the 64 lasers of one firing column. */
-static void bc_kernel_loop_factory(const bc_kernel *restrict k,
-                                   const uint16_t *restrict range_raw,
-                                   const uint16_t *restrict azimuth, float *restrict x,
-                                   float *restrict y, float *restrict z)
+BC_NOINLINE static void bc_kernel_loop_factory(const bc_kernel *restrict k,
+                                               const uint64_t *restrict cos_sin_eps,
+                                               const uint16_t *restrict range_raw,
+                                               const uint16_t *restrict azimuth,
+                                               float *restrict x, float *restrict y,
+                                               float *restrict z)
 {
-    const float *restrict cos_eps = k->cos_eps;
-    const float *restrict sin_eps = k->sin_eps;
     const float *restrict cd = k->cos_d, *restrict sd = k->sin_d;
     const float *restrict cb = k->cos_b, *restrict sb = k->sin_b;
     const float *restrict dd = k->dist_m, *restrict hh = k->horiz_m, *restrict vv = k->vert_m;
@@ -152,20 +194,28 @@ static void bc_kernel_loop_factory(const bc_kernel *restrict k,
     const float inv_y = (float)(1.0 / (BC_TABLE_TWO_POINT_FAR_M - BC_TABLE_TWO_POINT_NEAR_Y_M));
     BC_VECTORIZE
     for (unsigned l = 0; l < BC_NLASER; l++) {
-        const unsigned a = azimuth[l];
-        const float ce = cos_eps[a], se = sin_eps[a];
+        const int32_t a = (int32_t)azimuth[l];
+        const uint64_t cs = cos_sin_eps[a];
+        const float ce = bc_f32_bits((uint32_t)cs), se = bc_f32_bits((uint32_t)(cs >> 32));
         const float ct = ce * cb[l] + se * sb[l];
         const float st = se * cb[l] - ce * sb[l];
         const float rr = (float)range_raw[l] * unit;
-        const float xy = (rr + dd[l]) * cd[l];
+        /* every load unconditional, so the selects below are blends, not masked loads */
+        const float d = dd[l], cdl = cd[l], dxl = dx[l], dyl = dy[l];
+        const float ddxl = ddx[l], ddyl = ddy[l];
+        const float xy = (rr + d) * cdl;
         const float kx = (fabsf(xy * st) - near_x) * inv_x;
         const float ky = (fabsf(xy * ct) - near_y) * inv_y;
         const int near = (uint32_t)range_raw[l] < near_raw[l];
-        const float cx = near ? dx[l] + kx * ddx[l] : dd[l]; /* kx*D + (1-kx)*Dx */
-        const float cy = near ? dy[l] + ky * ddy[l] : dd[l];
-        const float cz = near ? 0.5f * (cx + cy) : dd[l];
-        x[l] = (rr + cx) * cd[l] * st - hh[l] * ct;
-        y[l] = (rr + cy) * cd[l] * ct + hh[l] * st;
+        const float cx_near = dxl + kx * ddxl; /* kx*D + (1-kx)*Dx */
+        const float cy_near = dyl + ky * ddyl;
+        const float cz_near = 0.5f * (cx_near + cy_near);
+        const float cx = near ? cx_near : d;
+        const float cy = near ? cy_near : d;
+        const float cz = near ? cz_near : d;
+        const float rxc = (rr + cx) * cdl, ryc = (rr + cy) * cdl;
+        x[l] = rxc * st - hh[l] * ct;
+        y[l] = ryc * ct + hh[l] * st;
         z[l] = (rr + cz) * sd[l] + vv[l];
     }
 }
@@ -195,11 +245,11 @@ bc_status bc_correct_decoded(const bc_kernel *kernel, const bc_decoded_packet *p
     for (unsigned c = 0; c < BC_NCOLUMN; c++) {
         const unsigned o = c * BC_NLASER;
         if (kernel->model_id == BC_MODEL_EQ1)
-            bc_kernel_loop_eq1(kernel, packet->range_raw + o, packet->azimuth_cdeg + o, x + o,
-                               y + o, z + o);
+            bc_kernel_loop_eq1(kernel, kernel->cos_sin_eps, packet->range_raw + o,
+                               packet->azimuth_cdeg + o, x + o, y + o, z + o);
         else
-            bc_kernel_loop_factory(kernel, packet->range_raw + o, packet->azimuth_cdeg + o,
-                                   x + o, y + o, z + o);
+            bc_kernel_loop_factory(kernel, kernel->cos_sin_eps, packet->range_raw + o, packet->azimuth_cdeg + o, x + o,
+                                   y + o, z + o);
     }
 
     size_t n = BC_NSLOT;
