@@ -33,6 +33,14 @@ static double now_s(void)
     return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
 }
 
+/* CPU time of this thread: "per core" throughput stays meaningful on a loaded machine. */
+static double cpu_s(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
 static uint64_t rng_state = 0x9E3779B97F4A7C15u;
 static uint32_t rng(void)
 {
@@ -98,10 +106,19 @@ static void make_packets(uint8_t *buf, size_t count, unsigned zero_permille)
     }
 }
 
+/* Rates in Mpts/s: median over passes (robust against other load), best pass, overall mean. */
 typedef struct result {
     double decode_correct_mpts, correct_mpts;
+    double decode_correct_best, correct_best;
+    double decode_correct_mean, correct_mean;
     double checksum;
 } result;
+
+static int cmp_double(const void *a, const void *b)
+{
+    const double x = *(const double *)a, y = *(const double *)b;
+    return (x > y) - (x < y);
+}
 
 static volatile double sink;
 
@@ -125,12 +142,16 @@ static int run_model(const bc_table *table, const uint8_t *packets, size_t count
         if (bc_packet_decode(packets + i * BC_PKT_PACKET_BYTES, BC_PKT_PACKET_BYTES, &dec[i]))
             return -1;
     double acc = 0.0;
+    static double rates[20000];
     for (int mode = 0; mode < 2; mode++) {
-        memset(&cnt, 0, sizeof cnt);
+        /* one pass over the working set per sample; rate = points / thread CPU time */
+        size_t nrates = 0;
         uint64_t points = 0;
-        double t0 = now_s(), t1 = t0;
-        size_t rounds = 0;
-        while (t1 - t0 < seconds) {
+        double cpu_total = 0;
+        const double t0 = now_s();
+        while (now_s() - t0 < seconds && nrates < sizeof rates / sizeof rates[0]) {
+            memset(&cnt, 0, sizeof cnt);
+            const double c0 = cpu_s();
             for (size_t i = 0; i < count; i++) {
                 if (mode == 0)
                     bc_correct_packet(k, packets + i * BC_PKT_PACKET_BYTES, BC_PKT_PACKET_BYTES,
@@ -139,16 +160,19 @@ static int run_model(const bc_table *table, const uint8_t *packets, size_t count
                     bc_correct_decoded(k, &dec[i], &out, &cnt);
                 acc += (double)x[i % NPTS];
             }
-            rounds++;
-            t1 = now_s();
+            const double dt = cpu_s() - c0;
+            if (dt > 0)
+                rates[nrates++] = (double)cnt.points / dt / 1e6;
+            points += cnt.points;
+            cpu_total += dt;
         }
-        points = cnt.points;
-        const double mpts = (double)points / (t1 - t0) / 1e6;
-        if (mode == 0)
-            res->decode_correct_mpts = mpts;
-        else
-            res->correct_mpts = mpts;
-        (void)rounds;
+        qsort(rates, nrates, sizeof rates[0], cmp_double);
+        double *median = mode == 0 ? &res->decode_correct_mpts : &res->correct_mpts;
+        double *best = mode == 0 ? &res->decode_correct_best : &res->correct_best;
+        double *mean = mode == 0 ? &res->decode_correct_mean : &res->correct_mean;
+        *median = nrates ? rates[nrates / 2] : 0;
+        *best = nrates ? rates[nrates - 1] : 0;
+        *mean = cpu_total > 0 ? (double)points / cpu_total / 1e6 : 0;
     }
     res->checksum = acc;
     sink = acc;
@@ -276,10 +300,15 @@ int bc_bench_kernel_main(int argc, char **argv)
     const double sensor = BC_PKT_POINTS_PER_SECOND;
     printf("beamcal-bench kernel: %zu packets (%zu points, %u/1000 no-return), %.1f s each, 1 core\n",
            count, count * NPTS, zero_permille, seconds);
-    printf("  factory_two_point  decode+correct %8.1f Mpts/s (%6.0f x sensor)   correct only %8.1f Mpts/s\n",
-           rf.decode_correct_mpts, rf.decode_correct_mpts * 1e6 / sensor, rf.correct_mpts);
-    printf("  eq1                decode+correct %8.1f Mpts/s (%6.0f x sensor)   correct only %8.1f Mpts/s\n",
-           re.decode_correct_mpts, re.decode_correct_mpts * 1e6 / sensor, re.correct_mpts);
+    printf("  Mpts/s per core (median of passes over the working set; best pass; mean)\n");
+    printf("  factory_two_point  decode+correct %7.1f (best %7.1f, mean %7.1f) = %5.0f x sensor"
+           "   correct only %7.1f (best %7.1f)\n",
+           rf.decode_correct_mpts, rf.decode_correct_best, rf.decode_correct_mean,
+           rf.decode_correct_mpts * 1e6 / sensor, rf.correct_mpts, rf.correct_best);
+    printf("  eq1                decode+correct %7.1f (best %7.1f, mean %7.1f) = %5.0f x sensor"
+           "   correct only %7.1f (best %7.1f)\n",
+           re.decode_correct_mpts, re.decode_correct_best, re.decode_correct_mean,
+           re.decode_correct_mpts * 1e6 / sensor, re.correct_mpts, re.correct_best);
 
     /* velodyne-decoder on the same packets with the same (factory) table */
     char dir[512], bin[600], yaml[600], reason[700] = "";
@@ -321,10 +350,13 @@ int bc_bench_kernel_main(int argc, char **argv)
     else
         printf("  velodyne-decoder   not measured: %s\n", reason);
     printf("{\"mode\": \"kernel\", \"mpts_per_s\": %.1f, \"model\": \"factory_two_point\", "
-           "\"measure\": \"decode+correct\", \"correct_only_mpts_per_s\": %.1f, "
+           "\"measure\": \"decode+correct, median pass, thread CPU time\", "
+           "\"best_pass_mpts_per_s\": %.1f, \"correct_only_mpts_per_s\": %.1f, "
+           "\"correct_only_best_mpts_per_s\": %.1f, "
            "\"eq1_mpts_per_s\": %.1f, \"eq1_correct_only_mpts_per_s\": %.1f, "
            "\"x_sensor_rate\": %.1f, ",
-           headline, rf.correct_mpts, re.decode_correct_mpts, re.correct_mpts,
+           headline, rf.decode_correct_best, rf.correct_mpts, rf.correct_best,
+           re.decode_correct_mpts, re.correct_mpts,
            headline * 1e6 / sensor);
     if (vd > 0)
         printf("\"velodyne_decoder_mpts_per_s\": %.2f, \"x_velodyne_decoder\": %.1f, ", vd / 1e6,

@@ -17,10 +17,16 @@ static const float bc_firing_t_s[6][32] = {
 };
 
 /* t(c, j) in 0.1 us: 480*c + 60*floor(j/4) + round(10*pattern[j%4]) (12.6, 24.6, 36.6 -> 13, 25, 37). */
-static inline uint16_t bc_firing_t_100ns(unsigned column, unsigned j)
-{
-    static const uint16_t pattern[4] = {0, 13, 25, 37};
-    return (uint16_t)(480u * column + 60u * (j / 4u) + pattern[j % 4u]);
-}
+#define BC_T100(c, j) ((uint16_t)(480u * (c) + 60u * ((j) / 4u) + \
+                               ((j) % 4u == 0 ? 0u : (j) % 4u == 1 ? 13u : (j) % 4u == 2 ? 25u : 37u)))
+#define BC_T100_ROW4(c, j) BC_T100(c, j), BC_T100(c, (j) + 1), BC_T100(c, (j) + 2), BC_T100(c, (j) + 3)
+#define BC_T100_ROW(c) {BC_T100_ROW4(c, 0u), BC_T100_ROW4(c, 4u), BC_T100_ROW4(c, 8u), \
+                        BC_T100_ROW4(c, 12u), BC_T100_ROW4(c, 16u), BC_T100_ROW4(c, 20u), \
+                        BC_T100_ROW4(c, 24u), BC_T100_ROW4(c, 28u)}
+
+static const uint16_t bc_firing_t_100ns_table[6][32] = {
+    BC_T100_ROW(0u), BC_T100_ROW(1u), BC_T100_ROW(2u), BC_T100_ROW(3u), BC_T100_ROW(4u),
+    BC_T100_ROW(5u)
+};
 
 #endif

@@ -14,6 +14,13 @@
 
 #define BC_REV BC_PKT_ROTATION_UNITS_PER_REV
 
+static const uint8_t bc_bank_lasers[2][BC_PKT_LASERS_PER_BLOCK] = {
+    {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15,
+     16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31},
+    {32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 47,
+     48, 49, 50, 51, 52, 53, 54, 55, 56, 57, 58, 59, 60, 61, 62, 63},
+};
+
 /* lround(a + 36000.0f) mod 36000. a >= 0 here (rotation >= 0, rate >= 0, dt >= 0) and
  * a < 36000 + 3.8e8 * 46e-6 < 2^17, so x = a + 36000 lies in [2^15, 2^18): there 0.5 is a
  * multiple of the ulp, x + 0.5f is exact, and truncation equals lround (half away from zero). */
@@ -72,32 +79,53 @@ bc_status bc_packet_decode(const uint8_t *bytes, size_t length, bc_decoded_packe
                                 : bc_firing_t_s[5][0] - bc_firing_t_s[0][0];
     const float rate = (float)diff / duration;
 
+    /* Simple per-block loops over restrict pointers, so that clang and gcc vectorise them;
+     * the dual-return duplicate check is a separate pass. */
     unsigned zero = 0, dup = 0;
     for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
         const unsigned column = dual ? b / 4u : b / 2u;
         /* dual: blocks 4q+2, 4q+3 (last) use the rotation of 4q, 4q+1 (strongest) */
         const uint16_t rb = dual ? rot[(b / 4u) * 4u + (b & 1u)] : rot[b];
-        const int last_of_dual = dual && (b % 4u) >= 2u;
         const float *restrict t = bc_firing_t_s[column];
+        const float t0 = t[0];
         const uint8_t *restrict p = bytes + b * BC_PKT_BLOCK_BYTES + 4;
         const unsigned base = b * BC_PKT_LASERS_PER_BLOCK;
-        const uint8_t bank = (uint8_t)((b & 1u) * BC_PKT_LASERS_PER_BLOCK);
+        uint16_t *restrict range = out->range_raw + base;
+        uint8_t *restrict intensity = out->intensity + base;
+        uint16_t *restrict azimuth = out->azimuth_cdeg + base;
+        uint8_t *restrict emit = out->emit + base;
         for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++) {
-            const unsigned i = base + j;
-            const uint16_t range = bc_le_u16(p + 3u * j);
-            const float dt = t[j] - t[0];
-            out->range_raw[i] = range;
-            out->intensity[i] = p[3u * j + 2u];
-            out->azimuth_cdeg[i] = bc_encoder_angle(rb, rate, dt);
-            out->time_offset_100ns[i] = bc_firing_t_100ns(column, j);
-            out->laser_id[i] = (uint8_t)(bank + j);
-            int emit = range != 0;
-            if (last_of_dual && emit && range == out->range_raw[i - 2u * BC_PKT_LASERS_PER_BLOCK]) {
-                emit = 0;
-                dup++;
+            range[j] = (uint16_t)(p[3u * j] | (p[3u * j + 1u] << 8));
+            intensity[j] = p[3u * j + 2u];
+        }
+        float dt[BC_PKT_LASERS_PER_BLOCK];
+        for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++)
+            dt[j] = t[j] - t0;
+        for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++)
+            azimuth[j] = bc_encoder_angle(rb, rate, dt[j]);
+        unsigned nz = 0;
+        for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++) {
+            const unsigned e = range[j] != 0;
+            emit[j] = (uint8_t)e;
+            nz += e;
+        }
+        zero += BC_PKT_LASERS_PER_BLOCK - nz;
+        memcpy(out->time_offset_100ns + base, bc_firing_t_100ns_table[column],
+               sizeof bc_firing_t_100ns_table[0]);
+        memcpy(out->laser_id + base, bc_bank_lasers[b & 1u], BC_PKT_LASERS_PER_BLOCK);
+    }
+    if (dual) {
+        for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
+            if ((b % 4u) < 2u)
+                continue;
+            const unsigned base = b * BC_PKT_LASERS_PER_BLOCK;
+            for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++) {
+                const unsigned i = base + j;
+                const int same = out->emit[i] &&
+                                 out->range_raw[i] == out->range_raw[i - 2u * BC_PKT_LASERS_PER_BLOCK];
+                dup += (unsigned)same;
+                out->emit[i] = (uint8_t)(out->emit[i] && !same);
             }
-            zero += range == 0;
-            out->emit[i] = (uint8_t)emit;
         }
     }
     out->gps_timestamp_us = bc_le_u32(bytes + BC_PKT_GPS_TIMESTAMP_OFFSET);
