@@ -521,6 +521,28 @@ def _img(name, caption) -> str:
             f"<figcaption>{html.escape(caption)}</figcaption></figure>")
 
 
+_TRUTH_LABELS = {
+    "point_error_rms_factory_m": "point error RMS, factory table",
+    "point_error_rms_calibrated_m": "point error RMS, calibrated table",
+    "point_error_max_calibrated_m": "point error max, calibrated table",
+    "point_error_improvement": "improvement factor (factory / calibrated)",
+    "laser_parameters_within_3sigma": "laser parameters within 3σ of truth (datum removed)",
+    "pose_parameters_within_3sigma": "pose parameters within 3σ of truth (datum removed)",
+    "misclosure_rmse_true_table_m": "misclosure RMSE of the true table (noise floor)",
+}
+
+
+def _truth_row(key, value):
+    label = _TRUTH_LABELS.get(key, key)
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if key.endswith("_m"):
+            return [html.escape(label), f"{_f(value * 1e3, 3)} mm"]
+        if "within" in key:
+            return [html.escape(label), f"{_f(value * 100, 3)} %"]
+        return [html.escape(label), _f(value, 3)]
+    return [html.escape(label), html.escape(str(value))]
+
+
 _COUNT_LABELS = {"m": "conditions m (= points I)", "n": "observations n (= 2I)", "u": "unknowns u",
                  "c": "constraints c (= planes P)", "r": "degrees of freedom r = m − u + c"}
 
@@ -567,8 +589,7 @@ Created {e(s['created_utc'])}.</p>"""]
         parts.append("<h2>Versus truth (simulated site)</h2><p>Point error: RMS 3-D difference between the "
                      "points a table gives and the points the true table gives for the same observations, "
                      "after one rigid alignment (the datum-defect components removed).</p>")
-        parts.append(_table(["quantity", "value"], [[e(str(k)), _f(v) if isinstance(v, (int, float)) else e(str(v))]
-                                                   for k, v in truth.items()]))
+        parts.append(_table(["quantity", "value"], [_truth_row(k, v) for k, v in truth.items()]))
     counts = s.get("counts") or {}
     parts.append("<h2>Table 2 — adjustment quantities</h2>")
     def count_text(v):
