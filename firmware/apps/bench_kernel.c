@@ -207,7 +207,11 @@ static double run_velodyne_decoder(const char *bin, const char *yaml, double sec
 {
     const char *py = getenv("BEAMCAL_PYTHON");
     char script[1024], cmd[4096];
-    snprintf(script, sizeof script, "%s/tools/bench_velodyne_decoder.py", BEAMCAL_SOURCE_DIR);
+    const char *override = getenv("BEAMCAL_VD_SCRIPT"); /* for testing the plumbing */
+    if (override && override[0])
+        snprintf(script, sizeof script, "%.1000s", override);
+    else
+        snprintf(script, sizeof script, "%s/tools/bench_velodyne_decoder.py", BEAMCAL_SOURCE_DIR);
     char pybuf[1024];
     if (py == NULL || py[0] == '\0') {
         snprintf(pybuf, sizeof pybuf, "%s/.venv/bin/python", BEAMCAL_SOURCE_DIR);
