@@ -68,7 +68,7 @@ typedef struct shared {
     double rate;
     double seconds;
     int dport, gso;
-    uint64_t *sent_ns;              /* CLOCK_REALTIME send time per packet */
+    _Atomic uint64_t *sent_ns;      /* CLOCK_REALTIME send time per packet (generator -> sink) */
     uint64_t capacity;
     _Atomic uint64_t sent;
     _Atomic int gen_done, sink_stop;
@@ -171,7 +171,7 @@ static void *generator(void *arg)
             make_packet(k + i, buf + i * BC_PKT_PACKET_BYTES);
         uint64_t stamp = now_ns(CLOCK_REALTIME);
         for (unsigned i = 0; i < n; i++)
-            sh->sent_ns[k + i] = stamp;
+            atomic_store_explicit(&sh->sent_ns[k + i], stamp, memory_order_relaxed);
         int ok;
         if (sh->gso && n > 1) {
             struct iovec v = {buf, n * BC_PKT_PACKET_BYTES};
@@ -263,8 +263,9 @@ static void sink_datagram(shared *sh, const uint8_t *d, size_t len, uint64_t rx_
     uint64_t k0 = h.sensor_time_us / GPS_STEP_US;
     const uint8_t *last = d + h.header_bytes + (size_t)(h.point_count - 1) * h.point_bytes;
     uint64_t k_last = k0 + (uint16_t)(last[14] | last[15] << 8) / (GPS_STEP_US * 10u);
-    if (k_last < sh->capacity && sh->sent_ns[k_last] && rx_ns > sh->sent_ns[k_last]) {
-        uint64_t l = rx_ns - sh->sent_ns[k_last];
+    uint64_t sent_at = k_last < sh->capacity ? atomic_load_explicit(&sh->sent_ns[k_last], memory_order_relaxed) : 0;
+    if (sent_at && rx_ns > sent_at) {
+        uint64_t l = rx_ns - sent_at;
         sh->lat[l / 1000u < LAT_BUCKETS ? l / 1000u : LAT_BUCKETS]++;
         sh->lat_count++;
         if (l > sh->lat_max_ns)
@@ -540,7 +541,7 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
     r->lat_p99 = lat_percentile(&sh, 0.99);
     r->lat_p999 = lat_percentile(&sh, 0.999);
     r->lat_max = (double)sh.lat_max_ns / 1000.0;
-    free(sh.sent_ns);
+    free((void *)sh.sent_ns);
     return 0;
 }
 

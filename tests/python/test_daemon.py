@@ -117,7 +117,7 @@ def test_sighup_reload_under_10x_load(tmp_path):
     check_accounting(stats)
     assert stats["table_reload_failures"] == 0
     assert stats["table_reloads"] >= 90, stats["table_reloads"]  # signals may coalesce, rarely
-    assert stats["packets_in"] > 30000
+    assert stats["packets_in"] > 10000  # ~35k sent per second; fewer arrive in sanitizer builds
     seen = set()
     for dg in sink.datagrams:
         assert dg.table_id in ids, f"unknown table id {dg.table_id:08x}"
