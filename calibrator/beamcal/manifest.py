@@ -159,7 +159,10 @@ def read_manifest(path) -> Manifest:
     if labels:
         labels_dir = pathlib.Path(str(labels))
         labels_dir = labels_dir if labels_dir.is_absolute() else base / labels_dir
-    truth = next((base / n for n in ("truth.json", "truth.yaml") if (base / n).exists()), None)
+    names = ["truth.json", "truth.yaml"]
+    if isinstance(raw.get("truth"), dict):      # the simulator names its truth files
+        names = [str(v) for v in raw["truth"].values()] + names
+    truth = next((base / n for n in names if (base / n).exists()), None)
     return Manifest(path=path, scans=scans, baselines=baselines, stations=stations,
                     labels_dir=labels_dir, truth_path=truth, raw=raw)
 

@@ -325,7 +325,9 @@ def _versus_truth(job_manifest, job, factory, result, progress):
     table (one rigid alignment, beamcal.evaluation), parameters within 3σ in the adjustment's
     datum, and the misclosure noise floor. Optional: never fails the job."""
     base = job_manifest.truth_path.parent
-    truth_yaml = base / "truth.yaml"
+    named = job_manifest.raw.get("truth") if isinstance(job_manifest.raw.get("truth"), dict) else {}
+    truth_yaml = base / str(named.get("table", "truth.yaml"))
+    truth_json = base / str(named.get("poses_planes", "truth.json"))
     if not truth_yaml.exists():
         return None
     try:
@@ -336,7 +338,7 @@ def _versus_truth(job_manifest, job, factory, result, progress):
         out = {"point_error_rms_factory_m": before["rms_m"], "point_error_rms_calibrated_m": after["rms_m"],
                "point_error_max_calibrated_m": after["max_m"],
                "point_error_improvement": before["rms_m"] / after["rms_m"] if after["rms_m"] > 0 else None}
-        poses, planes = _truth_poses_planes(base / "truth.json", job)
+        poses, planes = _truth_poses_planes(truth_json, job)
         if poses is not None:
             check = evaluation.parameter_check(result, true_table, poses)
             out["laser_parameters_within_3sigma"] = check["laser_within"]
