@@ -107,7 +107,11 @@ def test_sighup_reload_under_10x_load(tmp_path):
         shutil.copy(b if i % 2 == 0 else a, tmp)
         tmp.replace(live)  # atomic: the daemon reads either the old or the new file
         d.send_signal(signal.SIGHUP)
-        time.sleep(0.04)
+        # one signal at a time: a second SIGHUP before the first is handled would coalesce
+        end = time.monotonic() + 5.0
+        while d.stderr().count("(SIGHUP) loaded") < i + 1 and time.monotonic() < end:
+            time.sleep(0.002)
+        time.sleep(0.02)
     out, _ = replay.communicate(timeout=20)
     stop.set()
     col.join(timeout=20)
@@ -116,7 +120,7 @@ def test_sighup_reload_under_10x_load(tmp_path):
     assert rc == 0, err
     check_accounting(stats)
     assert stats["table_reload_failures"] == 0
-    assert stats["table_reloads"] >= 90, stats["table_reloads"]  # signals may coalesce, rarely
+    assert stats["table_reloads"] == 100
     assert stats["packets_in"] > 10000  # ~35k sent per second; fewer arrive in sanitizer builds
     seen = set()
     for dg in sink.datagrams:
