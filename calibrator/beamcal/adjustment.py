@@ -57,10 +57,12 @@ class AdjustmentOptions:
     weak_parameter_check: bool = True      # refuse parameters the network cannot determine (WEAK_SIGMA)
     robust: Optional[str] = None           # None | "huber"
     huber_k: float = 2.0                   # in robust σ units (MAD of the normalised misclosures)
+    robust_reject_sigma: Optional[float] = 6.0   # with robust: weight 0 beyond this many robust σ
     estimate_variance_components: bool = False
     max_iterations: int = 30
     tolerance: float = 1e-3                # converged when every |dx| < tolerance·σ(x)
     vce_tolerance: float = 0.01            # variance-component factors within 1 ± this
+    max_vce_rounds: int = 40
     min_points_per_plane: int = 20
     min_points_per_scan: int = 100
     raise_on_nonconvergence: bool = True
@@ -222,6 +224,7 @@ class _Solver:
         self.W = np.empty(n)
         self.b = np.empty((n, 2))
         self.c_r = np.empty(n)
+        self.qq = np.empty(n)
         self.var_r = opt.range_sigma_m ** 2
         self.var_e = opt.encoder_sigma_rad ** 2
         # column indices per group: laser and pose columns into x (q), plane columns into p (3P)
@@ -271,7 +274,7 @@ class _Solver:
             y[:, :5] = a[:, :5]
             y[:, 5:8] = l
             y[:, 8] = 1.0
-            self.w[sl], self.W[sl], self.b[sl], self.c_r[sl] = w, W, b, qr / qq
+            self.w[sl], self.W[sl], self.b[sl], self.c_r[sl], self.qq[sl] = w, W, b, qr / qq, qq
             seg = np.flatnonzero(np.r_[True, gid[1:] != gid[:-1]])
             ids = gid[seg]
             # per-group sums Σ W·y·yᵀ as sparse (group × point) products: much faster than reduceat
@@ -361,7 +364,7 @@ def _check_weak(sig, fidx, names, obs, opt):
             who = _scan_name(obs, int(who[4:]))
         else:
             who = f"laser {who[5:]}"
-        parts.append(f"{who} {what} (σ = {sig[k]:.3g} for σ0 = 1, limit {limit[k]:.3g})")
+        parts.append(f"{who} {what} (σ = {sig[k]:.3g}, limit {limit[k]:.3g})")
     hint = (" With incidence rejection > %g° most ground points of level scans are dropped;"
             " try keeping them (max_incidence_deg=None, incidence_weighting)." % opt.max_incidence_deg
             if opt.max_incidence_deg is not None else "")
@@ -497,13 +500,16 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
     converged = False
     robust_on = False
     vce_rounds = 0
+    vce_on = False
     variance_components = None
     it = 0
     qxx_full = np.zeros((q, q))
     step_sigma = float("inf")
     omega = float("nan")
-    while it < opt.max_iterations:
+    it_round = 0
+    while it_round < opt.max_iterations:
         it += 1
+        it_round += 1
         m, rhs, mr = solver.accumulate(opt.estimate_variance_components)
         nxx, nxp, npp = solver.assemble(m)
         bx, bp = solver.assemble_rhs(rhs)
@@ -549,9 +555,11 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
         if not np.isfinite(omega):
             raise AdjustmentError(f"iteration {it}: the adjustment diverged (non-finite residuals)")
         sig = np.sqrt(np.maximum(np.diag(qxx_full)[fidx], 1e-300))
+        # in units of the a-posteriori σ: invariant to a joint scaling of the a-priori σ
+        s0 = math.sqrt(max(omega / counts["r"], 1e-300))
         if opt.weak_parameter_check:
-            _check_weak(sig, fidx, names, obs, opt)
-        step_sigma = float(np.max(np.abs(dx[fidx]) / sig)) if nf else 0.0
+            _check_weak(sig * s0, fidx, names, obs, opt)
+        step_sigma = float(np.max(np.abs(dx[fidx]) / (sig * s0))) if nf else 0.0
         # update the unknowns
         solver.params += dx[:6 * n_lasers].reshape(n_lasers, 6)
         solver.poses += dx[6 * n_lasers:].reshape(n_scans, 6)
@@ -565,13 +573,17 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
         weights_changed = 0.0
         if opt.robust == "huber" and (robust_on or step_sigma < 1.0 or it >= 3):
             robust_on = True
-            zn = e * np.sqrt(solver.W / solver.rw)
+            zn = e / np.sqrt(solver.qq)
             scale = 1.4826 * np.median(np.abs(zn))
             new = np.minimum(1.0, opt.huber_k * scale / np.maximum(np.abs(zn), 1e-300))
+            if opt.robust_reject_sigma is not None:
+                new[np.abs(zn) > opt.robust_reject_sigma * scale] = 0.0
             weights_changed = float(np.max(np.abs(new - solver.rw)))
             solver.rw = new
         done = step_sigma < opt.tolerance and (opt.robust is None or (robust_on and weights_changed < 1e-2))
-        if done and opt.estimate_variance_components:
+        # variance components: once the adjustment has settled, re-estimate at every iteration
+        vce_on = vce_on or (opt.estimate_variance_components and step_sigma < 1.0)
+        if vce_on:
             fr, fe, rr, re = _variance_components(solver, qxx_full, z, npp_inv, mr, nxx - nb, nxp, npp)
             vce_rounds += 1
             note(f"variance components (round {vce_rounds}): range factor {fr:.4f} (r = {rr:.1f}), "
@@ -580,12 +592,11 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
             variance_components = {"range_m": math.sqrt(solver.var_r * fr),
                                    "encoder_rad": math.sqrt(solver.var_e * fe),
                                    "range_redundancy": rr, "encoder_redundancy": re, "rounds": vce_rounds}
-            if max(abs(fr - 1), abs(fe - 1)) > opt.vce_tolerance and vce_rounds < 20:
+            if max(abs(fr - 1), abs(fe - 1)) > opt.vce_tolerance and vce_rounds < opt.max_vce_rounds:
                 solver.var_r *= fr
                 solver.var_e *= fe
                 done = False
-                if it >= opt.max_iterations:
-                    it -= 1   # give the re-weighted adjustment its iterations
+                it_round = 0   # each re-weighting gets its own iteration budget
         if done:
             converged = True
             break
@@ -616,6 +627,7 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
     res_r[solver.idx] = solver.v_r
     res_e[solver.idx] = solver.v_e
     counts["downweighted"] = int(np.sum(solver.rw < 1.0)) if opt.robust else 0
+    counts["rejected_robust"] = int(np.sum(solver.rw == 0.0)) if opt.robust else 0
     counts["iterations"] = it
     counts["seconds"] = elapsed
     counts["omega"] = omega

@@ -209,7 +209,8 @@ def synthetic_network(points_per_scan: int = 2000, n_lasers: int = 16, n_planes:
                       tilts_deg=(0.0, 30.0), range_sigma_m: float = 0.015,
                       encoder_sigma_rad: float = np.radians(0.026), seed: int = 0,
                       room_radius_m=(6.0, 16.0), pose_noise=(0.002, 0.05), baseline_sigma_m: float = 0.001,
-                      max_range_m: float = 120.0, min_plane_points: int = 100) -> SyntheticNetwork:
+                      max_range_m: float = 120.0, min_plane_points: int = 100,
+                      incidence_noise: bool = True) -> SyntheticNetwork:
     """Scans from a few stations inside a convex polyhedral room (each ray hits exactly one face).
 
     Plane k: n_k·r + d_k = 0 with outward unit normals; the floor is one of the faces. Returns
@@ -274,7 +275,9 @@ def synthetic_network(points_per_scan: int = 2000, n_lasers: int = 16, n_planes:
     n_las = np.bincount(np.unique(plane[steep] * n_lasers + laser[steep]) // n_lasers, minlength=n_planes)
     weak = (cnt < min_plane_points) | (n_sc < 2) | (n_las < min(6, n_lasers))
     plane = np.where(weak[plane], -1, plane)
-    range_obs = range_true + rng.normal(0, range_sigma_m, n)
+    # range σ grows as 1/cos α beyond 65° (as the site simulator models it)
+    grow = np.maximum(1.0, np.cos(np.radians(65.0)) / np.maximum(cos_inc, 1e-3)) if incidence_noise else 1.0
+    range_obs = range_true + rng.normal(0, 1, n) * range_sigma_m * grow
     enc_obs = np.mod(enc_true + rng.normal(0, encoder_sigma_rad, n), 2 * np.pi)
     st = np.asarray(stations, float)
     baselines = []

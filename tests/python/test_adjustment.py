@@ -1,0 +1,254 @@
+"""The Gauss-Helmert self-calibration (beamcal.adjustment) on small synthetic networks and on the
+simulator's small site."""
+import dataclasses
+import math
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "calibrator"))
+
+from beamcal import adjustment as adj  # noqa: E402
+from beamcal import datum as datum_mod  # noqa: E402
+from beamcal import evaluation as ev  # noqa: E402
+from beamcal import jacobians as jac  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def net():
+    return ev.synthetic_network(points_per_scan=1500, n_lasers=8, n_planes=14, seed=3)
+
+
+@pytest.fixture(scope="module")
+def result(net):
+    return adj.adjust(net.observations, net.factory_table, net.approx_poses, None, adj.AdjustmentOptions())
+
+
+def _opts(**kw):
+    return adj.AdjustmentOptions(**kw)
+
+
+def test_converges_and_recovers_truth(net, result):
+    assert result.converged and result.iterations <= 8
+    assert 0.9 < result.variance_factor < 1.1
+    check = ev.parameter_check(result, net.true_table, net.true_poses)
+    assert check["laser_within"] >= 0.95
+    before = ev.point_error(net.factory_table, net.true_table)["rms_m"]
+    after = ev.point_error(result.table, net.true_table)["rms_m"]
+    assert after < before / 5
+
+
+def test_adjusted_observations_satisfy_the_conditions(net, result):
+    """Gauss-Helmert: at the solution f(x̂, l + v̂) = 0 (not just the linearised conditions)."""
+    o = net.observations
+    u = result.used
+    f = jac.condition(result.table.parameters(), result.poses, result.planes, o.laser[u], o.scan[u], o.plane[u],
+                      o.range_m[u] + result.residual_range_m[u], o.encoder_rad[u] + result.residual_encoder_rad[u])
+    assert np.max(np.abs(f)) < 1e-6
+    # and Ω = vᵀQ⁻¹v with the a-priori σ (incidence weighting included) over r
+    q_r = (0.015 ** 2) * np.maximum(1.0, math.cos(math.radians(65)) / np.cos(result.incidence_rad[u])) ** 2
+    omega = np.sum(result.residual_range_m[u] ** 2 / q_r) + np.sum(result.residual_encoder_rad[u] ** 2 / math.radians(0.026) ** 2)
+    assert omega / result.redundancy == pytest.approx(result.variance_factor, rel=0.02)
+
+
+def test_invariant_to_joint_scaling_of_sigmas(net, result):
+    """All a-priori σ (range, encoder and the baseline's) ×10: same estimates, same covariance."""
+    o = net.observations
+    o10 = dataclasses.replace(o, baselines=[dataclasses.replace(b, sigma_m=10 * b.sigma_m) for b in o.baselines])
+    scaled = adj.adjust(o10, net.factory_table, net.approx_poses, None,
+                        _opts(range_sigma_m=0.15, encoder_sigma_rad=math.radians(0.26)))
+    assert np.allclose(scaled.table.parameters(), result.table.parameters(), rtol=0, atol=1e-9)
+    assert np.allclose(scaled.poses, result.poses, atol=1e-9)
+    assert scaled.variance_factor == pytest.approx(result.variance_factor / 100, rel=1e-6)
+    assert np.allclose(scaled.covariance, result.covariance, rtol=1e-5, atol=1e-18)
+
+
+def test_normal_matrix_equals_dense_AtWA(net):
+    """The grouped 9-column accumulation equals the plain dense AᵀWA from jacobians.linearise."""
+    o = net.observations
+    idx = np.flatnonzero(o.plane >= 0)[::7]
+    params, poses = net.factory_table.parameters(), net.approx_poses.copy()
+    planes = adj.initial_planes_from_points(o, net.factory_table, poses)
+    d = datum_mod.build_datum("minimal", o, params, np.ones(len(params), bool))
+    opt = _opts()
+    s = adj._Solver(o, idx, params.copy(), poses, planes.copy(), d, opt, np.ones(len(o)))
+    m, rhs, _ = s.accumulate(False)
+    nxx, nxp, npp = s.assemble(m)
+    bx, bp = s.assemble_rhs(rhs)
+    lin = jac.linearise(params, poses, planes, s.laser, s.scan, s.plane, s.range_m, s.enc, tangent=s.tangent)
+    L, S, P = len(params), len(poses), len(planes)
+    a = np.zeros((len(s.idx), 6 * L + 6 * S + 3 * P))
+    rows = np.arange(len(s.idx))
+    for k in range(6):
+        a[rows, 6 * s.laser + k] = lin.a_laser[:, k]
+        a[rows, 6 * L + 6 * s.scan + k] = lin.a_pose[:, k]
+    for k in range(3):
+        a[rows, 6 * L + 6 * S + 3 * s.plane + k] = lin.a_plane[:, k]
+    w = 1.0 / (opt.range_sigma_m ** 2 * lin.b[:, 0] ** 2 + opt.encoder_sigma_rad ** 2 * lin.b[:, 1] ** 2)
+    n = a.T @ (w[:, None] * a)
+    q = 6 * L + 6 * S
+    assert np.allclose(nxx, n[:q, :q], rtol=1e-9, atol=1e-6)
+    assert np.allclose(nxp, n[:q, q:], rtol=1e-9, atol=1e-6)
+    for k in range(P):
+        assert np.allclose(npp[k], n[q + 3 * k:q + 3 * k + 3, q + 3 * k:q + 3 * k + 3], rtol=1e-9, atol=1e-6)
+    b = a.T @ (w * lin.f)
+    assert np.allclose(bx, b[:q], rtol=1e-9, atol=1e-6)
+    assert np.allclose(bp.ravel(), b[q:], rtol=1e-9, atol=1e-6)
+
+
+def test_result_fields(net, result):
+    n = len(net.observations)
+    q = 6 * net.true_table.laser_count + 6 * len(net.true_poses)
+    assert result.covariance.shape == (q, q) and result.correlation.shape == (q, q)
+    assert len(result.parameter_names) == q
+    free = np.diag(result.covariance) > 0
+    assert np.allclose(np.diag(result.correlation)[free], 1.0)
+    assert np.all(np.abs(result.correlation) <= 1 + 1e-9)
+    for arr in (result.used, result.weight, result.residual_range_m, result.residual_encoder_rad,
+                result.misclosure_before_m, result.misclosure_after_m, result.incidence_rad):
+        assert arr.shape == (n,)
+    c = result.counts
+    assert c["r"] == c["m"] - c["u"] + c["c"] == result.redundancy
+    assert np.nanstd(result.misclosure_after_m) < np.nanstd(result.misclosure_before_m) / 3
+    assert result.datum_defects[0].startswith("9 datum defect")
+    assert result.table.model == "eq1"
+
+
+def test_variance_components_recover_wrong_sigmas():
+    net = ev.synthetic_network(points_per_scan=1500, n_lasers=8, n_planes=14, seed=4, range_sigma_m=0.008,
+                               encoder_sigma_rad=math.radians(0.08))
+    r = adj.adjust(net.observations, net.factory_table, net.approx_poses, None,
+                   _opts(estimate_variance_components=True))
+    vc = r.variance_components
+    assert vc["range_m"] == pytest.approx(0.008, rel=0.05)
+    assert vc["encoder_rad"] == pytest.approx(math.radians(0.08), rel=0.1)
+    assert r.variance_factor == pytest.approx(1.0, abs=0.03)
+    assert vc["range_redundancy"] + vc["encoder_redundancy"] == pytest.approx(r.redundancy, rel=0.01)
+
+
+def test_huber_downweights_outliers(net, result):
+    o = net.observations
+    rng = np.random.default_rng(9)
+    bad = rng.random(len(o)) < 0.01
+    spoiled = dataclasses.replace(o, range_m=np.where(bad, o.range_m + rng.choice([-1, 1], len(o)) * 0.5, o.range_m))
+    plain = adj.adjust(spoiled, net.factory_table, net.approx_poses, None, _opts())
+    robust = adj.adjust(spoiled, net.factory_table, net.approx_poses, None, _opts(robust="huber"))
+    e_plain = ev.point_error(plain.table, net.true_table)["rms_m"]
+    e_robust = ev.point_error(robust.table, net.true_table)["rms_m"]
+    assert robust.counts["downweighted"] >= bad[o.plane >= 0].sum() * 0.9
+    assert np.median(robust.weight[bad & (o.plane >= 0)]) < 0.1
+    clean = ev.point_error(result.table, net.true_table)["rms_m"]
+    assert e_robust < 1.5 * clean < e_plain
+
+
+def test_incidence_rejection(net):
+    r = adj.adjust(net.observations, net.factory_table, net.approx_poses, None,
+                   _opts(max_incidence_deg=60.0, incidence_weighting=False))
+    lab = net.observations.plane >= 0
+    assert r.counts["rejected_incidence"] > 0
+    assert not np.any(r.used & (r.incidence_rad > math.radians(61)))
+    assert np.all(np.isnan(r.residual_range_m[lab & ~r.used]))
+    assert r.counts["points"] == r.used.sum()
+
+
+def _relabel(obs, plane):
+    return dataclasses.replace(obs, plane=plane)
+
+
+def test_plane_seen_by_one_scan_is_refused(net):
+    o = net.observations
+    k = int(np.bincount(o.plane[o.plane >= 0]).argmax())
+    plane = o.plane.copy()
+    plane[(o.plane == k) & (o.scan != 3)] = -1
+    with pytest.raises(adj.AdjustmentError, match=rf"plane {k} is seen by scan 3 .* only"):
+        adj.adjust(_relabel(o, plane), net.factory_table, net.approx_poses, None, _opts())
+
+
+def test_plane_with_too_few_points_is_refused(net):
+    o = net.observations
+    plane = o.plane.copy()
+    sel = np.flatnonzero(o.plane == 0)
+    plane[sel[10:]] = -1
+    with pytest.raises(adj.AdjustmentError, match=r"plane 0 has only 10 usable points"):
+        adj.adjust(_relabel(o, plane), net.factory_table, net.approx_poses, None, _opts())
+
+
+def test_scan_with_too_few_points_is_refused(net):
+    o = net.observations
+    plane = o.plane.copy()
+    sel = np.flatnonzero((o.scan == 5) & (o.plane >= 0))
+    plane[sel[40:]] = -1
+    with pytest.raises(adj.AdjustmentError, match=r"scan 5 \('st1_az090_t30'\) has only 40 usable planar points"):
+        adj.adjust(_relabel(o, plane), net.factory_table, net.approx_poses, None, _opts())
+
+
+def test_nonconvergence_is_an_error(net):
+    with pytest.raises(adj.AdjustmentError, match="did not converge in 1 iterations") as info:
+        adj.adjust(net.observations, net.factory_table, net.approx_poses, None, _opts(max_iterations=1))
+    assert info.value.result is not None and not info.value.result.converged
+
+
+def test_missing_poses_and_bad_options(net):
+    with pytest.raises(adj.AdjustmentError, match="initial poses"):
+        adj.adjust(net.observations, net.factory_table, None, None, _opts())
+    with pytest.raises(adj.AdjustmentError, match="unknown datum"):
+        adj.adjust(net.observations, net.factory_table, net.approx_poses, None, _opts(datum="nope"))
+    with pytest.raises(adj.AdjustmentError, match="initial poses for"):
+        adj.adjust(net.observations, net.factory_table, net.approx_poses[:3], None, _opts())
+
+
+def test_initial_planes_from_points(net):
+    planes = adj.initial_planes_from_points(net.observations, net.true_table, net.true_poses)
+    seen = np.isfinite(planes[:, 0])
+    true = net.true_planes[:len(planes)][seen]
+    cosang = np.abs(np.sum(planes[seen, :3] * true[:, :3], axis=1))
+    assert np.all(cosang > 0.9999)
+    sign = np.sign(np.sum(planes[seen, :3] * true[:, :3], axis=1))
+    assert np.allclose(planes[seen, 3] * sign, true[:, 3], atol=0.01)
+
+
+# --- the simulator's small site --------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def site():
+    sim = pytest.importorskip("beamcal.simulation")
+    return sim.simulate_site(sim.SimulationConfig.small(), seed=2)
+
+
+def _rough_poses(site, seed=5):
+    rng = np.random.default_rng(seed)
+    p0 = site.true_poses.copy()
+    p0[:, 3:] += rng.normal(0, 0.05, (len(p0), 3))
+    p0[:, :3] += rng.normal(0, math.radians(0.5), (len(p0), 3))
+    return p0
+
+
+def test_simulated_small_site(site):
+    r = adj.adjust(site.observations, site.factory_table, _rough_poses(site), None, _opts())
+    assert r.converged
+    assert 0.95 <= r.variance_factor <= 1.05
+    check = ev.parameter_check(r, site.true_table, site.true_poses)
+    assert check["laser_within"] >= 0.97
+    factory = ev.point_error(site.factory_table, site.true_table)["rms_m"]
+    after = ev.point_error(r.table, site.true_table)["rms_m"]
+    assert after <= 0.015 and factory / after >= 10      # the small preset has only ≈ 85 k points
+    floor = ev.misclosure_floor(site.observations, site.true_table, site.true_poses, site.true_planes, r.used)
+    after_rmse = np.sqrt(np.nanmean(r.misclosure_after_m[r.used] ** 2))
+    assert after_rmse <= 1.02 * floor
+
+
+def test_a_scan_height_left_free_is_explained(site):
+    """A level scan that keeps only points on vertical planes: its height is free."""
+    o = site.observations
+    tilted = np.abs(site.true_planes[:, 2]) > 0.05
+    plane = np.where((o.scan == 1) & tilted[np.maximum(o.plane, 0)], -1, o.plane)
+    with pytest.raises(adj.AdjustmentError, match=r"does not determine .*scan 1 \('A_az090_tilt00'\) z_m"):
+        adj.adjust(dataclasses.replace(o, plane=plane), site.factory_table, _rough_poses(site), None, _opts())
+
+
+def test_default_65_degree_rejection_on_the_site_is_refused_clearly(site):
+    with pytest.raises(adj.AdjustmentError, match=r"(does not determine|rejected by incidence > 65)"):
+        adj.adjust(site.observations, site.factory_table, _rough_poses(site), None,
+                   _opts(max_incidence_deg=65.0, incidence_weighting=False))
