@@ -37,6 +37,7 @@ from .observations import Baseline, Observations, ScanInfo
 
 MIN_PLANAR_POINTS = 200       # per scan, after labelling
 MIN_POINTS_PER_PLANE_FIT = 30
+REFINE_ROUNDS = 0    # re-registration rounds on all scans' planes (measured: no gain with factory tables)
 
 
 class ManifestError(ValueError):
@@ -410,19 +411,11 @@ def register_scans(observations: Observations, table: model.CalibrationTable,
                 site_d[k] = (site_d[k] * site_w[k] + dd * w) / total
                 site_w[k] = total
 
-    place(0)
-    done = {0}
-    while len(done) < S:
-        candidates = [(int(np.count_nonzero(ok[j] & (site_w > 0))), j) for j in range(S) if j not in done]
-        shared, j = max(candidates)
+    def solve(j):
+        """Pose of scan j on the site planes placed so far: (pose or None, planes used, weak)."""
         common = np.flatnonzero(ok[j] & (site_w > 0))
-        name = observations.scans[j].name
-        if shared < 3:
-            say(f"  warning: scan {name} shares only {shared} usable planes with the scans placed so "
-                "far; keeping its manifest pose")
-            place(j)
-            done.add(j)
-            continue
+        if len(common) < 3:
+            return None, len(common), False
         a, b = normal[j, common], site_n[common]
         w = np.sqrt(count[j, common])
         sign = np.ones(len(common))
@@ -435,23 +428,50 @@ def register_scans(observations: Observations, table: model.CalibrationTable,
             r = _kabsch(a * sign[:, None], b, w)
         cos = np.einsum("ij,ij->i", (r @ (a * sign[:, None]).T).T, b)
         good = cos > math.cos(math.radians(15.0))
-        if np.count_nonzero(good) >= 3 and not np.all(good):
+        if np.count_nonzero(good) < 3:
+            return None, int(np.count_nonzero(good)), False
+        if not np.all(good):
             r = _kabsch(a[good] * sign[good, None], b[good], w[good])
         nn = b[good]
         rhs = d[j, common][good] * sign[good] - site_d[common][good]
         ww = w[good]
-        prior_t = prior[j, 3:]
         m = (nn * ww[:, None]).T @ nn
         eps = 1e-6 * max(np.trace(m), 1.0)
-        t = np.linalg.solve(m + eps * np.eye(3), (nn * ww[:, None]).T @ rhs + eps * prior_t)
+        t = np.linalg.solve(m + eps * np.eye(3), (nn * ww[:, None]).T @ rhs + eps * prior[j, 3:])
         angles = _angles_from_matrix(r)   # stay on the manifest's branch (κ = 270°, not −90°)
-        poses[j, :3] = prior[j, :3] + (angles - prior[j, :3] + math.pi) % (2 * math.pi) - math.pi
-        poses[j, 3:] = t
+        pose = np.r_[prior[j, :3] + (angles - prior[j, :3] + math.pi) % (2 * math.pi) - math.pi, t]
         singular = np.linalg.svd(nn * np.sqrt(ww)[:, None], compute_uv=False)
-        weak = "" if singular[-1] > 1e-3 * singular[0] else " (position weakly fixed by its planes)"
-        say(f"  registered {name} on {int(np.count_nonzero(good))} planes{weak}")
+        return pose, int(np.count_nonzero(good)), bool(singular[-1] <= 1e-3 * singular[0])
+
+    place(0)
+    done = {0}
+    while len(done) < S:   # greedy: the scan sharing most planes with those placed so far
+        candidates = [(int(np.count_nonzero(ok[j] & (site_w > 0))), j) for j in range(S) if j not in done]
+        _, j = max(candidates)
+        name = observations.scans[j].name
+        pose, used, weak = solve(j)
+        if pose is None:
+            say(f"  warning: scan {name} shares only {used} usable planes with the scans placed so "
+                "far; keeping its manifest pose")
+        else:
+            poses[j] = pose
+            say(f"  registered {name} on {used} planes"
+                + (" (position weakly fixed by its planes)" if weak else ""))
         place(j)
         done.add(j)
+    for _ in range(REFINE_ROUNDS):   # re-register every scan on the planes of all the others
+        site_n[:], site_d[:], site_w[:] = 0.0, 0.0, 0.0
+        for j in range(S):
+            place(j)
+        new = poses.copy()
+        for j in range(1, S):
+            pose, _, _ = solve(j)
+            if pose is not None:
+                new[j] = pose
+        poses = new
+    site_n[:], site_d[:], site_w[:] = 0.0, 0.0, 0.0
+    for j in range(S):
+        place(j)
     rms = np.zeros(S)
     for j in range(S):
         sel = labelled & (observations.scan == j) & (site_w[np.maximum(observations.plane, 0)] > 0)
