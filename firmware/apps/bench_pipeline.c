@@ -44,7 +44,7 @@
 typedef struct bench_config {
     double multiplier, seconds;
     size_t datagram_bytes;
-    int find_max, daemon_gro, gen_gso, verbose;
+    int find_max, daemon_gro, gen_gso, verbose, daemon_realtime;
     const char *daemon_path;
 } bench_config;
 
@@ -381,11 +381,22 @@ static int free_udp_port(void)
     return ntohs(a.sin_port);
 }
 
-static uint64_t proc_cpu_ticks(pid_t pid)
+/* CPU time of a process [ns]: /proc/PID/schedstat (exact scheduler accounting) if present,
+ * else utime + stime of /proc/PID/stat (tick-sampled). */
+static uint64_t proc_cpu_ns(pid_t pid)
 {
     char path[64], line[2048];
-    snprintf(path, sizeof path, "/proc/%d/stat", (int)pid);
+    snprintf(path, sizeof path, "/proc/%d/schedstat", (int)pid);
     FILE *f = fopen(path, "r");
+    unsigned long long run_ns = 0;
+    if (f) {
+        int ok = fscanf(f, "%llu", &run_ns) == 1;
+        fclose(f);
+        if (ok)
+            return run_ns;
+    }
+    snprintf(path, sizeof path, "/proc/%d/stat", (int)pid);
+    f = fopen(path, "r");
     if (!f)
         return 0;
     size_t n = fread(line, 1, sizeof line - 1, f);
@@ -398,7 +409,7 @@ static uint64_t proc_cpu_ticks(pid_t pid)
     /* after ")": state(3) ... utime is field 14, stime 15 */
     if (sscanf(p + 2, "%*c %*d %*d %*d %*d %*d %*u %*u %*u %*u %*u %llu %llu", &ut, &st) != 2)
         return 0;
-    return ut + st;
+    return (ut + st) * (1000000000ull / (unsigned long long)sysconf(_SC_CLK_TCK));
 }
 
 static double json_number(const char *json, const char *key)
@@ -459,8 +470,14 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
     char *args[16] = {(char *)cfg->daemon_path, "--table", table_path, "--listen", listen_arg, "--forward",
                       fwd_arg, "--datagram-bytes", dgram_arg, "--max-seconds", "3600", NULL};
     int ai = 11;
+    char rt_arg[16];
     if (cfg->daemon_gro)
         args[ai++] = "--gro";
+    if (cfg->daemon_realtime) {
+        snprintf(rt_arg, sizeof rt_arg, "%d", cfg->daemon_realtime);
+        args[ai++] = "--realtime";
+        args[ai++] = rt_arg;
+    }
     args[ai] = NULL;
     int pipefd[2];
     if (pipe(pipefd) != 0)
@@ -486,12 +503,12 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
 
     pthread_t gen, snk;
     pthread_create(&snk, NULL, sink, &sh);
-    uint64_t cpu0 = proc_cpu_ticks(pid), w0 = now_ns(CLOCK_MONOTONIC);
+    uint64_t cpu0 = proc_cpu_ns(pid), w0 = now_ns(CLOCK_MONOTONIC);
     pthread_create(&gen, NULL, generator, &sh);
     pthread_join(gen, NULL);
     uint64_t w1 = now_ns(CLOCK_MONOTONIC);
     usleep(200000);  /* let the daemon drain its queue */
-    uint64_t cpu1 = proc_cpu_ticks(pid), w2 = now_ns(CLOCK_MONOTONIC);
+    uint64_t cpu1 = proc_cpu_ns(pid), w2 = now_ns(CLOCK_MONOTONIC);
     kill(pid, SIGTERM);
     char out[65536];
     size_t used = 0;
@@ -525,7 +542,7 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
     r->decode_errors = sh.decode_errors;
     r->verified = sh.verified;
     r->mismatched = sh.mismatched;
-    r->cpu_percent = (double)(cpu1 - cpu0) / (double)sysconf(_SC_CLK_TCK) / ((double)(w2 - w0) * 1e-9) * 100.0;
+    r->cpu_percent = (double)(cpu1 - cpu0) / (double)(w2 - w0) * 100.0;
     if (fin) {
         r->daemon_in = (uint64_t)json_number(fin, "packets_in");
         r->daemon_points = (uint64_t)json_number(fin, "points_in");
@@ -579,14 +596,14 @@ static void print_json(const run_result *r, const bench_config *cfg, int with_ma
            "\"output_points_per_s\":%.0f,\"daemon_cpu_percent\":%.2f,"
            "\"daemon_latency_p50_us\":%.0f,\"daemon_latency_p99_us\":%.0f,\"daemon_latency_p999_us\":%.0f,"
            "\"latency_p50_us\":%.0f,\"latency_p99_us\":%.0f,\"latency_p999_us\":%.0f,\"lossless\":%s,"
-           "\"daemon_gro\":%s,\"generator_gso\":%s",
+           "\"daemon_gro\":%s,\"generator_gso\":%s,\"daemon_realtime\":%d",
            r->multiplier, cfg->seconds, cfg->datagram_bytes, r->target_pps, r->input_pps,
            (unsigned long long)r->sent, (unsigned long long)r->daemon_in, (long long)r->lost_packets,
            (long long)r->lost_points, (unsigned long long)r->kernel_drops, (unsigned long long)r->received_dgrams,
            (unsigned long long)r->seq_gaps, (unsigned long long)r->table_errors, (unsigned long long)r->verified,
            (unsigned long long)r->mismatched, r->points_per_s, r->cpu_percent, r->d_p50, r->d_p99, r->d_p999,
            r->lat_p50, r->lat_p99, r->lat_p999, lossless(r) ? "true" : "false", cfg->daemon_gro ? "true" : "false",
-           cfg->gen_gso ? "true" : "false");
+           cfg->gen_gso ? "true" : "false", cfg->daemon_realtime);
     if (with_max)
         printf(",\"max_lossless_multiplier\":%.1f", max_lossless);
     printf("}\n");
@@ -595,7 +612,8 @@ static void print_json(const run_result *r, const bench_config *cfg, int with_ma
 
 static const char USAGE[] =
     "usage: beamcal-bench pipeline [--multiplier N] [--seconds S] [--datagram-bytes B] [--find-max]\n"
-    "                              [--daemon PATH] [--daemon-gro] [--no-generator-gso] [--verbose]\n"
+    "                              [--daemon PATH] [--daemon-gro] [--daemon-realtime PRIO]\n"
+    "                              [--no-generator-gso] [--verbose]\n"
     "Generator -> beamcald -> sink over 127.0.0.1 at N x 3472.17 packets/s for S seconds.\n"
     "--find-max raises N (10, 20, 30, 50, 70, 100, ...) until loss and prints the largest lossless N.\n";
 
@@ -604,12 +622,12 @@ int bc_bench_pipeline_main(int argc, char **argv)
     bench_config cfg = {.multiplier = 1, .seconds = 5, .datagram_bytes = BC_STREAM_DEFAULT_DATAGRAM_BYTES,
                         .gen_gso = 1};
     static char daemon_default[4096];
-    enum { O_MULT = 256, O_SEC, O_DGRAM, O_FIND, O_DAEMON, O_GRO, O_NOGSO, O_VERBOSE, O_HELP };
+    enum { O_MULT = 256, O_SEC, O_DGRAM, O_FIND, O_DAEMON, O_GRO, O_NOGSO, O_VERBOSE, O_RT, O_HELP };
     static const struct option longopts[] = {
         {"multiplier", required_argument, 0, O_MULT}, {"seconds", required_argument, 0, O_SEC},
         {"datagram-bytes", required_argument, 0, O_DGRAM}, {"find-max", no_argument, 0, O_FIND},
         {"daemon", required_argument, 0, O_DAEMON}, {"daemon-gro", no_argument, 0, O_GRO},
-        {"no-generator-gso", no_argument, 0, O_NOGSO}, {"verbose", no_argument, 0, O_VERBOSE},
+        {"no-generator-gso", no_argument, 0, O_NOGSO}, {"daemon-realtime", required_argument, 0, O_RT}, {"verbose", no_argument, 0, O_VERBOSE},
         {"help", no_argument, 0, O_HELP}, {0, 0, 0, 0}};
     optind = 1;
     for (;;) {
@@ -625,6 +643,7 @@ int bc_bench_pipeline_main(int argc, char **argv)
         case O_GRO: cfg.daemon_gro = 1; break;
         case O_NOGSO: cfg.gen_gso = 0; break;
         case O_VERBOSE: cfg.verbose = 1; break;
+        case O_RT: cfg.daemon_realtime = atoi(optarg) < 0 ? 0 : (atoi(optarg) > 99 ? 99 : atoi(optarg)); break;
         case O_HELP: fputs(USAGE, stdout); return 0;
         default: fputs(USAGE, stderr); return 2;
         }

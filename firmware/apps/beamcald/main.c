@@ -3,10 +3,12 @@
 #define _GNU_SOURCE
 #include <errno.h>
 #include <poll.h>
+#include <sched.h>
 #include <signal.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/mman.h>
 #include <time.h>
 #include <unistd.h>
 
@@ -354,6 +356,13 @@ int main(int argc, char **argv)
     sigaction(SIGHUP, &sa, NULL);
     signal(SIGPIPE, SIG_IGN);
 
+    if (s->opt.realtime) {
+        struct sched_param sp = {.sched_priority = (int)s->opt.realtime};
+        if (sched_setscheduler(0, SCHED_FIFO, &sp) != 0)
+            fprintf(stderr, "beamcald: --realtime %u: %s (normal scheduling)\n", s->opt.realtime, strerror(errno));
+        if (mlockall(MCL_CURRENT | MCL_FUTURE) != 0)
+            fprintf(stderr, "beamcald: mlockall: %s\n", strerror(errno));
+    }
     s->start_ns = s->last_stats_ns = s->last_watch_ns = now_ns(CLOCK_MONOTONIC);
     int rc = s->opt.pcap_in ? run_pcap(s) : run_network(s);
     print_stats(s, "final");

@@ -17,7 +17,7 @@ static const char USAGE[] =
     "                [--pcap IN.pcap [--speed N | --max]] [--out-pcap OUT.pcap]\n"
     "                [--forward-position] [--position-listen ADDR:PORT] [--position-port P]\n"
     "                [--watch-table] [--gro] [--no-gso] [--batch N] [--multicast-ttl N]\n"
-    "                [--rcvbuf BYTES] [--max-seconds S] [--help]\n"
+    "                [--rcvbuf BYTES] [--realtime PRIO] [--max-seconds S] [--help]\n"
     "\n"
     "Receives HDL-64E S2 data packets (UDP, default 0.0.0.0:2368; IPv6 as [::]:2368), corrects\n"
     "every point with the table and forwards the corrected-point stream (protocol/point-stream.md)\n"
@@ -40,6 +40,8 @@ static const char USAGE[] =
     "  --gro                 UDP_GRO on the receive socket (coalesced receives)\n"
     "  --no-gso              one send per datagram (sendmmsg) instead of UDP_SEGMENT\n"
     "  --batch N             datagrams per recvmmsg, 1..256 (default 64)\n"
+    "  --rcvbuf BYTES        receive buffer (SO_RCVBUFFORCE as root, default 32 MiB)\n"
+    "  --realtime PRIO       SCHED_FIFO priority 1..99 and locked memory (needs CAP_SYS_NICE)\n"
     "  --max-seconds S       stop after S seconds (default: run until a signal)\n";
 
 void bcd_format_addr(const struct sockaddr *sa, char *out, size_t cap)
@@ -123,7 +125,7 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
 {
     enum { O_TABLE = 256, O_LISTEN, O_FORWARD, O_DGRAM, O_STATS, O_PCAP, O_SPEED, O_MAX, O_OUT_PCAP,
            O_FWD_POS, O_POS_LISTEN, O_POS_PORT, O_WATCH, O_GRO, O_NO_GSO, O_BATCH, O_TTL, O_RCVBUF,
-           O_MAX_SECONDS, O_HELP };
+           O_MAX_SECONDS, O_REALTIME, O_HELP };
     static const struct option longopts[] = {
         {"table", required_argument, 0, O_TABLE},
         {"listen", required_argument, 0, O_LISTEN},
@@ -144,6 +146,7 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
         {"multicast-ttl", required_argument, 0, O_TTL},
         {"rcvbuf", required_argument, 0, O_RCVBUF},
         {"max-seconds", required_argument, 0, O_MAX_SECONDS},
+        {"realtime", required_argument, 0, O_REALTIME},
         {"help", no_argument, 0, O_HELP},
         {0, 0, 0, 0},
     };
@@ -153,7 +156,7 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
     opt->gso = 1;
     opt->batch = 64;
     opt->multicast_ttl = 1;
-    opt->rcvbuf_bytes = 8u << 20;
+    opt->rcvbuf_bytes = 32u << 20;  /* ~14000 sensor packets: 4 s at 1x, 40 ms at 100x */
     opt->position_port = BC_PKT_POSITION_PORT;
     bcd_parse_addr("0.0.0.0", BC_PKT_DATA_PORT, &opt->listen);
     int have_pos_listen = 0, have_speed = 0, have_max = 0;
@@ -252,6 +255,13 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
                 fprintf(stderr, "beamcald: --max-seconds %s: must be >= 0\n", arg);
                 return 2;
             }
+            break;
+        case O_REALTIME:
+            if (parse_double(arg, 1, 99, &v)) {
+                fprintf(stderr, "beamcald: --realtime %s: must be 1..99\n", arg);
+                return 2;
+            }
+            opt->realtime = (unsigned)v;
             break;
         case 'h':
         case O_HELP: fputs(USAGE, stdout); return 1;
