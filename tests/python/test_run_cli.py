@@ -128,8 +128,21 @@ def test_plane_seen_by_one_scan_is_named(site, tmp_path):
         plane = np.load(f)
         plane[plane == ground] = -1
         np.save(f, plane)
-    r = _expect_refusal(s, tmp_path, "plane 0", f"{files[0].stem}", code=1, extra=("--strict-planes",))
+    r = _expect_refusal(s, tmp_path, "plane 0", f"{files[0].stem}", code=1,
+                        extra=("--strict-planes", "--max-incidence", "90"))
     assert "seen by" in r.stderr
+    # default: dropped before the adjustment, with a warning naming plane and scan
+    from beamcal import adjustment, calfiles, manifest
+    from beamcal.commands.run import _drop_weak_planes
+    job = manifest.load_job(manifest.read_manifest(s / "manifest.yaml"))
+    table = calfiles.read_calibration(s / "factory.xml").as_eq1()
+    poses, _ = manifest.register_scans(job.observations, table, manifest.prior_poses(job.manifest))
+    planes = adjustment.initial_planes_from_points(job.observations, table, poses)
+    obs, ids, kept, dropped = _drop_weak_planes(adjustment, job.observations, job.plane_ids, planes, table,
+                                                poses, 90.0, 20)
+    assert (0, f"seen by scan {files[0].stem} only (a plane must tie at least two scans)") in dropped
+    assert 0 not in ids.tolist() and len(kept) == len(ids) == obs.plane.max() + 1
+    assert len(obs) == len(job.observations) - int(np.count_nonzero(job.observations.plane == 0))
 
 
 def test_bad_factory_and_output(site, tmp_path):
