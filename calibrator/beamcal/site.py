@@ -5,7 +5,8 @@ identical buildings placed pinwheel-fashion (each one rotated by 90° about the 
 leaving a gap at one end of every side, closed further out by the next building's facade). Each
 facade has a regular grid of recessed windows, two entrance recesses (back wall, side walls,
 ceiling) and a steep mansard roof above it; a wood fence of boards with narrow gaps, turned 20°,
-crosses two of the gaps; the ground slopes slightly.
+crosses two of the gaps; the ground slopes slightly and carries a raised lawn island (flat top,
+four 20° banks) in the middle.
 
 Site frame: x east, y north, z up, origin at the courtyard centre on the ground. Every *patch* is a
 bounded piece of a plane (a rectangle or a polygon, optionally with rectangular holes or a regular
@@ -48,6 +49,9 @@ class SiteConfig:
     fence_board_m: float = 0.14
     fence_gap_m: float = 0.02
     ground_slope: tuple = (0.004, -0.003)   # dz/dx, dz/dy of the ground plane
+    island_top_half_m: float = 3.0      # raised lawn island at the centre (half side of its top)
+    island_height_m: float = 0.8        # 0 = no island
+    island_slope_deg: float = 20.0      # its grass banks
     scale: float = 1.0
 
     def scaled(self) -> "SiteConfig":
@@ -55,7 +59,8 @@ class SiteConfig:
         k = self.scale
         return dataclasses.replace(self, courtyard_m=self.courtyard_m * k,
                                    building_length_m=self.building_length_m * k,
-                                   building_depth_m=self.building_depth_m * k, scale=1.0)
+                                   building_depth_m=self.building_depth_m * k,
+                                   island_top_half_m=self.island_top_half_m * k, scale=1.0)
 
 
 @dataclasses.dataclass
@@ -228,6 +233,28 @@ def build_site(config: Optional[SiteConfig] = None) -> Site:
     octagon = np.c_[np.cos(angles), np.sin(angles)] * r_ground / np.cos(np.deg2rad(22.5))
     add_plane("ground", [Patch("ground", origin=np.zeros(3), u=ex, v=ey, size_u=0, size_v=0,
                                plane=-1, material="ground", polygon=octagon)])
+
+    # a raised lawn island in the middle of the courtyard: flat top and four grass banks. Its
+    # banks, 4–6 m from the stations, are the only near-horizontal surfaces a level scan sees
+    # closer than 65° incidence (its lowest laser looks 24.9° down: the ground is seen ≥ 65°).
+    if cfg.island_height_m > 0:
+        top, height_i = cfg.island_top_half_m, cfg.island_height_m
+        slope = np.deg2rad(cfg.island_slope_deg)
+        zb = -0.3
+        base = top + (height_i - zb) / np.tan(slope)
+        length_i = (height_i - zb) / np.sin(slope)
+        trapezoid = np.array([[0.0, 0.0], [2 * base, 0.0], [base + top, length_i],
+                              [base - top, length_i]])
+        for k, label in enumerate(("S", "E", "N", "W")):
+            c, s_ = np.cos(k * np.pi / 2), np.sin(k * np.pi / 2)
+            rot = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1.0]])
+            u = rot @ [1.0, 0.0, 0.0]
+            v = rot @ [0.0, np.cos(slope), np.sin(slope)]
+            add_plane(f"island.{label}", [Patch(f"island.{label}", origin=rot @ [-base, -base, zb],
+                                                u=u, v=v, size_u=0, size_v=0, plane=-1,
+                                                material="ground", polygon=trapezoid)])
+        add_plane("island.top", [_rect("island.top", [-top, -top, height_i], [1, 0, 0], [0, 1, 0],
+                                       2 * top, 2 * top, -1, material="ground")])
 
     # four identical buildings; the template faces south along y = +half, from the NW corner east
     length, depth, height = cfg.building_length_m, cfg.building_depth_m, cfg.building_height_m

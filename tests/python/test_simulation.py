@@ -255,3 +255,16 @@ def test_an_independent_decoder_reads_the_pcaps(written, small, tmp_path):
     assert len(theirs) == len(mine_ros)
     distance, _ = cKDTree(theirs).query(mine_ros)
     assert distance.max() < 1e-4
+
+
+def test_level_scans_see_near_horizontal_planes_below_65_degrees(small):
+    """The lowest laser looks 24.9° down, so a level scan sees the ground at ≥ 65° incidence;
+    the lawn island's banks give every level scan points that fix its height (z) even when the
+    adjustment rejects incidence angles > 65°."""
+    obs = small.observations
+    near_horizontal = np.abs(small.true_planes[:, 2]) > 0.5
+    usable = (obs.plane >= 0) & (small.incidence_rad <= np.deg2rad(65.0))
+    usable &= near_horizontal[np.maximum(obs.plane, 0)]
+    for j, info in enumerate(obs.scans):
+        if info.tilt_deg == 0:
+            assert np.count_nonzero(usable & (obs.scan == j)) >= 20, info.name
