@@ -179,9 +179,10 @@ class DecodedPoints:
         return self.azimuth_cdeg.astype(np.float64) * (np.pi / 18000.0)
 
 
-def reject_reasons(payloads: np.ndarray) -> np.ndarray:
-    """Per packet of a (P, 1206) array: '' if valid, else bad_block_id / bad_rotation."""
-    raw = split_fields(payloads)
+def reject_reasons(payloads) -> np.ndarray:
+    """Per packet of a (P, 1206) array (or its RawPackets): '' if valid, else bad_block_id /
+    bad_rotation."""
+    raw = payloads if isinstance(payloads, RawPackets) else split_fields(payloads)
     reason = np.full(raw.rotation.shape[0], "", dtype=object)
     bad_rotation = np.any(raw.rotation >= ROTATION_UNITS, axis=1)
     bad_id = np.any(raw.block_id != EXPECTED_BLOCK_ID[None, :], axis=1)
@@ -209,42 +210,59 @@ def decode_packets(payloads: Union[np.ndarray, Iterable[bytes]]) -> DecodedPoint
     array, index, bad_length, total = _as_array(payloads)
     rejected = {reason: 0 for reason in REJECT_REASONS}
     rejected["bad_length"] = int(bad_length)
-    reason = reject_reasons(array) if len(array) else np.zeros(0, object)
+    raw = split_fields(array)
+    reason = reject_reasons(raw)
     for name in ("bad_block_id", "bad_rotation"):
         rejected[name] = int(np.sum(reason == name))
     ok = reason == ""
-    array, index = array[ok], index[ok]
-    raw = split_fields(array)
-    n = array.shape[0]
+    if not ok.all():
+        raw = RawPackets(**{f.name: getattr(raw, f.name)[ok] for f in dataclasses.fields(RawPackets)})
+    index = index[ok]
+    n = len(index)
     valid = np.zeros(total, dtype=bool)
     valid[index] = True
     gps = np.zeros(total, dtype=np.uint32)
     gps[index] = raw.gps_timestamp_us
 
-    dual = raw.rotation[:, 0] == raw.rotation[:, 2] if n else np.zeros(0, bool)
-    azimuth = encoder_angle_cdeg(raw.rotation, dual) if n else np.zeros((0, BLOCKS, LASERS_PER_BLOCK), np.int64)
-    block = np.arange(BLOCKS)
-    is_last = (block % 4 >= 2)[None, :, None] & dual[:, None, None]
-    strongest_range = raw.range_raw[:, np.where(block % 4 < 2, block, block - 2), :]
-    duplicate = is_last & (raw.range_raw == strongest_range) & (raw.range_raw != 0)
-    emit = (raw.range_raw != 0) & ~duplicate
-
-    p_idx, b_idx, j_idx = np.nonzero(emit)
-    dual_pt = dual[p_idx]
+    parts = [_decode_chunk(raw, index, lo, min(lo + _CHUNK, n)) for lo in range(0, n, _CHUNK)]
+    parts = parts or [_decode_chunk(raw, index, 0, 0)]
+    fields = {k: np.concatenate([part[k] for part in parts]) for k in parts[0] if not k.startswith("_")}
     return DecodedPoints(
-        packet=index[p_idx].astype(np.int64),
-        block=b_idx.astype(np.int64),
-        laser=(j_idx + np.where(b_idx % 2 == 1, LASERS_PER_BLOCK, 0)).astype(np.int64),
-        position=j_idx.astype(np.int64),
-        azimuth_cdeg=azimuth[p_idx, b_idx, j_idx].astype(np.int64),
-        range_raw=raw.range_raw[p_idx, b_idx, j_idx].astype(np.int64),
-        intensity=raw.intensity[p_idx, b_idx, j_idx].astype(np.uint8),
-        time_offset_us=firing_time_us(b_idx, j_idx, dual_pt),
-        dual=dual_pt,
-        rejected=rejected,
-        no_return=int(np.count_nonzero(raw.range_raw == 0)),
-        dual_duplicate=int(np.count_nonzero(duplicate)),
-        packet_count=total,
-        valid_packets=valid,
-        gps_timestamp_us=gps,
-    )
+        **fields, rejected=rejected,
+        no_return=int(sum(part["_no_return"] for part in parts)),
+        dual_duplicate=int(sum(part["_duplicate"] for part in parts)),
+        packet_count=total, valid_packets=valid, gps_timestamp_us=gps)
+
+
+_CHUNK = 4096      # packets per pass: bounds the temporary (P, 12, 32) arrays
+_BLOCK = np.arange(BLOCKS)
+_LASER_GRID = (np.arange(LASERS_PER_BLOCK)[None, :] + np.where(_BLOCK % 2 == 1, LASERS_PER_BLOCK, 0)[:, None])
+_TIME_SINGLE = firing_time_us(_BLOCK[:, None], np.arange(LASERS_PER_BLOCK)[None, :], False)
+_TIME_DUAL = firing_time_us(_BLOCK[:, None], np.arange(LASERS_PER_BLOCK)[None, :], True)
+_STRONGEST_OF = np.where(_BLOCK % 4 < 2, _BLOCK, _BLOCK - 2)
+
+
+def _decode_chunk(raw: RawPackets, index: np.ndarray, lo: int, hi: int) -> dict:
+    rotation, range_raw = raw.rotation[lo:hi], raw.range_raw[lo:hi]
+    p = hi - lo
+    dual = rotation[:, 0] == rotation[:, 2]
+    azimuth = encoder_angle_cdeg(rotation, dual) if p else np.zeros((0, BLOCKS, LASERS_PER_BLOCK), np.int64)
+    is_last = (_BLOCK % 4 >= 2)[None, :, None] & dual[:, None, None]
+    duplicate = is_last & (range_raw == range_raw[:, _STRONGEST_OF, :]) & (range_raw != 0)
+    emit = (range_raw != 0) & ~duplicate
+    shape = (p, BLOCKS, LASERS_PER_BLOCK)
+    dual_slot = np.broadcast_to(dual[:, None, None], shape)
+    time_us = np.where(dual_slot, _TIME_DUAL[None], _TIME_SINGLE[None])
+    return {
+        "packet": np.broadcast_to(index[lo:hi, None, None].astype(np.int64), shape)[emit],
+        "block": np.broadcast_to(_BLOCK[None, :, None].astype(np.int64), shape)[emit],
+        "laser": np.broadcast_to(_LASER_GRID[None].astype(np.int64), shape)[emit],
+        "position": np.broadcast_to(np.arange(LASERS_PER_BLOCK, dtype=np.int64)[None, None, :], shape)[emit],
+        "azimuth_cdeg": azimuth[emit].astype(np.int64),
+        "range_raw": range_raw[emit].astype(np.int64),
+        "intensity": raw.intensity[lo:hi][emit].astype(np.uint8),
+        "time_offset_us": time_us[emit],
+        "dual": dual_slot[emit],
+        "_no_return": int(np.count_nonzero(range_raw == 0)),
+        "_duplicate": int(np.count_nonzero(duplicate)),
+    }
