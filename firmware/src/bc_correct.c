@@ -18,6 +18,9 @@
 #include <math.h>
 #include <string.h>
 
+#include "bc_firing.h"
+#include "bc_packet_internal.h"
+
 
 #define BC_NSLOT BC_PKT_POINTS_PER_PACKET
 #define BC_NLASER BC_PKT_LASER_COUNT
@@ -229,6 +232,20 @@ static const uint8_t bc_slot_laser[BC_NSLOT] = {
 #undef BC_L8
 };
 
+static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
+                          const uint16_t *azimuth, float *x, float *y, float *z)
+{
+    for (unsigned c = 0; c < BC_NCOLUMN; c++) {
+        const unsigned o = c * BC_NLASER;
+        if (kernel->model_id == BC_MODEL_EQ1)
+            bc_kernel_loop_eq1(kernel, kernel->cos_sin_eps, range_raw + o, azimuth + o, x + o,
+                               y + o, z + o);
+        else
+            bc_kernel_loop_factory(kernel, kernel->cos_sin_eps, range_raw + o, azimuth + o,
+                                   x + o, y + o, z + o);
+    }
+}
+
 bc_status bc_correct_decoded(const bc_kernel *kernel, const bc_decoded_packet *packet,
                              bc_points *out, bc_correct_counters *counters)
 {
@@ -242,15 +259,7 @@ bc_status bc_correct_decoded(const bc_kernel *kernel, const bc_decoded_packet *p
         return BC_ERR_PACKET_BLOCK_ID;
 
     float *restrict x = out->x_m, *restrict y = out->y_m, *restrict z = out->z_m;
-    for (unsigned c = 0; c < BC_NCOLUMN; c++) {
-        const unsigned o = c * BC_NLASER;
-        if (kernel->model_id == BC_MODEL_EQ1)
-            bc_kernel_loop_eq1(kernel, kernel->cos_sin_eps, packet->range_raw + o,
-                               packet->azimuth_cdeg + o, x + o, y + o, z + o);
-        else
-            bc_kernel_loop_factory(kernel, kernel->cos_sin_eps, packet->range_raw + o, packet->azimuth_cdeg + o, x + o,
-                                   y + o, z + o);
-    }
+    bc_kernel_run(kernel, packet->range_raw, packet->azimuth_cdeg, x, y, z);
 
     size_t n = BC_NSLOT;
     unsigned disabled = 0;
@@ -308,17 +317,56 @@ bc_status bc_correct_decoded(const bc_kernel *kernel, const bc_decoded_packet *p
     return BC_OK;
 }
 
+/* Fast path for the common case (single return, no zero range, every laser enabled): decode
+ * only range, epsilon and intensity (straight into the output), correct, copy the fixed slot
+ * metadata. Anything else goes through bc_packet_decode + bc_correct_decoded. */
 bc_status bc_correct_packet(const bc_kernel *kernel, const uint8_t *bytes, size_t length,
                             bc_points *out, bc_correct_counters *counters)
 {
     if (out)
         out->count = 0;
-    if (kernel == NULL || out == NULL)
-        return BC_ERR_NULL_ARGUMENT;
-    bc_decoded_packet packet;
-    bc_status st = bc_packet_decode(bytes, length, &packet);
-    if (st == BC_OK)
-        st = bc_correct_decoded(kernel, &packet, out, counters);
+    bc_status st = BC_OK;
+    if (kernel == NULL || out == NULL || out->x_m == NULL || out->y_m == NULL ||
+        out->z_m == NULL)
+        st = BC_ERR_NULL_ARGUMENT;
+    else if (out->capacity < BC_NSLOT)
+        st = BC_ERR_BUFFER_TOO_SMALL;
+    _Alignas(64) uint16_t range[BC_NSLOT], azimuth[BC_NSLOT];
+    _Alignas(64) uint8_t intensity_local[BC_NSLOT];
+    unsigned zero = 0;
+    int dual = 0;
+    if (st == BC_OK) {
+        uint8_t *intensity = out->intensity ? out->intensity : intensity_local;
+        st = bc_packet_decode_core(bytes, length, range, azimuth, intensity, NULL, &zero, &dual);
+    }
+    if (st == BC_OK && zero == 0 && !dual && kernel->all_enabled) {
+        bc_kernel_run(kernel, range, azimuth, out->x_m, out->y_m, out->z_m);
+        if (out->laser_id)
+            memcpy(out->laser_id, bc_slot_laser, BC_NSLOT);
+        if (out->time_offset_100ns)
+            for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++)
+                memcpy(out->time_offset_100ns + b * BC_PKT_LASERS_PER_BLOCK,
+                       bc_firing_t_100ns_table[b / 2u], sizeof bc_firing_t_100ns_table[0]);
+        if (out->azimuth_cdeg)
+            memcpy(out->azimuth_cdeg, azimuth, sizeof azimuth);
+        if (out->range_raw)
+            memcpy(out->range_raw, range, sizeof range);
+        if (out->block)
+            for (unsigned i = 0; i < BC_NSLOT; i++)
+                out->block[i] = (uint8_t)(i / BC_PKT_LASERS_PER_BLOCK);
+        out->count = BC_NSLOT;
+        if (counters) {
+            counters->packets++;
+            counters->points += BC_NSLOT;
+        }
+        return BC_OK;
+    }
+    if (st == BC_OK) {
+        bc_decoded_packet packet;
+        st = bc_packet_decode(bytes, length, &packet);
+        if (st == BC_OK)
+            st = bc_correct_decoded(kernel, &packet, out, counters);
+    }
     if (st != BC_OK && counters && st < BC_STATUS_COUNT)
         counters->malformed[st]++;
     return st;

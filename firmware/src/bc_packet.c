@@ -11,6 +11,7 @@
 
 #include "bc_firing.h"
 #include "bc_le.h"
+#include "bc_packet_internal.h"
 
 #define BC_REV BC_PKT_ROTATION_UNITS_PER_REV
 
@@ -59,29 +60,27 @@ bc_status bc_packet_validate(const uint8_t *bytes, size_t length)
     return BC_OK;
 }
 
-bc_status bc_packet_decode(const uint8_t *bytes, size_t length, bc_decoded_packet *out)
+bc_status bc_packet_decode_core(const uint8_t *bytes, size_t length, uint16_t *range_raw,
+                                uint16_t *azimuth_cdeg, uint8_t *intensity_out,
+                                uint16_t *block_rotation, unsigned *zero_count, int *dual_return)
 {
-    if (out == NULL)
-        return BC_ERR_NULL_ARGUMENT;
     const bc_status st = bc_packet_validate(bytes, length);
     if (st != BC_OK)
         return st;
-
     uint16_t rot[BC_PKT_BLOCK_COUNT];
     for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++)
         rot[b] = bc_le_u16(bytes + b * BC_PKT_BLOCK_BYTES + 2);
-    memcpy(out->block_rotation, rot, sizeof rot);
+    if (block_rotation)
+        memcpy(block_rotation, rot, sizeof rot);
     const int dual = rot[0] == rot[2];
-    out->dual_return = (uint8_t)dual;
 
     const uint32_t diff = ((uint32_t)rot[11] + BC_REV - rot[0]) % BC_REV;
     const float duration = dual ? bc_firing_t_s[2][0] - bc_firing_t_s[0][0]
                                 : bc_firing_t_s[5][0] - bc_firing_t_s[0][0];
     const float rate = (float)diff / duration;
 
-    /* Simple per-block loops over restrict pointers, so that clang and gcc vectorise them;
-     * the dual-return duplicate check is a separate pass. */
-    unsigned zero = 0, dup = 0;
+    /* Simple per-block loops over restrict pointers, so that clang and gcc vectorise them. */
+    unsigned nonzero = 0;
     for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
         const unsigned column = dual ? b / 4u : b / 2u;
         /* dual: blocks 4q+2, 4q+3 (last) use the rotation of 4q, 4q+1 (strongest) */
@@ -90,10 +89,9 @@ bc_status bc_packet_decode(const uint8_t *bytes, size_t length, bc_decoded_packe
         const float t0 = t[0];
         const uint8_t *restrict p = bytes + b * BC_PKT_BLOCK_BYTES + 4;
         const unsigned base = b * BC_PKT_LASERS_PER_BLOCK;
-        uint16_t *restrict range = out->range_raw + base;
-        uint8_t *restrict intensity = out->intensity + base;
-        uint16_t *restrict azimuth = out->azimuth_cdeg + base;
-        uint8_t *restrict emit = out->emit + base;
+        uint16_t *restrict range = range_raw + base;
+        uint8_t *restrict intensity = intensity_out + base;
+        uint16_t *restrict azimuth = azimuth_cdeg + base;
         for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++) {
             range[j] = (uint16_t)(p[3u * j] | (p[3u * j + 1u] << 8));
             intensity[j] = p[3u * j + 2u];
@@ -104,12 +102,32 @@ bc_status bc_packet_decode(const uint8_t *bytes, size_t length, bc_decoded_packe
         for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++)
             azimuth[j] = bc_encoder_angle(rb, rate, dt[j]);
         unsigned nz = 0;
-        for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++) {
-            const unsigned e = range[j] != 0;
-            emit[j] = (uint8_t)e;
-            nz += e;
-        }
-        zero += BC_PKT_LASERS_PER_BLOCK - nz;
+        for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++)
+            nz += range[j] != 0;
+        nonzero += nz;
+    }
+    *zero_count = BC_PKT_POINTS_PER_PACKET - nonzero;
+    *dual_return = dual;
+    return BC_OK;
+}
+
+bc_status bc_packet_decode(const uint8_t *bytes, size_t length, bc_decoded_packet *out)
+{
+    if (out == NULL)
+        return BC_ERR_NULL_ARGUMENT;
+    unsigned zero = 0, dup = 0;
+    int dual = 0;
+    const bc_status st = bc_packet_decode_core(bytes, length, out->range_raw, out->azimuth_cdeg,
+                                               out->intensity, out->block_rotation, &zero,
+                                               &dual);
+    if (st != BC_OK)
+        return st;
+    out->dual_return = (uint8_t)dual;
+    for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
+        const unsigned column = dual ? b / 4u : b / 2u;
+        const unsigned base = b * BC_PKT_LASERS_PER_BLOCK;
+        for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++)
+            out->emit[base + j] = (uint8_t)(out->range_raw[base + j] != 0);
         memcpy(out->time_offset_100ns + base, bc_firing_t_100ns_table[column],
                sizeof bc_firing_t_100ns_table[0]);
         memcpy(out->laser_id + base, bc_bank_lasers[b & 1u], BC_PKT_LASERS_PER_BLOCK);
