@@ -17,7 +17,6 @@ import filecmp
 import json
 import math
 import pathlib
-import shutil
 import struct
 import sys
 import tempfile

@@ -186,3 +186,18 @@ def test_garbage_never_crashes(data):
     d = packets.decode_packets([data, data.ljust(1206, b"\xff")[:1206]])
     assert sum(d.rejected.values()) + d.valid_packets.sum() == 2
     assert len(d) + d.no_return + d.dual_duplicate == 384 * d.valid_packets.sum()
+
+
+def test_chunked_decoding_equals_piecewise():
+    rng = np.random.default_rng(9)
+    rr, inten, rot = _random_packets(rng, 5000)
+    rot[::7, 2] = rot[::7, 0]                       # some dual-return packets in between
+    payloads = packets.encode_packets(rr, inten, rot, np.arange(5000))
+    whole = packets.decode_packets(payloads)
+    first, second = packets.decode_packets(payloads[:2500]), packets.decode_packets(payloads[2500:])
+    for name in ("block", "laser", "azimuth_cdeg", "range_raw", "intensity", "time_offset_us", "dual"):
+        assert np.array_equal(getattr(whole, name),
+                              np.concatenate([getattr(first, name), getattr(second, name)])), name
+    assert np.array_equal(whole.packet, np.concatenate([first.packet, second.packet + 2500]))
+    assert whole.no_return == first.no_return + second.no_return
+    assert whole.dual_duplicate == first.dual_duplicate + second.dual_duplicate

@@ -25,7 +25,7 @@ def test_roundtrip_variants(tmp_path, variant):
     got = pcap.read_udp_payloads(path)
     keep = [i for i, p in enumerate(ports) if p == 2368]
     assert got.payloads == [PAYLOADS[i] for i in keep]
-    tolerance = 1e-9 * 2e9 * 2 ** -52 + 1e-6   # float seconds since the epoch
+    tolerance = 1e-6                       # float seconds since the epoch: µs resolution
     np.testing.assert_allclose(got.timestamps_s, STAMPS[keep], atol=tolerance)
     assert got.skipped == {"other_port": 2}
     every = pcap.read_udp_payloads(path, port=None)
