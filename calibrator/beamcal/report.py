@@ -37,6 +37,21 @@ LABELS = {"x_m": "X", "y_m": "Y", "z_m": "Z", "omega_rad": "OMEGA", "phi_rad": "
 SHORT = {"x_m": "X", "y_m": "Y", "z_m": "Z", "omega_rad": "ω", "phi_rad": "φ", "kappa_rad": "κ",
          "vert_correction_rad": "δ", "rot_correction_rad": "β", "dist_offset_m": "D",
          "horiz_offset_m": "H", "vert_offset_m": "V", "dist_scale": "s"}
+#: the paper's values (Glennie & Lichti 2010), shown beside this run's for comparison
+PAPER_TABLE3 = {"before": {"min": -0.225, "max": 0.148, "mean": 0.000, "rmse": 0.036},
+                "after": {"min": -0.063, "max": 0.063, "mean": 0.000, "rmse": 0.013}}
+PAPER_TABLE4 = {"all": {"range_m": (-1.058, 0.498, 0.001, 0.084), "encoder_deg": (-0.940, 0.710, -0.001, 0.063)},
+                "incidence_lt_65": {"range_m": (-0.232, 0.204, 0.000, 0.037),
+                                    "encoder_deg": (-0.298, 0.298, 0.000, 0.027)}}
+#: Table 6: max, min, mean correction, mean estimated accuracy (deg for angles, m, unitless)
+PAPER_TABLE6 = {"x_m": (0.0022, -0.0014, 0.0007, 0.0012), "y_m": (0.0115, -0.0051, 0.0035, 0.0019),
+                "z_m": (0.0004, -0.0006, -0.0001, 0.0004), "omega_rad": (0.0133, -0.0075, 0.0006, 0.0038),
+                "phi_rad": (0.0058, -0.0077, -0.0003, 0.0046), "kappa_rad": (0.0037, -0.0068, -0.0005, 0.0053),
+                "vert_correction_rad": (0.3967, -0.1299, 0.1118, 0.0124),
+                "rot_correction_rad": (0.1703, -0.1941, -0.0517, 0.0167),
+                "dist_offset_m": (0.1640, -0.0140, 0.0657, 0.0046), "horiz_offset_m": (0.0351, -0.0238, -0.0006, 0.0039),
+                "vert_offset_m": (0.0601, -0.0203, 0.0223, 0.0028), "dist_scale": (0.0009, -0.0022, -0.0006, 0.0003)}
+PAPER_VARIANCE_FACTOR = 6.587
 _NAME_RE = re.compile(r"^(laser|scan)(\d+)\.(\w+)$")
 
 
@@ -612,8 +627,9 @@ Created {e(s['created_utc'])}.</p>"""]
                  "points used in the adjustment, before (factory table) and after (adjusted table), with "
                  "identical (adjusted) station poses and planes, so the difference is due to the internal "
                  "calibration only.</p>")
-    parts.append(_table(["planar misclosure [m]", "before", "after"],
-                        [[k.upper() if k == "rmse" else k.capitalize(), _f(t3["before"][k]), _f(t3["after"][k])]
+    parts.append(_table(["planar misclosure [m]", "before", "after", "paper: before", "paper: after"],
+                        [[k.upper() if k == "rmse" else k.capitalize(), _f(t3["before"][k]), _f(t3["after"][k]),
+                          _f(PAPER_TABLE3["before"].get(k), 3), _f(PAPER_TABLE3["after"].get(k), 3)]
                          for k in ("min", "max", "mean", "rmse", "count")]))
     parts.append(_img(s["figures"]["fig4"], "Fig. 4 — planar misclosure before (a) and after (b) adjustment"))
     parts.append(_img(s["figures"]["scans"], "Planar misclosure RMSE per scan, before and after"))
@@ -624,12 +640,18 @@ Created {e(s['created_utc'])}.</p>"""]
                      f"adjustment (incidence above {s['max_incidence_deg']:g}° or rejected); "
                      "“all” below means all points used.</p>")
     rows = []
-    for k in ("min", "max", "mean", "rmse", "count"):
-        rows.append([k.upper() if k == "rmse" else k.capitalize(),
-                     _f(t4["all"]["range_m"][k]), _f(t4["all"]["encoder_deg"][k]),
-                     _f(t4["incidence_lt_65"]["range_m"][k]), _f(t4["incidence_lt_65"]["encoder_deg"][k])])
+    for i, k in enumerate(("min", "max", "mean", "rmse", "count")):
+        row = [k.upper() if k == "rmse" else k.capitalize()]
+        for group in ("all", "incidence_lt_65"):
+            for obs_kind in ("range_m", "encoder_deg"):
+                paper = PAPER_TABLE4[group][obs_kind][i] if i < 4 else None
+                row.append(f"{_f(t4[group][obs_kind][k])} <small>({_f(paper, 3)})</small>" if i < 4
+                           else _f(t4[group][obs_kind][k]))
+        rows.append(row)
     parts.append(_table(["", "all: range [m]", "all: encoder [deg]", "incidence < 65°: range [m]",
                          "incidence < 65°: encoder [deg]"], rows))
+    parts.append("<p><small>In brackets: the paper's Table 4 (its noise was larger than the specification: "
+                 f"variance factor {PAPER_VARIANCE_FACTOR}).</small></p>")
     parts.append(_img(s["figures"]["fig5"], "Fig. 5 (a) — encoder angle residuals"))
     parts.append(_img(s["figures"]["fig5b"], "Fig. 5 (b) — range residuals"))
     parts.append(_img(s["figures"]["fig6"], "Fig. 6 — residuals versus planar incidence angle"))
@@ -663,9 +685,10 @@ Created {e(s['created_utc'])}.</p>"""]
                  "covariance scaled by the variance factor (divide by √σ̂0² for the paper's unscaled "
                  "values).</p>")
     rows = [[e(r["label"]), _f(r["max"]), _f(r["min"]), _f(r["mean"]), _f(r["mean_sigma"]),
-             f"{r['estimated']}/{r['count']}", e(r["unit"])] for r in s["table6_corrections"]]
+             f"{r['estimated']}/{r['count']}", e(r["unit"]),
+             " / ".join(_f(v, 4) for v in PAPER_TABLE6[r["parameter"]])] for r in s["table6_corrections"]]
     parts.append(_table(["unknown", "max correction", "min correction", "mean correction", "mean σ",
-                         "estimated", "units"], rows))
+                         "estimated", "units", "paper: max / min / mean / σ"], rows))
     parts.append(_img(s["figures"]["corrections"], "Per-laser corrections with ±1σ"))
     if result.log:
         parts.append("<h2>Adjustment log</h2><pre>" + e("\n".join(str(x) for x in result.log)) + "</pre>")
