@@ -114,3 +114,24 @@ def test_counts_with_velodyne_default_range_filter(calibration):
 def test_at_least_three_real_64_laser_files():
     assert len(CALIBRATIONS) >= 3
     assert all(read_calibration(p).laser_count == 64 for p in CALIBRATIONS)
+
+
+def test_basic_calibration_path(tmp_path):
+    """Only rot/vert corrections and V: velodyne-decoder takes its non-"advanced" branch (no D, H
+    or two-point terms, range filter on R itself); beamcal's Eq. (1) with D = H = 0 matches."""
+    full = read_calibration(FACTORY_YAML[0])
+    zeros = np.zeros(full.laser_count)
+    table = full.copy(dist_offset_m=zeros, horiz_offset_m=zeros, dist_correction_x_m=zeros,
+                      dist_correction_y_m=zeros, two_point=zeros.astype(bool), intensity_params=None,
+                      model="eq1")
+    write_calibration(table, tmp_path / "basic.yaml")
+    calib = vd.Calibration.read(str(tmp_path / "basic.yaml"))
+    payloads = _zero_gps(SINGLE)
+    theirs = _velodyne(calib, payloads, min_range=1.0, max_range=100.0)
+    d, ours = _beamcal(table, payloads)
+    keep = (d.range_m.astype(np.float32) >= np.float32(1.0)) & (d.range_m.astype(np.float32) <= np.float32(100.0))
+    assert len(theirs) == int(keep.sum()) < len(d)
+    error = np.linalg.norm(theirs[:, :3] - ours[keep], axis=1)
+    assert error.max() <= TOLERANCE_M
+    # intensity is passed through unchanged on this branch
+    assert np.array_equal(theirs[:, 3].astype(int), d.intensity[keep].astype(int))
