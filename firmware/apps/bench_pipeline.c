@@ -9,6 +9,7 @@
 #include <netinet/in.h>
 #include <netinet/udp.h>
 #include <pthread.h>
+#include <sched.h>
 #include <signal.h>
 #include <stdatomic.h>
 #include <stdint.h>
@@ -44,7 +45,7 @@
 typedef struct bench_config {
     double multiplier, seconds;
     size_t datagram_bytes;
-    int find_max, daemon_gro, gen_gso, verbose, daemon_realtime;
+    int find_max, daemon_gro, gen_gso, verbose, daemon_realtime, realtime;
     const char *daemon_path;
 } bench_config;
 
@@ -502,9 +503,25 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
     }
 
     pthread_t gen, snk;
-    pthread_create(&snk, NULL, sink, &sh);
+    pthread_attr_t attr;
+    pthread_attr_init(&attr);
+    if (cfg->realtime) {
+        /* generator and sink as SCHED_FIFO too, one below the daemon */
+        struct sched_param sp = {.sched_priority = cfg->realtime > 1 ? cfg->realtime - 1 : 1};
+        pthread_attr_setinheritsched(&attr, PTHREAD_EXPLICIT_SCHED);
+        pthread_attr_setschedpolicy(&attr, SCHED_FIFO);
+        pthread_attr_setschedparam(&attr, &sp);
+    }
+    if (pthread_create(&snk, &attr, sink, &sh) != 0) {
+        fprintf(stderr, "beamcal-bench pipeline: no real-time threads here; normal scheduling\n");
+        pthread_attr_destroy(&attr);
+        pthread_attr_init(&attr);
+        pthread_create(&snk, &attr, sink, &sh);
+    }
     uint64_t cpu0 = proc_cpu_ns(pid), w0 = now_ns(CLOCK_MONOTONIC);
-    pthread_create(&gen, NULL, generator, &sh);
+    if (pthread_create(&gen, &attr, generator, &sh) != 0)
+        pthread_create(&gen, NULL, generator, &sh);
+    pthread_attr_destroy(&attr);
     pthread_join(gen, NULL);
     uint64_t w1 = now_ns(CLOCK_MONOTONIC);
     usleep(200000);  /* let the daemon drain its queue */
@@ -596,14 +613,14 @@ static void print_json(const run_result *r, const bench_config *cfg, int with_ma
            "\"output_points_per_s\":%.0f,\"daemon_cpu_percent\":%.2f,"
            "\"daemon_latency_p50_us\":%.0f,\"daemon_latency_p99_us\":%.0f,\"daemon_latency_p999_us\":%.0f,"
            "\"latency_p50_us\":%.0f,\"latency_p99_us\":%.0f,\"latency_p999_us\":%.0f,\"lossless\":%s,"
-           "\"daemon_gro\":%s,\"generator_gso\":%s,\"daemon_realtime\":%d",
+           "\"daemon_gro\":%s,\"generator_gso\":%s,\"daemon_realtime\":%d,\"bench_realtime\":%d",
            r->multiplier, cfg->seconds, cfg->datagram_bytes, r->target_pps, r->input_pps,
            (unsigned long long)r->sent, (unsigned long long)r->daemon_in, (long long)r->lost_packets,
            (long long)r->lost_points, (unsigned long long)r->kernel_drops, (unsigned long long)r->received_dgrams,
            (unsigned long long)r->seq_gaps, (unsigned long long)r->table_errors, (unsigned long long)r->verified,
            (unsigned long long)r->mismatched, r->points_per_s, r->cpu_percent, r->d_p50, r->d_p99, r->d_p999,
            r->lat_p50, r->lat_p99, r->lat_p999, lossless(r) ? "true" : "false", cfg->daemon_gro ? "true" : "false",
-           cfg->gen_gso ? "true" : "false", cfg->daemon_realtime);
+           cfg->gen_gso ? "true" : "false", cfg->daemon_realtime, cfg->realtime);
     if (with_max)
         printf(",\"max_lossless_multiplier\":%.1f", max_lossless);
     printf("}\n");
@@ -613,6 +630,7 @@ static void print_json(const run_result *r, const bench_config *cfg, int with_ma
 static const char USAGE[] =
     "usage: beamcal-bench pipeline [--multiplier N] [--seconds S] [--datagram-bytes B] [--find-max]\n"
     "                              [--daemon PATH] [--daemon-gro] [--daemon-realtime PRIO]\n"
+    "                              [--realtime PRIO (daemon, generator and sink SCHED_FIFO)]\n"
     "                              [--no-generator-gso] [--verbose]\n"
     "Generator -> beamcald -> sink over 127.0.0.1 at N x 3472.17 packets/s for S seconds.\n"
     "--find-max raises N (10, 20, 30, 50, 70, 100, ...) until loss and prints the largest lossless N.\n";
@@ -622,12 +640,13 @@ int bc_bench_pipeline_main(int argc, char **argv)
     bench_config cfg = {.multiplier = 1, .seconds = 5, .datagram_bytes = BC_STREAM_DEFAULT_DATAGRAM_BYTES,
                         .gen_gso = 1};
     static char daemon_default[4096];
-    enum { O_MULT = 256, O_SEC, O_DGRAM, O_FIND, O_DAEMON, O_GRO, O_NOGSO, O_VERBOSE, O_RT, O_HELP };
+    enum { O_MULT = 256, O_SEC, O_DGRAM, O_FIND, O_DAEMON, O_GRO, O_NOGSO, O_VERBOSE, O_RT, O_ALLRT, O_HELP };
     static const struct option longopts[] = {
         {"multiplier", required_argument, 0, O_MULT}, {"seconds", required_argument, 0, O_SEC},
         {"datagram-bytes", required_argument, 0, O_DGRAM}, {"find-max", no_argument, 0, O_FIND},
         {"daemon", required_argument, 0, O_DAEMON}, {"daemon-gro", no_argument, 0, O_GRO},
-        {"no-generator-gso", no_argument, 0, O_NOGSO}, {"daemon-realtime", required_argument, 0, O_RT}, {"verbose", no_argument, 0, O_VERBOSE},
+        {"no-generator-gso", no_argument, 0, O_NOGSO}, {"daemon-realtime", required_argument, 0, O_RT},
+        {"realtime", required_argument, 0, O_ALLRT}, {"verbose", no_argument, 0, O_VERBOSE},
         {"help", no_argument, 0, O_HELP}, {0, 0, 0, 0}};
     optind = 1;
     for (;;) {
@@ -643,6 +662,10 @@ int bc_bench_pipeline_main(int argc, char **argv)
         case O_GRO: cfg.daemon_gro = 1; break;
         case O_NOGSO: cfg.gen_gso = 0; break;
         case O_VERBOSE: cfg.verbose = 1; break;
+        case O_ALLRT:
+            cfg.realtime = atoi(optarg) < 2 ? 2 : (atoi(optarg) > 99 ? 99 : atoi(optarg));
+            cfg.daemon_realtime = cfg.realtime;
+            break;
         case O_RT: cfg.daemon_realtime = atoi(optarg) < 0 ? 0 : (atoi(optarg) > 99 ? 99 : atoi(optarg)); break;
         case O_HELP: fputs(USAGE, stdout); return 0;
         default: fputs(USAGE, stderr); return 2;

@@ -5,6 +5,12 @@
 #include <string.h>
 
 #define HOUR_US 3600000000u
+
+_Static_assert(BC_STREAM_POINT_X_M_OFFSET == 0 && BC_STREAM_POINT_Y_M_OFFSET == 4 &&
+                   BC_STREAM_POINT_Z_M_OFFSET == 8 && BC_STREAM_POINT_INTENSITY_OFFSET == 12 &&
+                   BC_STREAM_POINT_LASER_ID_OFFSET == 13 && BC_STREAM_POINT_TIME_OFFSET_100NS_OFFSET == 14 &&
+                   BC_STREAM_POINT_BYTES == 16,
+               "write_points() assumes the v1.0 point layout");
 #define MAX_TIME_OFFSET 65535u
 
 static void put_u16(uint8_t *p, uint16_t v)
@@ -25,12 +31,14 @@ static void put_u64(uint8_t *p, uint64_t v)
         p[i] = (uint8_t)(v >> (8 * i));
 }
 
+#if !(defined(__BYTE_ORDER__) && __BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__)
 static void put_f32(uint8_t *p, float f)
 {
     uint32_t v;
     memcpy(&v, &f, sizeof v);
     put_u32(p, v);
 }
+#endif
 
 static uint16_t get_u16(const uint8_t *p)
 {
@@ -221,6 +229,50 @@ static void open_datagram(bc_stream_encoder *enc, uint32_t table_id, uint64_t re
     enc->open_flags = dual_flag;
 }
 
+/* Write points[first .. first+count) at p while base + time offset fits 16 bits; returns how
+ * many were written. */
+static size_t write_points(uint8_t *restrict p, const bc_points *points, size_t first, size_t count,
+                           uint64_t base)
+{
+    const float *restrict x = points->x_m + first;
+    const float *restrict y = points->y_m + first;
+    const float *restrict z = points->z_m + first;
+    const uint8_t *restrict in = points->intensity + first;
+    const uint8_t *restrict id = points->laser_id + first;
+    const uint16_t *restrict t = points->time_offset_100ns + first;
+    uint16_t t_max = 0;
+    for (size_t i = 0; i < count; i++)
+        t_max = t[i] > t_max ? t[i] : t_max;
+    if (base + t_max > MAX_TIME_OFFSET) {
+        /* rare (a datagram spanning > 6.5 ms of packets): find the first point that does not fit */
+        for (size_t i = 0; i < count; i++)
+            if (base + t[i] > MAX_TIME_OFFSET) {
+                count = i;
+                break;
+            }
+    }
+    for (size_t i = 0; i < count; i++, p += BC_STREAM_POINT_BYTES) {
+        uint64_t off = base + t[i];
+#if defined(__BYTE_ORDER__) && __BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__
+        /* the host order is the wire order: build the 16-byte point, one store */
+        uint32_t w[4];
+        memcpy(&w[0], &x[i], 4);
+        memcpy(&w[1], &y[i], 4);
+        memcpy(&w[2], &z[i], 4);
+        w[3] = (uint32_t)in[i] | (uint32_t)id[i] << 8 | (uint32_t)off << 16;
+        memcpy(p, w, sizeof w);
+#else
+        put_f32(p + BC_STREAM_POINT_X_M_OFFSET, x[i]);
+        put_f32(p + BC_STREAM_POINT_Y_M_OFFSET, y[i]);
+        put_f32(p + BC_STREAM_POINT_Z_M_OFFSET, z[i]);
+        p[BC_STREAM_POINT_INTENSITY_OFFSET] = in[i];
+        p[BC_STREAM_POINT_LASER_ID_OFFSET] = id[i];
+        put_u16(p + BC_STREAM_POINT_TIME_OFFSET_100NS_OFFSET, (uint16_t)off);
+#endif
+    }
+    return count;
+}
+
 bc_status bc_stream_encode_packet(bc_stream_encoder *enc, const bc_points *points, uint32_t table_id,
                                   uint64_t receive_time_ns, uint32_t gps_timestamp_us, int dual_return)
 {
@@ -251,23 +303,28 @@ bc_status bc_stream_encode_packet(bc_stream_encoder *enc, const bc_points *point
         base = 0;
     }
     enc->open_flags &= (uint8_t)~BC_STREAM_FLAG_END_OF_PACKET;
-    for (size_t i = 0; i < n; i++) {
-        uint64_t off = base + points->time_offset_100ns[i];
-        if (enc->open_points == enc->max_points || (off > MAX_TIME_OFFSET && enc->open_points)) {
+    size_t i = 0;
+    while (i < n) {
+        if (enc->open_points == enc->max_points) {
             bc_stream_close(enc);
             open_datagram(enc, table_id, receive_time_ns, gps_timestamp_us, dual_flag);
             base = 0;
-            off = points->time_offset_100ns[i];
         }
+        /* a run of points that fits the open datagram; the time check stays per point */
+        size_t run = enc->max_points - enc->open_points;
+        if (run > n - i)
+            run = n - i;
         uint8_t *p = bc_stream_datagram(enc, enc->done) + BC_STREAM_HEADER_BYTES +
                      enc->open_points * BC_STREAM_POINT_BYTES;
-        put_f32(p + BC_STREAM_POINT_X_M_OFFSET, points->x_m[i]);
-        put_f32(p + BC_STREAM_POINT_Y_M_OFFSET, points->y_m[i]);
-        put_f32(p + BC_STREAM_POINT_Z_M_OFFSET, points->z_m[i]);
-        p[BC_STREAM_POINT_INTENSITY_OFFSET] = points->intensity[i];
-        p[BC_STREAM_POINT_LASER_ID_OFFSET] = points->laser_id[i];
-        put_u16(p + BC_STREAM_POINT_TIME_OFFSET_100NS_OFFSET, (uint16_t)(off > MAX_TIME_OFFSET ? MAX_TIME_OFFSET : off));
-        enc->open_points++;
+        size_t written = write_points(p, points, i, run, base);
+        enc->open_points += written;
+        i += written;
+        if (written < run) {
+            /* point i would pass 65535: start a datagram at this packet */
+            bc_stream_close(enc);
+            open_datagram(enc, table_id, receive_time_ns, gps_timestamp_us, dual_flag);
+            base = 0;
+        }
     }
     enc->open_flags |= BC_STREAM_FLAG_END_OF_PACKET;
     enc->points_encoded += n;
