@@ -137,9 +137,55 @@ bc_status bc_kernel_init(void *memory, const bc_table *table, bc_kernel **kernel
     return BC_OK;
 }
 
-/* Eq. (1) for the 64 lasers of one firing column. Not inlined on purpose: with the table as an
- * opaque argument clang gathers with 32-bit indices (vpgatherdq); inlined into the caller it
- * saw the struct offsets and fell back to 64-bit-index gathers of half the width. */
+/* Eq. (1) for one point of laser l at encoder angle (ce, se) = (cos eps, sin eps).
+ * With theta = eps - beta, P = cos(delta)cos(beta), R = cos(delta)sin(beta):
+ *   x = r cos(delta) sin(theta) - H cos(theta) = sin(eps) A - cos(eps) B
+ *   y = r cos(delta) cos(theta) + H sin(theta) = cos(eps) A + sin(eps) B
+ * where A = r P - H sin(beta), B = r R + H cos(beta): the angle addition folded into
+ * per-laser constants, 11 multiply-adds per point. */
+static inline void bc_point_eq1(const bc_kernel *restrict k, unsigned l, float ce, float se,
+                                uint16_t raw, float *restrict x, float *restrict y,
+                                float *restrict z)
+{
+    const float r = (float)raw * k->range_scale[l] + k->dist_m[l];
+    const float A = r * k->cd_cb[l] - k->h_sb[l];
+    const float B = r * k->cd_sb[l] + k->h_cb[l];
+    *x = se * A - ce * B;
+    *y = ce * A + se * B;
+    *z = r * k->sin_d[l] + k->vert_m[l];
+}
+
+/* The factory two-point model (velodyne-decoder 3.1) for one point. Every load is
+ * unconditional, so the selects are blends, not masked loads. */
+static inline void bc_point_factory(const bc_kernel *restrict k, unsigned l, float ce, float se,
+                                    uint16_t raw, float *restrict x, float *restrict y,
+                                    float *restrict z)
+{
+    const float near_x = (float)BC_TABLE_TWO_POINT_NEAR_X_M;
+    const float near_y = (float)BC_TABLE_TWO_POINT_NEAR_Y_M;
+    const float inv_x = (float)(1.0 / (BC_TABLE_TWO_POINT_FAR_M - BC_TABLE_TWO_POINT_NEAR_X_M));
+    const float inv_y = (float)(1.0 / (BC_TABLE_TWO_POINT_FAR_M - BC_TABLE_TWO_POINT_NEAR_Y_M));
+    const float cb = k->cos_b[l], sb = k->sin_b[l];
+    const float ct = ce * cb + se * sb; /* cos(eps - beta) */
+    const float st = se * cb - ce * sb; /* sin(eps - beta) */
+    const float rr = (float)raw * (float)BC_PKT_DISTANCE_UNIT_M;
+    const float d = k->dist_m[l], cdl = k->cos_d[l];
+    const float xy = (rr + d) * cdl;
+    const float kx = (fabsf(xy * st) - near_x) * inv_x;
+    const float ky = (fabsf(xy * ct) - near_y) * inv_y;
+    const int near = (uint32_t)raw < k->near_raw[l];
+    const float cx_near = k->dx_m[l] + kx * k->d_minus_dx[l]; /* kx*D + (1-kx)*Dx */
+    const float cy_near = k->dy_m[l] + ky * k->d_minus_dy[l];
+    const float cz_near = 0.5f * (cx_near + cy_near);
+    const float cx = near ? cx_near : d;
+    const float cy = near ? cy_near : d;
+    const float cz = near ? cz_near : d;
+    const float h = k->horiz_m[l];
+    *x = (rr + cx) * cdl * st - h * ct;
+    *y = (rr + cy) * cdl * ct + h * st;
+    *z = (rr + cz) * k->sin_d[l] + k->vert_m[l];
+}
+
 static inline float bc_f32_bits(uint32_t u)
 {
     float f;
@@ -147,81 +193,52 @@ static inline float bc_f32_bits(uint32_t u)
     return f;
 }
 
-BC_NOINLINE static void bc_kernel_loop_eq1(const bc_kernel *restrict k,
-                                           const uint64_t *restrict cos_sin_eps,
-                                           const uint16_t *restrict range_raw,
-                                           const uint16_t *restrict azimuth, float *restrict x,
-                                           float *restrict y, float *restrict z)
+static inline void bc_cos_sin(const uint64_t *restrict cos_sin_eps, uint16_t azimuth, float *ce,
+                              float *se)
 {
-    /* With theta = eps - beta, P = cos(delta)cos(beta), R = cos(delta)sin(beta):
-     *   x = r cos(delta) sin(theta) - H cos(theta) = sin(eps) A - cos(eps) B
-     *   y = r cos(delta) cos(theta) + H sin(theta) = cos(eps) A + sin(eps) B
-     * where A = r P - H sin(beta), B = r R + H cos(beta): the angle addition folded into
-     * per-laser constants, 11 multiply-adds per point. */
-    const float *restrict pp = k->cd_cb, *restrict rr = k->cd_sb;
-    const float *restrict hsb = k->h_sb, *restrict hcb = k->h_cb;
-    const float *restrict sd = k->sin_d, *restrict ks = k->range_scale, *restrict dd = k->dist_m;
-    const float *restrict vv = k->vert_m;
-    BC_VECTORIZE
-    for (unsigned l = 0; l < BC_NLASER; l++) {
-        const int32_t a = (int32_t)azimuth[l];
-        const uint64_t cs = cos_sin_eps[a];
-        const float ce = bc_f32_bits((uint32_t)cs), se = bc_f32_bits((uint32_t)(cs >> 32));
-        const float r = (float)range_raw[l] * ks[l] + dd[l];
-        const float A = r * pp[l] - hsb[l];
-        const float B = r * rr[l] + hcb[l];
-        x[l] = se * A - ce * B;
-        y[l] = ce * A + se * B;
-        z[l] = r * sd[l] + vv[l];
-    }
+    const uint64_t cs = cos_sin_eps[(int32_t)azimuth];
+    *ce = bc_f32_bits((uint32_t)cs);
+    *se = bc_f32_bits((uint32_t)(cs >> 32));
 }
 
-/* The factory two-point model (velodyne-decoder 3.1) for the 64 lasers of one firing column. */
-BC_NOINLINE static void bc_kernel_loop_factory(const bc_kernel *restrict k,
-                                               const uint64_t *restrict cos_sin_eps,
-                                               const uint16_t *restrict range_raw,
-                                               const uint16_t *restrict azimuth,
-                                               float *restrict x, float *restrict y,
-                                               float *restrict z)
-{
-    const float *restrict cd = k->cos_d, *restrict sd = k->sin_d;
-    const float *restrict cb = k->cos_b, *restrict sb = k->sin_b;
-    const float *restrict dd = k->dist_m, *restrict hh = k->horiz_m, *restrict vv = k->vert_m;
-    const float *restrict dx = k->dx_m, *restrict dy = k->dy_m;
-    const float *restrict ddx = k->d_minus_dx, *restrict ddy = k->d_minus_dy;
-    const uint32_t *restrict near_raw = k->near_raw;
-    const float unit = (float)BC_PKT_DISTANCE_UNIT_M;
-    const float near_x = (float)BC_TABLE_TWO_POINT_NEAR_X_M;
-    const float near_y = (float)BC_TABLE_TWO_POINT_NEAR_Y_M;
-    const float inv_x = (float)(1.0 / (BC_TABLE_TWO_POINT_FAR_M - BC_TABLE_TWO_POINT_NEAR_X_M));
-    const float inv_y = (float)(1.0 / (BC_TABLE_TWO_POINT_FAR_M - BC_TABLE_TWO_POINT_NEAR_Y_M));
-    BC_VECTORIZE
-    for (unsigned l = 0; l < BC_NLASER; l++) {
-        const int32_t a = (int32_t)azimuth[l];
-        const uint64_t cs = cos_sin_eps[a];
-        const float ce = bc_f32_bits((uint32_t)cs), se = bc_f32_bits((uint32_t)(cs >> 32));
-        const float ct = ce * cb[l] + se * sb[l];
-        const float st = se * cb[l] - ce * sb[l];
-        const float rr = (float)range_raw[l] * unit;
-        /* every load unconditional, so the selects below are blends, not masked loads */
-        const float d = dd[l], cdl = cd[l], dxl = dx[l], dyl = dy[l];
-        const float ddxl = ddx[l], ddyl = ddy[l];
-        const float xy = (rr + d) * cdl;
-        const float kx = (fabsf(xy * st) - near_x) * inv_x;
-        const float ky = (fabsf(xy * ct) - near_y) * inv_y;
-        const int near = (uint32_t)range_raw[l] < near_raw[l];
-        const float cx_near = dxl + kx * ddxl; /* kx*D + (1-kx)*Dx */
-        const float cy_near = dyl + ky * ddyl;
-        const float cz_near = 0.5f * (cx_near + cy_near);
-        const float cx = near ? cx_near : d;
-        const float cy = near ? cy_near : d;
-        const float cz = near ? cz_near : d;
-        const float rxc = (rr + cx) * cdl, ryc = (rr + cy) * cdl;
-        x[l] = rxc * st - hh[l] * ct;
-        y[l] = ryc * ct + hh[l] * st;
-        z[l] = (rr + cz) * sd[l] + vv[l];
+/* The loops over the 64 lasers of one firing column (slot 64c + l is laser l). Not inlined
+ * on purpose: with the table as an opaque argument clang gathers with 32-bit indices
+ * (vpgatherdq); inlined into the caller it saw the struct offsets and fell back to
+ * 64-bit-index gathers of half the width. The gathers are what limits the kernel (perf), so
+ * the _pair variants, used when both banks of the column carry the same epsilon (always for
+ * a sane single-return packet: same block rotation, same firing times), fetch each angle once
+ * for lasers j and j + 32. */
+#define BC_DEFINE_LOOPS(model)                                                                 \
+    BC_NOINLINE static void bc_kernel_loop_##model(                                            \
+        const bc_kernel *restrict k, const uint64_t *restrict cos_sin_eps,                     \
+        const uint16_t *restrict range_raw, const uint16_t *restrict azimuth,                  \
+        float *restrict x, float *restrict y, float *restrict z)                               \
+    {                                                                                          \
+        BC_VECTORIZE                                                                           \
+        for (unsigned l = 0; l < BC_NLASER; l++) {                                             \
+            float ce, se;                                                                      \
+            bc_cos_sin(cos_sin_eps, azimuth[l], &ce, &se);                                     \
+            bc_point_##model(k, l, ce, se, range_raw[l], &x[l], &y[l], &z[l]);                 \
+        }                                                                                      \
+    }                                                                                          \
+    BC_NOINLINE static void bc_kernel_loop_##model##_pair(                                     \
+        const bc_kernel *restrict k, const uint64_t *restrict cos_sin_eps,                     \
+        const uint16_t *restrict range_raw, const uint16_t *restrict azimuth,                  \
+        float *restrict x, float *restrict y, float *restrict z)                               \
+    {                                                                                          \
+        const unsigned h = BC_NLASER / 2;                                                      \
+        BC_VECTORIZE                                                                           \
+        for (unsigned j = 0; j < h; j++) {                                                     \
+            float ce, se;                                                                      \
+            bc_cos_sin(cos_sin_eps, azimuth[j], &ce, &se);                                     \
+            bc_point_##model(k, j, ce, se, range_raw[j], &x[j], &y[j], &z[j]);                 \
+            bc_point_##model(k, j + h, ce, se, range_raw[j + h], &x[j + h], &y[j + h],         \
+                             &z[j + h]);                                                       \
+        }                                                                                      \
     }
-}
+
+BC_DEFINE_LOOPS(eq1)
+BC_DEFINE_LOOPS(factory)
 
 /* laser_id[i] == i % 64 for every decoded packet (banks alternate upper, lower). */
 static const uint8_t bc_slot_laser[BC_NSLOT] = {
@@ -235,14 +252,16 @@ static const uint8_t bc_slot_laser[BC_NSLOT] = {
 static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
                           const uint16_t *azimuth, float *x, float *y, float *z)
 {
+    const size_t half = sizeof(uint16_t) * BC_NLASER / 2;
     for (unsigned c = 0; c < BC_NCOLUMN; c++) {
         const unsigned o = c * BC_NLASER;
+        const int pair = memcmp(azimuth + o, azimuth + o + BC_NLASER / 2, half) == 0;
         if (kernel->model_id == BC_MODEL_EQ1)
-            bc_kernel_loop_eq1(kernel, kernel->cos_sin_eps, range_raw + o, azimuth + o, x + o,
-                               y + o, z + o);
+            (pair ? bc_kernel_loop_eq1_pair : bc_kernel_loop_eq1)(
+                kernel, kernel->cos_sin_eps, range_raw + o, azimuth + o, x + o, y + o, z + o);
         else
-            bc_kernel_loop_factory(kernel, kernel->cos_sin_eps, range_raw + o, azimuth + o,
-                                   x + o, y + o, z + o);
+            (pair ? bc_kernel_loop_factory_pair : bc_kernel_loop_factory)(
+                kernel, kernel->cos_sin_eps, range_raw + o, azimuth + o, x + o, y + o, z + o);
     }
 }
 

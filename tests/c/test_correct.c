@@ -29,6 +29,9 @@ static double check_packets(const bc_table *t, int packets, unsigned lo, unsigne
         t_make_packet(pkt, t_rng() % 36000u, step, lo, hi, zero_percent);
         if (n % 6 == 5)
             t_put16(pkt + 202, t_get16(pkt + 2)); /* dual */
+        if (n % 5 == 3) /* banks of a column at different rotations: no shared epsilon */
+            for (unsigned b = 1; b < 12; b += 2)
+                t_put16(pkt + 100 * b + 2, (t_get16(pkt + 100 * b + 2) + 1 + b) % 36000u);
         t_points_init(&tp);
         bc_correct_counters c;
         memset(&c, 0, sizeof c);
