@@ -252,10 +252,12 @@ static const uint8_t bc_slot_laser[BC_NSLOT] = {
 static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
                           const uint16_t *azimuth, float *x, float *y, float *z)
 {
-    const size_t half = sizeof(uint16_t) * BC_NLASER / 2;
     for (unsigned c = 0; c < BC_NCOLUMN; c++) {
         const unsigned o = c * BC_NLASER;
-        const int pair = memcmp(azimuth + o, azimuth + o + BC_NLASER / 2, half) == 0;
+        unsigned differ = 0;
+        for (unsigned j = 0; j < BC_NLASER / 2; j++)
+            differ |= (unsigned)(azimuth[o + j] ^ azimuth[o + j + BC_NLASER / 2]);
+        const int pair = differ == 0;
         if (kernel->model_id == BC_MODEL_EQ1)
             (pair ? bc_kernel_loop_eq1_pair : bc_kernel_loop_eq1)(
                 kernel, kernel->cos_sin_eps, range_raw + o, azimuth + o, x + o, y + o, z + o);
@@ -274,7 +276,10 @@ bc_status bc_correct_decoded(const bc_kernel *kernel, const bc_decoded_packet *p
     out->count = 0;
     if (out->capacity < BC_NSLOT)
         return BC_ERR_BUFFER_TOO_SMALL;
-    if (memcmp(packet->laser_id, bc_slot_laser, BC_NSLOT) != 0)
+    unsigned differ = 0;
+    for (unsigned i = 0; i < BC_NSLOT; i++)
+        differ |= (unsigned)(packet->laser_id[i] ^ bc_slot_laser[i]);
+    if (differ)
         return BC_ERR_PACKET_BLOCK_ID;
 
     float *restrict x = out->x_m, *restrict y = out->y_m, *restrict z = out->z_m;

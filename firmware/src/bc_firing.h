@@ -16,6 +16,18 @@ static const float bc_firing_t_s[6][32] = {
     BC_T_ROW(0), BC_T_ROW(1), BC_T_ROW(2), BC_T_ROW(3), BC_T_ROW(4), BC_T_ROW(5)
 };
 
+/* dt(c, j) = bc_firing_t_s[c][j] - bc_firing_t_s[c][0], a binary32 subtraction of the binary32
+ * values above (step 4 of the epsilon rule), evaluated at translation time (FLT_EVAL_METHOD 0:
+ * float operations in float); test_packet checks every epsilon against the rule at run time. */
+#define BC_DT_S(c, j) (BC_T_S(c, j) - BC_T_S(c, 0))
+#define BC_DT_ROW4(c, j) BC_DT_S(c, j), BC_DT_S(c, (j) + 1), BC_DT_S(c, (j) + 2), BC_DT_S(c, (j) + 3)
+#define BC_DT_ROW(c) {BC_DT_ROW4(c, 0), BC_DT_ROW4(c, 4), BC_DT_ROW4(c, 8), BC_DT_ROW4(c, 12), \
+                      BC_DT_ROW4(c, 16), BC_DT_ROW4(c, 20), BC_DT_ROW4(c, 24), BC_DT_ROW4(c, 28)}
+
+static const float bc_firing_dt_s[6][32] = {
+    BC_DT_ROW(0), BC_DT_ROW(1), BC_DT_ROW(2), BC_DT_ROW(3), BC_DT_ROW(4), BC_DT_ROW(5)
+};
+
 /* t(c, j) in 0.1 us: 480*c + 60*floor(j/4) + round(10*pattern[j%4]) (12.6, 24.6, 36.6 -> 13, 25, 37). */
 #define BC_T100(c, j) ((uint16_t)(480u * (c) + 60u * ((j) / 4u) + \
                                ((j) % 4u == 0 ? 0u : (j) % 4u == 1 ? 13u : (j) % 4u == 2 ? 25u : 37u)))

@@ -85,8 +85,7 @@ bc_status bc_packet_decode_core(const uint8_t *bytes, size_t length, uint16_t *r
         const unsigned column = dual ? b / 4u : b / 2u;
         /* dual: blocks 4q+2, 4q+3 (last) use the rotation of 4q, 4q+1 (strongest) */
         const uint16_t rb = dual ? rot[(b / 4u) * 4u + (b & 1u)] : rot[b];
-        const float *restrict t = bc_firing_t_s[column];
-        const float t0 = t[0];
+        const float *restrict dt = bc_firing_dt_s[column];
         const uint8_t *restrict p = bytes + b * BC_PKT_BLOCK_BYTES + 4;
         const unsigned base = b * BC_PKT_LASERS_PER_BLOCK;
         uint16_t *restrict range = range_raw + base;
@@ -96,11 +95,12 @@ bc_status bc_packet_decode_core(const uint8_t *bytes, size_t length, uint16_t *r
             range[j] = (uint16_t)(p[3u * j] | (p[3u * j + 1u] << 8));
             intensity[j] = p[3u * j + 2u];
         }
-        float dt[BC_PKT_LASERS_PER_BLOCK];
-        for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++)
-            dt[j] = t[j] - t0;
-        for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++)
-            azimuth[j] = bc_encoder_angle(rb, rate, dt[j]);
+        if (!dual && (b & 1u) && rb == rot[b - 1]) /* same column, rotation and firing times */
+            memcpy(azimuth, azimuth - BC_PKT_LASERS_PER_BLOCK,
+                   sizeof(uint16_t) * BC_PKT_LASERS_PER_BLOCK);
+        else
+            for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++)
+                azimuth[j] = bc_encoder_angle(rb, rate, dt[j]);
         unsigned nz = 0;
         for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++)
             nz += range[j] != 0;
