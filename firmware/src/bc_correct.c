@@ -60,8 +60,10 @@ struct bc_kernel {
     _Alignas(64) float vert_m[BC_NLASER];      /* V */
     _Alignas(64) float dx_m[BC_NLASER];        /* Dx */
     _Alignas(64) float dy_m[BC_NLASER];        /* Dy */
-    _Alignas(64) float d_minus_dx[BC_NLASER];  /* D - Dx */
-    _Alignas(64) float d_minus_dy[BC_NLASER];  /* D - Dy */
+    _Alignas(64) float tp_alpha_x[BC_NLASER];  /* Dx - 2.40 (D - Dx)/(25.04 - 2.40) */
+    _Alignas(64) float tp_beta_x[BC_NLASER];   /* (D - Dx)/(25.04 - 2.40) */
+    _Alignas(64) float tp_alpha_y[BC_NLASER];  /* Dy - 1.93 (D - Dy)/(25.04 - 1.93) */
+    _Alignas(64) float tp_beta_y[BC_NLASER];   /* (D - Dy)/(25.04 - 1.93) */
     _Alignas(64) uint32_t near_raw[BC_NLASER]; /* two-point region: range_raw < near_raw */
     uint8_t enabled[BC_NLASER];
     int all_enabled;
@@ -126,8 +128,14 @@ bc_status bc_kernel_init(void *memory, const bc_table *table, bc_kernel **kernel
         k->vert_m[l] = (float)table->vert_offset_m[l];
         k->dx_m[l] = (float)table->dist_correction_x_m[l];
         k->dy_m[l] = (float)table->dist_correction_y_m[l];
-        k->d_minus_dx[l] = (float)(table->dist_offset_m[l] - table->dist_correction_x_m[l]);
-        k->d_minus_dy[l] = (float)(table->dist_offset_m[l] - table->dist_correction_y_m[l]);
+        const double bx = (table->dist_offset_m[l] - table->dist_correction_x_m[l]) /
+                          (BC_TABLE_TWO_POINT_FAR_M - BC_TABLE_TWO_POINT_NEAR_X_M);
+        const double by = (table->dist_offset_m[l] - table->dist_correction_y_m[l]) /
+                          (BC_TABLE_TWO_POINT_FAR_M - BC_TABLE_TWO_POINT_NEAR_Y_M);
+        k->tp_beta_x[l] = (float)bx;
+        k->tp_beta_y[l] = (float)by;
+        k->tp_alpha_x[l] = (float)(table->dist_correction_x_m[l] - BC_TABLE_TWO_POINT_NEAR_X_M * bx);
+        k->tp_alpha_y[l] = (float)(table->dist_correction_y_m[l] - BC_TABLE_TWO_POINT_NEAR_Y_M * by);
         const int two_point = present && (table->flags[l] & BC_TABLE_RECORD_FLAG_TWO_POINT);
         k->near_raw[l] = (table->model_id == BC_MODEL_FACTORY_TWO_POINT && two_point) ? near_raw : 0;
     }
@@ -161,25 +169,19 @@ static inline void bc_point_factory(const bc_kernel *restrict k, unsigned l, flo
                                     uint16_t raw, float *restrict x, float *restrict y,
                                     float *restrict z)
 {
-    const float near_x = (float)BC_TABLE_TWO_POINT_NEAR_X_M;
-    const float near_y = (float)BC_TABLE_TWO_POINT_NEAR_Y_M;
-    const float inv_x = (float)(1.0 / (BC_TABLE_TWO_POINT_FAR_M - BC_TABLE_TWO_POINT_NEAR_X_M));
-    const float inv_y = (float)(1.0 / (BC_TABLE_TWO_POINT_FAR_M - BC_TABLE_TWO_POINT_NEAR_Y_M));
     const float cb = k->cos_b[l], sb = k->sin_b[l];
     const float ct = ce * cb + se * sb; /* cos(eps - beta) */
     const float st = se * cb - ce * sb; /* sin(eps - beta) */
     const float rr = (float)raw * (float)BC_PKT_DISTANCE_UNIT_M;
     const float d = k->dist_m[l], cdl = k->cos_d[l];
     const float xy = (rr + d) * cdl;
-    const float kx = (fabsf(xy * st) - near_x) * inv_x;
-    const float ky = (fabsf(xy * ct) - near_y) * inv_y;
+    /* kx*D + (1-kx)*Dx with kx = (|xy sin(theta)| - 2.40)/(25.04 - 2.40), as alpha + beta |.| */
     const int near = (uint32_t)raw < k->near_raw[l];
-    const float cx_near = k->dx_m[l] + kx * k->d_minus_dx[l]; /* kx*D + (1-kx)*Dx */
-    const float cy_near = k->dy_m[l] + ky * k->d_minus_dy[l];
-    const float cz_near = 0.5f * (cx_near + cy_near);
+    const float cx_near = k->tp_alpha_x[l] + fabsf(xy * st) * k->tp_beta_x[l];
+    const float cy_near = k->tp_alpha_y[l] + fabsf(xy * ct) * k->tp_beta_y[l];
     const float cx = near ? cx_near : d;
     const float cy = near ? cy_near : d;
-    const float cz = near ? cz_near : d;
+    const float cz = 0.5f * (cx + cy); /* = d exactly when not near */
     const float h = k->horiz_m[l];
     *x = (rr + cx) * cdl * st - h * ct;
     *y = (rr + cy) * cdl * ct + h * st;
