@@ -46,6 +46,7 @@ typedef struct bench_config {
     double multiplier, seconds;
     size_t datagram_bytes;
     int find_max, daemon_gro, gen_gso, verbose, daemon_realtime, realtime;
+    const char *daemon_hold_us;
     const char *daemon_path;
 } bench_config;
 
@@ -468,12 +469,16 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
     snprintf(listen_arg, sizeof listen_arg, "127.0.0.1:%d", sh.dport);
     snprintf(fwd_arg, sizeof fwd_arg, "127.0.0.1:%u", ntohs(sa.sin_port));
     snprintf(dgram_arg, sizeof dgram_arg, "%zu", cfg->datagram_bytes);
-    char *args[16] = {(char *)cfg->daemon_path, "--table", table_path, "--listen", listen_arg, "--forward",
+    char *args[24] = {(char *)cfg->daemon_path, "--table", table_path, "--listen", listen_arg, "--forward",
                       fwd_arg, "--datagram-bytes", dgram_arg, "--max-seconds", "3600", NULL};
     int ai = 11;
     char rt_arg[16];
     if (cfg->daemon_gro)
         args[ai++] = "--gro";
+    if (cfg->daemon_hold_us) {
+        args[ai++] = "--hold-us";
+        args[ai++] = (char *)cfg->daemon_hold_us;
+    }
     if (cfg->daemon_realtime) {
         snprintf(rt_arg, sizeof rt_arg, "%d", cfg->daemon_realtime);
         args[ai++] = "--realtime";
@@ -631,6 +636,7 @@ static const char USAGE[] =
     "usage: beamcal-bench pipeline [--multiplier N] [--seconds S] [--datagram-bytes B] [--find-max]\n"
     "                              [--daemon PATH] [--daemon-gro] [--daemon-realtime PRIO]\n"
     "                              [--realtime PRIO (daemon, generator and sink SCHED_FIFO)]\n"
+    "                              [--daemon-hold-us N]\n"
     "                              [--no-generator-gso] [--verbose]\n"
     "Generator -> beamcald -> sink over 127.0.0.1 at N x 3472.17 packets/s for S seconds.\n"
     "--find-max raises N (10, 20, 30, 50, 70, 100, ...) until loss and prints the largest lossless N.\n";
@@ -640,13 +646,13 @@ int bc_bench_pipeline_main(int argc, char **argv)
     bench_config cfg = {.multiplier = 1, .seconds = 5, .datagram_bytes = BC_STREAM_DEFAULT_DATAGRAM_BYTES,
                         .gen_gso = 1};
     static char daemon_default[4096];
-    enum { O_MULT = 256, O_SEC, O_DGRAM, O_FIND, O_DAEMON, O_GRO, O_NOGSO, O_VERBOSE, O_RT, O_ALLRT, O_HELP };
+    enum { O_MULT = 256, O_SEC, O_DGRAM, O_FIND, O_DAEMON, O_GRO, O_NOGSO, O_VERBOSE, O_RT, O_ALLRT, O_HOLD, O_HELP };
     static const struct option longopts[] = {
         {"multiplier", required_argument, 0, O_MULT}, {"seconds", required_argument, 0, O_SEC},
         {"datagram-bytes", required_argument, 0, O_DGRAM}, {"find-max", no_argument, 0, O_FIND},
         {"daemon", required_argument, 0, O_DAEMON}, {"daemon-gro", no_argument, 0, O_GRO},
         {"no-generator-gso", no_argument, 0, O_NOGSO}, {"daemon-realtime", required_argument, 0, O_RT},
-        {"realtime", required_argument, 0, O_ALLRT}, {"verbose", no_argument, 0, O_VERBOSE},
+        {"realtime", required_argument, 0, O_ALLRT}, {"daemon-hold-us", required_argument, 0, O_HOLD}, {"verbose", no_argument, 0, O_VERBOSE},
         {"help", no_argument, 0, O_HELP}, {0, 0, 0, 0}};
     optind = 1;
     for (;;) {
@@ -662,6 +668,7 @@ int bc_bench_pipeline_main(int argc, char **argv)
         case O_GRO: cfg.daemon_gro = 1; break;
         case O_NOGSO: cfg.gen_gso = 0; break;
         case O_VERBOSE: cfg.verbose = 1; break;
+        case O_HOLD: cfg.daemon_hold_us = optarg; break;
         case O_ALLRT:
             cfg.realtime = atoi(optarg) < 2 ? 2 : (atoi(optarg) > 99 ? 99 : atoi(optarg));
             cfg.daemon_realtime = cfg.realtime;

@@ -286,3 +286,29 @@ def test_missing_rotation_steps_are_counted_as_gaps():
     assert rc == 0, err
     assert stats["rotation_gaps"] == 19  # the gap at packet 5 comes before 8 steps were learnt
     assert stats["missing_packets"] == 19
+
+
+def test_forward_position_packets_untouched():
+    pos_in = _closed_port()
+    pos_sink = Sink()
+    sink = Sink()
+    d = Daemon(TABLES / "identity.bcal", sink.addr, "--forward-position", "--position-listen",
+               f"127.0.0.1:{pos_in}", "--position-port", str(pos_sink.port))
+    d.wait_for("position packets from", 5.0)
+    position = (VECTORS / "malformed" / "position_512.bin").read_bytes()
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    for _ in range(5):
+        tx.sendto(position, ("127.0.0.1", pos_in))
+    tx.close()
+    d.send(packets("single_all_lasers"))
+    sink.drain()
+    pos_sink.sock.settimeout(1.0)
+    got = [pos_sink.sock.recv(2048) for _ in range(5)]
+    rc, stats, err, _ = d.stop()
+    sink.close()
+    pos_sink.close()
+    assert rc == 0, err
+    assert got == [position] * 5
+    assert stats["position_in"] == 5 and stats["position_forwarded"] == 5
+    assert stats["packets_in"] == 2 and stats["malformed_total"] == 0
+    assert sum(len(dg.points) for dg in sink.datagrams) == stats["points_out"] > 0

@@ -197,6 +197,10 @@ static int run_network(daemon_state *s)
             int n = bcd_rx_recv(&s->rx, MSG_WAITFORONE, s->msgs, &s->c);
             if (n > 0)
                 handle_batch(s, n);
+            if (s->opt.hold_us && n > 0 && (unsigned)n < s->rx.batch) {
+                struct timespec hold = {0, (long)s->opt.hold_us * 1000};
+                nanosleep(&hold, NULL);  /* let packets queue up: one wake-up for several */
+            }
             continue;
         }
         struct pollfd fds[2] = {{s->rx.fd, POLLIN, 0}, {s->rx_pos.fd, POLLIN, 0}};

@@ -17,7 +17,7 @@ static const char USAGE[] =
     "                [--pcap IN.pcap [--speed N | --max]] [--out-pcap OUT.pcap]\n"
     "                [--forward-position] [--position-listen ADDR:PORT] [--position-port P]\n"
     "                [--watch-table] [--gro] [--no-gso] [--batch N] [--multicast-ttl N]\n"
-    "                [--rcvbuf BYTES] [--realtime PRIO] [--max-seconds S] [--help]\n"
+    "                [--rcvbuf BYTES] [--realtime PRIO] [--hold-us N] [--max-seconds S] [--help]\n"
     "\n"
     "Receives HDL-64E S2 data packets (UDP, default 0.0.0.0:2368; IPv6 as [::]:2368), corrects\n"
     "every point with the table and forwards the corrected-point stream (protocol/point-stream.md)\n"
@@ -42,6 +42,8 @@ static const char USAGE[] =
     "  --batch N             datagrams per recvmmsg, 1..256 (default 64)\n"
     "  --rcvbuf BYTES        receive buffer (SO_RCVBUFFORCE as root, default 32 MiB)\n"
     "  --realtime PRIO       SCHED_FIFO priority 1..99 and locked memory (needs CAP_SYS_NICE)\n"
+    "  --hold-us N           after a partial batch wait N us (0..100000) before receiving again:\n"
+    "                        fewer wake-ups (CPU) for up to N us more latency (default 0)\n"
     "  --max-seconds S       stop after S seconds (default: run until a signal)\n";
 
 void bcd_format_addr(const struct sockaddr *sa, char *out, size_t cap)
@@ -125,7 +127,7 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
 {
     enum { O_TABLE = 256, O_LISTEN, O_FORWARD, O_DGRAM, O_STATS, O_PCAP, O_SPEED, O_MAX, O_OUT_PCAP,
            O_FWD_POS, O_POS_LISTEN, O_POS_PORT, O_WATCH, O_GRO, O_NO_GSO, O_BATCH, O_TTL, O_RCVBUF,
-           O_MAX_SECONDS, O_REALTIME, O_HELP };
+           O_MAX_SECONDS, O_REALTIME, O_HOLD, O_HELP };
     static const struct option longopts[] = {
         {"table", required_argument, 0, O_TABLE},
         {"listen", required_argument, 0, O_LISTEN},
@@ -147,6 +149,7 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
         {"rcvbuf", required_argument, 0, O_RCVBUF},
         {"max-seconds", required_argument, 0, O_MAX_SECONDS},
         {"realtime", required_argument, 0, O_REALTIME},
+        {"hold-us", required_argument, 0, O_HOLD},
         {"help", no_argument, 0, O_HELP},
         {0, 0, 0, 0},
     };
@@ -262,6 +265,13 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
                 return 2;
             }
             opt->realtime = (unsigned)v;
+            break;
+        case O_HOLD:
+            if (parse_double(arg, 0, 100000, &v)) {
+                fprintf(stderr, "beamcald: --hold-us %s: must be 0..100000\n", arg);
+                return 2;
+            }
+            opt->hold_us = (unsigned)v;
             break;
         case 'h':
         case O_HELP: fputs(USAGE, stdout); return 1;

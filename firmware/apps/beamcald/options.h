@@ -34,6 +34,7 @@ typedef struct bcd_options {
     unsigned rcvbuf_bytes;
     double max_seconds;          /* 0: until a signal */
     unsigned realtime;           /* SCHED_FIFO priority, 0 = normal scheduling */
+    unsigned hold_us;            /* after a partial batch, sleep this long before the next receive */
 } bcd_options;
 
 /* Parse "A.B.C.D:PORT", "[v6]:PORT" (and "HOST" with default_port if no colon). 0 on success. */
