@@ -167,3 +167,9 @@ def test_weak_geometry_is_warned():
     warnings = _weak_geometry(obs, result, initial)
     assert any("z_m weakly determined: σ up to 2 (scan2" in w for w in warnings), warnings
     assert any("scan scan2 moved 3.00 m" in w for w in warnings), warnings
+
+
+def test_bench_delegates_to_the_tool():
+    r = _run("bench", "--", "--help", timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "--points" in r.stdout
