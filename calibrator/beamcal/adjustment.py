@@ -60,13 +60,14 @@ class AdjustmentOptions:
     robust_reject_sigma: Optional[float] = 6.0   # with robust: weight 0 beyond this many robust σ
     estimate_variance_components: bool = False
     max_iterations: int = 30
-    tolerance: float = 1e-3                # converged when every |dx| < tolerance·σ(x)
+    tolerance: float = 5e-3                # converged when every |dx| < tolerance·σ(x)
     vce_tolerance: float = 0.01            # variance-component factors within 1 ± this
     max_vce_rounds: int = 40
     min_points_per_plane: int = 20
     min_points_per_scan: int = 100
     raise_on_nonconvergence: bool = True
     chunk_points: int = 262144
+    coarse_points: int = 125000            # large jobs start on a subsample of this size (0 = off)
     progress: Optional[Callable[[str], None]] = None
 
 
@@ -290,12 +291,30 @@ class _Solver:
                     mr[ids, k] += e @ y
             e = sp.csr_matrix((W * w, cols, indptr), shape=(len(seg), nn))
             rhs[ids] += e @ y
-        tt = np.transpose(self.T, (0, 2, 1))
-        m = tt @ m @ self.T
+        # Tᵀ·M'·T per group with einsum: stacked tiny matmuls through BLAS are slow (thread sync per call)
+        m = np.einsum("gai,gaj->gij", self.T, np.einsum("gab,gbj->gaj", m, self.T))
         rhs = np.einsum("gji,gj->gi", self.T, rhs)
         if with_components:
-            mr = tt @ mr @ self.T
+            mr = np.einsum("gai,gaj->gij", self.T, np.einsum("gab,gbj->gaj", mr, self.T))
         return m, rhs, mr
+
+    def init_corrections(self, passes: int = 1):
+        """Observation corrections for the current unknowns (dx = 0 steps of the GH iteration):
+        v = −Q·Bᵀ·(B·Q·Bᵀ)⁻¹·w, so that a switch from the coarse subsample does not restart at v = 0."""
+        m_g, c0_g = self.group_tables()
+        n = len(self.idx)
+        step = self.opt.chunk_points
+        for _ in range(passes):
+            for c0 in range(0, n, step):
+                sl = slice(c0, min(n, c0 + step))
+                gid = self.gid[sl]
+                _, ml, b, _, _ = jac.point_partials(self.params, self.laser[sl], self.range_m[sl] + self.v_r[sl],
+                                                    self.enc[sl] + self.v_e[sl], m_g[gid])
+                w = ml + c0_g[gid] - b[:, 0] * self.v_r[sl] - b[:, 1] * self.v_e[sl]
+                qr = self.var_r * self.rvf[sl] * b[:, 0] ** 2
+                k = -w / (qr + self.var_e * b[:, 1] ** 2)
+                self.v_r[sl] = self.var_r * self.rvf[sl] * b[:, 0] * k
+                self.v_e[sl] = self.var_e * b[:, 1] * k
 
     def misclosure_after_step(self, dx, dp):
         """A·dx + w per point, with A·dx = y·(T_g·dx_g)."""
@@ -349,6 +368,19 @@ class _Solver:
         c[0, 6 * self.datum.mean_scale_lasers] = 1.0
         rhs = np.array([self.datum.mean_scale_value - self.params[self.datum.mean_scale_lasers, 0].sum()])
         return c, rhs
+
+
+def _coarse_solver(full, obs, dat, opt, rvf):
+    """A solver on a stratified subsample (every k-th point of every group) for the first, large
+    steps from the factory values; None for small jobs."""
+    n = len(full.idx)
+    if not opt.coarse_points or n < 3 * opt.coarse_points:
+        return None
+    k = n // opt.coarse_points
+    start = np.r_[0, np.flatnonzero(full.gid[1:] != full.gid[:-1]) + 1]
+    rank = np.arange(n) - np.repeat(start, np.diff(np.r_[start, n]))
+    sel = np.sort(full.idx[rank % k == 0])
+    return _Solver(obs, sel, full.params, full.poses, full.planes, dat, opt, rvf)
 
 
 def _check_weak(sig, fidx, names, obs, opt):
@@ -507,9 +539,16 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
     step_sigma = float("inf")
     omega = float("nan")
     it_round = 0
+    full = solver
+    coarse = _coarse_solver(full, obs, dat, opt, rvf)
+    if coarse is not None:
+        solver = coarse
+        note(f"coarse iterations on {len(coarse.idx)} of the {n_points} points (every group kept) until "
+             "the steps are below 1σ")
     while it_round < opt.max_iterations:
         it += 1
         it_round += 1
+        is_coarse = solver is coarse
         m, rhs, mr = solver.accumulate(opt.estimate_variance_components)
         nxx, nxp, npp = solver.assemble(m)
         bx, bp = solver.assemble_rhs(rhs)
@@ -556,8 +595,9 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
             raise AdjustmentError(f"iteration {it}: the adjustment diverged (non-finite residuals)")
         sig = np.sqrt(np.maximum(np.diag(qxx_full)[fidx], 1e-300))
         # in units of the a-posteriori σ: invariant to a joint scaling of the a-priori σ
-        s0 = math.sqrt(max(omega / counts["r"], 1e-300))
-        if opt.weak_parameter_check:
+        r_now = counts["r"] if not is_coarse else max(len(solver.idx) - (counts["u"] - counts["c"]), 1)
+        s0 = math.sqrt(max(omega / r_now, 1e-300))
+        if opt.weak_parameter_check and not is_coarse:
             _check_weak(sig * s0, fidx, names, obs, opt)
         step_sigma = float(np.max(np.abs(dx[fidx]) / (sig * s0))) if nf else 0.0
         # update the unknowns
@@ -568,6 +608,13 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
         norm = np.linalg.norm(nn, axis=1)
         solver.planes[:, :3] = nn / norm[:, None]
         solver.planes[:, 3] = dd / norm
+        if is_coarse:
+            vf = omega / r_now
+            note(f"iteration {it} (coarse): max step {step_sigma:.3g}σ, variance factor {vf:.4f}")
+            if step_sigma < 1.0 or it >= 10:
+                solver = full
+                solver.init_corrections()
+            continue
         vf = omega / counts["r"]
         note(f"iteration {it}: max step {step_sigma:.3g}σ, variance factor {vf:.4f}")
         weights_changed = 0.0
@@ -600,6 +647,7 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
         if done:
             converged = True
             break
+    solver = full
     if converged:
         # the scale defect is exact only where the conditions hold: at the GH solution (x̂, l + v̂)
         n_last, p_last, q_last = last_n

@@ -244,29 +244,31 @@ def synthetic_network(points_per_scan: int = 2000, n_lasers: int = 16, n_planes:
 
     n_scans = len(poses)
     per = points_per_scan
-    scan = np.repeat(np.arange(n_scans), per)
-    laser = np.tile(np.arange(n_lasers), n_scans * per // n_lasers + 1)[:len(scan)]
-    laser = rng.permutation(laser)
-    enc_true = rng.uniform(0.0, 2 * np.pi, len(scan))
-    lp = true_table.parameters()[laser]
-    s, d_off, delta, beta, h, v = lp.T
-    theta = enc_true - beta
-    u = np.stack([np.cos(delta) * np.sin(theta), np.cos(delta) * np.cos(theta), np.sin(delta)], 1)
-    o = np.stack([-h * np.cos(theta), h * np.sin(theta), v], 1)
     rot, _ = jac.rotations(poses)
-    dir_site = np.einsum("nij,nj->ni", rot[scan], u)
-    org_site = np.einsum("nij,nj->ni", rot[scan], o) + poses[scan, 3:6]
-    nd = dir_site @ planes[:, :3].T
-    hit = -(org_site @ planes[:, :3].T + planes[:, 3]) / np.where(nd > 1e-9, nd, np.nan)
-    hit = np.where(hit > 0, hit, np.inf)
-    plane = np.argmin(hit, axis=1)
-    r_true = hit[np.arange(len(plane)), plane]
-    range_true = (r_true - d_off) / s
-    cos_inc = nd[np.arange(len(plane)), plane]
-    ok = np.isfinite(range_true) & (range_true > 2.0) & (range_true < max_range_m)
-    scan, laser, plane, range_true, enc_true, cos_inc = (x[ok] for x in (scan, laser, plane, range_true, enc_true, cos_inc))
-    order = np.lexsort((laser, scan))
-    scan, laser, plane, range_true, enc_true, cos_inc = (x[order] for x in (scan, laser, plane, range_true, enc_true, cos_inc))
+    lp_all = true_table.parameters()
+    parts = []
+    for j in range(n_scans):                    # one scan at a time keeps the (n, P) arrays small
+        laser = rng.permutation(np.tile(np.arange(n_lasers), per // n_lasers + 1)[:per])
+        enc_true = rng.uniform(0.0, 2 * np.pi, per)
+        s, d_off, delta, beta, h, v = lp_all[laser].T
+        theta = enc_true - beta
+        u = np.stack([np.cos(delta) * np.sin(theta), np.cos(delta) * np.cos(theta), np.sin(delta)], 1)
+        o = np.stack([-h * np.cos(theta), h * np.sin(theta), v], 1)
+        dir_site = u @ rot[j].T
+        org_site = o @ rot[j].T + poses[j, 3:6]
+        nd = dir_site @ planes[:, :3].T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            hit = -(org_site @ planes[:, :3].T + planes[:, 3]) / np.where(nd > 1e-9, nd, np.nan)
+        hit = np.where(hit > 0, hit, np.inf)
+        plane = np.argmin(hit, axis=1)
+        r_true = hit[np.arange(per), plane]
+        range_true = (r_true - d_off) / s
+        cos_inc = nd[np.arange(per), plane]
+        ok = np.isfinite(range_true) & (range_true > 2.0) & (range_true < max_range_m)
+        order = np.argsort(laser[ok], kind="stable")
+        parts.append([np.full(ok.sum(), j)] + [x[ok][order] for x in (laser, plane, range_true, enc_true, cos_inc)])
+        del hit, nd
+    scan, laser, plane, range_true, enc_true, cos_inc = (np.concatenate(x) for x in zip(*parts))
     n = len(scan)
     # faces hardly seen are left unlabelled (as a plane extractor would)
     steep = cos_inc > np.cos(np.radians(65.0))

@@ -139,11 +139,12 @@ def point_partials(laser_params, laser, range_m, encoder_rad, m):
     """The point-dependent core: scanner-frame point l (N, 3), m·l (N,), B (N, 2), the laser
     columns m·∂l/∂(s, D, δ, β, H, V) (N, 6) and |m·u| (cos incidence) for normals m (N, 3) given
     in the scanner frame (m = R_jᵀ n_k)."""
-    lp = np.asarray(laser_params, dtype=np.float64)[laser]
-    s, d_off, delta, beta, h, v = (lp[:, k] for k in range(6))
+    lp = np.asarray(laser_params, dtype=np.float64)
+    # per-laser trigonometry, gathered (cheaper than per point)
+    sd, cd = np.sin(lp[:, 2])[laser], np.cos(lp[:, 2])[laser]
+    s, d_off, beta, h, v = (lp[laser, k] for k in (0, 1, 3, 4, 5))
     theta = encoder_rad - beta
     st, ct = np.sin(theta), np.cos(theta)
-    sd, cd = np.sin(delta), np.cos(delta)
     r = s * range_m + d_off
     ux, uy, uz = cd * st, cd * ct, sd                       # beam direction
     n = len(range_m)
