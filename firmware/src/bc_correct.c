@@ -269,6 +269,99 @@ static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
     }
 }
 
+/* Corrects the 384 slots and writes the points in wire order. A clean packet (no zero range,
+ * no duplicate, every laser enabled) is corrected straight into the output; otherwise into a
+ * scratch copy, then compacted through a branch-free index list (gathers, no mispredictions).
+ * time_offset == NULL: the single/dual-return firing-time table. */
+static void bc_correct_slots(const bc_kernel *restrict kernel, const uint16_t *restrict range,
+                             const uint16_t *restrict azimuth, const uint8_t *restrict intensity,
+                             const uint16_t *restrict time_offset, int dual,
+                             const uint8_t *restrict emit, unsigned zero, unsigned dup,
+                             bc_points *out, bc_correct_counters *counters)
+{
+    _Alignas(64) uint16_t toff_local[BC_NSLOT];
+    if (time_offset == NULL) {
+        for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++)
+            memcpy(toff_local + b * BC_PKT_LASERS_PER_BLOCK,
+                   bc_firing_t_100ns_table[dual ? b / 4u : b / 2u],
+                   sizeof bc_firing_t_100ns_table[0]);
+        time_offset = toff_local;
+    }
+    size_t n = BC_NSLOT;
+    unsigned disabled = 0;
+    if (zero == 0 && dup == 0 && kernel->all_enabled) {
+        bc_kernel_run(kernel, range, azimuth, out->x_m, out->y_m, out->z_m);
+        if (out->intensity)
+            memcpy(out->intensity, intensity, BC_NSLOT);
+        if (out->laser_id)
+            memcpy(out->laser_id, bc_slot_laser, BC_NSLOT);
+        if (out->time_offset_100ns)
+            memcpy(out->time_offset_100ns, time_offset, sizeof(uint16_t) * BC_NSLOT);
+        if (out->azimuth_cdeg)
+            memcpy(out->azimuth_cdeg, azimuth, sizeof(uint16_t) * BC_NSLOT);
+        if (out->range_raw)
+            memcpy(out->range_raw, range, sizeof(uint16_t) * BC_NSLOT);
+        if (out->block)
+            for (unsigned i = 0; i < BC_NSLOT; i++)
+                out->block[i] = (uint8_t)(i / BC_PKT_LASERS_PER_BLOCK);
+    } else {
+        _Alignas(64) float sx[BC_NSLOT], sy[BC_NSLOT], sz[BC_NSLOT];
+        _Alignas(64) uint16_t idx[BC_NSLOT];
+        bc_kernel_run(kernel, range, azimuth, sx, sy, sz);
+        n = 0;
+        for (unsigned i = 0; i < BC_NSLOT; i++) {
+            const unsigned keep = emit[i] & kernel->enabled[i % BC_NLASER];
+            disabled += emit[i] & !keep;
+            idx[n] = (uint16_t)i;
+            n += keep;
+        }
+        float *restrict x = out->x_m, *restrict y = out->y_m, *restrict z = out->z_m;
+        for (size_t m = 0; m < n; m++) {
+            x[m] = sx[idx[m]];
+            y[m] = sy[idx[m]];
+            z[m] = sz[idx[m]];
+        }
+        if (out->intensity) {
+            uint8_t *restrict o = out->intensity;
+            for (size_t m = 0; m < n; m++)
+                o[m] = intensity[idx[m]];
+        }
+        if (out->laser_id) {
+            uint8_t *restrict o = out->laser_id;
+            for (size_t m = 0; m < n; m++)
+                o[m] = (uint8_t)(idx[m] % BC_NLASER);
+        }
+        if (out->time_offset_100ns) {
+            uint16_t *restrict o = out->time_offset_100ns;
+            for (size_t m = 0; m < n; m++)
+                o[m] = time_offset[idx[m]];
+        }
+        if (out->azimuth_cdeg) {
+            uint16_t *restrict o = out->azimuth_cdeg;
+            for (size_t m = 0; m < n; m++)
+                o[m] = azimuth[idx[m]];
+        }
+        if (out->range_raw) {
+            uint16_t *restrict o = out->range_raw;
+            for (size_t m = 0; m < n; m++)
+                o[m] = range[idx[m]];
+        }
+        if (out->block) {
+            uint8_t *restrict o = out->block;
+            for (size_t m = 0; m < n; m++)
+                o[m] = (uint8_t)(idx[m] / BC_PKT_LASERS_PER_BLOCK);
+        }
+    }
+    out->count = n;
+    if (counters) {
+        counters->packets++;
+        counters->points += n;
+        counters->no_return += zero;
+        counters->dual_duplicate += dup;
+        counters->disabled_laser += disabled;
+    }
+}
+
 bc_status bc_correct_decoded(const bc_kernel *kernel, const bc_decoded_packet *packet,
                              bc_points *out, bc_correct_counters *counters)
 {
@@ -281,71 +374,17 @@ bc_status bc_correct_decoded(const bc_kernel *kernel, const bc_decoded_packet *p
     unsigned differ = 0;
     for (unsigned i = 0; i < BC_NSLOT; i++)
         differ |= (unsigned)(packet->laser_id[i] ^ bc_slot_laser[i]);
-    if (differ)
+    if (differ || packet->dual_duplicate_count > packet->no_return_count)
         return BC_ERR_PACKET_BLOCK_ID;
-
-    float *restrict x = out->x_m, *restrict y = out->y_m, *restrict z = out->z_m;
-    bc_kernel_run(kernel, packet->range_raw, packet->azimuth_cdeg, x, y, z);
-
-    size_t n = BC_NSLOT;
-    unsigned disabled = 0;
-    if (packet->no_return_count == 0 && kernel->all_enabled) {
-        if (out->intensity)
-            memcpy(out->intensity, packet->intensity, BC_NSLOT);
-        if (out->laser_id)
-            memcpy(out->laser_id, packet->laser_id, BC_NSLOT);
-        if (out->time_offset_100ns)
-            memcpy(out->time_offset_100ns, packet->time_offset_100ns, sizeof(uint16_t) * BC_NSLOT);
-        if (out->azimuth_cdeg)
-            memcpy(out->azimuth_cdeg, packet->azimuth_cdeg, sizeof(uint16_t) * BC_NSLOT);
-        if (out->range_raw)
-            memcpy(out->range_raw, packet->range_raw, sizeof(uint16_t) * BC_NSLOT);
-        if (out->block)
-            for (unsigned i = 0; i < BC_NSLOT; i++)
-                out->block[i] = (uint8_t)(i / BC_PKT_LASERS_PER_BLOCK);
-    } else {
-        /* compact in place (n <= i), keeping wire order */
-        n = 0;
-        for (unsigned i = 0; i < BC_NSLOT; i++) {
-            const unsigned l = i % BC_NLASER;
-            if (!packet->emit[i])
-                continue;
-            if (!kernel->enabled[l]) {
-                disabled++;
-                continue;
-            }
-            x[n] = x[i];
-            y[n] = y[i];
-            z[n] = z[i];
-            if (out->intensity)
-                out->intensity[n] = packet->intensity[i];
-            if (out->laser_id)
-                out->laser_id[n] = (uint8_t)l;
-            if (out->time_offset_100ns)
-                out->time_offset_100ns[n] = packet->time_offset_100ns[i];
-            if (out->azimuth_cdeg)
-                out->azimuth_cdeg[n] = packet->azimuth_cdeg[i];
-            if (out->range_raw)
-                out->range_raw[n] = packet->range_raw[i];
-            if (out->block)
-                out->block[n] = (uint8_t)(i / BC_PKT_LASERS_PER_BLOCK);
-            n++;
-        }
-    }
-    out->count = n;
-    if (counters) {
-        counters->packets++;
-        counters->points += n;
-        counters->no_return += (uint64_t)(packet->no_return_count - packet->dual_duplicate_count);
-        counters->dual_duplicate += packet->dual_duplicate_count;
-        counters->disabled_laser += disabled;
-    }
+    bc_correct_slots(kernel, packet->range_raw, packet->azimuth_cdeg, packet->intensity,
+                     packet->time_offset_100ns, packet->dual_return, packet->emit,
+                     (unsigned)(packet->no_return_count - packet->dual_duplicate_count),
+                     packet->dual_duplicate_count, out, counters);
     return BC_OK;
 }
 
-/* Fast path for the common case (single return, no zero range, every laser enabled): decode
- * only range, epsilon and intensity (straight into the output), correct, copy the fixed slot
- * metadata. Anything else goes through bc_packet_decode + bc_correct_decoded. */
+/* Decode (range, epsilon, intensity only) and correct; the emit flags are computed only for
+ * packets that are not clean. */
 bc_status bc_correct_packet(const bc_kernel *kernel, const uint8_t *bytes, size_t length,
                             bc_points *out, bc_correct_counters *counters)
 {
@@ -358,42 +397,19 @@ bc_status bc_correct_packet(const bc_kernel *kernel, const uint8_t *bytes, size_
     else if (out->capacity < BC_NSLOT)
         st = BC_ERR_BUFFER_TOO_SMALL;
     _Alignas(64) uint16_t range[BC_NSLOT], azimuth[BC_NSLOT];
-    _Alignas(64) uint8_t intensity_local[BC_NSLOT];
-    unsigned zero = 0;
+    _Alignas(64) uint8_t intensity[BC_NSLOT], emit[BC_NSLOT];
+    unsigned zero = 0, dup = 0;
     int dual = 0;
-    if (st == BC_OK) {
-        uint8_t *intensity = out->intensity ? out->intensity : intensity_local;
+    if (st == BC_OK)
         st = bc_packet_decode_core(bytes, length, range, azimuth, intensity, NULL, &zero, &dual);
+    if (st != BC_OK) {
+        if (counters && st < BC_STATUS_COUNT)
+            counters->malformed[st]++;
+        return st;
     }
-    if (st == BC_OK && zero == 0 && !dual && kernel->all_enabled) {
-        bc_kernel_run(kernel, range, azimuth, out->x_m, out->y_m, out->z_m);
-        if (out->laser_id)
-            memcpy(out->laser_id, bc_slot_laser, BC_NSLOT);
-        if (out->time_offset_100ns)
-            for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++)
-                memcpy(out->time_offset_100ns + b * BC_PKT_LASERS_PER_BLOCK,
-                       bc_firing_t_100ns_table[b / 2u], sizeof bc_firing_t_100ns_table[0]);
-        if (out->azimuth_cdeg)
-            memcpy(out->azimuth_cdeg, azimuth, sizeof azimuth);
-        if (out->range_raw)
-            memcpy(out->range_raw, range, sizeof range);
-        if (out->block)
-            for (unsigned i = 0; i < BC_NSLOT; i++)
-                out->block[i] = (uint8_t)(i / BC_PKT_LASERS_PER_BLOCK);
-        out->count = BC_NSLOT;
-        if (counters) {
-            counters->packets++;
-            counters->points += BC_NSLOT;
-        }
-        return BC_OK;
-    }
-    if (st == BC_OK) {
-        bc_decoded_packet packet;
-        st = bc_packet_decode(bytes, length, &packet);
-        if (st == BC_OK)
-            st = bc_correct_decoded(kernel, &packet, out, counters);
-    }
-    if (st != BC_OK && counters && st < BC_STATUS_COUNT)
-        counters->malformed[st]++;
-    return st;
+    if (zero != 0 || dual || !kernel->all_enabled)
+        dup = bc_packet_emit(range, dual, emit);
+    bc_correct_slots(kernel, range, azimuth, intensity, NULL, dual, emit, zero, dup, out,
+                     counters);
+    return BC_OK;
 }

@@ -111,6 +111,26 @@ bc_status bc_packet_decode_core(const uint8_t *bytes, size_t length, uint16_t *r
     return BC_OK;
 }
 
+unsigned bc_packet_emit(const uint16_t *range_raw, int dual, uint8_t *emit)
+{
+    for (unsigned i = 0; i < BC_PKT_POINTS_PER_PACKET; i++)
+        emit[i] = (uint8_t)(range_raw[i] != 0);
+    unsigned dup = 0;
+    if (!dual)
+        return 0;
+    /* last returns (blocks 4q+2, 4q+3) equal to the strongest (4q, 4q+1) are not points */
+    for (unsigned b = 2; b < BC_PKT_BLOCK_COUNT; b += (b % 4u == 3u) ? 3u : 1u) {
+        const unsigned base = b * BC_PKT_LASERS_PER_BLOCK;
+        for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++) {
+            const unsigned i = base + j;
+            const unsigned same = emit[i] & (range_raw[i] == range_raw[i - 2u * BC_PKT_LASERS_PER_BLOCK]);
+            dup += same;
+            emit[i] = (uint8_t)(emit[i] & !same);
+        }
+    }
+    return dup;
+}
+
 bc_status bc_packet_decode(const uint8_t *bytes, size_t length, bc_decoded_packet *out)
 {
     if (out == NULL)
@@ -126,26 +146,11 @@ bc_status bc_packet_decode(const uint8_t *bytes, size_t length, bc_decoded_packe
     for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
         const unsigned column = dual ? b / 4u : b / 2u;
         const unsigned base = b * BC_PKT_LASERS_PER_BLOCK;
-        for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++)
-            out->emit[base + j] = (uint8_t)(out->range_raw[base + j] != 0);
         memcpy(out->time_offset_100ns + base, bc_firing_t_100ns_table[column],
                sizeof bc_firing_t_100ns_table[0]);
         memcpy(out->laser_id + base, bc_bank_lasers[b & 1u], BC_PKT_LASERS_PER_BLOCK);
     }
-    if (dual) {
-        for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
-            if ((b % 4u) < 2u)
-                continue;
-            const unsigned base = b * BC_PKT_LASERS_PER_BLOCK;
-            for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++) {
-                const unsigned i = base + j;
-                const int same = out->emit[i] &&
-                                 out->range_raw[i] == out->range_raw[i - 2u * BC_PKT_LASERS_PER_BLOCK];
-                dup += (unsigned)same;
-                out->emit[i] = (uint8_t)(out->emit[i] && !same);
-            }
-        }
-    }
+    dup = bc_packet_emit(out->range_raw, dual, out->emit);
     out->gps_timestamp_us = bc_le_u32(bytes + BC_PKT_GPS_TIMESTAMP_OFFSET);
     out->status_type = bytes[BC_PKT_STATUS_TYPE_OFFSET];
     out->status_value = bytes[BC_PKT_STATUS_VALUE_OFFSET];

@@ -10,4 +10,7 @@ bc_status bc_packet_decode_core(const uint8_t *bytes, size_t length, uint16_t *r
                                 uint16_t *azimuth_cdeg, uint8_t *intensity_out,
                                 uint16_t *block_rotation, unsigned *zero_count, int *dual_return);
 
+/* emit[i] = range != 0, minus the dual-return duplicates; returns the number of duplicates. */
+unsigned bc_packet_emit(const uint16_t *range_raw, int dual, uint8_t *emit);
+
 #endif
