@@ -508,25 +508,30 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
     }
 
     pthread_t gen, snk;
-    pthread_attr_t attr;
-    pthread_attr_init(&attr);
+    /* with --realtime: daemon P, sink P-1, generator P-2 (SCHED_FIFO); a starved generator shows
+     * as input below target, a starved sink as sequence gaps */
+    pthread_attr_t attr_sink, attr_gen;
+    pthread_attr_init(&attr_sink);
+    pthread_attr_init(&attr_gen);
     if (cfg->realtime) {
-        /* generator and sink as SCHED_FIFO too, one below the daemon */
-        struct sched_param sp = {.sched_priority = cfg->realtime > 1 ? cfg->realtime - 1 : 1};
-        pthread_attr_setinheritsched(&attr, PTHREAD_EXPLICIT_SCHED);
-        pthread_attr_setschedpolicy(&attr, SCHED_FIFO);
-        pthread_attr_setschedparam(&attr, &sp);
+        struct sched_param sp_sink = {.sched_priority = cfg->realtime - 1};
+        struct sched_param sp_gen = {.sched_priority = cfg->realtime > 2 ? cfg->realtime - 2 : 1};
+        pthread_attr_setinheritsched(&attr_sink, PTHREAD_EXPLICIT_SCHED);
+        pthread_attr_setschedpolicy(&attr_sink, SCHED_FIFO);
+        pthread_attr_setschedparam(&attr_sink, &sp_sink);
+        pthread_attr_setinheritsched(&attr_gen, PTHREAD_EXPLICIT_SCHED);
+        pthread_attr_setschedpolicy(&attr_gen, SCHED_FIFO);
+        pthread_attr_setschedparam(&attr_gen, &sp_gen);
     }
-    if (pthread_create(&snk, &attr, sink, &sh) != 0) {
+    if (pthread_create(&snk, &attr_sink, sink, &sh) != 0) {
         fprintf(stderr, "beamcal-bench pipeline: no real-time threads here; normal scheduling\n");
-        pthread_attr_destroy(&attr);
-        pthread_attr_init(&attr);
-        pthread_create(&snk, &attr, sink, &sh);
+        pthread_create(&snk, NULL, sink, &sh);
     }
     uint64_t cpu0 = proc_cpu_ns(pid), w0 = now_ns(CLOCK_MONOTONIC);
-    if (pthread_create(&gen, &attr, generator, &sh) != 0)
+    if (pthread_create(&gen, &attr_gen, generator, &sh) != 0)
         pthread_create(&gen, NULL, generator, &sh);
-    pthread_attr_destroy(&attr);
+    pthread_attr_destroy(&attr_sink);
+    pthread_attr_destroy(&attr_gen);
     pthread_join(gen, NULL);
     uint64_t w1 = now_ns(CLOCK_MONOTONIC);
     usleep(200000);  /* let the daemon drain its queue */
@@ -670,7 +675,7 @@ int bc_bench_pipeline_main(int argc, char **argv)
         case O_VERBOSE: cfg.verbose = 1; break;
         case O_HOLD: cfg.daemon_hold_us = optarg; break;
         case O_ALLRT:
-            cfg.realtime = atoi(optarg) < 2 ? 2 : (atoi(optarg) > 99 ? 99 : atoi(optarg));
+            cfg.realtime = atoi(optarg) < 3 ? 3 : (atoi(optarg) > 99 ? 99 : atoi(optarg));
             cfg.daemon_realtime = cfg.realtime;
             break;
         case O_RT: cfg.daemon_realtime = atoi(optarg) < 0 ? 0 : (atoi(optarg) > 99 ? 99 : atoi(optarg)); break;
