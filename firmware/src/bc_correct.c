@@ -1,10 +1,20 @@
 /* The correction kernel: per-laser and encoder-grid tables precomputed at init, Eq. (1) or the
  * factory two-point model applied by angle addition over structure-of-arrays data.
  *
- * Vectorisation (checked with clang -O3 -march=native -Rpass=loop-vectorize and gcc
- * -fopt-info-vec): see the report in bc_kernel_loop_* below; the inner loops run over the 64
- * lasers of one firing column (slot = 64*column + laser, guaranteed by bc_packet_decode), so the
- * per-laser parameters are contiguous loads and only the sin/cos lookups are gathers.
+ * Layout: the inner loops run over the 64 lasers of one firing column (slot = 64*column +
+ * laser, guaranteed by bc_packet_decode), so per-laser constants are contiguous loads and only
+ * the encoder-grid lookup is a gather: one 64-bit gather (cos|sin interleaved) per angle, and
+ * one angle per laser pair when both banks of the column carry the same epsilon.
+ *
+ * Vectorisation, checked on this tree (Zen 4, AVX-512):
+ *   clang 14 -O3 -march=native -Rpass=loop-vectorize: bc_kernel_loop_{eq1,factory}[_pair]
+ *     "vectorized loop (vectorization width: 16)", vpgatherdq; the decode loops in
+ *     bc_packet.c width 16/32. The compaction copies (8/16-bit gathers) stay scalar.
+ *   gcc 12 -O2 -march=native -fopt-info-vec: the same kernel loops "vectorized using 64 byte
+ *     vectors" (vpgatherqq); correct-only ~1.0 Gpts/s vs clang's ~1.8 (eq1).
+ * perf record -e cpu-clock: the kernel loops are bound by the gathers (the samples sit on the
+ * instruction after each vpgatherdq); packets with zero ranges or disabled lasers are bound by
+ * the scalar compaction (~0.3 Gpts/s at 10 % no-return).
  * The encoder angle epsilon is NOT computed here (bc_packet.c owns it, bit-exact binary32). */
 #include "beamcal/bc_correct.h"
 
