@@ -247,7 +247,22 @@ def null_space(normal: np.ndarray, active: np.ndarray, names: list, patterns: Op
     rest = u[:, sv > 1e-3]
     for name in explained:
         descriptions.append(f"defect: {name}")
+    pn = None
+    if patterns is not None:
+        pn = patterns[idx] / scale[:, None]
+        if basis is not None:
+            pn = basis @ (basis.T @ pn)
+        pn = pn / np.maximum(np.linalg.norm(pn, axis=0), 1e-300)
     for col in rest.T:
+        if pn is not None:
+            # a mixture of the known defects (e.g. common β with a rotation that keeps scan 1 fixed)
+            coef, *_ = np.linalg.lstsq(pn, col, rcond=None)
+            if np.linalg.norm(pn @ coef - col) < 0.05:
+                big = np.argsort(-np.abs(coef))
+                terms = " + ".join(f"{coef[i]:+.2f}×({DEFECT_NAMES[i]})" for i in big
+                                   if abs(coef[i]) > 0.2 * np.abs(coef).max())
+                descriptions.append(f"defect combination: {terms}")
+                continue
         order = np.argsort(-np.abs(col))[:6]
         terms = " ".join(f"{col[o]:+.2f}·{names[idx[o]]}" for o in order if abs(col[o]) > 0.05)
         descriptions.append(f"undetermined combination: {terms}")

@@ -90,10 +90,6 @@ def truth_in_datum(true_table: CalibrationTable, true_poses: np.ndarray, est_tab
     c_beta = est[ref, 3] - p[ref, 3]
     p[:, 3] += c_beta
     rots = [r @ _rz(-c_beta) for r in rots]
-    # common V: compensated by t_j − c·R_j·e_z
-    c_v = est[ref, 5] - p[ref, 5]
-    p[:, 5] += c_v
-    t = t - c_v * np.array([r[:, 2] for r in rots])
     # scale: s, D, H, V and all positions together
     rule = datum_info.get("datum_scale", "baseline")
     k = 1.0
@@ -105,6 +101,10 @@ def truth_in_datum(true_table: CalibrationTable, true_poses: np.ndarray, est_tab
         k = np.linalg.norm(est_poses[j2, 3:6] - est_poses[j1, 3:6]) / np.linalg.norm(t[j2] - t[j1])
     p[:, [0, 1, 4, 5]] *= k
     t = t * k
+    # common V: compensated by t_j − c·R_j·e_z
+    c_v = est[ref, 5] - p[ref, 5]
+    p[:, 5] += c_v
+    t = t - c_v * np.array([r[:, 2] for r in rots])
     # rigid motion of the network: scan 1's pose as in the estimate
     j1 = int(datum_info.get("datum_scan", 0))
     r_est = rotation_matrix(*est_poses[j1, :3])
