@@ -313,9 +313,10 @@ def _mean_vs_delta(path, delta_deg, mean_abs_m):
     return _save(fig, path)
 
 
-def _corrections_figure(path, initial_table, table, sigmas_by_param):
+def _corrections_figure(path, initial_table, table, sigmas_by_param, truth_parameters=None):
     fig = Figure(figsize=(11, 8), layout="constrained")
-    fig.suptitle("Laser parameter corrections (adjusted − factory) with ±1σ (a posteriori)")
+    fig.suptitle("Laser parameter corrections (adjusted − factory) with ±1σ (a posteriori)"
+                 + ("; × = truth − factory (truth in the adjustment's datum)" if truth_parameters is not None else ""))
     lasers = np.arange(table.laser_count)
     for k, param in enumerate(LASER_ORDER):
         unit, factor = _unit(param)
@@ -325,6 +326,9 @@ def _corrections_figure(path, initial_table, table, sigmas_by_param):
         sig = sigmas_by_param.get(param, np.full(table.laser_count, np.nan)) * factor
         ax.errorbar(lasers, delta, yerr=np.nan_to_num(sig), fmt="o", ms=3, lw=0.8,
                     color="tab:blue", ecolor="tab:gray", label="correction ±σ")
+        if truth_parameters is not None:
+            true_delta = (np.asarray(truth_parameters)[:, j] - initial_table.parameters()[:, j]) * factor
+            ax.plot(lasers, true_delta, "x", ms=4, color="tab:red", label="truth")
         ax.axhline(0.0, color="black", lw=0.6)
         ax.set_xlabel("laser #")
         ax.set_ylabel(f"{SHORT[param]} correction [{unit}]")
@@ -450,8 +454,11 @@ def build_summary(observations: Observations, result: AdjustmentResult,
 
 def write_report(out_dir, observations: Observations, result: AdjustmentResult,
                  initial_table: CalibrationTable, initial_poses: np.ndarray,
-                 meta: dict | None = None, truth: dict | None = None) -> dict:
-    """Write index.html, the PNG figures and summary.json into out_dir; return the summary."""
+                 meta: dict | None = None, truth: dict | None = None,
+                 truth_parameters: np.ndarray | None = None) -> dict:
+    """Write index.html, the PNG figures and summary.json into out_dir; return the summary.
+    truth_parameters: optional (L, 6) true s, D, δ, β, H, V carried into the adjustment's datum
+    (beamcal.evaluation.parameter_check), drawn beside the corrections."""
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = build_summary(observations, result, initial_table, initial_poses, meta, truth)
@@ -491,7 +498,8 @@ def write_report(out_dir, observations: Observations, result: AdjustmentResult,
                                ("rot_correction_rad", "horiz_offset_m"),
                                ("dist_offset_m", "dist_scale"))]
         figures["pairs"] = _pair_correlation_figure(out / "correlation_pairs.png", delta_deg, curves)
-    figures["corrections"] = _corrections_figure(out / "corrections.png", initial_table, result.table, sigmas)
+    figures["corrections"] = _corrections_figure(out / "corrections.png", initial_table, result.table, sigmas,
+                                                 truth_parameters)
     summary["figures"] = figures
     (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2, allow_nan=False) + "\n")
     (out / "index.html").write_text(_html(summary, arrays["table5"], result, observations))

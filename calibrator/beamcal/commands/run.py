@@ -188,6 +188,7 @@ def run(args) -> int:
         progress.line(f"  warning: {line}")
 
     truth = _versus_truth(job_manifest, job, factory, result, progress) if job_manifest.truth_path else None
+    truth_parameters = truth.pop("_truth_parameters", None) if truth else None
     meta = {"inputs": [str(p) for p in args.inputs], "factory": str(args.factory),
             "options": {"datum": args.datum, "max_incidence_deg": args.max_incidence,
                         "incidence_weighting": bool(args.incidence_weighting), "robust": args.robust,
@@ -205,7 +206,8 @@ def run(args) -> int:
         progress.stage(5, total, "table NOT written: the adjustment did not converge")
         meta["table_out"] = "not written (adjustment did not converge)"
         progress.stage(6, total, f"report {report_dir}")
-        report.write_report(report_dir, obs, result, initial_table, poses0, meta=meta, truth=truth)
+        report.write_report(report_dir, obs, result, initial_table, poses0, meta=meta, truth=truth,
+                            truth_parameters=truth_parameters)
         print(f"calibrate.py run: error: the adjustment did not converge after {result.iterations} "
               f"iterations; no table written (report in {report_dir})", file=sys.stderr)
         return 1
@@ -225,7 +227,8 @@ def run(args) -> int:
     meta["table_id"] = f"0x{table_id:08x}"
 
     progress.stage(6, total, f"report {report_dir}")
-    summary = report.write_report(report_dir, obs, result, initial_table, poses0, meta=meta, truth=truth)
+    summary = report.write_report(report_dir, obs, result, initial_table, poses0, meta=meta, truth=truth,
+                            truth_parameters=truth_parameters)
     progress.line(f"  misclosure RMSE {summary['misclosure_rmse_before_m']:.4f} m → "
                   f"{summary['misclosure_rmse_after_m']:.4f} m; variance factor {summary['variance_factor']:.4f}")
     progress.line(f"  {report_dir / 'index.html'}, {report_dir / 'summary.json'}")
@@ -342,6 +345,7 @@ def _versus_truth(job_manifest, job, factory, result, progress):
         if poses is not None:
             check = evaluation.parameter_check(result, true_table, poses)
             out["laser_parameters_within_3sigma"] = check["laser_within"]
+            out["_truth_parameters"] = check["truth_parameters"]
             out["pose_parameters_within_3sigma"] = check["pose_within"]
             if planes is not None:
                 out["misclosure_rmse_true_table_m"] = evaluation.misclosure_floor(
