@@ -9,7 +9,7 @@
  * Vectorisation, checked on this tree (Zen 4, AVX-512):
  *   clang 14 -O3 -march=native -Rpass=loop-vectorize: bc_kernel_loop_{eq1,factory}[_pair]
  *     "vectorized loop (vectorization width: 16)", vpgatherdq; the decode loops in
- *     bc_packet.c width 16/32. The compaction copies (8/16-bit gathers) stay scalar.
+ *     bc_packet.c width 16/32. The compaction (bc_compact) is scalar by design.
  *   gcc 12 -O2 -march=native -fopt-info-vec: the same kernel loops "vectorized using 64 byte
  *     vectors" (vpgatherqq); correct-only ~1.0 Gpts/s vs clang's ~1.8 (eq1).
  * perf record -e cpu-clock: the kernel loops are bound by the gathers (the samples sit on the
