@@ -259,7 +259,7 @@ def null_space(normal: np.ndarray, active: np.ndarray, names: list, patterns: Op
             coef, *_ = np.linalg.lstsq(pn, col, rcond=None)
             if np.linalg.norm(pn @ coef - col) < 0.05:
                 big = np.argsort(-np.abs(coef))
-                terms = " + ".join(f"{coef[i]:+.2f}×({DEFECT_NAMES[i]})" for i in big
+                terms = " ".join(f"{coef[i]:+.2f}×({DEFECT_NAMES[i]})" for i in big
                                    if abs(coef[i]) > 0.2 * np.abs(coef).max())
                 descriptions.append(f"defect combination: {terms}")
                 continue
