@@ -14,6 +14,18 @@ W_i = 1 / (B_i·Q_i·B_iᵀ). The normal equations are accumulated per (laser, s
 the plane blocks (3×3 each) are eliminated by Schur complement, and the reduced laser+pose system
 (dense, 6L + 6S, whose inverse is the wanted covariance anyway) is solved with the datum.
 Then k = −W·(A·dx + w), v = Q·Bᵀ·k. Cost per iteration is linear in the number of points.
+Large jobs take their first (large) steps on a stratified subsample and carry the observation
+corrections over before iterating on all points.
+
+Incidence: by default all points are kept and the range σ grows as 1/cos α beyond 65° (the
+paper's finding, and the simulator's noise model). Rejecting > 65° (max_incidence_deg=65) drops
+nearly all ground points of level scans on the default site and leaves their height
+undetermined; the weak-parameter check then refuses the adjustment with the scan named.
+
+Checks before and during the adjustment raise AdjustmentError naming the plane / scan / laser:
+too few points on a plane, a plane seen by one scan, a scan with too few planar points or fewer
+than three planes, a datum that leaves a null space (described in words), parameters the network
+does not determine (σ above WEAK_SIGMA), non-convergence (the partial result is attached).
 """
 from __future__ import annotations
 
@@ -68,6 +80,7 @@ class AdjustmentOptions:
     raise_on_nonconvergence: bool = True
     chunk_points: int = 262144
     coarse_points: int = 125000            # large jobs start on a subsample of this size (0 = off)
+    observation_corrections: bool = True   # False: plain weighted LSQ on the conditions (comparison only)
     progress: Optional[Callable[[str], None]] = None
 
 
@@ -588,6 +601,11 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
         k = -solver.W * e
         solver.v_r = solver.var_r * solver.rvf * solver.b[:, 0] * k
         solver.v_e = solver.var_e * solver.b[:, 1] * k
+        if not opt.observation_corrections:
+            # the naive alternative: linearise at the raw observations every time (not Gauss-Helmert)
+            v_last = (solver.v_r.copy(), solver.v_e.copy())
+            solver.v_r[:] = 0.0
+            solver.v_e[:] = 0.0
         omega = float(np.sum(solver.W * e ** 2))
         omega_b = sum(wb * (a @ dx + mis) ** 2 for a, mis, wb, _ in brows)
         omega += omega_b

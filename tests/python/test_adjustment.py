@@ -252,3 +252,19 @@ def test_default_65_degree_rejection_on_the_site_is_refused_clearly(site):
     with pytest.raises(adj.AdjustmentError, match=r"(does not determine|rejected by incidence > 65)"):
         adj.adjust(site.observations, site.factory_table, _rough_poses(site), None,
                    _opts(max_incidence_deg=65.0, incidence_weighting=False))
+
+
+def test_gauss_helmert_is_scale_invariant_but_plain_weighted_lsq_is_not(site):
+    """The issue's prototype finding: weighted LSQ on the conditions without the observation
+    corrections changes its answer when the a-priori σ are scaled jointly (against a fixed
+    baseline σ); the Gauss-Helmert iteration does not."""
+    p0 = _rough_poses(site)
+    means = {}
+    for gh in (True, False):
+        for k in (1.0, 10.0):
+            r = adj.adjust(site.observations, site.factory_table, p0, None,
+                           _opts(observation_corrections=gh, range_sigma_m=0.015 * k,
+                                 encoder_sigma_rad=math.radians(0.026) * k))
+            means[gh, k] = r.table.dist_scale.mean()
+    assert abs(means[True, 1.0] - means[True, 10.0]) < 1e-8
+    assert abs(means[False, 1.0] - means[False, 10.0]) > 3e-5
