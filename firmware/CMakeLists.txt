@@ -25,9 +25,11 @@ target_link_libraries(beamcal-correct PRIVATE beamcal)
 file(GLOB BEAMCAL_BENCH_SOURCES CONFIGURE_DEPENDS ${BEAMCAL_APPS}/bench_*.c)
 add_executable(beamcal-bench ${BEAMCAL_BENCH_SOURCES})
 target_include_directories(beamcal-bench PRIVATE ${BEAMCAL_APPS})
+string(STRIP "${CMAKE_C_FLAGS} ${CMAKE_C_FLAGS_${BEAMCAL_BUILD_TYPE_UPPER}} -ffp-contract=off${BEAMCAL_ARCH_FLAG}" BEAMCAL_FLAGS_STRING)
 target_compile_definitions(beamcal-bench PRIVATE
-  BEAMCAL_SOURCE_DIR="${CMAKE_SOURCE_DIR}" BEAMCAL_C_COMPILER="${CMAKE_C_COMPILER_ID} ${CMAKE_C_COMPILER_VERSION}"
-  BEAMCAL_C_FLAGS="${CMAKE_C_FLAGS} ${CMAKE_C_FLAGS_${BEAMCAL_BUILD_TYPE_UPPER}} -ffp-contract=off${BEAMCAL_ARCH_FLAG}")
+  BEAMCAL_SOURCE_DIR="${CMAKE_SOURCE_DIR}"
+  BEAMCAL_C_COMPILER="${CMAKE_C_COMPILER_ID} ${CMAKE_C_COMPILER_VERSION}"
+  BEAMCAL_C_FLAGS="${BEAMCAL_FLAGS_STRING}")
 find_package(Threads)
 target_link_libraries(beamcal-bench PRIVATE beamcal Threads::Threads)
 
