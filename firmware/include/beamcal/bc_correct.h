@@ -44,7 +44,8 @@ typedef struct bc_correct_counters {
  * NULL. Points are written in wire (slot) order. */
 
 /* Decode + correct one datagram; appends nothing on error (counted in counters->malformed).
- * out->capacity must be >= BC_PKT_POINTS_PER_PACKET. */
+ * out->capacity must be >= BC_PKT_POINTS_PER_PACKET; elements [count, 384) of the arrays may be
+ * overwritten (branch-free compaction). Uses ~12 KB of stack, no heap, no system calls. */
 bc_status bc_correct_packet(const bc_kernel *kernel, const uint8_t *bytes, size_t length,
                             bc_points *out, bc_correct_counters *counters);
 
