@@ -40,7 +40,7 @@ import scipy.sparse as sp
 from . import datum as datum_mod
 from . import jacobians as jac
 from .datum import AdjustmentError
-from .model import CalibrationTable, PARAMETER_NAMES
+from .model import CalibrationTable
 from .observations import AdjustmentResult, Observations
 
 __all__ = ["AdjustmentOptions", "AdjustmentError", "adjust", "initial_planes_from_points", "misclosures",
@@ -355,7 +355,6 @@ class _Solver:
         """Normal-equation terms of the baseline distance observations (on scan positions)."""
         nb = np.zeros((self.q, self.q))
         bb = np.zeros(self.q)
-        omega = 0.0
         rows = []
         p0 = 6 * self.L
         for sa, sb, dist, sigma, label in self.datum.baselines:
@@ -603,7 +602,6 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
         solver.v_e = solver.var_e * solver.b[:, 1] * k
         if not opt.observation_corrections:
             # the naive alternative: linearise at the raw observations every time (not Gauss-Helmert)
-            v_last = (solver.v_r.copy(), solver.v_e.copy())
             solver.v_r[:] = 0.0
             solver.v_e[:] = 0.0
         omega = float(np.sum(solver.W * e ** 2))
