@@ -9,7 +9,7 @@
  * Vectorisation, checked on this tree (Zen 4, AVX-512):
  *   clang 14 -O3 -march=native -Rpass=loop-vectorize: bc_kernel_loop_{eq1,factory}[_pair]
  *     "vectorized loop (vectorization width: 16)", vpgatherdq; the decode loops in
- *     bc_packet.c width 16/32. The compaction (bc_compact) is scalar by design.
+ *     bc_packet.c width 16/32. The compaction copies stay scalar (faster than gathers here).
  *   gcc 12 -O2 -march=native -fopt-info-vec: the same kernel loops "vectorized using 64 byte
  *     vectors" (vpgatherqq); correct-only ~1.0 Gpts/s vs clang's ~1.8 (eq1).
  * perf record -e cpu-clock: the kernel loops are bound by the gathers (the samples sit on the
@@ -279,49 +279,10 @@ static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
     }
 }
 
-/* Branch-free stream compaction: every slot is written at position n, and n advances only for
- * kept slots, so sources are read sequentially and nothing mispredicts (gathers of the
- * 8/16-bit arrays do not exist and 32-bit ones were slower on Zen 4). Writes up to slot 383
- * of the output, within capacity. */
-static size_t bc_compact(const bc_kernel *restrict kernel, const float *restrict sx,
-                         const float *restrict sy, const float *restrict sz,
-                         const uint16_t *restrict range, const uint16_t *restrict azimuth,
-                         const uint8_t *restrict intensity, const uint16_t *restrict time_offset,
-                         const uint8_t *restrict emit, bc_points *out, unsigned *disabled)
-{
-    float *restrict x = out->x_m, *restrict y = out->y_m, *restrict z = out->z_m;
-    uint8_t *restrict oi = out->intensity, *restrict ol = out->laser_id, *restrict ob = out->block;
-    uint16_t *restrict ot = out->time_offset_100ns, *restrict oa = out->azimuth_cdeg,
-                       *restrict orr = out->range_raw;
-    size_t n = 0;
-    unsigned off = 0;
-    for (unsigned i = 0; i < BC_NSLOT; i++) {
-        const unsigned keep = emit[i] & kernel->enabled[i % BC_NLASER];
-        off += emit[i] & !keep;
-        x[n] = sx[i];
-        y[n] = sy[i];
-        z[n] = sz[i];
-        if (oi)
-            oi[n] = intensity[i];
-        if (ol)
-            ol[n] = (uint8_t)(i % BC_NLASER);
-        if (ot)
-            ot[n] = time_offset[i];
-        if (oa)
-            oa[n] = azimuth[i];
-        if (orr)
-            orr[n] = range[i];
-        if (ob)
-            ob[n] = (uint8_t)(i / BC_PKT_LASERS_PER_BLOCK);
-        n += keep;
-    }
-    *disabled = off;
-    return n;
-}
-
 /* Corrects the 384 slots and writes the points in wire order. A clean packet (no zero range,
  * no duplicate, every laser enabled) is corrected straight into the output; otherwise into a
- * scratch copy, then compacted through a branch-free index list (gathers, no mispredictions).
+ * scratch copy, then compacted through a branch-free index list and plain copy loops (this
+ * beat a one-pass branch-free copy and 32-bit gathers on Zen 4, ~0.3 Gpts/s at 10 % zeros).
  * time_offset == NULL: the single/dual-return firing-time table. */
 static void bc_correct_slots(const bc_kernel *restrict kernel, const uint16_t *restrict range,
                              const uint16_t *restrict azimuth, const uint8_t *restrict intensity,
@@ -356,9 +317,51 @@ static void bc_correct_slots(const bc_kernel *restrict kernel, const uint16_t *r
                 out->block[i] = (uint8_t)(i / BC_PKT_LASERS_PER_BLOCK);
     } else {
         _Alignas(64) float sx[BC_NSLOT], sy[BC_NSLOT], sz[BC_NSLOT];
+        _Alignas(64) uint16_t idx[BC_NSLOT];
         bc_kernel_run(kernel, range, azimuth, sx, sy, sz);
-        n = bc_compact(kernel, sx, sy, sz, range, azimuth, intensity, time_offset, emit, out,
-                       &disabled);
+        n = 0;
+        for (unsigned i = 0; i < BC_NSLOT; i++) {
+            const unsigned keep = emit[i] & kernel->enabled[i % BC_NLASER];
+            disabled += emit[i] & !keep;
+            idx[n] = (uint16_t)i;
+            n += keep;
+        }
+        float *restrict x = out->x_m, *restrict y = out->y_m, *restrict z = out->z_m;
+        for (size_t m = 0; m < n; m++) {
+            x[m] = sx[idx[m]];
+            y[m] = sy[idx[m]];
+            z[m] = sz[idx[m]];
+        }
+        if (out->intensity) {
+            uint8_t *restrict o = out->intensity;
+            for (size_t m = 0; m < n; m++)
+                o[m] = intensity[idx[m]];
+        }
+        if (out->laser_id) {
+            uint8_t *restrict o = out->laser_id;
+            for (size_t m = 0; m < n; m++)
+                o[m] = (uint8_t)(idx[m] % BC_NLASER);
+        }
+        if (out->time_offset_100ns) {
+            uint16_t *restrict o = out->time_offset_100ns;
+            for (size_t m = 0; m < n; m++)
+                o[m] = time_offset[idx[m]];
+        }
+        if (out->azimuth_cdeg) {
+            uint16_t *restrict o = out->azimuth_cdeg;
+            for (size_t m = 0; m < n; m++)
+                o[m] = azimuth[idx[m]];
+        }
+        if (out->range_raw) {
+            uint16_t *restrict o = out->range_raw;
+            for (size_t m = 0; m < n; m++)
+                o[m] = range[idx[m]];
+        }
+        if (out->block) {
+            uint8_t *restrict o = out->block;
+            for (size_t m = 0; m < n; m++)
+                o[m] = (uint8_t)(idx[m] / BC_PKT_LASERS_PER_BLOCK);
+        }
     }
     out->count = n;
     if (counters) {
