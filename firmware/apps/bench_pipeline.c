@@ -52,7 +52,7 @@ typedef struct bench_config {
 
 typedef struct run_result {
     double multiplier, input_pps, target_pps, points_per_s, cpu_percent;
-    uint64_t sent, daemon_in, daemon_points, kernel_drops, daemon_malformed, received_dgrams, received_points;
+    uint64_t sent, daemon_in, daemon_points, kernel_drops, dropped_at_exit, daemon_malformed, received_dgrams, received_points;
     uint64_t seq_gaps, seq_reorder, table_errors, decode_errors, verified, mismatched;
     int64_t lost_packets, lost_points;
     double lat_p50, lat_p99, lat_p999, lat_max, d_p50, d_p99, d_p999;
@@ -574,6 +574,7 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
         r->daemon_in = (uint64_t)json_number(fin, "packets_in");
         r->daemon_points = (uint64_t)json_number(fin, "points_in");
         r->kernel_drops = (uint64_t)json_number(fin, "kernel_drops");
+        r->dropped_at_exit = (uint64_t)json_number(fin, "dropped_at_exit");
         r->daemon_malformed = (uint64_t)json_number(fin, "malformed_total");
         r->d_p50 = json_nested(fin, "latency_total_us", "p50");
         r->d_p99 = json_nested(fin, "latency_total_us", "p99");
@@ -599,10 +600,10 @@ static int lossless(const run_result *r)
 static void print_human(const run_result *r, size_t dgram)
 {
     printf("pipeline x%.0f: input %.0f pkt/s (target %.0f), %llu sent, daemon in %llu, kernel drops %llu, "
-           "lost packets %lld, lost points %lld\n",
+           "queued at exit %llu, lost packets %lld, lost points %lld\n",
            r->multiplier, r->input_pps, r->target_pps, (unsigned long long)r->sent,
-           (unsigned long long)r->daemon_in, (unsigned long long)r->kernel_drops, (long long)r->lost_packets,
-           (long long)r->lost_points);
+           (unsigned long long)r->daemon_in, (unsigned long long)r->kernel_drops,
+           (unsigned long long)r->dropped_at_exit, (long long)r->lost_packets, (long long)r->lost_points);
     printf("  output %.2f Mpts/s in %llu datagrams of <= %zu B, sequence gaps %llu, table-id errors %llu, "
            "verified %llu points, mismatched %llu\n",
            r->points_per_s / 1e6, (unsigned long long)r->received_dgrams, dgram, (unsigned long long)r->seq_gaps,
@@ -618,7 +619,7 @@ static void print_json(const run_result *r, const bench_config *cfg, int with_ma
 {
     printf("{\"mode\":\"pipeline\",\"multiplier\":%.1f,\"seconds\":%.1f,\"datagram_bytes\":%zu,"
            "\"target_rate_pps\":%.0f,\"input_rate_pps\":%.0f,\"packets_sent\":%llu,\"daemon_packets_in\":%llu,"
-           "\"lost_packets\":%lld,\"lost_points\":%lld,\"kernel_drops\":%llu,\"datagrams_received\":%llu,"
+           "\"lost_packets\":%lld,\"lost_points\":%lld,\"kernel_drops\":%llu,\"daemon_dropped_at_exit\":%llu,\"datagrams_received\":%llu,"
            "\"sequence_gaps\":%llu,\"table_id_errors\":%llu,\"verified_points\":%llu,\"mismatched_points\":%llu,"
            "\"output_points_per_s\":%.0f,\"daemon_cpu_percent\":%.2f,"
            "\"daemon_latency_p50_us\":%.0f,\"daemon_latency_p99_us\":%.0f,\"daemon_latency_p999_us\":%.0f,"
@@ -626,7 +627,8 @@ static void print_json(const run_result *r, const bench_config *cfg, int with_ma
            "\"daemon_gro\":%s,\"generator_gso\":%s,\"daemon_realtime\":%d,\"bench_realtime\":%d",
            r->multiplier, cfg->seconds, cfg->datagram_bytes, r->target_pps, r->input_pps,
            (unsigned long long)r->sent, (unsigned long long)r->daemon_in, (long long)r->lost_packets,
-           (long long)r->lost_points, (unsigned long long)r->kernel_drops, (unsigned long long)r->received_dgrams,
+           (long long)r->lost_points, (unsigned long long)r->kernel_drops, (unsigned long long)r->dropped_at_exit,
+           (unsigned long long)r->received_dgrams,
            (unsigned long long)r->seq_gaps, (unsigned long long)r->table_errors, (unsigned long long)r->verified,
            (unsigned long long)r->mismatched, r->points_per_s, r->cpu_percent, r->d_p50, r->d_p99, r->d_p999,
            r->lat_p50, r->lat_p99, r->lat_p999, lossless(r) ? "true" : "false", cfg->daemon_gro ? "true" : "false",

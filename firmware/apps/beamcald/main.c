@@ -217,6 +217,23 @@ static int run_network(daemon_state *s)
                 handle_batch(s, n);
         }
     }
+    /* what the kernel already queued is corrected and sent too, so that the final stats account
+     * for it (bounded: 0.5 s, in case a sender keeps the queue full) */
+    uint64_t drain_end = now_ns(CLOCK_MONOTONIC) + 500000000u;
+    for (int guard = 0; guard < 100000 && now_ns(CLOCK_MONOTONIC) < drain_end; guard++) {
+        int n = bcd_rx_recv(&s->rx, MSG_DONTWAIT, s->msgs, &s->c);
+        if (n <= 0)
+            break;
+        handle_batch(s, n);
+    }
+    /* anything still queued after that is read and counted, not corrected */
+    drain_end = now_ns(CLOCK_MONOTONIC) + 500000000u;
+    for (int guard = 0; guard < 100000 && now_ns(CLOCK_MONOTONIC) < drain_end; guard++) {
+        int n = bcd_rx_recv(&s->rx, MSG_DONTWAIT, s->msgs, &s->c);
+        if (n <= 0)
+            break;
+        s->c.dropped_at_exit += (uint64_t)n;
+    }
     flush(s);
     return 0;
 }

@@ -102,6 +102,7 @@ void bcd_stats_print(FILE *out, const char *kind, double uptime_s, double interv
     fprintf(out, ",\"malformed\":{\"bad_length\":%llu,\"bad_block_id\":%llu,\"bad_rotation\":%llu,\"other\":%llu}",
             (unsigned long long)m[BC_ERR_PACKET_LENGTH], (unsigned long long)m[BC_ERR_PACKET_BLOCK_ID],
             (unsigned long long)m[BC_ERR_PACKET_ROTATION], (unsigned long long)other);
+    fprintf(out, ",\"dropped_at_exit\":%llu", (unsigned long long)c->dropped_at_exit);
     fprintf(out, ",\"malformed_total\":%llu,\"kernel_drops\":%llu,\"rotation_gaps\":%llu,\"missing_packets\":%llu",
             (unsigned long long)malformed_total, (unsigned long long)c->kernel_drops,
             (unsigned long long)c->rotation_gaps, (unsigned long long)c->missing_packets);

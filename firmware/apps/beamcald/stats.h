@@ -20,6 +20,7 @@ typedef struct bcd_counters {
     uint64_t bytes_in;
     bc_correct_counters correct;    /* packets (valid), points, no_return, malformed by reason */
     uint64_t kernel_drops;          /* SO_RXQ_OVFL */
+    uint64_t dropped_at_exit;       /* still queued at exit after the drain: read, not corrected */
     uint64_t rotation_gaps;         /* gap events */
     uint64_t missing_packets;       /* estimated packets missing in those gaps */
     uint64_t datagrams_out;         /* stream datagrams produced */
