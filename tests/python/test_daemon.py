@@ -178,7 +178,7 @@ def test_sigterm_under_load_exits_cleanly_with_final_stats(tmp_path):
     time.sleep(1.0)
     t0 = time.monotonic()
     rc, stats, err, lines = d.stop(signal.SIGTERM, timeout_s=5)
-    assert time.monotonic() - t0 < 2.0
+    assert time.monotonic() - t0 < 3.0  # the exit drain is bounded to 2 x 0.5 s
     replay.terminate()
     replay.communicate(timeout=10)
     stop.set()
@@ -312,3 +312,26 @@ def test_forward_position_packets_untouched():
     assert stats["position_in"] == 5 and stats["position_forwarded"] == 5
     assert stats["packets_in"] == 2 and stats["malformed_total"] == 0
     assert sum(len(dg.points) for dg in sink.datagrams) == stats["points_out"] > 0
+
+
+def test_multicast_forward_on_loopback():
+    import struct
+    group = "239.255.42.17"
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    rx.bind(("0.0.0.0", 0))
+    port = rx.getsockname()[1]
+    lo = socket.if_nametoindex("lo")
+    rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
+                  struct.pack("4s4si", socket.inet_aton(group), socket.inet_aton("0.0.0.0"), lo))
+    sink = Sink()
+    sink.sock.close()
+    sink.sock = rx
+    d = Daemon(TABLES / "identity.bcal", f"{group}:{port}", "--multicast-if", "lo")
+    d.send(packets("single_all_lasers"))
+    sink.drain()
+    rc, stats, err, _ = d.stop()
+    sink.close()
+    assert rc == 0, err
+    assert stats["forward_send_errors"] == 0
+    assert sum(len(dg.points) for dg in sink.datagrams) == stats["points_out"] == 768

@@ -353,11 +353,11 @@ int main(int argc, char **argv)
     }
     memset(arena, 0, slots * s->opt.datagram_bytes);
     if (bcd_tx_open(&s->tx, s->opt.forward, s->opt.forward_count, 0, s->opt.gso, s->opt.datagram_bytes,
-                    s->opt.multicast_ttl) != 0)
+                    s->opt.multicast_ttl, s->opt.multicast_ifindex) != 0)
         return 1;
     if (s->opt.forward_position &&
         bcd_tx_open(&s->tx_pos, s->opt.forward, s->opt.forward_count, s->opt.position_port, 0, 512,
-                    s->opt.multicast_ttl) != 0)
+                    s->opt.multicast_ttl, s->opt.multicast_ifindex) != 0)
         return 1;
     if (s->opt.pcap_out) {
         s->pcap_out = bcd_pcap_out_open(s->opt.pcap_out, s->opt.forward_count ? &s->opt.forward[0] : NULL);

@@ -147,7 +147,7 @@ int bcd_rx_recv(bcd_rx *rx, int flags, bcd_rx_msg *out, bcd_counters *c)
 }
 
 int bcd_tx_open(bcd_tx *tx, const bcd_addr *dests, size_t count, unsigned port_override, int gso,
-                size_t datagram_bytes, unsigned multicast_ttl)
+                size_t datagram_bytes, unsigned multicast_ttl, unsigned multicast_ifindex)
 {
     memset(tx, 0, sizeof *tx);
     size_t max_seg = datagram_bytes ? 65000u / datagram_bytes : 1;
@@ -178,12 +178,18 @@ int bcd_tx_open(bcd_tx *tx, const bcd_addr *dests, size_t count, unsigned port_o
         if (setsockopt(d->fd, SOL_SOCKET, SO_SNDBUFFORCE, &sndbuf, sizeof sndbuf) != 0)
             setsockopt(d->fd, SOL_SOCKET, SO_SNDBUF, &sndbuf, sizeof sndbuf);
         int ttl = (int)multicast_ttl, one = 1;
+        int ifindex = (int)multicast_ifindex;
         if (sa->sa_family == AF_INET) {
             setsockopt(d->fd, IPPROTO_IP, IP_MULTICAST_TTL, &ttl, sizeof ttl);
             setsockopt(d->fd, IPPROTO_IP, IP_MULTICAST_LOOP, &one, sizeof one);
+            struct ip_mreqn m = {.imr_ifindex = ifindex};
+            if (ifindex && setsockopt(d->fd, IPPROTO_IP, IP_MULTICAST_IF, &m, sizeof m) != 0)
+                fprintf(stderr, "beamcald: IP_MULTICAST_IF for %s: %s\n", d->addr.text, strerror(errno));
         } else {
             setsockopt(d->fd, IPPROTO_IPV6, IPV6_MULTICAST_HOPS, &ttl, sizeof ttl);
             setsockopt(d->fd, IPPROTO_IPV6, IPV6_MULTICAST_LOOP, &one, sizeof one);
+            if (ifindex && setsockopt(d->fd, IPPROTO_IPV6, IPV6_MULTICAST_IF, &ifindex, sizeof ifindex) != 0)
+                fprintf(stderr, "beamcald: IPV6_MULTICAST_IF for %s: %s\n", d->addr.text, strerror(errno));
         }
         if (connect(d->fd, sa, d->addr.len) != 0) {
             fprintf(stderr, "beamcald: connect %s: %s\n", d->addr.text, strerror(errno));

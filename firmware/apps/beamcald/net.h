@@ -62,7 +62,7 @@ typedef struct bcd_tx {
 
 /* Open one connected UDP socket per destination (port overridden if port != 0). */
 int bcd_tx_open(bcd_tx *tx, const bcd_addr *dests, size_t count, unsigned port_override, int gso,
-                size_t datagram_bytes, unsigned multicast_ttl);
+                size_t datagram_bytes, unsigned multicast_ttl, unsigned multicast_ifindex);
 void bcd_tx_close(bcd_tx *tx);
 /* Send every closed datagram of enc to every destination; account in c. */
 void bcd_tx_send_stream(bcd_tx *tx, const bc_stream_encoder *enc, bcd_counters *c);

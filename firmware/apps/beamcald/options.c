@@ -4,6 +4,7 @@
 
 #include <arpa/inet.h>
 #include <getopt.h>
+#include <net/if.h>
 #include <netinet/in.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -16,7 +17,7 @@ static const char USAGE[] =
     "                [--listen ADDR:PORT] [--datagram-bytes B] [--stats-interval S]\n"
     "                [--pcap IN.pcap [--speed N | --max]] [--out-pcap OUT.pcap]\n"
     "                [--forward-position] [--position-listen ADDR:PORT] [--position-port P]\n"
-    "                [--watch-table] [--gro] [--no-gso] [--batch N] [--multicast-ttl N]\n"
+    "                [--watch-table] [--gro] [--no-gso] [--batch N] [--multicast-ttl N] [--multicast-if IF]\n"
     "                [--rcvbuf BYTES] [--realtime PRIO] [--hold-us N] [--max-seconds S] [--help]\n"
     "\n"
     "Receives HDL-64E S2 data packets (UDP, default 0.0.0.0:2368; IPv6 as [::]:2368), corrects\n"
@@ -36,6 +37,8 @@ static const char USAGE[] =
     "  --out-pcap OUT        also write the corrected stream to OUT (pcap, UDP/IPv4)\n"
     "  --forward-position    forward position packets (UDP 8308) untouched to the destinations'\n"
     "                        hosts at --position-port (default 8308)\n"
+    "  --multicast-ttl N     TTL / hop limit of multicast forwards (default 1)\n"
+    "  --multicast-if IF     interface of multicast forwards (e.g. eth1; default: routing table)\n"
     "  --watch-table         also reload when the table file changes (checked every second)\n"
     "  --gro                 UDP_GRO on the receive socket (coalesced receives)\n"
     "  --no-gso              one send per datagram (sendmmsg) instead of UDP_SEGMENT\n"
@@ -127,7 +130,7 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
 {
     enum { O_TABLE = 256, O_LISTEN, O_FORWARD, O_DGRAM, O_STATS, O_PCAP, O_SPEED, O_MAX, O_OUT_PCAP,
            O_FWD_POS, O_POS_LISTEN, O_POS_PORT, O_WATCH, O_GRO, O_NO_GSO, O_BATCH, O_TTL, O_RCVBUF,
-           O_MAX_SECONDS, O_REALTIME, O_HOLD, O_HELP };
+           O_MAX_SECONDS, O_REALTIME, O_HOLD, O_MCIF, O_HELP };
     static const struct option longopts[] = {
         {"table", required_argument, 0, O_TABLE},
         {"listen", required_argument, 0, O_LISTEN},
@@ -150,6 +153,7 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
         {"max-seconds", required_argument, 0, O_MAX_SECONDS},
         {"realtime", required_argument, 0, O_REALTIME},
         {"hold-us", required_argument, 0, O_HOLD},
+        {"multicast-if", required_argument, 0, O_MCIF},
         {"help", no_argument, 0, O_HELP},
         {0, 0, 0, 0},
     };
@@ -265,6 +269,13 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
                 return 2;
             }
             opt->realtime = (unsigned)v;
+            break;
+        case O_MCIF:
+            opt->multicast_ifindex = if_nametoindex(arg);
+            if (!opt->multicast_ifindex) {
+                fprintf(stderr, "beamcald: --multicast-if %s: no such interface\n", arg);
+                return 2;
+            }
             break;
         case O_HOLD:
             if (parse_double(arg, 0, 100000, &v)) {

@@ -31,6 +31,7 @@ typedef struct bcd_options {
     int gso;                     /* UDP_SEGMENT on sends (default on) */
     unsigned batch;              /* recvmmsg batch (datagrams) */
     unsigned multicast_ttl;
+    unsigned multicast_ifindex;  /* 0: the routing table decides */
     unsigned rcvbuf_bytes;
     double max_seconds;          /* 0: until a signal */
     unsigned realtime;           /* SCHED_FIFO priority, 0 = normal scheduling */
