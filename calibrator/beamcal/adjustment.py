@@ -164,11 +164,11 @@ def incidence_angles(observations: Observations, table: CalibrationTable, poses:
         rot, _ = jac.rotations(poses)
         m = np.einsum("sji,pj->spi", rot, np.nan_to_num(planes[:, :3])).reshape(-1, 3)
         laser = observations.laser[sel]
-        delta = table.vert_correction_rad[laser]
+        cd = np.cos(table.vert_correction_rad)[laser]
+        sd = np.sin(table.vert_correction_rad)[laser]
         theta = observations.encoder_rad[sel] - table.rot_correction_rad[laser]
-        mm = m[observations.scan[sel] * len(planes) + label[sel]]
-        cos_inc = np.abs(np.cos(delta) * (mm[:, 0] * np.sin(theta) + mm[:, 1] * np.cos(theta))
-                         + mm[:, 2] * np.sin(delta))
+        pair = observations.scan[sel] * len(planes) + label[sel]
+        cos_inc = np.abs(cd * (m[pair, 0] * np.sin(theta) + m[pair, 1] * np.cos(theta)) + m[pair, 2] * sd)
         out[sel] = np.arccos(np.clip(cos_inc, 0.0, 1.0))
     return out
 
