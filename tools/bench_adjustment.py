@@ -12,7 +12,8 @@ job (its inputs included), not of the data generation.
 Sources: ``simulator`` (beamcal.simulation paper preset: 16 scans, 64 lasers, ≈ 1 M returns,
 ≈ 40 planes; revolutions scaled for other sizes) and ``synthetic`` (beamcal.evaluation
 .synthetic_network: 16 scans from two stations in a 40-face convex room, 64 lasers; any size).
-The last line of the output is JSON.
+The last line of the output is JSON. The budget applies to the wall time; the CPU time (one BLAS
+thread) is printed too, since other processes on a shared machine stretch the wall time.
 """
 from __future__ import annotations
 
@@ -82,13 +83,14 @@ def _adjust(path: str, trace: bool) -> dict:
     rss_in = _peak_rss_mb()
     if trace:
         tracemalloc.start()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     result = adj.adjust(obs, factory, data["poses"], None, adj.AdjustmentOptions())
     seconds = time.perf_counter() - t0
+    cpu_seconds = time.process_time() - c0
     traced = tracemalloc.get_traced_memory()[1] / 2 ** 20 if trace else None
     err = ev.point_error(result.table, truth, azimuth_step_deg=2.0)["rms_m"]
     err_f = ev.point_error(factory, truth, azimuth_step_deg=2.0)["rms_m"]
-    return {"seconds": round(seconds, 3), "iterations": result.iterations, "converged": result.converged,
+    return {"seconds": round(seconds, 3), "cpu_seconds": round(cpu_seconds, 3), "iterations": result.iterations, "converged": result.converged,
             "peak_rss_mb": round(_peak_rss_mb(), 1), "rss_after_load_mb": round(rss_in, 1),
             "traced_peak_mb": None if traced is None else round(traced, 1),
             "used_points": int(result.used.sum()), "planes": result.counts["planes"],
@@ -157,7 +159,8 @@ def main(argv=None) -> int:
             within = ((budget_s is None or res["seconds"] <= budget_s)
                       and (budget_mb is None or res["peak_rss_mb"] <= budget_mb))
             ok &= within
-            print(f"  adjusted in {res['seconds']} s, {res['iterations']} iterations, peak RSS {res['peak_rss_mb']} MB "
+            print(f"  adjusted in {res['seconds']} s wall ({res['cpu_seconds']} s CPU; the wall time on a "
+                  f"loaded machine is longer), {res['iterations']} iterations, peak RSS {res['peak_rss_mb']} MB "
                   f"(after loading {res['rss_after_load_mb']} MB"
                   + (f", traced {res['traced_peak_mb']} MB" if res["traced_peak_mb"] is not None else "")
                   + f"), variance factor {res['variance_factor']}, point error {res['point_error_mm']} mm "

@@ -304,11 +304,10 @@ class _Solver:
                     mr[ids, k] += e @ y
             e = sp.csr_matrix((W * w, cols, indptr), shape=(len(seg), nn))
             rhs[ids] += e @ y
-        # Tᵀ·M'·T per group with einsum: stacked tiny matmuls through BLAS are slow (thread sync per call)
-        m = np.einsum("gai,gaj->gij", self.T, np.einsum("gab,gbj->gaj", m, self.T))
         rhs = np.einsum("gji,gj->gi", self.T, rhs)
+        m = self._expand(m)
         if with_components:
-            mr = np.einsum("gai,gaj->gij", self.T, np.einsum("gab,gbj->gaj", mr, self.T))
+            mr = self._expand(mr)
         return m, rhs, mr
 
     def init_corrections(self, passes: int = 1):
@@ -328,6 +327,19 @@ class _Solver:
                 k = -w / (qr + self.var_e * b[:, 1] ** 2)
                 self.v_r[sl] = self.var_r * self.rvf[sl] * b[:, 0] * k
                 self.v_e[sl] = self.var_e * b[:, 1] * k
+
+    def _expand(self, m9):
+        """Tᵀ·M'·T per group, using the block structure of T: the five laser columns are the
+        identity, the other ten are C·z with z = (l, 1) (einsum, not stacked BLAS calls)."""
+        c = self.T[:, 5:9, 5:]                                   # (G, 4, 10)
+        out = np.empty((self.G, NG, NG))
+        out[:, :5, :5] = m9[:, :5, :5]
+        lz = np.einsum("gaz,gzj->gaj", m9[:, :5, 5:9], c)          # (G, 5, 10)
+        out[:, :5, 5:] = lz
+        out[:, 5:, :5] = np.transpose(lz, (0, 2, 1))
+        zz = np.einsum("gzy,gyj->gzj", m9[:, 5:9, 5:9], c)         # (G, 4, 10)
+        out[:, 5:, 5:] = np.einsum("gzi,gzj->gij", c, zz)
+        return out
 
     def misclosure_after_step(self, dx, dp):
         """A·dx + w per point, with A·dx = y·(T_g·dx_g)."""
