@@ -335,3 +335,21 @@ def test_multicast_forward_on_loopback():
     assert rc == 0, err
     assert stats["forward_send_errors"] == 0
     assert sum(len(dg.points) for dg in sink.datagrams) == stats["points_out"] == 768
+
+
+def test_watch_table_reloads_a_changed_file(tmp_path):
+    live = tmp_path / "live.bcal"
+    shutil.copy(TABLES / "identity.bcal", live)
+    sink = Sink()
+    d = Daemon(live, sink.addr, "--watch-table")
+    tmp = tmp_path / "next.bcal"
+    shutil.copy(TABLES / "perturbed_eq1.bcal", tmp)
+    tmp.replace(live)
+    d.wait_for("(file changed) loaded", 5.0)
+    d.send(packets("single_all_lasers"))
+    sink.drain()
+    rc, stats, err, _ = d.stop()
+    sink.close()
+    assert rc == 0, err
+    assert stats["table_reloads"] == 1 and stats["table_id_u32"] == table_id(TABLES / "perturbed_eq1.bcal")
+    assert {dg.table_id for dg in sink.datagrams} == {table_id(TABLES / "perturbed_eq1.bcal")}
