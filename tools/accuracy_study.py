@@ -1,0 +1,95 @@
+#!/usr/bin/env python3
+"""Accuracy of the calibration on simulated sites over several seeds (issue 4 acceptance).
+
+    .venv/bin/python tools/accuracy_study.py OUT [--seeds 1 2 3 4] [--preset paper]
+        [--variant NAME='run options' ...] [--simulate-options '...']
+
+For every seed it runs the real commands (calibrate.py simulate, then calibrate.py run once per
+variant) into OUT/seedN/, and prints one row per run: point error against the true table after
+one rigid alignment (all lasers, all azimuths, ranges 2–100 m), its ratio to the factory table's,
+the share of laser parameters within 3σ of truth (datum removed), the variance factor, the
+misclosure RMSE after the adjustment and the true table's on the same data (the noise floor),
+and the error of the measured baseline (the scale datum). The last line is one JSON object.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pathlib
+import shlex
+import subprocess
+import sys
+import time
+
+import yaml
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+CALIBRATE = [sys.executable, str(ROOT / "calibrator" / "calibrate.py")]
+DEFAULT_VARIANTS = ("default=", "incidence_weighting=--incidence-weighting --max-incidence 90")
+
+
+def _run(cmd, log: pathlib.Path) -> None:
+    with open(log, "w") as handle:
+        done = subprocess.run(cmd, stdout=handle, stderr=subprocess.STDOUT, timeout=1800)
+    if done.returncode != 0:
+        raise SystemExit(f"accuracy_study: {' '.join(map(str, cmd[1:3]))} failed (exit {done.returncode}), see {log}")
+
+
+def _baseline_error_m(site: pathlib.Path) -> float:
+    manifest = yaml.safe_load((site / "manifest.yaml").read_text())
+    truth = json.loads((site / "truth.json").read_text())
+    baseline = manifest["baselines"][0]
+    a, b = (truth["stations"][baseline[k]] for k in ("station_a", "station_b"))
+    return baseline["distance_m"] - math.dist(a, b)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("out", type=pathlib.Path)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4])
+    parser.add_argument("--preset", default="paper", choices=("paper", "small"))
+    parser.add_argument("--simulate-options", default="", help="extra options for calibrate.py simulate")
+    parser.add_argument("--variant", action="append",
+                        help="NAME='calibrate.py run options' (repeatable; default: the CLI defaults and "
+                             "incidence weighting without rejection)")
+    args = parser.parse_args(argv)
+    variants = [v.split("=", 1) for v in (args.variant or DEFAULT_VARIANTS)]
+    rows = []
+    print(f"{'seed':>4} {'variant':<22} {'point err':>9} {'factory':>9} {'ratio':>6} {'≤3σ':>6} "
+          f"{'σ̂0²':>7} {'misc after':>10} {'floor':>7} {'baseline err':>12} {'time':>6}")
+    for seed in args.seeds:
+        site = args.out / f"seed{seed}" / "site"
+        site.parent.mkdir(parents=True, exist_ok=True)
+        _run(CALIBRATE + ["simulate", "--out", str(site), "--seed", str(seed), "--preset", args.preset,
+                          *shlex.split(args.simulate_options)], site.parent / "simulate.log")
+        baseline_error = _baseline_error_m(site)
+        for name, options in variants:
+            run_dir = site.parent / name
+            started = time.monotonic()
+            _run(CALIBRATE + ["run", str(site / "manifest.yaml"), "--factory", str(site / "factory.xml"),
+                              "--labels", str(site / "labels"), "--out", str(run_dir / "calibrated.bcal"),
+                              "--report", str(run_dir / "report"), *shlex.split(options)], site.parent / f"{name}.log")
+            summary = json.loads((run_dir / "report" / "summary.json").read_text())
+            truth = summary["truth"]
+            row = {"seed": seed, "variant": name, "run_options": options,
+                   "point_error_m": truth["point_error_rms_calibrated_m"],
+                   "point_error_factory_m": truth["point_error_rms_factory_m"],
+                   "improvement": truth["point_error_improvement"],
+                   "laser_parameters_within_3sigma": truth["laser_parameters_within_3sigma"],
+                   "variance_factor": summary["variance_factor"],
+                   "misclosure_rmse_after_m": summary["misclosure_rmse_after_m"],
+                   "misclosure_rmse_true_table_m": truth["misclosure_rmse_true_table_m"],
+                   "baseline_error_m": baseline_error, "seconds": time.monotonic() - started}
+            rows.append(row)
+            print(f"{seed:>4} {name:<22} {1e3 * row['point_error_m']:7.2f}mm {1e3 * row['point_error_factory_m']:7.1f}mm "
+                  f"{row['improvement']:5.0f}× {100 * row['laser_parameters_within_3sigma']:5.1f}% "
+                  f"{row['variance_factor']:7.4f} {1e3 * row['misclosure_rmse_after_m']:8.2f}mm "
+                  f"{1e3 * row['misclosure_rmse_true_table_m']:5.2f}mm {1e3 * baseline_error:+10.2f}mm "
+                  f"{row['seconds']:5.0f}s", flush=True)
+    print(json.dumps({"preset": args.preset, "simulate_options": args.simulate_options, "runs": rows}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
