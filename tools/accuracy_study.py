@@ -66,6 +66,7 @@ def main(argv=None) -> int:
         baseline_error = _baseline_error_m(site)
         for name, options in variants:
             run_dir = site.parent / name
+            run_dir.mkdir(parents=True, exist_ok=True)
             started = time.monotonic()
             _run(CALIBRATE + ["run", str(site / "manifest.yaml"), "--factory", str(site / "factory.xml"),
                               "--labels", str(site / "labels"), "--out", str(run_dir / "calibrated.bcal"),
