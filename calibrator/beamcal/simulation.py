@@ -57,15 +57,13 @@ STATION_LAYOUT = (("A", -0.50, -0.30), ("B", 0.45, 0.40), ("C", 0.40, -0.45), ("
 
 
 def _default_factory_path() -> str:
-    here = pathlib.Path(__file__).resolve()
-    candidates = [os.environ.get("BEAMCAL_FACTORY_TABLE", "")]
-    for parent in here.parents:
-        candidates.append(str(parent / "data" / "factory" / "64e_s2.1-sztaki.yaml"))
-        candidates.append(str(parent / "shared" / "data" / "factory" / "64e_s2.1-sztaki.yaml"))
-    for c in candidates:
-        if c and pathlib.Path(c).is_file():
-            return c
-    return "/work/shared/data/factory/64e_s2.1-sztaki.yaml"
+    """BEAMCAL_FACTORY_TABLE, else the real sztaki HDL-64E S2.1 table kept in the repository
+    (protocol/vectors/source, BSD-3, see PROVENANCE.md there)."""
+    override = os.environ.get("BEAMCAL_FACTORY_TABLE", "")
+    if override:
+        return override
+    root = pathlib.Path(__file__).resolve().parents[2]
+    return str(root / "protocol" / "vectors" / "source" / "64e_s2.1-sztaki.yaml")
 
 
 @dataclasses.dataclass

@@ -11,9 +11,8 @@ sys.path.insert(0, str(ROOT / "calibrator"))
 sys.path.insert(0, str(ROOT / "tools"))
 
 VECTORS = ROOT / "protocol" / "vectors"
-# the real factory files; the in-repo copy (protocol/vectors/source) keeps a fresh clone testable
-_SHARED_FACTORY = pathlib.Path("/work/shared/data/factory")
-FACTORY = _SHARED_FACTORY if (_SHARED_FACTORY / "64e_s2.1-sztaki.yaml").exists() else VECTORS / "source"
+# the real factory files of ../shared/data/factory, copied with their BSD-3 notice
+FACTORY = VECTORS / "source"
 FACTORY_YAML = sorted(FACTORY.glob("*.yaml"))
 FACTORY_XML = sorted(FACTORY.glob("*.xml"))
 
