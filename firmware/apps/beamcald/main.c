@@ -15,6 +15,7 @@
 #include "beamcal/bc_correct.h"
 #include "beamcal/bc_pcap_reader.h"
 #include "beamcal/bc_stream.h"
+#include "can_out.h"
 #include "net.h"
 #include "options.h"
 #include "pcap_out.h"
@@ -48,6 +49,8 @@ typedef struct daemon_state {
     uint64_t pending_t0[MAX_PENDING];   /* latency start of packets not yet sent */
     size_t npending;
     uint64_t start_ns, last_stats_ns, last_watch_ns;
+    int have_can;
+    bcd_can can;                        /* --can status channel */
     bcd_rx_msg msgs[BCD_MAX_BATCH];
 } daemon_state;
 
@@ -82,6 +85,8 @@ static void flush(daemon_state *s)
         for (size_t i = 0; i < s->npending; i++) {
             uint64_t d = t > s->pending_t0[i] ? t - s->pending_t0[i] : 0;
             bcd_latency_add(&s->lat_interval, d);
+            if (s->have_can)
+                bcd_latency_add(&s->can.lat, d);
         }
         s->npending = 0;
     }
@@ -125,10 +130,13 @@ static void print_stats(daemon_state *s, const char *kind)
 static void reload(daemon_state *s, const char *why)
 {
     flush(s);  /* the old table's points leave before the swap */
-    if (bcd_tables_load(&s->tables, why) == 0)
+    if (bcd_tables_load(&s->tables, why) == 0) {
         s->c.table_reloads++;
-    else
+        s->can.reload_refused = 0;
+    } else {
         s->c.table_reload_failures++;
+        s->can.reload_refused = 1;
+    }
 }
 
 /* Signals, stats, file watch, time limit. Returns 1 to stop. */
@@ -147,6 +155,11 @@ static int housekeeping(daemon_state *s)
     if (s->opt.stats_interval_s > 0 && (double)(t - s->last_stats_ns) * 1e-9 >= s->opt.stats_interval_s) {
         flush(s);
         print_stats(s, "stats");
+    }
+    if (s->have_can) {
+        s->c.points_out = s->enc.points_encoded;
+        bcd_can_tick(&s->can, &s->c, t, (uint64_t)(s->opt.can_interval_s * 1e9), (double)(t - s->start_ns) * 1e-9,
+                     bc_kernel_table_id(bcd_tables_active(&s->tables)));
     }
     if (s->opt.max_seconds > 0 && (double)(t - s->start_ns) * 1e-9 >= s->opt.max_seconds)
         return 1;
@@ -255,9 +268,11 @@ static int run_pcap(daemon_state *s)
     if (!s->opt.forward_position)
         bc_pcap_set_port_filter(r, BC_PKT_DATA_PORT);
     int rc = 0, in_batch = 0;
+    const bc_pcap_counters *pc = bc_pcap_get_counters(r);
     uint64_t first_ts = 0, start = now_ns(CLOCK_MONOTONIC);
     int have_first = 0;
     for (;;) {
+        s->c.pcap_in_malformed = pc->malformed;
         if (housekeeping(s))
             break;
         const uint8_t *payload;
@@ -300,7 +315,6 @@ static int run_pcap(daemon_state *s)
         }
     }
     flush(s);
-    const bc_pcap_counters *pc = bc_pcap_get_counters(r);
     s->c.pcap_in_frames = pc->frames;
     s->c.pcap_in_skipped = pc->skipped;
     s->c.pcap_in_malformed = pc->malformed;
@@ -364,6 +378,15 @@ int main(int argc, char **argv)
         if (!s->pcap_out)
             return 1;
     }
+    if (s->opt.can_iface) {
+        char why[256] = "";
+        if (bcd_can_open(&s->can, s->opt.can_iface, now_ns(CLOCK_MONOTONIC), why, sizeof why) != 0) {
+            fprintf(stderr, "beamcald: --can %s: %s\n", s->opt.can_iface, why);
+            return 1;
+        }
+        s->have_can = 1;
+        fprintf(stderr, "beamcald: CAN status on %s every %g s\n", s->opt.can_iface, s->opt.can_interval_s);
+    }
     for (size_t i = 0; i < s->opt.forward_count; i++)
         fprintf(stderr, "beamcald: forwarding to %s (%zu-byte datagrams, %zu points%s)\n", s->opt.forward[i].text,
                 s->opt.datagram_bytes, max_points, s->tx.max_segments > 1 ? ", UDP GSO" : "");
@@ -385,6 +408,7 @@ int main(int argc, char **argv)
             fprintf(stderr, "beamcald: mlockall: %s\n", strerror(errno));
     }
     s->start_ns = s->last_stats_ns = s->last_watch_ns = now_ns(CLOCK_MONOTONIC);
+    s->can.last_publish_ns = s->start_ns;
     int rc = s->opt.pcap_in ? run_pcap(s) : run_network(s);
     print_stats(s, "final");
     if (g_stop)
@@ -392,6 +416,8 @@ int main(int argc, char **argv)
     bcd_pcap_out_close(s->pcap_out);
     bcd_tx_close(&s->tx);
     bcd_tx_close(&s->tx_pos);
+    if (s->have_can)
+        bcd_can_close(&s->can);
     bcd_rx_close(&s->rx);
     if (s->have_pos)
         bcd_rx_close(&s->rx_pos);

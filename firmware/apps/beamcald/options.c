@@ -18,7 +18,8 @@ static const char USAGE[] =
     "                [--pcap IN.pcap [--speed N | --max]] [--out-pcap OUT.pcap]\n"
     "                [--forward-position] [--position-listen ADDR:PORT] [--position-port P]\n"
     "                [--watch-table] [--gro] [--no-gso] [--batch N] [--multicast-ttl N] [--multicast-if IF]\n"
-    "                [--rcvbuf BYTES] [--realtime PRIO] [--hold-us N] [--max-seconds S] [--help]\n"
+    "                [--rcvbuf BYTES] [--realtime PRIO] [--hold-us N] [--max-seconds S]\n"
+    "                [--can IFACE [--can-interval S]] [--help]\n"
     "\n"
     "Receives HDL-64E S2 data packets (UDP, default 0.0.0.0:2368; IPv6 as [::]:2368), corrects\n"
     "every point with the table and forwards the corrected-point stream (protocol/point-stream.md)\n"
@@ -47,7 +48,11 @@ static const char USAGE[] =
     "  --realtime PRIO       SCHED_FIFO priority 1..99 and locked memory (needs CAP_SYS_NICE)\n"
     "  --hold-us N           after a partial batch wait N us (0..100000) before receiving again:\n"
     "                        fewer wake-ups (CPU) for up to N us more latency (default 0)\n"
-    "  --max-seconds S       stop after S seconds (default: run until a signal)\n";
+    "  --max-seconds S       stop after S seconds (default: run until a signal)\n"
+    "  --can IFACE           publish the CAN status frames (protocol/beamcal.dbc) on a SocketCAN\n"
+    "                        interface (e.g. can0); unix:PATH sends each frame as a 16-byte\n"
+    "                        struct can_frame to a bound Unix datagram socket (tests)\n"
+    "  --can-interval S      seconds between CAN publish cycles, 0.01..3600 (default 1)\n";
 
 void bcd_format_addr(const struct sockaddr *sa, char *out, size_t cap)
 {
@@ -130,7 +135,7 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
 {
     enum { O_TABLE = 256, O_LISTEN, O_FORWARD, O_DGRAM, O_STATS, O_PCAP, O_SPEED, O_MAX, O_OUT_PCAP,
            O_FWD_POS, O_POS_LISTEN, O_POS_PORT, O_WATCH, O_GRO, O_NO_GSO, O_BATCH, O_TTL, O_RCVBUF,
-           O_MAX_SECONDS, O_REALTIME, O_HOLD, O_MCIF, O_HELP };
+           O_MAX_SECONDS, O_REALTIME, O_HOLD, O_MCIF, O_CAN, O_CAN_INTERVAL, O_HELP };
     static const struct option longopts[] = {
         {"table", required_argument, 0, O_TABLE},
         {"listen", required_argument, 0, O_LISTEN},
@@ -154,6 +159,8 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
         {"realtime", required_argument, 0, O_REALTIME},
         {"hold-us", required_argument, 0, O_HOLD},
         {"multicast-if", required_argument, 0, O_MCIF},
+        {"can", required_argument, 0, O_CAN},
+        {"can-interval", required_argument, 0, O_CAN_INTERVAL},
         {"help", no_argument, 0, O_HELP},
         {0, 0, 0, 0},
     };
@@ -166,7 +173,8 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
     opt->rcvbuf_bytes = 32u << 20;  /* ~14000 sensor packets: 4 s at 1x, 40 ms at 100x */
     opt->position_port = BC_PKT_POSITION_PORT;
     bcd_parse_addr("0.0.0.0", BC_PKT_DATA_PORT, &opt->listen);
-    int have_pos_listen = 0, have_speed = 0, have_max = 0;
+    opt->can_interval_s = 1.0;
+    int have_pos_listen = 0, have_speed = 0, have_max = 0, have_can_interval = 0;
     double v;
     opterr = 0;
     optind = 1;
@@ -284,6 +292,20 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
             }
             opt->hold_us = (unsigned)v;
             break;
+        case O_CAN:
+            if (!*arg || strcmp(arg, "unix:") == 0) {
+                fprintf(stderr, "beamcald: --can needs an interface name (e.g. can0) or unix:PATH\n");
+                return 2;
+            }
+            opt->can_iface = arg;
+            break;
+        case O_CAN_INTERVAL:
+            if (parse_double(arg, 0.01, 3600.0, &opt->can_interval_s)) {
+                fprintf(stderr, "beamcald: --can-interval %s: must be 0.01..3600 seconds\n", arg);
+                return 2;
+            }
+            have_can_interval = 1;
+            break;
         case 'h':
         case O_HELP: fputs(USAGE, stdout); return 1;
         default:
@@ -309,6 +331,10 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
     }
     if ((have_speed || have_max) && !opt->pcap_in) {
         fprintf(stderr, "beamcald: --speed/--max only apply to --pcap input\n");
+        return 2;
+    }
+    if (have_can_interval && !opt->can_iface) {
+        fprintf(stderr, "beamcald: --can-interval only applies with --can IFACE\n");
         return 2;
     }
     if (have_max)

@@ -36,6 +36,8 @@ typedef struct bcd_options {
     double max_seconds;          /* 0: until a signal */
     unsigned realtime;           /* SCHED_FIFO priority, 0 = normal scheduling */
     unsigned hold_us;            /* after a partial batch, sleep this long before the next receive */
+    const char *can_iface;       /* --can: CAN interface or unix:PATH (test transport); NULL = off */
+    double can_interval_s;       /* --can-interval, default 1 s */
 } bcd_options;
 
 /* Parse "A.B.C.D:PORT", "[v6]:PORT" (and "HOST" with default_port if no colon). 0 on success. */

@@ -123,6 +123,8 @@ void bcd_stats_print(FILE *out, const char *kind, double uptime_s, double interv
     fprintf(out, ",\"table_reloads\":%llu,\"table_reload_failures\":%llu,\"table_path\":",
             (unsigned long long)c->table_reloads, (unsigned long long)c->table_reload_failures);
     json_string(out, table_path);
+    fprintf(out, ",\"can_frames_sent\":%llu,\"can_send_errors\":%llu", (unsigned long long)c->can_frames_sent,
+            (unsigned long long)c->can_send_errors);
     const bcd_latency *ls[2] = {il, tl};
     const char *names[2] = {"latency_us", "latency_total_us"};
     for (int k = 0; k < 2; k++) {

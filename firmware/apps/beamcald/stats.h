@@ -34,6 +34,7 @@ typedef struct bcd_counters {
     uint64_t pcap_written;
     uint64_t pcap_in_frames, pcap_in_skipped, pcap_in_malformed;  /* --pcap reader */
     uint64_t table_reloads, table_reload_failures;
+    uint64_t can_frames_sent, can_send_errors;  /* CAN status frames (--can) sent / not sent */
     uint64_t rotation_cdeg;         /* rotation progress, for rpm */
     uint64_t last_errno;
 } bcd_counters;
