@@ -282,6 +282,8 @@ def test_reload_refused_is_flagged_and_cleared(tmp_path, sockdir):
     assert all(not s["reload_refused"] and s["table_id"] == table_id(TABLES / "perturbed_eq1.bcal")
                for s in tail), tail
     assert stats["table_reload_failures"] == 1 and stats["table_reloads"] == 1
+    assert sum(s["rotation_gaps"] for s in snaps) == stats["rotation_gaps"] > 0  # the stream wraps
+    assert sum(s["kernel_drops"] for s in snaps) == stats["kernel_drops"]
 
 
 def test_can_send_failures_are_counted_and_never_block(sockdir):
@@ -335,3 +337,36 @@ def test_can_option_errors(sockdir):
         p = run(*extra)
         assert p.returncode == 2 and text in p.stderr, (extra, p.stderr)
     assert "--can IFACE" in run("--help").stdout
+
+
+_IFACE = os.environ.get("BEAMCAL_TEST_CAN_IFACE", "vcan0")
+
+
+@pytest.mark.skipif(not os.path.exists(f"/sys/class/net/{_IFACE}"),
+                    reason=f"no SocketCAN interface {_IFACE} (set BEAMCAL_TEST_CAN_IFACE)")
+def test_socketcan_interface_when_available():
+    """The real transport, where the kernel has SocketCAN (e.g. `ip link add vcan0 type vcan`)."""
+    import can
+    bus = can.Bus(interface="socketcan", channel=_IFACE)
+    sink = Sink()
+    table = TABLES / "identity.bcal"
+    d = Daemon(table, sink.addr, "--can", _IFACE, "--can-interval", "0.1")
+    frames, assembler, snaps = [], can_status.SnapshotAssembler(), []
+    try:
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end:
+            m = bus.recv(timeout=0.1)
+            frame = m and can_status.decode_frame(m.arbitration_id, m.data)
+            if frame is not None:
+                frames.append(frame)
+                snap = assembler.add(frame)
+                if snap:
+                    snaps.append(snap)
+    finally:
+        rc, stats, err, _ = d.stop()
+        bus.shutdown()
+        sink.close()
+    assert rc == 0, err
+    assert frames and all(f.ok for f in frames)
+    assert len(snaps) >= 5 and all(s["state"] == "starting" and s["table_id"] == table_id(table) for s in snaps)
+    assert stats["can_send_errors"] == 0 and stats["can_frames_sent"] >= 4 * len(snaps)
