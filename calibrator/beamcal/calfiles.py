@@ -120,6 +120,8 @@ def read_yaml(path) -> CalibrationTable:
             doc = yaml.safe_load(handle)
     except OSError as error:
         raise CalibrationFileError(f"{path}: cannot read: {error.strerror or error}") from None
+    except UnicodeDecodeError as error:
+        raise CalibrationFileError(f"{path}: not UTF-8 text (byte {error.start}): not a calibration YAML") from None
     except yaml.YAMLError as error:
         raise CalibrationFileError(f"{path}: not valid YAML: {error}".splitlines()[0]) from None
     if not isinstance(doc, dict) or not isinstance(doc.get("lasers"), list) or not doc["lasers"]:
@@ -197,7 +199,7 @@ def read_dbxml(path) -> CalibrationTable:
         root = ET.parse(path).getroot()
     except OSError as error:
         raise CalibrationFileError(f"{path}: cannot read: {error.strerror or error}") from None
-    except ET.ParseError as error:
+    except (ET.ParseError, LookupError, UnicodeError) as error:  # LookupError: unknown encoding= declaration
         raise CalibrationFileError(f"{path}: not valid XML: {error}") from None
     db = root.find("DB") if root.tag != "DB" else root
     if db is None or db.find("points_") is None:
@@ -323,10 +325,16 @@ def read_calibration(path) -> CalibrationTable:
     kind = _kind(path)
     if not os.path.exists(path):
         raise CalibrationFileError(f"{path}: no such file")
-    if kind == ".yaml":
-        return read_yaml(path)
-    if kind == ".xml":
-        return read_dbxml(path)
+    if kind in (".yaml", ".xml"):
+        reader = read_yaml if kind == ".yaml" else read_dbxml
+        try:
+            return reader(path)
+        except CalibrationFileError:
+            raise
+        except (TypeError, ValueError, KeyError, AttributeError, OverflowError) as error:
+            # a structure the checks above did not foresee (found by tests/python/test_parser_fuzz.py)
+            raise CalibrationFileError(f"{path}: malformed {'ROS YAML' if kind == '.yaml' else 'db.xml'}"
+                                       f" calibration file ({type(error).__name__}: {error})") from None
     try:
         return read_table(path)
     except OSError as error:
