@@ -70,9 +70,9 @@ struct bc_kernel {
     _Alignas(64) float vert_m[BC_NLASER];      /* V */
     _Alignas(64) float dx_m[BC_NLASER];        /* Dx */
     _Alignas(64) float dy_m[BC_NLASER];        /* Dy */
-    _Alignas(64) float tp_alpha_x[BC_NLASER];  /* Dx - 2.40 (D - Dx)/(25.04 - 2.40) */
+    _Alignas(64) float tp_alpha_x[BC_NLASER];  /* Dx - D - 2.40 (D - Dx)/(25.04 - 2.40) */
     _Alignas(64) float tp_beta_x[BC_NLASER];   /* (D - Dx)/(25.04 - 2.40) */
-    _Alignas(64) float tp_alpha_y[BC_NLASER];  /* Dy - 1.93 (D - Dy)/(25.04 - 1.93) */
+    _Alignas(64) float tp_alpha_y[BC_NLASER];  /* Dy - D - 1.93 (D - Dy)/(25.04 - 1.93) */
     _Alignas(64) float tp_beta_y[BC_NLASER];   /* (D - Dy)/(25.04 - 1.93) */
     _Alignas(64) uint32_t near_raw[BC_NLASER]; /* two-point region: range_raw < near_raw */
     uint8_t enabled[BC_NLASER];
@@ -144,8 +144,10 @@ bc_status bc_kernel_init(void *memory, const bc_table *table, bc_kernel **kernel
                           (BC_TABLE_TWO_POINT_FAR_M - BC_TABLE_TWO_POINT_NEAR_Y_M);
         k->tp_beta_x[l] = (float)bx;
         k->tp_beta_y[l] = (float)by;
-        k->tp_alpha_x[l] = (float)(table->dist_correction_x_m[l] - BC_TABLE_TWO_POINT_NEAR_X_M * bx);
-        k->tp_alpha_y[l] = (float)(table->dist_correction_y_m[l] - BC_TABLE_TWO_POINT_NEAR_Y_M * by);
+        k->tp_alpha_x[l] = (float)(table->dist_correction_x_m[l] - table->dist_offset_m[l] -
+                                   BC_TABLE_TWO_POINT_NEAR_X_M * bx);
+        k->tp_alpha_y[l] = (float)(table->dist_correction_y_m[l] - table->dist_offset_m[l] -
+                                   BC_TABLE_TWO_POINT_NEAR_Y_M * by);
         const int two_point = present && (table->flags[l] & BC_TABLE_RECORD_FLAG_TWO_POINT);
         k->near_raw[l] = (table->model_id == BC_MODEL_FACTORY_TWO_POINT && two_point) ? near_raw : 0;
     }
@@ -173,29 +175,29 @@ static inline void bc_point_eq1(const bc_kernel *restrict k, unsigned l, float c
     *z = r * k->sin_d[l] + k->vert_m[l];
 }
 
-/* The factory two-point model (velodyne-decoder 3.1) for one point. Every load is
- * unconditional, so the selects are blends, not masked loads. */
+/* The factory two-point model (velodyne-decoder 3.1) for one point, the angle addition folded
+ * into per-laser constants as for Eq. (1): with u = cos(delta) sin(theta), v = cos(delta)
+ * cos(theta), r = R + D and the near-region offsets ex = Dx' - D, ey = Dy' - D (0 when not near):
+ *   x = (r + ex) u - H cos(theta),  y = (r + ey) v + H sin(theta),
+ *   z = (r + (ex + ey)/2) sin(delta) + V,  ex = (Dx - D - 2.40 bx) + bx |r u|.
+ * Every load is unconditional, so the selects are (zero-)masked ops, not masked loads. */
 static inline void bc_point_factory(const bc_kernel *restrict k, unsigned l, float ce, float se,
                                     uint16_t raw, float *restrict x, float *restrict y,
                                     float *restrict z)
 {
-    const float cb = k->cos_b[l], sb = k->sin_b[l];
-    const float ct = ce * cb + se * sb; /* cos(eps - beta) */
-    const float st = se * cb - ce * sb; /* sin(eps - beta) */
-    const float rr = (float)raw * (float)BC_PKT_DISTANCE_UNIT_M;
-    const float d = k->dist_m[l], cdl = k->cos_d[l];
-    const float xy = (rr + d) * cdl;
-    /* kx*D + (1-kx)*Dx with kx = (|xy sin(theta)| - 2.40)/(25.04 - 2.40), as alpha + beta |.| */
+    const float cc = k->cd_cb[l], cs = k->cd_sb[l], hc = k->h_cb[l], hs = k->h_sb[l];
+    const float u = se * cc - ce * cs;    /* cos(delta) sin(eps - beta) */
+    const float v = ce * cc + se * cs;    /* cos(delta) cos(eps - beta) */
+    const float hct = ce * hc + se * hs;  /* H cos(eps - beta) */
+    const float hst = se * hc - ce * hs;  /* H sin(eps - beta) */
+    const float r = (float)raw * (float)BC_PKT_DISTANCE_UNIT_M + k->dist_m[l];
+    const float p = r * u, q = r * v;
     const int near = (uint32_t)raw < k->near_raw[l];
-    const float cx_near = k->tp_alpha_x[l] + fabsf(xy * st) * k->tp_beta_x[l];
-    const float cy_near = k->tp_alpha_y[l] + fabsf(xy * ct) * k->tp_beta_y[l];
-    const float cx = near ? cx_near : d;
-    const float cy = near ? cy_near : d;
-    const float cz = 0.5f * (cx + cy); /* = d exactly when not near */
-    const float h = k->horiz_m[l];
-    *x = (rr + cx) * cdl * st - h * ct;
-    *y = (rr + cy) * cdl * ct + h * st;
-    *z = (rr + cz) * k->sin_d[l] + k->vert_m[l];
+    const float ex = near ? k->tp_alpha_x[l] + fabsf(p) * k->tp_beta_x[l] : 0.0f;
+    const float ey = near ? k->tp_alpha_y[l] + fabsf(q) * k->tp_beta_y[l] : 0.0f;
+    *x = p + ex * u - hct;
+    *y = q + ey * v + hst;
+    *z = (r + 0.5f * (ex + ey)) * k->sin_d[l] + k->vert_m[l];
 }
 
 static inline float bc_f32_bits(uint32_t u)
@@ -252,6 +254,72 @@ static inline void bc_cos_sin(const uint64_t *restrict cos_sin_eps, uint16_t azi
 BC_DEFINE_LOOPS(eq1)
 BC_DEFINE_LOOPS(factory)
 
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+#include <immintrin.h>
+
+#define BC_WINDOW 32
+
+/* For a column whose two banks carry the same angles (see the _pair loops): (cos, sin) of
+ * the 32 angles az[0..31] without a gather, when they lie in one window [lo, lo + 32) of the
+ * grid (a sane column spans ~17 units at 600 rpm, ~35 at 1200): four plain loads of the
+ * interleaved table, two permutes each to split cos and sin, one two-register permute per
+ * 16 angles and component. Returns 0 (caller falls back to the gathers) otherwise. */
+static int bc_cos_sin_window(const uint64_t *restrict cos_sin_eps, const uint16_t *restrict az,
+                             float *restrict ce, float *restrict se)
+{
+    const __m512i bank0 = _mm512_loadu_si512((const void *)az);
+    if (_mm512_cmpneq_epi16_mask(bank0, _mm512_loadu_si512((const void *)(az + 32))))
+        return 0;
+    const __m256i m256 = _mm256_min_epu16(_mm512_castsi512_si256(bank0),
+                                          _mm512_extracti64x4_epi64(bank0, 1));
+    const __m128i m128 = _mm_min_epu16(_mm256_castsi256_si128(m256),
+                                       _mm256_extracti128_si256(m256, 1));
+    const unsigned lo = (unsigned)_mm_cvtsi128_si32(_mm_minpos_epu16(m128)) & 0xffffu;
+    const __m512i d = _mm512_sub_epi16(bank0, _mm512_set1_epi16((short)lo));
+    if (_mm512_test_epi16_mask(d, _mm512_set1_epi16(~(short)(BC_WINDOW - 1))) ||
+        lo > BC_PKT_ROTATION_UNITS_PER_REV - BC_WINDOW)
+        return 0;
+    const float *w = (const float *)(const void *)(cos_sin_eps + lo);
+    /* the next column's window, ~29 units on at 600 rpm */
+    _mm_prefetch((const char *)(w + 64), _MM_HINT_T0);
+    _mm_prefetch((const char *)(w + 96), _MM_HINT_T0);
+    const __m512 q0 = _mm512_loadu_ps(w), q1 = _mm512_loadu_ps(w + 16);
+    const __m512 q2 = _mm512_loadu_ps(w + 32), q3 = _mm512_loadu_ps(w + 48);
+    const __m512i even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+    const __m512i odd = _mm512_add_epi32(even, _mm512_set1_epi32(1));
+    const __m512 c_lo = _mm512_permutex2var_ps(q0, even, q1);
+    const __m512 c_hi = _mm512_permutex2var_ps(q2, even, q3);
+    const __m512 s_lo = _mm512_permutex2var_ps(q0, odd, q1);
+    const __m512 s_hi = _mm512_permutex2var_ps(q2, odd, q3);
+    const __m512i d0 = _mm512_cvtepu16_epi32(_mm512_castsi512_si256(d));
+    const __m512i d1 = _mm512_cvtepu16_epi32(_mm512_extracti64x4_epi64(d, 1));
+    _mm512_store_ps(ce, _mm512_permutex2var_ps(c_lo, d0, c_hi));
+    _mm512_store_ps(ce + 16, _mm512_permutex2var_ps(c_lo, d1, c_hi));
+    _mm512_store_ps(se, _mm512_permutex2var_ps(s_lo, d0, s_hi));
+    _mm512_store_ps(se + 16, _mm512_permutex2var_ps(s_lo, d1, s_hi));
+    return 1;
+}
+
+/* The _pair loops on angles already looked up (bc_cos_sin_window). */
+#define BC_DEFINE_WINDOW_LOOP(model)                                                           \
+    BC_NOINLINE static void bc_kernel_loop_##model##_window(                                   \
+        const bc_kernel *restrict k, const float *restrict cev, const float *restrict sev,     \
+        const uint16_t *restrict range_raw, float *restrict x, float *restrict y,              \
+        float *restrict z)                                                                     \
+    {                                                                                          \
+        const unsigned h = BC_NLASER / 2;                                                      \
+        BC_VECTORIZE                                                                           \
+        for (unsigned j = 0; j < h; j++) {                                                     \
+            bc_point_##model(k, j, cev[j], sev[j], range_raw[j], &x[j], &y[j], &z[j]);         \
+            bc_point_##model(k, j + h, cev[j], sev[j], range_raw[j + h], &x[j + h],            \
+                             &y[j + h], &z[j + h]);                                            \
+        }                                                                                      \
+    }
+
+BC_DEFINE_WINDOW_LOOP(eq1)
+BC_DEFINE_WINDOW_LOOP(factory)
+#endif
+
 /* laser_id[i] == i % 64 for every decoded packet (banks alternate upper, lower). */
 static const uint8_t bc_slot_laser[BC_NSLOT] = {
 #define BC_L8(n) (n), (n) + 1, (n) + 2, (n) + 3, (n) + 4, (n) + 5, (n) + 6, (n) + 7
@@ -266,6 +334,15 @@ static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
 {
     for (unsigned c = 0; c < BC_NCOLUMN; c++) {
         const unsigned o = c * BC_NLASER;
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+        _Alignas(64) float ce[BC_WINDOW], se[BC_WINDOW];
+        if (bc_cos_sin_window(kernel->cos_sin_eps, azimuth + o, ce, se)) {
+            (kernel->model_id == BC_MODEL_EQ1 ? bc_kernel_loop_eq1_window
+                                              : bc_kernel_loop_factory_window)(
+                kernel, ce, se, range_raw + o, x + o, y + o, z + o);
+            continue;
+        }
+#endif
         unsigned differ = 0;
         for (unsigned j = 0; j < BC_NLASER / 2; j++)
             differ |= (unsigned)(azimuth[o + j] ^ azimuth[o + j + BC_NLASER / 2]);
