@@ -5,8 +5,8 @@ beamcal's additions to the vendor formats (ignored by other readers):
 - YAML: per-laser ``dist_scale`` (s, default 1.0) and top-level ``model: eq1 | factory_two_point``.
 - db.xml: per-laser ``<distScale_>`` (written when some s ≠ 1), per-laser ``<beamcalTwoPoint_>0``
   (two-point terms present but not to be used) and top-level ``<beamcalModel_>``
-  (always written by beamcal; it also marks the file as written by beamcal in the right units,
-  so the unit-signature checks below are skipped for it, the limits are not).
+  (always written by beamcal; the unit-signature checks below apply to vendor files only,
+  the limits to every file).
 
 Default model when a file does not name one: ``eq1`` if any s ≠ 1 (a factory table has s = 1);
 otherwise ``factory_two_point`` if any laser has two-point terms, else ``eq1`` (with s = 1 and
@@ -151,9 +151,9 @@ def read_yaml(path) -> CalibrationTable:
                 values[field][i] = _number(path, laser[key], key, i)
             elif key in ("rot_correction", "vert_correction"):
                 raise CalibrationFileError(f"{path}: laser {i}: {key} missing")
-        available = bool(laser.get("two_pt_correction_available", True))
+        available = _flag(path, laser.get("two_pt_correction_available", True), "two_pt_correction_available", i)
         two_point[i] = available and values["dist_correction_x_m"][i] != 0 and values["dist_correction_y_m"][i] != 0
-        disabled[i] = bool(laser.get("disabled", False))
+        disabled[i] = _flag(path, laser.get("disabled", False), "disabled", i)
         extra["focal_distance_m"][i] = _number(path, laser.get("focal_distance", 0), "focal_distance", i)
         extra["focal_slope"][i] = _number(path, laser.get("focal_slope", 0), "focal_slope", i)
         extra["min_intensity"][i] = int(_number(path, laser.get("min_intensity", 0), "min_intensity", i))
@@ -167,6 +167,15 @@ def read_yaml(path) -> CalibrationTable:
     names = {field: key for key, field in _YAML_FIELDS}
     _check_limits(path, table, names, "ROS YAML uses radians and metres")
     return table
+
+
+def _flag(path, value, key: str, laser: int) -> bool:
+    """A YAML boolean; a string such as 'false' is refused rather than read as true."""
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, int) and value in (0, 1):
+        return bool(value)
+    raise CalibrationFileError(f"{path}: laser {laser}: {key} = {value!r} is not a boolean (true/false)")
 
 
 def write_yaml(table: CalibrationTable, path) -> None:
@@ -227,8 +236,9 @@ def read_dbxml(path) -> CalibrationTable:
                 raise CalibrationFileError(f"{path}: laser {i}: {tag} missing")
         focal[i] = [_number(path, px.findtext("focalDistance_") or 0, "focalDistance_", i),
                     _number(path, px.findtext("focalSlope_") or 0, "focalSlope_", i)]
-    written_by_beamcal = db.find("beamcalModel_") is not None
-    if not written_by_beamcal:
+    if db.find("beamcalModel_") is None:
+        # vendor files only: a beamcal-written db.xml may hold any table within the limits
+        # (e.g. small synthetic ones) and is checked by those limits alone
         _check_dbxml_units(path, raw)
 
     def per_laser(tag, default, dtype):

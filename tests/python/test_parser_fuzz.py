@@ -66,3 +66,16 @@ def test_calibration_files_refuse_or_parse(tmp_path, seed, cut, flips):
         return
     assert table.laser_count >= 1
     assert np.all(np.isfinite(table.parameters()))
+
+
+def test_yaml_flags_must_be_booleans(tmp_path):
+    text = (VECTORS / "source" / "64e_s2.1-sztaki.yaml").read_text()
+    path = tmp_path / "quoted.yaml"
+    path.write_text(text.replace("two_pt_correction_available: true", "two_pt_correction_available: 'false'", 1))
+    try:
+        calfiles.read_calibration(path)
+    except calfiles.CalibrationFileError as error:
+        assert "two_pt_correction_available" in str(error) and "laser" in str(error)
+    else:
+        raise AssertionError("a quoted 'false' was read as a flag")
+
