@@ -202,6 +202,17 @@ int main(int argc, char **argv)
         fprintf(stderr, " %s=%llu", bc_pcap_reason_name((bc_pcap_reason)r),
                 (unsigned long long)pc->by_reason[r]);
     fprintf(stderr, "\n");
+    if (rc >= 0 && cnt.packets == 0) {
+        /* an empty result is never a success: another sensor model, another port, no traffic */
+        if (index == 0)
+            fprintf(stderr, "beamcal-correct: %s: no UDP datagrams to port %u: not an HDL-64E S2 "
+                            "data capture?\n", pcap_path, (unsigned)BC_PKT_DATA_PORT);
+        else
+            fprintf(stderr, "beamcal-correct: %s: none of the %llu sensor datagrams is a valid "
+                            "HDL-64E S2 data packet (another sensor model?)\n",
+                    pcap_path, (unsigned long long)index);
+        status = 1;
+    }
     bc_pcap_close(reader);
     free(kmem);
     return status;

@@ -97,6 +97,23 @@ def test_garbage_capture_is_an_error_not_a_crash(correct_binary, tmp_path):
     assert result.returncode in (0, 1)
 
 
+@pytest.mark.parametrize("content", ["malformed_only", "other_port_only"])
+def test_capture_without_valid_sensor_packets_is_an_error(correct_binary, tmp_path, content):
+    malformed = (VECTORS / "malformed" / "unknown_block_id.bin").read_bytes()
+    path = tmp_path / f"{content}.pcap"
+    if content == "malformed_only":
+        pcap.write_pcap(path, [malformed] * 3, [0.0, 0.1, 0.2])
+    else:
+        good = (VECTORS / "packets" / "single_all_lasers.bin").read_bytes()[:1206]
+        pcap.write_pcap(path, [good] * 2, [0.0, 0.1], dst_port=2370)
+    result = run_correct(correct_binary, VECTORS / "tables" / "identity.bcal", path, expect_ok=False)
+    assert result.returncode == 1, result.stderr
+    assert str(path) in result.stderr
+    assert ("none of the 3 sensor datagrams" in result.stderr if content == "malformed_only"
+            else "no UDP datagrams to port 2368" in result.stderr)
+    assert result.stdout.splitlines() == [",".join(INT_COLUMNS + ["x", "y", "z"])]
+
+
 @st.composite
 def random_tables(draw):
     n = 64
