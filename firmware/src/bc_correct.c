@@ -332,14 +332,20 @@ static const uint8_t bc_slot_laser[BC_NSLOT] = {
 static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
                           const uint16_t *azimuth, float *x, float *y, float *z)
 {
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+    /* all six window lookups first: independent load-permute chains that overlap */
+    _Alignas(64) float ce[BC_NCOLUMN][BC_WINDOW], se[BC_NCOLUMN][BC_WINDOW];
+    int window[BC_NCOLUMN];
+    for (unsigned c = 0; c < BC_NCOLUMN; c++)
+        window[c] = bc_cos_sin_window(kernel->cos_sin_eps, azimuth + c * BC_NLASER, ce[c], se[c]);
+#endif
     for (unsigned c = 0; c < BC_NCOLUMN; c++) {
         const unsigned o = c * BC_NLASER;
 #if defined(__AVX512F__) && defined(__AVX512BW__)
-        _Alignas(64) float ce[BC_WINDOW], se[BC_WINDOW];
-        if (bc_cos_sin_window(kernel->cos_sin_eps, azimuth + o, ce, se)) {
+        if (window[c]) {
             (kernel->model_id == BC_MODEL_EQ1 ? bc_kernel_loop_eq1_window
                                               : bc_kernel_loop_factory_window)(
-                kernel, ce, se, range_raw + o, x + o, y + o, z + o);
+                kernel, ce[c], se[c], range_raw + o, x + o, y + o, z + o);
             continue;
         }
 #endif
