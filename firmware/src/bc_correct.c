@@ -369,27 +369,30 @@ static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
  * time_offset == NULL: the single/dual-return firing-time table. */
 static void bc_correct_slots(const bc_kernel *restrict kernel, const uint16_t *restrict range,
                              const uint16_t *restrict azimuth, const uint8_t *restrict intensity,
-                             const uint16_t *restrict time_offset, int dual,
+                             const uint16_t *time_offset, int dual,
                              const uint8_t *restrict emit, unsigned zero, unsigned dup,
                              bc_points *out, bc_correct_counters *counters)
 {
     _Alignas(64) uint16_t toff_local[BC_NSLOT];
+    const int clean = zero == 0 && dup == 0 && kernel->all_enabled;
     if (time_offset == NULL) {
+        /* a clean packet gets the firing times straight into the output */
+        uint16_t *t = clean && out->time_offset_100ns ? out->time_offset_100ns : toff_local;
         for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++)
-            memcpy(toff_local + b * BC_PKT_LASERS_PER_BLOCK,
+            memcpy(t + b * BC_PKT_LASERS_PER_BLOCK,
                    bc_firing_t_100ns_table[dual ? b / 4u : b / 2u],
                    sizeof bc_firing_t_100ns_table[0]);
-        time_offset = toff_local;
+        time_offset = t;
     }
     size_t n = BC_NSLOT;
     unsigned disabled = 0;
-    if (zero == 0 && dup == 0 && kernel->all_enabled) {
+    if (clean) {
         bc_kernel_run(kernel, range, azimuth, out->x_m, out->y_m, out->z_m);
         if (out->intensity)
             memcpy(out->intensity, intensity, BC_NSLOT);
         if (out->laser_id)
             memcpy(out->laser_id, bc_slot_laser, BC_NSLOT);
-        if (out->time_offset_100ns)
+        if (out->time_offset_100ns && time_offset != out->time_offset_100ns)
             memcpy(out->time_offset_100ns, time_offset, sizeof(uint16_t) * BC_NSLOT);
         if (out->azimuth_cdeg)
             memcpy(out->azimuth_cdeg, azimuth, sizeof(uint16_t) * BC_NSLOT);
