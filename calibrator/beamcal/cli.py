@@ -24,12 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"beamcal.commands.{name}")
-        except ModuleNotFoundError as error:
-            if error.name != f"beamcal.commands.{name}":
-                raise
-            continue
+        module = importlib.import_module(f"beamcal.commands.{name}")
         command = sub.add_parser(name, help=module.HELP, description=module.__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
         module.configure(command)

@@ -94,10 +94,11 @@ int main(int argc, char **argv)
         {"port", required_argument, 0, O_PORT}, {"max-packets", required_argument, 0, O_MAXPKT},
         {"max-seconds", required_argument, 0, O_MAXSEC}, {"help", no_argument, 0, O_HELP}, {0, 0, 0, 0}};
     const char *to = NULL;
-    double speed = 1, loops = 1, port = BC_PKT_DATA_PORT, max_packets = 1e8, max_seconds = 3600, v;
+    double speed = 1, loops = 1, port = BC_PKT_DATA_PORT, max_packets = 1e8, max_seconds = 3600;
     int have_speed = 0, have_max = 0;
     for (;;) {
-        int c = getopt_long(argc, argv, "h", longopts, NULL);
+        int which = -1;
+        int c = getopt_long(argc, argv, "h", longopts, &which);
         if (c == -1)
             break;
         int bad = 0;
@@ -105,7 +106,7 @@ int main(int argc, char **argv)
         case O_TO: to = optarg; break;
         case O_SPEED: bad = number(optarg, 1e-3, 1e6, &speed); have_speed = 1; break;
         case O_MAX: have_max = 1; break;
-        case O_LOOP: bad = number(optarg, 1, 1e6, &loops); break;
+        case O_LOOP: bad = number(optarg, 1, 1e6, &loops) || loops != (double)(long long)loops; break;
         case O_PORT: bad = number(optarg, 0, 65535, &port); break;
         case O_MAXPKT: bad = number(optarg, 0, 1e12, &max_packets); break;
         case O_MAXSEC: bad = number(optarg, 0, 1e7, &max_seconds); break;
@@ -114,11 +115,11 @@ int main(int argc, char **argv)
         default: fputs(USAGE, stderr); return 2;
         }
         if (bad) {
-            fprintf(stderr, "beamcal-replay: bad value '%s' for %s\n", optarg, argv[optind - 1]);
+            fprintf(stderr, "beamcal-replay: bad value '%s' for --%s\n", optarg,
+                    which >= 0 ? longopts[which].name : "?");
             return 2;
         }
     }
-    (void)v;
     if (optind != argc - 1 || !to) {
         fprintf(stderr, "beamcal-replay: need exactly one IN.pcap and --to ADDR:PORT\n%s", USAGE);
         return 2;

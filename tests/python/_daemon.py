@@ -26,7 +26,7 @@ PACKET_BYTES = 1206
 def binary(name: str) -> pathlib.Path:
     path = beamcal_build() / "bin" / name
     if not path.exists():
-        pytest.skip(f"{path} not built (make build)")
+        pytest.fail(f"{path} not found: run `make build` first (or set BEAMCAL_BUILD)")
     return path
 
 

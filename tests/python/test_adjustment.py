@@ -213,7 +213,7 @@ def test_initial_planes_from_points(net):
 
 @pytest.fixture(scope="module")
 def site():
-    sim = pytest.importorskip("beamcal.simulation")
+    from beamcal import simulation as sim
     return sim.simulate_site(sim.SimulationConfig.small(), seed=2)
 
 

@@ -268,6 +268,7 @@ def test_reload_refused_is_flagged_and_cleared(tmp_path, sockdir):
         d.send_signal(sig.SIGHUP)
         d.wait_for("(SIGHUP) loaded", 5.0)
         feed(0.6)
+        time.sleep(0.4)  # let the last counter deltas go out in a cycle before the daemon stops
     finally:
         rc, stats, err, _ = d.stop()
         rx.close()

@@ -125,7 +125,7 @@ def test_null_space_describes_an_undetermined_parameter():
 
 def test_paper_datum_correlations_on_the_small_site():
     """δ–V and β–H are the strongest per-laser correlations with the paper's datum (Table 5)."""
-    sim = pytest.importorskip("beamcal.simulation")
+    from beamcal import simulation as sim
     site = sim.simulate_site(sim.SimulationConfig.small(), seed=3)
     r = adj.adjust(site.observations, site.factory_table, site.true_poses, None, adj.AdjustmentOptions(datum="paper"))
     c = np.abs(r.correlation)

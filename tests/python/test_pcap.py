@@ -35,7 +35,7 @@ def test_roundtrip_variants(tmp_path, variant):
 
 
 def test_dpkt_reads_what_we_write(tmp_path):
-    dpkt = pytest.importorskip("dpkt")
+    import dpkt  # installed with velodyne-decoder
     path = tmp_path / "x.pcap"
     pcap.write_pcap(path, PAYLOADS, STAMPS)
     with open(path, "rb") as handle:
@@ -170,7 +170,7 @@ def test_snaplen_truncated_datagram_is_counted(tmp_path):
 
 
 def test_velodyne_decoder_reads_our_pcap(tmp_path):
-    vd = pytest.importorskip("velodyne_decoder")
+    import velodyne_decoder as vd
     payloads = (VECTORS / "packets" / "single_all_lasers.bin").read_bytes()
     path = tmp_path / "v.pcap"
     pcap.write_pcap(path, [payloads[:1206], payloads[1206:]])

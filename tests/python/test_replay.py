@@ -157,3 +157,11 @@ def test_replay_into_daemon(tmp_path):
     assert proc.returncode == 0 and rc == 0, err
     assert summary["sent"] == 100 == stats["packets_in"]
     assert stats["points_sent"] == sum(len(dg.points) for dg in sink.datagrams) == 50 * 756
+
+
+@pytest.mark.parametrize("option,value", [("--speed", "0"), ("--loop", "1.5"), ("--loop", "0")])
+def test_bad_option_values_name_the_option(option, value, tmp_path):
+    result = subprocess.run([str(binary("beamcal-replay")), str(tmp_path / "x.pcap"), "--to", "127.0.0.1:9",
+                             option, value], capture_output=True, text=True, timeout=10)
+    assert result.returncode == 2
+    assert f"bad value '{value}' for {option}" in result.stderr

@@ -188,7 +188,7 @@ def test_written_truth_and_tables(written, small):
 
 
 def test_manifest_is_readable_by_the_job_loader(written, small):
-    manifest = pytest.importorskip("beamcal.manifest")
+    from beamcal import manifest
     m = manifest.read_manifest(written / "manifest.yaml")
     assert [s.name for s in m.scans] == [s.name for s in small.observations.scans]
     assert m.labels_dir == written / "labels"
@@ -239,7 +239,7 @@ def test_config_presets_and_noise_options():
 
 def test_an_independent_decoder_reads_the_pcaps(written, small, tmp_path):
     """velodyne-decoder (a peer implementation) decodes the same points from our pcap."""
-    vd = pytest.importorskip("velodyne_decoder")
+    import velodyne_decoder as vd
     from scipy.spatial import cKDTree
     factory = calfiles.read_calibration(str(written / "factory.xml"))
     calfiles.write_calibration(factory, str(tmp_path / "factory.yaml"))

@@ -14,7 +14,7 @@ from beamcal.calfiles import read_calibration, write_calibration
 from beamcal.model import sensor_points
 from conftest import FACTORY_XML, FACTORY_YAML, VECTORS
 
-vd = pytest.importorskip("velodyne_decoder")
+import velodyne_decoder as vd  # a test dependency (requirements.txt): missing means failing, not skipping
 
 TOLERANCE_M = 1e-3
 CALIBRATIONS = FACTORY_YAML + FACTORY_XML
