@@ -113,9 +113,10 @@ def test_scan_with_too_few_planar_points(site, tmp_path):
 
 
 def test_failed_adjustment_writes_no_table(site, tmp_path):
-    r = _expect_refusal(site, tmp_path, "adjustment failed", "no table written", code=1,
-                        extra=("--labels", site / "labels", "--max-iterations", "1"))
-    assert "did not converge" in r.stderr
+    _expect_refusal(site, tmp_path, "did not converge", "no table written", code=1,
+                    extra=("--labels", site / "labels", "--max-iterations", "1"))
+    summary = json.loads((tmp_path / "report" / "summary.json").read_text())
+    assert summary["converged"] is False  # the report of the failed run is still written
 
 
 def test_plane_seen_by_one_scan_is_named(site, tmp_path):

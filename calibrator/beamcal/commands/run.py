@@ -93,7 +93,8 @@ def _options(args, progress):
     values = dict(range_sigma_m=args.range_sigma, encoder_sigma_rad=math.radians(args.encoder_sigma),
                   datum=args.datum, max_incidence_deg=args.max_incidence,
                   incidence_weighting=bool(args.incidence_weighting), robust=args.robust,
-                  estimate_variance_components=bool(args.variance_components), progress=progress)
+                  estimate_variance_components=bool(args.variance_components), progress=progress,
+                  raise_on_nonconvergence=False)  # a failed run still gets its report, never a table
     if args.max_iterations is not None:
         values["max_iterations"] = args.max_iterations
     if args.tolerance is not None:
