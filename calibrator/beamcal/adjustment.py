@@ -63,6 +63,9 @@ class AdjustmentOptions:
     # Incidence: by default every point is kept and the range σ grows as 1/cos α beyond the 65°
     # knee (the paper's finding). Rejecting > 65° (max_incidence_deg=65) drops most ground points
     # of level scans, which can leave their height undetermined (caught by the weak-parameter check).
+    # `calibrate.py run` defaults to rejection (issue 4's contract, the safe choice for real data
+    # whose high-incidence ranges are biased, not only noisier) and passes its options explicitly;
+    # tools/accuracy_study.py compares both on simulated sites.
     max_incidence_deg: Optional[float] = None   # reject points above; None = keep all
     incidence_weighting: bool = True       # range σ·max(1, cos(knee)/cos α)
     incidence_knee_deg: float = 65.0
