@@ -254,6 +254,8 @@ static void usage(FILE *f)
                "  --packets N        synthetic packets in the working set (default 1000)\n"
                "  --seconds S        per measurement (default 2)\n"
                "  --zero-permille Z  fraction of no-return slots, per mille (default 0)\n"
+               "  --gap-permille G   no-return fraction of the second, realistic set (default 100;\n"
+               "                     real scans have sky and absorbers: the compaction path)\n"
                "  --keep DIR         write packets.bin and calibration.yaml there and keep them\n");
 }
 
@@ -261,7 +263,7 @@ int bc_bench_kernel_main(int argc, char **argv)
 {
     size_t count = 1000;
     double seconds = 2.0;
-    unsigned zero_permille = 0;
+    unsigned zero_permille = 0, gap_permille = 100;
     int run_vd = 1;
     const char *keep = NULL;
     for (int i = 1; i < argc; i++) {
@@ -271,6 +273,8 @@ int bc_bench_kernel_main(int argc, char **argv)
             seconds = atof(argv[++i]);
         else if (strcmp(argv[i], "--zero-permille") == 0 && i + 1 < argc)
             zero_permille = (unsigned)strtoul(argv[++i], NULL, 10);
+        else if (strcmp(argv[i], "--gap-permille") == 0 && i + 1 < argc)
+            gap_permille = (unsigned)strtoul(argv[++i], NULL, 10);
         else if (strcmp(argv[i], "--no-velodyne-decoder") == 0)
             run_vd = 0;
         else if (strcmp(argv[i], "--keep") == 0 && i + 1 < argc)
@@ -284,7 +288,7 @@ int bc_bench_kernel_main(int argc, char **argv)
             return 2;
         }
     }
-    if (count == 0 || count > 1000000 || !(seconds > 0) || zero_permille > 1000) {
+    if (count == 0 || count > 1000000 || !(seconds > 0) || zero_permille > 1000 || gap_permille > 1000) {
         fprintf(stderr, "beamcal-bench kernel: bad --packets/--seconds/--zero-permille\n");
         return 2;
     }
@@ -296,11 +300,17 @@ int bc_bench_kernel_main(int argc, char **argv)
     bc_table factory, eq1;
     make_table(&factory, BC_MODEL_FACTORY_TWO_POINT);
     make_table(&eq1, BC_MODEL_EQ1);
-    result rf, re;
-    if (run_model(&factory, packets, count, seconds, &rf) || run_model(&eq1, packets, count, seconds, &re)) {
+    uint8_t *gapped = malloc(count * BC_PKT_PACKET_BYTES);
+    if (gapped == NULL)
+        return 1;
+    make_packets(gapped, count, gap_permille);
+    result rf, re, rg;
+    if (run_model(&factory, packets, count, seconds, &rf) || run_model(&eq1, packets, count, seconds, &re) ||
+        run_model(&factory, gapped, count, seconds, &rg)) {
         fprintf(stderr, "beamcal-bench kernel: setup failed\n");
         return 1;
     }
+    free(gapped);
     const double sensor = BC_PKT_POINTS_PER_SECOND;
     printf("beamcal-bench kernel: %zu packets (%zu points, %u/1000 no-return), %.1f s each, 1 core\n",
            count, count * NPTS, zero_permille, seconds);
@@ -313,6 +323,10 @@ int bc_bench_kernel_main(int argc, char **argv)
            "   correct only %7.1f (best %7.1f)\n",
            re.decode_correct_mpts, re.decode_correct_best, re.decode_correct_mean,
            re.decode_correct_mpts * 1e6 / sensor, re.correct_mpts, re.correct_best);
+
+    printf("  factory_two_point  decode+correct %7.1f with %u/1000 no-return slots = %5.0f x sensor"
+           "   (scalar compaction of the surviving points)\n",
+           rg.decode_correct_mpts, gap_permille, rg.decode_correct_mpts * 1e6 / sensor);
 
     /* velodyne-decoder on the same packets with the same (factory) table */
     char dir[512], bin[600], yaml[600], reason[700] = "";
@@ -368,6 +382,8 @@ int bc_bench_kernel_main(int argc, char **argv)
     else
         printf("\"velodyne_decoder_mpts_per_s\": null, \"x_velodyne_decoder\": null, "
                "\"velodyne_decoder_error\": \"%s\", ", reason);
+    printf("\"gap_permille\": %u, \"gap_mpts_per_s\": %.1f, \"gap_x_sensor_rate\": %.1f, ",
+           gap_permille, rg.decode_correct_mpts, rg.decode_correct_mpts * 1e6 / sensor);
     printf("\"packets\": %zu, \"zero_permille\": %u, \"seconds\": %g, \"threads\": 1, "
            "\"compiler\": \"%s\", \"flags\": \"%s\"}\n",
            count, zero_permille, seconds, BEAMCAL_C_COMPILER, BEAMCAL_C_FLAGS);
