@@ -370,12 +370,12 @@ def _ip_udp(payload: bytes, dst_port: int, ipv6: bool, ident: int) -> bytes:
     udp_length = 8 + len(payload)
     if ipv6:
         pseudo = _SRC_IP6 + _DST_IP6 + struct.pack(">IxxxB", udp_length, 17)
-        header = struct.pack(">HHHH", 2368, dst_port, udp_length, 0)
+        header = struct.pack(">HHHH", DATA_PORT, dst_port, udp_length, 0)
         checksum = _checksum(pseudo + header + payload) or 0xFFFF
-        udp = struct.pack(">HHHH", 2368, dst_port, udp_length, checksum) + payload
+        udp = struct.pack(">HHHH", DATA_PORT, dst_port, udp_length, checksum) + payload
         ip = struct.pack(">IHBB", 6 << 28, udp_length, 17, 64) + _SRC_IP6 + _DST_IP6
         return ip + udp
-    udp = struct.pack(">HHHH", 2368, dst_port, udp_length, 0) + payload
+    udp = struct.pack(">HHHH", DATA_PORT, dst_port, udp_length, 0) + payload
     header = struct.pack(">BBHHHBBH", 0x45, 0, 20 + udp_length, ident & 0xFFFF, 0x4000, 64, 17, 0)
     header += _SRC_IP4 + _DST_IP4
     header = header[:10] + struct.pack(">H", _checksum(header)) + header[12:]

@@ -25,7 +25,7 @@ import numpy as np
 
 from . import geometry, packets
 from . import protocol_constants as pc
-from .model import CalibrationTable
+from .model import CDEG_TO_RAD, CalibrationTable
 from .observations import Baseline, Observations, ScanInfo
 from .site import REFLECTIVITY, Site, SiteConfig, build_site
 
@@ -35,7 +35,7 @@ BLOCKS = _P["block_count"]
 POSITIONS = _P["lasers_per_block"]
 COLUMNS = BLOCKS // 2
 PACKET_PERIOD_US = 1e6 / _P["packets_per_second"]
-CDEG_TO_RAD = np.pi / 18000.0
+UNITS_PER_REV = _P["rotation_units_per_rev"]      # 36000 [0.01°]
 #: first unix time of the simulated field day (2010-06-01 10:00:00 UTC), scans 5 min apart
 START_UNIX_S = 1275386400.0
 SCAN_INTERVAL_S = 300.0
@@ -260,17 +260,17 @@ def range_sigma(config: SimulationConfig, incidence_rad: np.ndarray) -> np.ndarr
 def _simulate_scan(config, site, table, pose, info, scan_index, rng):
     """Raw packet fields of one scan plus per-slot truth."""
     rpm = config.rpm + rng.normal(0, config.rpm_sigma)
-    rate_cdeg_per_us = rpm * 36000.0 / 60e6
-    packets_per_rev = 36000.0 / (rate_cdeg_per_us * PACKET_PERIOD_US)
+    rate_cdeg_per_us = rpm * UNITS_PER_REV / 60e6
+    packets_per_rev = UNITS_PER_REV / (rate_cdeg_per_us * PACKET_PERIOD_US)
     n_total = int(np.ceil(config.revolutions * packets_per_rev))
     keep = np.arange(0, n_total, max(1, int(config.packet_stride)))
-    start_cdeg = rng.uniform(0, 36000)
+    start_cdeg = rng.uniform(0, UNITS_PER_REV)
     start_us = rng.uniform(0, 3.0e9)                  # µs past the hour of the first packet
     packet_us = keep * PACKET_PERIOD_US                 # first firing of each kept packet
     # each block reports the encoder at its column's first firing (both banks fire together)
     block_us = packet_us[:, None] + packets.firing_time_us(np.arange(BLOCKS), 0)[None, :]
     angle_cdeg = start_cdeg + rate_cdeg_per_us * block_us
-    rotation = np.mod(np.rint(angle_cdeg), 36000).astype(np.uint16)       # (P, 12)
+    rotation = np.mod(np.rint(angle_cdeg), UNITS_PER_REV).astype(np.uint16)       # (P, 12)
     n_packets = len(keep)
     eps_cdeg = packets.encoder_angle_cdeg(rotation, np.zeros(n_packets, bool))  # (P, 12, 32)
 
