@@ -34,12 +34,18 @@ protocol:
 
 test-c: build-release build-sanitize build-gcc
 	@$(PY) tools/gen_protocol.py --check
+	@$(PY) tools/gen_can.py --check
 	ctest --test-dir build --output-on-failure -j $(JOBS)
 	ctest --test-dir build-sanitize --output-on-failure -j $(JOBS)
 	ctest --test-dir build-gcc --output-on-failure -j $(JOBS)
 
-test-python: build-release
-	BEAMCAL_BUILD=$(CURDIR)/build $(PY) -m pytest -q tests/python
+# one BLAS thread: the adjustment's dense algebra is small, and threads only fight on 2 cores
+test-python: build-release build-sanitize
+	OPENBLAS_NUM_THREADS=1 BEAMCAL_BUILD=$(CURDIR)/build $(PY) -m pytest -q tests/python
+	@echo "daemon, replay and CAN tests again against the ASan+UBSan binaries:"
+	OPENBLAS_NUM_THREADS=1 BEAMCAL_BUILD=$(CURDIR)/build-sanitize $(PY) -m pytest -q \
+		tests/python/test_daemon.py tests/python/test_daemon_can.py tests/python/test_replay.py \
+		tests/python/test_firmware_vs_reference.py
 
 test: test-c test-python test-fuzz
 
