@@ -3,6 +3,7 @@ of bad tables, clean exit under load, refused forward destinations, IPv6."""
 import shutil
 import signal
 import socket
+import subprocess
 import threading
 import time
 
@@ -353,3 +354,23 @@ def test_watch_table_reloads_a_changed_file(tmp_path):
     assert rc == 0, err
     assert stats["table_reloads"] == 1 and stats["table_id_u32"] == table_id(TABLES / "perturbed_eq1.bcal")
     assert {dg.table_id for dg in sink.datagrams} == {table_id(TABLES / "perturbed_eq1.bcal")}
+
+
+def test_a_second_daemon_on_the_same_port_refuses_to_start():
+    """With SO_REUSEADDR on a unicast port the second daemon would bind and silently take all
+    traffic of the first; it must fail to start instead."""
+    sink = Sink()
+    first = Daemon(VECTORS / "tables" / "identity.bcal", sink.addr)
+    try:
+        second = subprocess.run([str(binary("beamcald")), "--table", str(VECTORS / "tables" / "identity.bcal"),
+                                 "--listen", first.listen, "--forward", sink.addr],
+                                capture_output=True, text=True, timeout=10)
+        assert second.returncode != 0
+        assert "bind" in second.stderr and "in use" in second.stderr
+        sent = packets("single_all_lasers") * 3
+        first.send(sent)
+    finally:
+        rc, stats, err, _ = first.stop()
+        sink.close()
+    assert rc == 0, err
+    assert stats["packets_in"] == len(sent), stats

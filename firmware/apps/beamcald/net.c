@@ -41,7 +41,15 @@ int bcd_rx_open(bcd_rx *rx, const bcd_addr *addr, unsigned batch, int gro, unsig
     }
     rx->fd = fd;
     int one = 1;
-    setsockopt(fd, SOL_SOCKET, SO_REUSEADDR, &one, sizeof one);
+    /* Only a multicast group may be shared: with SO_REUSEADDR on a unicast port a second daemon
+     * would bind without error and silently take all of this one's traffic. */
+    const int multicast =
+        (sa->sa_family == AF_INET &&
+         IN_MULTICAST(ntohl(((const struct sockaddr_in *)(const void *)sa)->sin_addr.s_addr))) ||
+        (sa->sa_family == AF_INET6 &&
+         IN6_IS_ADDR_MULTICAST(&((const struct sockaddr_in6 *)(const void *)sa)->sin6_addr));
+    if (multicast)
+        setsockopt(fd, SOL_SOCKET, SO_REUSEADDR, &one, sizeof one);
     if (sa->sa_family == AF_INET6) {
         int zero = 0;  /* [::] also receives IPv4 */
         setsockopt(fd, IPPROTO_IPV6, IPV6_V6ONLY, &zero, sizeof zero);
