@@ -1,5 +1,6 @@
 """The real beamcald over loopback: correctness with malformed traffic, reload under load, refusal
 of bad tables, clean exit under load, refused forward destinations, IPv6."""
+import json
 import shutil
 import signal
 import socket
@@ -374,3 +375,15 @@ def test_a_second_daemon_on_the_same_port_refuses_to_start():
         sink.close()
     assert rc == 0, err
     assert stats["packets_in"] == len(sent), stats
+
+
+def test_out_pcap_write_failure_is_reported():
+    """--out-pcap on a full disk: counted, named on stderr, exit 1 (not a silent success)."""
+    result = subprocess.run([str(binary("beamcald")), "--table", str(TABLES / "identity.bcal"),
+                             "--pcap", str(VECTORS / "packets" / "single_all_lasers.pcap"), "--max",
+                             "--out-pcap", "/dev/full", "--forward", "127.0.0.1:9"],
+                            capture_output=True, text=True, timeout=20)
+    assert result.returncode == 1, result.stderr
+    assert "--out-pcap: write failed" in result.stderr
+    final = json.loads(result.stdout.strip().splitlines()[-1])
+    assert final["type"] == "final" and final["pcap_write_errors"] >= 1

@@ -410,10 +410,12 @@ int main(int argc, char **argv)
     s->start_ns = s->last_stats_ns = s->last_watch_ns = now_ns(CLOCK_MONOTONIC);
     s->can.last_publish_ns = s->start_ns;
     int rc = s->opt.pcap_in ? run_pcap(s) : run_network(s);
+    if (bcd_pcap_out_close(s->pcap_out, &s->c) != 0 && rc == 0)
+        rc = 1;
+    s->pcap_out = NULL;
     print_stats(s, "final");
     if (g_stop)
         fprintf(stderr, "beamcald: %s, exiting\n", g_stop == SIGINT ? "SIGINT" : "SIGTERM");
-    bcd_pcap_out_close(s->pcap_out);
     bcd_tx_close(&s->tx);
     bcd_tx_close(&s->tx_pos);
     if (s->have_can)

@@ -2,6 +2,7 @@
 #define _GNU_SOURCE
 #include "pcap_out.h"
 
+#include <errno.h>
 #include <netinet/in.h>
 #include <pcap/pcap.h>
 #include <stdio.h>
@@ -98,18 +99,28 @@ void bcd_pcap_out_write(bcd_pcap_out *o, const bc_stream_encoder *enc, bcd_count
         h.ts.tv_sec = (time_t)(t / 1000000000u);
         h.ts.tv_usec = (suseconds_t)(t % 1000000000u);  /* nanosecond precision file */
         h.caplen = h.len = (bpf_u_int32)(FRAME_HEADER_BYTES + n);
-        pcap_dump((u_char *)o->dumper, &h, f);
-        c->pcap_written++;
+        pcap_dump((u_char *)o->dumper, &h, f);  /* returns nothing: the stream's error flag tells */
+        if (ferror(pcap_dump_file(o->dumper)))
+            c->pcap_write_errors++;
+        else
+            c->pcap_written++;
     }
 }
 
-void bcd_pcap_out_close(bcd_pcap_out *o)
+int bcd_pcap_out_close(bcd_pcap_out *o, bcd_counters *c)
 {
     if (!o)
-        return;
-    if (pcap_dump_flush(o->dumper) != 0)
-        fprintf(stderr, "beamcald: --out-pcap: flush failed\n");
+        return 0;
+    const int failed = pcap_dump_flush(o->dumper) != 0 || ferror(pcap_dump_file(o->dumper));
+    if (failed) {
+        /* datagrams still in the stdio buffer are lost: at least one, maybe all counted written */
+        fprintf(stderr, "beamcald: --out-pcap: write failed (%s); the output pcap is incomplete\n",
+                strerror(errno));
+        if (c->pcap_write_errors == 0)
+            c->pcap_write_errors = 1;
+    }
     pcap_dump_close(o->dumper);
     pcap_close(o->dead);
     free(o);
+    return failed ? -1 : 0;
 }

@@ -15,6 +15,7 @@ typedef struct bcd_pcap_out bcd_pcap_out;
 bcd_pcap_out *bcd_pcap_out_open(const char *path, const bcd_addr *dst);
 /* Write every closed datagram of enc; frame time = the datagram's receive_time_ns. */
 void bcd_pcap_out_write(bcd_pcap_out *out, const bc_stream_encoder *enc, bcd_counters *c);
-void bcd_pcap_out_close(bcd_pcap_out *out);
+/* Flushes and closes; -1 (message printed, pcap_write_errors >= 1) if anything failed. */
+int bcd_pcap_out_close(bcd_pcap_out *out, bcd_counters *c);
 
 #endif

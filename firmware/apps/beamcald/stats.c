@@ -115,6 +115,7 @@ void bcd_stats_print(FILE *out, const char *kind, double uptime_s, double interv
     fprintf(out, ",\"position_in\":%llu,\"position_forwarded\":%llu,\"position_dropped\":%llu",
             (unsigned long long)c->position_in, (unsigned long long)c->position_forwarded,
             (unsigned long long)c->position_dropped);
+    fprintf(out, ",\"pcap_write_errors\":%llu", (unsigned long long)c->pcap_write_errors);
     fprintf(out, ",\"pcap_written\":%llu,\"pcap_in_frames\":%llu,\"pcap_in_skipped\":%llu,\"pcap_in_malformed\":%llu",
             (unsigned long long)c->pcap_written, (unsigned long long)c->pcap_in_frames,
             (unsigned long long)c->pcap_in_skipped, (unsigned long long)c->pcap_in_malformed);

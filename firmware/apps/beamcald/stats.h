@@ -31,7 +31,7 @@ typedef struct bcd_counters {
     uint64_t forward_datagrams_dropped;
     uint64_t forward_points_dropped;
     uint64_t position_in, position_forwarded, position_dropped;
-    uint64_t pcap_written;
+    uint64_t pcap_written, pcap_write_errors;  /* --out-pcap datagrams written / lost to write errors */
     uint64_t pcap_in_frames, pcap_in_skipped, pcap_in_malformed;  /* --pcap reader */
     uint64_t table_reloads, table_reload_failures;
     uint64_t can_frames_sent, can_send_errors;  /* CAN status frames (--can) sent / not sent */
