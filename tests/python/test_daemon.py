@@ -387,3 +387,21 @@ def test_out_pcap_write_failure_is_reported():
     assert "--out-pcap: write failed" in result.stderr
     final = json.loads(result.stdout.strip().splitlines()[-1])
     assert final["type"] == "final" and final["pcap_write_errors"] >= 1
+
+
+def test_rpm_is_in_sensor_time_even_when_replayed_as_fast_as_possible(tmp_path):
+    from beamcal import packets as pk
+    count, period_us, step_cdeg = 400, 1e6 / 3472.17, 36000 * 600 / 60 / 3472.17  # 600 rpm
+    start = np.arange(count) * step_cdeg
+    rotation = (np.rint(start[:, None] + (np.arange(12) // 2) * step_cdeg / 6) % 36000).astype(np.uint16)
+    payloads = pk.encode_packets(np.full((count, 12, 32), 5000, np.uint16), np.zeros((count, 12, 32), np.uint8),
+                                 rotation, np.rint(np.arange(count) * period_us).astype(np.uint32))
+    capture = tmp_path / "spin.pcap"
+    write_pcap(capture, [bytes(p) for p in payloads], np.arange(count) * period_us * 1e-6)
+    result = subprocess.run([str(binary("beamcald")), "--table", str(TABLES / "identity.bcal"), "--pcap",
+                             str(capture), "--max", "--forward", "127.0.0.1:9"],
+                            capture_output=True, text=True, timeout=20)
+    assert result.returncode == 0, result.stderr
+    final = json.loads(result.stdout.strip().splitlines()[-1])
+    assert final["packets_in"] == count
+    assert abs(final["rpm"] - 600.0) < 6.0, final["rpm"]

@@ -25,18 +25,21 @@ FRAME = struct.Struct("<IB3x8s")   # Linux struct can_frame: can_id, len, pad/re
 INTERVAL_S = 0.25
 
 
-def _packet(template: bytes, rotation_cdeg: int) -> bytes:
-    """template with consistent block rotations (pairs of upper/lower blocks share one firing)."""
+def _packet(template: bytes, rotation_cdeg: int, gps_us: int) -> bytes:
+    """template with consistent block rotations (pairs of upper/lower blocks share one firing)
+    and a GPS timestamp that advances with them (the daemon's rpm is in sensor time)."""
     out = bytearray(template)
     for block in range(12):
         rot = (rotation_cdeg + (block // 2) * FIRING_CDEG) % 36000
         out[block * 100 + 2:block * 100 + 4] = struct.pack("<H", rot)
+    out[1200:1204] = struct.pack("<I", gps_us % 3_600_000_000)
     return bytes(out)
 
 
 def _stream(n: int, start_cdeg: int = 0) -> list:
     template = packets("single_all_lasers")[0]
-    return [_packet(template, start_cdeg + k * STEP_CDEG) for k in range(n)]
+    period_us = 1e6 / SENSOR_RATE_HZ
+    return [_packet(template, start_cdeg + k * STEP_CDEG, round(k * period_us)) for k in range(n)]
 
 
 class CanReceiver(threading.Thread):

@@ -89,7 +89,7 @@ static void publish(bcd_can *can, bcd_counters *c, uint64_t now_ns, double uptim
     uint64_t packets = c->correct.packets - p->correct.packets;
     st.packet_rate_hz = (double)packets / dt;
     st.points_rate_per_s = (double)(c->points_out - p->points_out) / dt;
-    st.rpm = packets ? (double)(c->rotation_cdeg - p->rotation_cdeg) / 36000.0 / dt * 60.0 : 0.0;
+    st.rpm = packets ? bcd_rpm(c, p) : 0.0;
     st.kernel_drops = c->kernel_drops - p->kernel_drops;
     st.malformed_packets = malformed_total(c) - malformed_total(p);
     st.rotation_gaps = c->rotation_gaps - p->rotation_gaps;

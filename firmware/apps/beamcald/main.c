@@ -102,9 +102,9 @@ static void process(daemon_state *s, const uint8_t *data, size_t length, uint64_
     if (bc_correct_packet(k, data, length, &s->pts, &s->c.correct) != BC_OK)
         return;
     uint16_t rot0 = le16(data + 2);
-    bcd_rotation_update(&s->rotation, rot0, &s->c);
     int dual = rot0 == le16(data + 2 * BC_PKT_BLOCK_BYTES + 2);
     uint32_t gps = le32(data + BC_PKT_GPS_TIMESTAMP_OFFSET);
+    bcd_rotation_update(&s->rotation, rot0, gps, &s->c);
     if (bc_stream_free_slots(&s->enc) < bc_stream_slots_needed(&s->enc, s->pts.count) ||
         s->npending == MAX_PENDING)
         flush(s);
@@ -271,6 +271,7 @@ static int run_pcap(daemon_state *s)
     const bc_pcap_counters *pc = bc_pcap_get_counters(r);
     uint64_t first_ts = 0, start = now_ns(CLOCK_MONOTONIC);
     int have_first = 0;
+    uint64_t other_port = 0;
     for (;;) {
         s->c.pcap_in_malformed = pc->malformed;
         if (housekeeping(s))
@@ -306,8 +307,10 @@ static int run_pcap(daemon_state *s)
             forward_position(s, 1);
             continue;
         }
-        if (port != BC_PKT_DATA_PORT)
+        if (port != BC_PKT_DATA_PORT) {
+            other_port++;  /* the reader passes every port through when positions are forwarded */
             continue;
+        }
         process(s, payload, length, ts, now_ns(CLOCK_REALTIME));
         if (++in_batch == 64) {
             flush(s);
@@ -316,10 +319,8 @@ static int run_pcap(daemon_state *s)
     }
     flush(s);
     s->c.pcap_in_frames = pc->frames;
-    s->c.pcap_in_skipped = pc->skipped;
+    s->c.pcap_in_skipped = pc->skipped + other_port;
     s->c.pcap_in_malformed = pc->malformed;
-    if (!s->opt.forward_position)
-        s->c.pcap_in_skipped = pc->skipped;
     bc_pcap_close(r);
     return rc;
 }

@@ -3,16 +3,25 @@
 
 #include <string.h>
 
-void bcd_rotation_update(bcd_rotation *r, uint16_t rotation, bcd_counters *c)
+#define HOUR_US 3600000000u
+
+void bcd_rotation_update(bcd_rotation *r, uint16_t rotation, uint32_t gps_us, bcd_counters *c)
 {
     if (!r->have_prev) {
         r->have_prev = 1;
         r->prev = rotation;
+        r->prev_gps_us = gps_us;
         return;
     }
     uint32_t step = ((uint32_t)rotation + BC_PKT_ROTATION_UNITS_PER_REV - r->prev) % BC_PKT_ROTATION_UNITS_PER_REV;
+    const uint32_t gps_step = (uint32_t)(((uint64_t)gps_us + HOUR_US - r->prev_gps_us) % HOUR_US);
     r->prev = rotation;
-    c->rotation_cdeg += step;
+    r->prev_gps_us = gps_us;
+    /* rpm pairs rotation with sensor time; a jump of the clock (or a long gap) is left out */
+    if (gps_step < 1000000u) {
+        c->rotation_cdeg += step;
+        c->sensor_time_us += gps_step;
+    }
     if (step == 0)
         return;  /* stopped head or duplicate */
     if (r->samples >= 8 && step > 1.5 * r->step_avg + 2.0) {
@@ -25,6 +34,15 @@ void bcd_rotation_update(bcd_rotation *r, uint16_t rotation, bcd_counters *c)
     r->step_avg = r->samples == 0 ? step : r->step_avg + ((double)step - r->step_avg) / 16.0;
     if (r->samples < 1000000u)
         r->samples++;
+}
+
+double bcd_rpm(const bcd_counters *now, const bcd_counters *before)
+{
+    const uint64_t us = now->sensor_time_us - before->sensor_time_us;
+    if (us == 0)
+        return 0.0;
+    return (double)(now->rotation_cdeg - before->rotation_cdeg) / BC_PKT_ROTATION_UNITS_PER_REV /
+           ((double)us * 1e-6) * 60.0;
 }
 
 void bcd_latency_add(bcd_latency *l, uint64_t ns)
@@ -46,8 +64,11 @@ double bcd_latency_percentile(const bcd_latency *l, double p)
     uint64_t seen = 0;
     for (unsigned i = 0; i <= BCD_LAT_BUCKETS; i++) {
         seen += l->bucket[i];
-        if (seen > rank)
-            return i < BCD_LAT_BUCKETS ? (double)(i + 1) : (double)l->max_ns / 1000.0;
+        if (seen > rank) {
+            /* the bucket's upper edge, but never above the largest sample seen */
+            const double max_us = (double)l->max_ns / 1000.0;
+            return i < BCD_LAT_BUCKETS && (double)(i + 1) < max_us ? (double)(i + 1) : max_us;
+        }
     }
     return (double)l->max_ns / 1000.0;
 }
@@ -92,7 +113,7 @@ void bcd_stats_print(FILE *out, const char *kind, double uptime_s, double interv
     uint64_t other = malformed_total - m[BC_ERR_PACKET_LENGTH] - m[BC_ERR_PACKET_BLOCK_ID] - m[BC_ERR_PACKET_ROTATION];
     double dt = interval_s > 1e-9 ? interval_s : 1e-9;
     double pkt_rate = (double)(c->correct.packets - p->correct.packets) / dt;
-    double rpm = (double)(c->rotation_cdeg - p->rotation_cdeg) / 36000.0 / dt * 60.0;
+    double rpm = bcd_rpm(c, p);
     fprintf(out, "{\"type\":\"%s\",\"uptime_s\":%.3f,\"interval_s\":%.3f", kind, uptime_s, interval_s);
     fprintf(out, ",\"datagrams_in\":%llu,\"bytes_in\":%llu,\"packets_in\":%llu,\"points_in\":%llu",
             (unsigned long long)c->datagrams_in, (unsigned long long)c->bytes_in,

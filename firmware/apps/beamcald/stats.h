@@ -36,18 +36,24 @@ typedef struct bcd_counters {
     uint64_t table_reloads, table_reload_failures;
     uint64_t can_frames_sent, can_send_errors;  /* CAN status frames (--can) sent / not sent */
     uint64_t rotation_cdeg;         /* rotation progress, for rpm */
+    uint64_t sensor_time_us;        /* GPS time progress over the same packets, for rpm */
     uint64_t last_errno;
 } bcd_counters;
 
 typedef struct bcd_rotation {
     int have_prev;
     uint16_t prev;
+    uint32_t prev_gps_us;
     double step_avg;                /* smoothed per-packet rotation step [0.01 deg] */
     uint32_t samples;
 } bcd_rotation;
 
-/* Feed block 0 rotation of each valid packet. */
-void bcd_rotation_update(bcd_rotation *r, uint16_t rotation, bcd_counters *c);
+/* Feed block 0 rotation and the GPS timestamp of each valid packet. */
+void bcd_rotation_update(bcd_rotation *r, uint16_t rotation, uint32_t gps_us, bcd_counters *c);
+
+/* Head speed between two counter snapshots, in sensor time (GPS timestamps), so that a replay
+ * faster than real time still reports the recorded rpm; 0 if no sensor time elapsed. */
+double bcd_rpm(const bcd_counters *now, const bcd_counters *before);
 
 void bcd_latency_add(bcd_latency *l, uint64_t ns);
 /* percentile p in [0, 1], microseconds (bucket upper edge); 0 if empty */
