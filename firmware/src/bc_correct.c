@@ -2,19 +2,35 @@
  * factory two-point model applied by angle addition over structure-of-arrays data.
  *
  * Layout: the inner loops run over the 64 lasers of one firing column (slot = 64*column +
- * laser, guaranteed by bc_packet_decode), so per-laser constants are contiguous loads and only
- * the encoder-grid lookup is a gather: one 64-bit gather (cos|sin interleaved) per angle, and
- * one angle per laser pair when both banks of the column carry the same epsilon.
+ * laser, guaranteed by bc_packet_decode), so per-laser constants are contiguous loads. Both
+ * models fold the angle addition into per-laser constants (cos(delta)cos(beta), H sin(beta),
+ * ...), so no per-point cos/sin(eps - beta). The encoder-grid (cos, sin) of a column whose two
+ * banks carry the same angles (every sane single-return column) comes, with AVX-512BW, from a
+ * 32-unit window of the grid: four plain loads and register permutes (bc_cos_sin_window), the
+ * six windows of a packet looked up before the six column loops so the chains overlap.
+ * Otherwise (no AVX-512, banks differ, window wider than 32 units or at 360 deg) one 64-bit
+ * gather (cos|sin interleaved) per angle, one per laser pair when the banks agree.
  *
- * Vectorisation, checked on this tree (Zen 4, AVX-512):
- *   clang 14 -O3 -march=native -Rpass=loop-vectorize: bc_kernel_loop_{eq1,factory}[_pair]
- *     "vectorized loop (vectorization width: 16)", vpgatherdq; the decode loops in
- *     bc_packet.c width 16/32. The compaction copies stay scalar (faster than gathers here).
- *   gcc 12 -O2 -march=native -fopt-info-vec: the same kernel loops "vectorized using 64 byte
- *     vectors" (vpgatherqq); correct-only ~1.0 Gpts/s vs clang's ~1.8 (eq1).
- * perf record -e cpu-clock: the kernel loops are bound by the gathers (the samples sit on the
- * instruction after each vpgatherdq); packets with zero ranges or disabled lasers are bound by
- * the scalar compaction (~0.3 Gpts/s at 10 % no-return).
+ * beamcal-bench kernel, clang 14 -O3 -march=native, Zen 4, thread CPU time, median pass
+ * (machine shared and noisy, 3+ runs each), Mpts/s:
+ *                              factory d+c   factory corr   eq1 d+c   eq1 corr
+ *   gathers, factory unfolded     1040-1090      1200-1300   1180-1520  1390-1930
+ *   + folded factory              1040-1110      1250-1330   (same)     (same)
+ *   + window lookup (per column)  1210-1280      1490-1560   1620-1790  2040-2400
+ *   + six lookups first           1380-1480      1650-1840   1780-1860  2170-2430
+ *   + firing times into output    1450-1540      1660-1850   1800-1920  2170-2430
+ * The folded factory form is barely faster on its own (the gathers and their latency
+ * dominated) but has fewer ops once the gathers are gone; its float32 error against float64 on
+ * random packets is 0.037 mm (0.046 mm before). A per-column "no near-range return: run the
+ * eq1 loop" switch was not added: with ~19 % near points (bench ranges 0.9-130.9 m) a column of
+ * 64 has none with probability 0.81^64 ~ 1e-6 (a 16-lane vector 3 %), and real data has many
+ * near points. A prefetch of the next column's window showed no measurable effect (kept: free).
+ * clang -Rpass=loop-vectorize: the gather, _pair and _window loops of both models
+ * "vectorized loop (vectorization width: 16)". gcc 12 -O2 -march=native: same code paths
+ * (the window lookup is intrinsics), factory correct-only ~1.2-1.3 Gpts/s.
+ * perf record -e cpu-clock: the time is spread over the column loops, the window lookups and
+ * bc_packet_decode_core (~15 %); packets with zero ranges or disabled lasers are bound by the
+ * scalar compaction (~0.3 Gpts/s at 10 % no-return).
  * The encoder angle epsilon is NOT computed here (bc_packet.c owns it, bit-exact binary32). */
 #include "beamcal/bc_correct.h"
 
