@@ -29,8 +29,19 @@
  * "vectorized loop (vectorization width: 16)". gcc 12 -O2 -march=native: same code paths
  * (the window lookup is intrinsics), factory correct-only ~1.2-1.3 Gpts/s.
  * perf record -e cpu-clock: the time is spread over the column loops, the window lookups and
- * bc_packet_decode_core (~15 %); packets with zero ranges or disabled lasers are bound by the
- * scalar compaction (~0.3 Gpts/s at 10 % no-return).
+ * bc_packet_decode_core (~15 %).
+ * Packets with zero ranges, dual duplicates or disabled lasers (real scans: sky, absorbers) take
+ * the compaction path. With AVX-512 (F+BW; VBMI2 for 8/16-bit lanes, else widen to 32 bits) it
+ * compresses each 16/32/64-slot chunk into a register and stores the full vector at the running
+ * output position (bc_compact_*); the portable fallback is the scalar index list.
+ * factory decode+correct, bench gap_mpts_per_s (2-3 runs each, noisy shared 2-core host):
+ *                                 10 % no-return     30 % no-return
+ *   scalar index list + copies    268-298 Mpts/s     244-263
+ *   compress-to-register stores   650-970            434-687
+ * best pass of a 1000-packet loop (slots/s): 270-350 -> 1060-1110 at 10 %, 390 -> 870 at
+ * 30 %; clean packets 1480 either way. The kernel into scratch stays; fusing the compress into
+ * the column loops was not tried.
+ * Output bit-identical to the scalar path (random packets, 0-50 % zeros, dual, disabled lasers).
  * The encoder angle epsilon is NOT computed here (bc_packet.c owns it, bit-exact binary32). */
 #include "beamcal/bc_correct.h"
 
@@ -378,10 +389,89 @@ static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
     }
 }
 
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+/* block[i] == i / 32 */
+static const uint8_t bc_slot_block[BC_NSLOT] = {
+#define BC_B8(n) (n), (n), (n), (n), (n), (n), (n), (n)
+#define BC_B32(n) BC_B8(n), BC_B8(n), BC_B8(n), BC_B8(n)
+    BC_B32(0), BC_B32(1), BC_B32(2), BC_B32(3), BC_B32(4), BC_B32(5),
+    BC_B32(6), BC_B32(7), BC_B32(8), BC_B32(9), BC_B32(10), BC_B32(11)
+#undef BC_B32
+#undef BC_B8
+};
+#if BC_NSLOT != 12 * 32 || BC_PKT_LASERS_PER_BLOCK != 32
+#error "bc_slot_block assumes 12 blocks of 32 lasers"
+#endif
+
+#define BC_NCHUNK (BC_NSLOT / 16)
+
+/* The compaction with compress-to-register and a full-width store at the running output
+ * position: the store at pos[j] <= 16 j covers at most [16 j, 16 j + W) <= 384 <= capacity,
+ * the lanes past the kept ones are overwritten by the next chunk or lie past count (allowed,
+ * bc_correct.h); W = 16, 32 or 64 lanes from a chunk j that is a multiple of W / 16. Not the
+ * compress-to-memory forms (reported microcoded, very slow on Zen 4; not measured here).
+ * pos[j] is the output position of chunk j (16 slots), keep16[j] its keep mask. */
+static void bc_compact_xyz(const float *restrict sx, const float *restrict sy,
+                           const float *restrict sz, bc_points *out,
+                           const uint16_t *restrict keep16, const uint16_t *restrict pos)
+{
+    float *restrict x = out->x_m, *restrict y = out->y_m, *restrict z = out->z_m;
+    for (unsigned j = 0; j < BC_NCHUNK; j++) {
+        const __mmask16 m = keep16[j];
+        const unsigned p = pos[j];
+        _mm512_storeu_ps(x + p, _mm512_maskz_compress_ps(m, _mm512_load_ps(sx + 16 * j)));
+        _mm512_storeu_ps(y + p, _mm512_maskz_compress_ps(m, _mm512_load_ps(sy + 16 * j)));
+        _mm512_storeu_ps(z + p, _mm512_maskz_compress_ps(m, _mm512_load_ps(sz + 16 * j)));
+    }
+}
+
+static void bc_compact_u16(const uint16_t *restrict src, uint16_t *restrict dst,
+                           const uint16_t *restrict keep16, const uint16_t *restrict pos)
+{
+#if defined(__AVX512VBMI2__)
+    for (unsigned j = 0; j < BC_NCHUNK; j += 2) {
+        const __mmask32 m = (__mmask32)keep16[j] | ((__mmask32)keep16[j + 1] << 16);
+        _mm512_storeu_si512((void *)(dst + pos[j]),
+                            _mm512_maskz_compress_epi16(
+                                m, _mm512_loadu_si512((const void *)(src + 16 * j))));
+    }
+#else
+    for (unsigned j = 0; j < BC_NCHUNK; j++) {
+        const __m512i w = _mm512_cvtepu16_epi32(
+            _mm256_loadu_si256((const __m256i *)(const void *)(src + 16 * j)));
+        _mm256_storeu_si256((__m256i *)(void *)(dst + pos[j]),
+                            _mm512_cvtepi32_epi16(_mm512_maskz_compress_epi32(keep16[j], w)));
+    }
+#endif
+}
+
+static void bc_compact_u8(const uint8_t *restrict src, uint8_t *restrict dst,
+                          const uint16_t *restrict keep16, const uint16_t *restrict pos)
+{
+#if defined(__AVX512VBMI2__)
+    for (unsigned j = 0; j < BC_NCHUNK; j += 4) {
+        const __mmask64 m = (__mmask64)keep16[j] | ((__mmask64)keep16[j + 1] << 16) |
+                            ((__mmask64)keep16[j + 2] << 32) | ((__mmask64)keep16[j + 3] << 48);
+        _mm512_storeu_si512((void *)(dst + pos[j]),
+                            _mm512_maskz_compress_epi8(
+                                m, _mm512_loadu_si512((const void *)(src + 16 * j))));
+    }
+#else
+    for (unsigned j = 0; j < BC_NCHUNK; j++) {
+        const __m512i w = _mm512_cvtepu8_epi32(
+            _mm_loadu_si128((const __m128i *)(const void *)(src + 16 * j)));
+        _mm_storeu_si128((__m128i *)(void *)(dst + pos[j]),
+                         _mm512_cvtepi32_epi8(_mm512_maskz_compress_epi32(keep16[j], w)));
+    }
+#endif
+}
+#endif
+
 /* Corrects the 384 slots and writes the points in wire order. A clean packet (no zero range,
  * no duplicate, every laser enabled) is corrected straight into the output; otherwise into a
- * scratch copy, then compacted through a branch-free index list and plain copy loops (this
- * beat a one-pass branch-free copy and 32-bit gathers on Zen 4, ~0.3 Gpts/s at 10 % zeros).
+ * scratch copy, then compacted: with AVX-512 by compress stores (~1 Gpts/s at 10 % zeros),
+ * else through a branch-free index list and plain copy loops (this beat a one-pass
+ * branch-free copy and 32-bit gathers on Zen 4, ~0.3 Gpts/s at 10 % zeros).
  * time_offset == NULL: the single/dual-return firing-time table. */
 static void bc_correct_slots(const bc_kernel *restrict kernel, const uint16_t *restrict range,
                              const uint16_t *restrict azimuth, const uint8_t *restrict intensity,
@@ -419,8 +509,41 @@ static void bc_correct_slots(const bc_kernel *restrict kernel, const uint16_t *r
                 out->block[i] = (uint8_t)(i / BC_PKT_LASERS_PER_BLOCK);
     } else {
         _Alignas(64) float sx[BC_NSLOT], sy[BC_NSLOT], sz[BC_NSLOT];
-        _Alignas(64) uint16_t idx[BC_NSLOT];
         bc_kernel_run(kernel, range, azimuth, sx, sy, sz);
+#if defined(__AVX512F__) && defined(__AVX512BW__)
+        /* keep = bit 0 of emit & enabled, as the scalar loop below computes it */
+        _Alignas(64) uint16_t keep16[BC_NCHUNK], pos[BC_NCHUNK];
+        const __m512i one = _mm512_set1_epi8(1);
+        const __mmask64 en =
+            _mm512_test_epi8_mask(_mm512_loadu_si512((const void *)kernel->enabled), one);
+        n = 0;
+        for (unsigned c = 0; c < BC_NCOLUMN; c++) {
+            const __mmask64 e = _mm512_test_epi8_mask(
+                _mm512_loadu_si512((const void *)(emit + c * BC_NLASER)), one);
+            const uint64_t keep = (uint64_t)(e & en);
+            disabled += (unsigned)__builtin_popcountll((uint64_t)(e & ~en));
+            for (unsigned q = 0; q < 4; q++) {
+                const uint16_t m = (uint16_t)(keep >> (16 * q));
+                keep16[4 * c + q] = m;
+                pos[4 * c + q] = (uint16_t)n;
+                n += (size_t)__builtin_popcount(m);
+            }
+        }
+        bc_compact_xyz(sx, sy, sz, out, keep16, pos);
+        if (out->intensity)
+            bc_compact_u8(intensity, out->intensity, keep16, pos);
+        if (out->laser_id)
+            bc_compact_u8(bc_slot_laser, out->laser_id, keep16, pos);
+        if (out->time_offset_100ns)
+            bc_compact_u16(time_offset, out->time_offset_100ns, keep16, pos);
+        if (out->azimuth_cdeg)
+            bc_compact_u16(azimuth, out->azimuth_cdeg, keep16, pos);
+        if (out->range_raw)
+            bc_compact_u16(range, out->range_raw, keep16, pos);
+        if (out->block)
+            bc_compact_u8(bc_slot_block, out->block, keep16, pos);
+#else
+        _Alignas(64) uint16_t idx[BC_NSLOT];
         n = 0;
         for (unsigned i = 0; i < BC_NSLOT; i++) {
             const unsigned keep = emit[i] & kernel->enabled[i % BC_NLASER];
@@ -464,6 +587,7 @@ static void bc_correct_slots(const bc_kernel *restrict kernel, const uint16_t *r
             for (size_t m = 0; m < n; m++)
                 o[m] = (uint8_t)(idx[m] / BC_PKT_LASERS_PER_BLOCK);
         }
+#endif
     }
     out->count = n;
     if (counters) {
