@@ -325,7 +325,7 @@ int bc_bench_kernel_main(int argc, char **argv)
            re.decode_correct_mpts * 1e6 / sensor, re.correct_mpts, re.correct_best);
 
     printf("  factory_two_point  decode+correct %7.1f with %u/1000 no-return slots = %5.0f x sensor"
-           "   (scalar compaction of the surviving points)\n",
+           "   (compaction of the surviving points)\n",
            rg.decode_correct_mpts, gap_permille, rg.decode_correct_mpts * 1e6 / sensor);
 
     /* velodyne-decoder on the same packets with the same (factory) table */
