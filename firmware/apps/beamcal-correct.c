@@ -99,17 +99,13 @@ int main(int argc, char **argv)
         return 1;
     }
     static bc_table table;
-    bc_table_diagnostic diag;
+    bc_table_diagnostic diag = {-1, NULL};
     bc_status st = bc_table_parse(table_bytes, table_size, &table, &diag);
     free(table_bytes);
     if (st != BC_OK) {
-        fprintf(stderr, "beamcal-correct: %s: invalid calibration table: %s", table_path,
-                bc_strerror(st));
-        if (diag.field)
-            fprintf(stderr, " (field %s", diag.field);
-        if (diag.laser >= 0)
-            fprintf(stderr, "%s laser %d", diag.field ? "," : " (", diag.laser);
-        fprintf(stderr, "%s\n", (diag.field || diag.laser >= 0) ? ")" : "");
+        char where[96];
+        fprintf(stderr, "beamcal-correct: %s: invalid calibration table: %s%s\n", table_path,
+                bc_strerror(st), bc_table_diagnostic_text(&diag, where, sizeof where));
         return 1;
     }
     void *kmem = aligned_alloc(64, (bc_kernel_size() + 63u) & ~(size_t)63u);
@@ -180,7 +176,7 @@ int main(int argc, char **argv)
             "beamcal-correct: table id %08x (%s, %u lasers), %llu frames: %llu sensor datagrams, "
             "%llu corrected, %llu malformed\n",
             bc_kernel_table_id(kernel),
-            table.model_id == BC_MODEL_EQ1 ? "eq1" : "factory_two_point", table.laser_count,
+            bc_model_name(table.model_id), table.laser_count,
             (unsigned long long)pc->frames, (unsigned long long)index,
             (unsigned long long)cnt.packets, (unsigned long long)malformed);
     fprintf(stderr,

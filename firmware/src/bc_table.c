@@ -1,6 +1,7 @@
 #include "beamcal/bc_table.h"
 
 #include <math.h>
+#include <stdio.h>
 #include <string.h>
 
 #include "bc_le.h"
@@ -119,6 +120,31 @@ bc_status bc_table_parse(const uint8_t *bytes, size_t length, bc_table *table,
     }
     *table = t;
     return BC_OK;
+}
+
+const char *bc_table_diagnostic_text(const bc_table_diagnostic *d, char *out, size_t capacity)
+{
+    if (out == NULL || capacity == 0)
+        return "";
+    out[0] = '\0';
+    if (d == NULL)
+        return out;
+    if (d->field && d->laser >= 0)
+        snprintf(out, capacity, " (field %s, laser %d)", d->field, d->laser);
+    else if (d->field)
+        snprintf(out, capacity, " (field %s)", d->field);
+    else if (d->laser >= 0)
+        snprintf(out, capacity, " (laser %d)", d->laser);
+    return out;
+}
+
+const char *bc_model_name(uint8_t model_id)
+{
+    switch (model_id) {
+    case BC_MODEL_EQ1: return "eq1";
+    case BC_MODEL_FACTORY_TWO_POINT: return "factory_two_point";
+    default: return "unknown";
+    }
 }
 
 size_t bc_table_serialized_size(const bc_table *table)

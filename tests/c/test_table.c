@@ -50,6 +50,22 @@ static uint8_t *record(int laser)
     return buf + 64 + 72 * laser;
 }
 
+static void test_diagnostic_text_and_model_name(void **state)
+{
+    (void)state;
+    char out[96];
+    const bc_table_diagnostic both = {17, "dist_scale"}, field = {-1, "magic"}, laser = {3, NULL},
+                              none = {-1, NULL};
+    assert_string_equal(bc_table_diagnostic_text(&both, out, sizeof out), " (field dist_scale, laser 17)");
+    assert_string_equal(bc_table_diagnostic_text(&field, out, sizeof out), " (field magic)");
+    assert_string_equal(bc_table_diagnostic_text(&laser, out, sizeof out), " (laser 3)");
+    assert_string_equal(bc_table_diagnostic_text(&none, out, sizeof out), "");
+    assert_string_equal(bc_table_diagnostic_text(NULL, out, sizeof out), "");
+    assert_string_equal(bc_model_name(BC_MODEL_EQ1), "eq1");
+    assert_string_equal(bc_model_name(BC_MODEL_FACTORY_TWO_POINT), "factory_two_point");
+    assert_string_equal(bc_model_name(7), "unknown");
+}
+
 static void test_crc32_known_value(void **state)
 {
     (void)state;
@@ -348,6 +364,7 @@ int main(void)
         cmocka_unit_test(test_factory_scale_must_be_one),
         cmocka_unit_test(test_serialize_errors),
         cmocka_unit_test(test_strerror_every_code),
+        cmocka_unit_test(test_diagnostic_text_and_model_name),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }

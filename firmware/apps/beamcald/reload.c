@@ -97,14 +97,9 @@ int bcd_tables_load(bcd_tables *t, const char *why)
     bc_kernel *k = NULL;
     bc_status st_init = st_parse == BC_OK ? bc_kernel_init(t->memory[spare], &parsed, &k) : st_parse;
     if (st_init != BC_OK) {
-        char where[96] = "";
-        if (st_parse != BC_OK && diag.field && diag.laser >= 0)
-            snprintf(where, sizeof where, " (field %s, laser %d)", diag.field, diag.laser);
-        else if (st_parse != BC_OK && diag.field)
-            snprintf(where, sizeof where, " (field %s)", diag.field);
-        else if (st_parse != BC_OK && diag.laser >= 0)
-            snprintf(where, sizeof where, " (laser %d)", diag.laser);
-        fprintf(stderr, "beamcald: table %s (%s) refused: %s%s%s\n", t->path, why, bc_strerror(st_init), where,
+        char where[96];
+        fprintf(stderr, "beamcald: table %s (%s) refused: %s%s%s\n", t->path, why, bc_strerror(st_init),
+                bc_table_diagnostic_text(st_parse != BC_OK ? &diag : NULL, where, sizeof where),
                 t->active >= 0 ? "; keeping the current table" : "");
         return -1;
     }
@@ -112,6 +107,6 @@ int bcd_tables_load(bcd_tables *t, const char *why)
     t->active = spare;
     fprintf(stderr, "beamcald: table %s (%s) loaded: id %08x, %u lasers, model %s\n", t->path, why,
             bc_kernel_table_id(k), parsed.laser_count,
-            parsed.model_id == BC_MODEL_EQ1 ? "eq1" : "factory_two_point");
+            bc_model_name(parsed.model_id));
     return 0;
 }

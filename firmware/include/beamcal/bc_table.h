@@ -36,6 +36,13 @@ typedef struct bc_table_diagnostic {
     const char *field;
 } bc_table_diagnostic;
 
+/* " (field F, laser N)", " (field F)", " (laser N)" or "" for messages; returns out. */
+const char *bc_table_diagnostic_text(const bc_table_diagnostic *diagnostic, char *out,
+                                     size_t capacity);
+
+/* "eq1", "factory_two_point" or "unknown". */
+const char *bc_model_name(uint8_t model_id);
+
 /* Validate and parse a whole .bcal file held in memory. diagnostic may be NULL. */
 bc_status bc_table_parse(const uint8_t *bytes, size_t length, bc_table *table,
                          bc_table_diagnostic *diagnostic);
