@@ -107,10 +107,10 @@ def reference_points(table, pcap_path):
     keys as point_keys: (xyz (N, 3), laser (N,), key (N,))."""
     from . import model, packets, pcap
     decoded = packets.decode_packets(pcap.read_udp_payloads(pcap_path).payloads)
-    xyz = model.sensor_points(table, decoded.laser, decoded.range_raw, decoded.azimuth_cdeg)
+    keep, xyz = model.decoded_points(table, decoded)  # drops disabled lasers, as the firmware does
     key = (decoded.gps_timestamp_us[decoded.packet].astype(np.int64) * 10
            + np.round(np.asarray(decoded.time_offset_us) * 10).astype(np.int64)) % HOUR_100NS
-    return xyz, decoded.laser.astype(np.int64), key
+    return xyz, decoded.laser[keep].astype(np.int64), key[keep]
 
 
 def verify(datagrams, table, pcap_path, table_id=None, sample: int = 20000, seed: int = 0) -> dict:

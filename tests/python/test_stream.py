@@ -96,3 +96,24 @@ def test_verify_a_correct_stream(tmp_path):
     bad = stream.verify(_stream_of(table, path, perturb=1e-3, drop=2), table, path, table_id=0x9999)
     assert bad["lost_points"] == 180 and not bad["table_id_ok"]
     assert bad["max_diff_m"] == pytest.approx(np.sqrt(3) * 1e-3, rel=1e-2)
+
+
+def test_verify_the_daemon_with_a_disabled_laser(tmp_path):
+    """The reference drops the returns of disabled lasers as the firmware does (perturbed_eq1 has
+    laser 17 disabled), so a correct daemon stream verifies with nothing lost."""
+    import subprocess
+    from _daemon import binary
+    from beamcal import table_io
+    from conftest import VECTORS
+    path, out = _capture(tmp_path), tmp_path / "out.pcap"
+    table_path = VECTORS / "tables" / "perturbed_eq1.bcal"
+    table = table_io.read_table(table_path)
+    assert table.disabled.any()
+    done = subprocess.run([str(binary("beamcald")), "--table", str(table_path), "--pcap", str(path), "--max",
+                           "--out-pcap", str(out), "--forward", "127.0.0.1:2369"],
+                          capture_output=True, text=True, timeout=20)
+    assert done.returncode == 0, done.stderr
+    datagrams = [stream.decode_datagram(p) for p in pcap.read_udp_payloads(out, port=2369).payloads]
+    r = stream.verify(datagrams, table, path, table_id=table_io.write_table(table, tmp_path / "t.bcal"))
+    assert r["lost_points"] == 0 and r["points_unmatched"] == 0, r
+    assert r["max_diff_m"] < 1e-4
