@@ -13,7 +13,7 @@ mkdir -p "$DIR"
 DIR="$(cd "$DIR" && pwd)"
 PY="${BEAMCAL_PYTHON:-$ROOT/.venv/bin/python}"
 BIN="${BEAMCAL_BIN:-$ROOT/build/bin}"
-PRESET="${BEAMCAL_DEMO_PRESET:-paper}"
+PRESET="${BEAMCAL_DEMO_PRESET:-survey}"
 SEED="${BEAMCAL_DEMO_SEED:-1}"
 CAL=("$PY" "$ROOT/calibrator/calibrate.py")
 export PYTHONPATH="$ROOT/calibrator${PYTHONPATH:+:$PYTHONPATH}"
@@ -54,7 +54,7 @@ say "pcaps: $(ls "$DIR/site/scans" | wc -l) in $DIR/site/scans, $(du -sh "$DIR/s
 
 # --------------------------------------------------------------------------------------------
 stage "2/4 calibrate in the office: calibrate.py run"
-say "Gauss-Helmert self-calibration on the labelled planes (minimal datum, scale from the taped"
+say "Gauss-Helmert self-calibration on the labelled planes (minimal datum, scale from the surveyed"
 say "baseline), then the report of the paper's section 5 on this data."
 rm -rf "$DIR/report" "$DIR/calibrated".*
 set +e
@@ -73,6 +73,7 @@ say "misclosure RMSE before → after (same poses): $(json "$S" '"%.1f mm → %.
 say "variance factor σ̂0²: $(json "$S" '"%.4f" % d["variance_factor"]'), redundancy $(json "$S" 'd["redundancy"]'), $(json "$S" 'd["iterations"]') iterations, converged $(json "$S" 'd["converged"]')"
 say "residual RMSE: range $(json "$S" '"%.1f mm" % (1e3*d["range_residual_rmse_m"])'), encoder $(json "$S" '"%.4f°" % d["encoder_residual_rmse_deg"]')"
 say "strongest within-laser correlations (Table 5; the paper: δ–V 0.909, β–H 0.879, D–s 0.754): $(json "$S" '", ".join("%s %.3f" % (p["pair"], p["mean_abs_correlation"]) for p in d["table5_laser_pairs"][:3])')"
+say "predicted point error from the covariance (2–100 m, no truth used): $(json "$S" '"%.2f mm, of which the scale datum %.2f mm" % (1e3*d["predicted_point_error"]["rms_m"], 1e3*d["predicted_point_error"]["scale_rms_m"])')"
 say "largest |correlation|: $(json "$S" '"%.3f (%s)" % (d["max_abs_correlation"]["value"], " / ".join(d["max_abs_correlation"]["parameters"]))')"
 if [ "$(json "$S" 'bool(d.get("truth"))')" = "True" ]; then
     say "point error vs the true table (one rigid alignment): factory $(json "$S" '"%.1f mm" % (1e3*d["truth"]["point_error_rms_factory_m"])') → calibrated $(json "$S" '"%.2f mm" % (1e3*d["truth"]["point_error_rms_calibrated_m"])') ($(json "$S" '"%.0f×" % d["truth"]["point_error_improvement"]') better)"

@@ -36,18 +36,27 @@ def table_points(table: CalibrationTable, laser, range_m, encoder_rad) -> np.nda
 
 def kabsch(source: np.ndarray, target: np.ndarray):
     """Rotation R and translation t minimising Σ|R·source + t − target|² (no scale)."""
+    rot, t, _ = similarity(source, target, with_scale=False)
+    return rot, t
+
+
+def similarity(source: np.ndarray, target: np.ndarray, with_scale: bool = True):
+    """Rotation R, translation t and scale k minimising Σ|k·R·source + t − target|² (Umeyama;
+    k = 1 without ``with_scale``)."""
     cs, ct = source.mean(axis=0), target.mean(axis=0)
-    h = (source - cs).T @ (target - ct)
-    u, _, vt = np.linalg.svd(h)
+    a, b = source - cs, target - ct
+    u, sv, vt = np.linalg.svd(a.T @ b)
     sign = np.sign(np.linalg.det(vt.T @ u.T))
     rot = vt.T @ np.diag([1.0, 1.0, sign]) @ u.T
-    return rot, ct - rot @ cs
+    k = float((sv[0] + sv[1] + sign * sv[2]) / np.sum(a * a)) if with_scale else 1.0
+    return rot, ct - k * rot @ cs, k
 
 
 def point_error(table: CalibrationTable, reference: CalibrationTable, ranges_m=DEFAULT_RANGES_M,
                 azimuth_step_deg: float = 1.0, lasers=None) -> dict:
     """RMS / max 3-D difference of the points of ``table`` and ``reference`` for the same raw
-    observations (every laser × azimuth × range), after one rigid alignment of the whole cloud."""
+    observations (every laser × azimuth × range), after one rigid alignment of the whole cloud.
+    ``scale_error_ppm`` is the scale of ``table`` relative to ``reference`` (from a similarity fit)."""
     if lasers is None:
         lasers = np.flatnonzero(~(table.disabled | reference.disabled))
     enc = np.radians(np.arange(0.0, 360.0, azimuth_step_deg))
@@ -58,10 +67,16 @@ def point_error(table: CalibrationTable, reference: CalibrationTable, ranges_m=D
     rot, t = kabsch(a, b)
     diff = np.linalg.norm(a @ rot.T + t - b, axis=1)
     raw = np.linalg.norm(a - b, axis=1)
+    rot_s, t_s, k = similarity(a, b)
+    scale_free = np.linalg.norm(k * a @ rot_s.T + t_s - b, axis=1)
     per_laser = np.sqrt(np.bincount(ll, diff ** 2, minlength=table.laser_count)
                         / np.maximum(np.bincount(ll, minlength=table.laser_count), 1))
     return {"rms_m": float(np.sqrt(np.mean(diff ** 2))), "max_m": float(diff.max()),
             "rms_unaligned_m": float(np.sqrt(np.mean(raw ** 2))),
+            # diagnostic only: what is left after a similarity (scale too), i.e. without the
+            # error of the scale datum; the acceptance figure is rms_m
+            "rms_scale_free_m": float(np.sqrt(np.mean(scale_free ** 2))),
+            "scale_error_ppm": float((1.0 / k - 1.0) * 1e6),
             "alignment_rotation_deg": float(np.degrees(np.arccos(np.clip((np.trace(rot) - 1) / 2, -1, 1)))),
             "alignment_translation_m": float(np.linalg.norm(t)), "per_laser_rms_m": per_laser,
             "n_points": int(len(diff))}

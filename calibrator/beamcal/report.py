@@ -22,6 +22,7 @@ from matplotlib.ticker import MaxNLocator
 from .geometry import POSE_NAMES
 from .model import PARAMETER_NAMES, CalibrationTable
 from .observations import AdjustmentResult, Observations
+from .precision import predicted_point_error
 
 RAD_TO_DEG = 180.0 / math.pi
 INCIDENCE_LIMIT_DEG = 65.0
@@ -371,11 +372,24 @@ def _residuals_per_scan_figure(path, scan, misclosure_before, misclosure_after, 
 
 # ----------------------------------------------------------------------------- report
 
+def predicted_precision(result: AdjustmentResult) -> dict:
+    """beamcal.precision.predicted_point_error of an adjustment result, or {"error": why}."""
+    n = 6 * result.table.laser_count
+    try:
+        return predicted_point_error(result.table, np.asarray(result.covariance)[:n, :n])
+    except (ValueError, np.linalg.LinAlgError) as error:
+        return {"error": str(error)}
+
+
 def build_summary(observations: Observations, result: AdjustmentResult,
                   initial_table: CalibrationTable, initial_poses: np.ndarray,
-                  meta: dict | None = None, truth: dict | None = None) -> dict:
-    """All numbers of the report (JSON-ready except the NumPy arrays under the '_' keys)."""
+                  meta: dict | None = None, truth: dict | None = None,
+                  precision: dict | None = None) -> dict:
+    """All numbers of the report (JSON-ready except the NumPy arrays under the '_' keys).
+    precision: beamcal.precision.predicted_point_error of the result, computed here if not given."""
     meta = dict(meta or {})
+    if precision is None:
+        precision = predicted_precision(result)
     limit = float(meta.get("max_incidence_deg", INCIDENCE_LIMIT_DEG))
     used = np.asarray(result.used, dtype=bool)
     incidence_deg = np.asarray(result.incidence_rad, dtype=np.float64) * RAD_TO_DEG
@@ -444,6 +458,7 @@ def build_summary(observations: Observations, result: AdjustmentResult,
         "range_residual_laser_std_m": {"min": float(np.nanmin(laser_std)) if np.any(np.isfinite(laser_std)) else math.nan,
                                        "max": float(np.nanmax(laser_std)) if np.any(np.isfinite(laser_std)) else math.nan},
         "max_incidence_deg": limit,
+        "predicted_point_error": precision,
         "meta": meta,
         "truth": truth,
     }
@@ -455,13 +470,13 @@ def build_summary(observations: Observations, result: AdjustmentResult,
 def write_report(out_dir, observations: Observations, result: AdjustmentResult,
                  initial_table: CalibrationTable, initial_poses: np.ndarray,
                  meta: dict | None = None, truth: dict | None = None,
-                 truth_parameters: np.ndarray | None = None) -> dict:
+                 truth_parameters: np.ndarray | None = None, precision: dict | None = None) -> dict:
     """Write index.html, the PNG figures and summary.json into out_dir; return the summary.
     truth_parameters: optional (L, 6) true s, D, δ, β, H, V carried into the adjustment's datum
     (beamcal.evaluation.parameter_check), drawn beside the corrections."""
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    summary = build_summary(observations, result, initial_table, initial_poses, meta, truth)
+    summary = build_summary(observations, result, initial_table, initial_poses, meta, truth, precision)
     arrays = summary.pop("_arrays")
     laser = np.asarray(observations.laser, dtype=np.intp)
     scan = np.asarray(observations.scan, dtype=np.intp)
@@ -548,6 +563,9 @@ _TRUTH_LABELS = {
     "point_error_rms_factory_m": "point error RMS, factory table",
     "point_error_rms_calibrated_m": "point error RMS, calibrated table",
     "point_error_max_calibrated_m": "point error max, calibrated table",
+    "point_error_rms_calibrated_scale_free_m": "point error RMS, calibrated table, after a similarity "
+                                               "(scale fitted too: without the scale datum's error)",
+    "scale_error_calibrated_ppm": "scale error of the calibrated table [ppm]",
     "point_error_improvement": "improvement factor (factory / calibrated)",
     "laser_parameters_within_3sigma": "laser parameters within 3σ of truth (datum removed)",
     "pose_parameters_within_3sigma": "pose parameters within 3σ of truth (datum removed)",
@@ -594,6 +612,12 @@ Created {e(s['created_utc'])}.</p>"""]
         ["datum", e(str(s["datum"]))],
         ["largest |correlation|", f"{_f(s['max_abs_correlation']['value'], 3)} ({e(' / '.join(s['max_abs_correlation']['parameters']))})"],
     ]
+    pp = s.get("predicted_point_error") or {}
+    if "rms_m" in pp:
+        key_rows.append(["predicted point error RMS (from the covariance; all lasers and azimuths, "
+                         "ranges 2–100 m, after a rigid alignment)",
+                         f"{pp['rms_m'] * 1000:.2f} mm, of which the scale datum {pp['scale_rms_m'] * 1000:.2f} mm "
+                         f"(scale σ {pp['scale_sigma_ppm']:.1f} ppm)"])
     if s.get("variance_components"):
         vc = s["variance_components"]
         key_rows.append(["estimated σ range / encoder",

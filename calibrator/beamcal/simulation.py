@@ -89,16 +89,28 @@ class SimulationConfig:
     range_sigma_growth: float = 1.0        # 0 = constant σ
     encoder_sigma_rad: float = float(np.deg2rad(0.026))
     dropout: float = 0.0                   # probability that a hit gives no return
-    baseline_sigma_m: float = 0.001        # total-station distance between the stations
+    # σ of the surveyed distance between the stations: a precise total station (0.6 mm + 1 ppm)
+    # averaged over four sets with forced centring. It is the scale datum, and the point error at
+    # 2–100 m carries ≈ 45 m × σ/distance of it (0.6 mm of 2.4 mm here; 1.9 mm for a 1 mm survey):
+    # see beamcal.precision
+    baseline_sigma_m: float = 0.0003
     min_plane_points: int = 30             # a plane keeps its labels if it has at least this
     min_plane_scans: int = 2               # many points in at least this many scans
     factory_path: str = dataclasses.field(default_factory=_default_factory_path)
     corrections: dict = dataclasses.field(default_factory=lambda: dict(TABLE6_CORRECTIONS))
 
     @classmethod
+    def survey(cls, **changes) -> "SimulationConfig":
+        """The default campaign: the paper's network (2 stations × 4 azimuths × level/30°, 16
+        scans of 4 revolutions) with every 2nd packet kept: ≈ 4 M returns. With the paper's 65°
+        rejection about half of them are used, and the point error is ≈ √4 smaller than with
+        the ≈ 1 M of ``paper``."""
+        return dataclasses.replace(cls(revolutions=4.0, packet_stride=2), **changes)
+
+    @classmethod
     def paper(cls, **changes) -> "SimulationConfig":
-        """The paper's network: 2 stations × 4 azimuths × level/30°, 16 scans of 4 revolutions
-        with every 8th packet kept: ≈ 1 M returns, ranges up to ≈ 50 m."""
+        """The paper-size job (the benchmark's): the same network with every 8th packet kept:
+        ≈ 1 M returns, ranges up to ≈ 50 m."""
         return dataclasses.replace(cls(revolutions=4.0, packet_stride=8), **changes)
 
     @classmethod
@@ -118,7 +130,8 @@ class SimulationConfig:
         return _plain(d)
 
 
-PRESETS = ("paper", "small")
+PRESETS = ("survey", "paper", "small")
+DEFAULT_PRESET = "survey"
 
 
 def _plain(value):

@@ -227,9 +227,13 @@ def test_command_options_and_bad_input(tmp_path, capsys):
 
 
 def test_config_presets_and_noise_options():
-    paper, small = SimulationConfig.paper(), SimulationConfig.small()
-    assert paper.packet_stride < small.packet_stride
+    survey, paper, small = SimulationConfig.survey(), SimulationConfig.paper(), SimulationConfig.small()
+    assert survey.packet_stride < paper.packet_stride < small.packet_stride
+    assert SimulationConfig.preset(simulation.DEFAULT_PRESET) == survey
     assert SimulationConfig.preset("small") == small
+    # the network is the paper's in every preset; only the number of returns differs
+    assert survey.tilts_deg == paper.tilts_deg == small.tilts_deg == (0.0, 30.0)
+    assert survey.azimuths_deg == paper.azimuths_deg == (0.0, 90.0, 180.0, 270.0)
     with pytest.raises(ValueError):
         SimulationConfig.preset("huge")
     cfg = dataclasses.replace(small, range_sigma_growth=0.0)

@@ -184,6 +184,13 @@ def run(args) -> int:
         top = max_abs_correlation(result.parameter_names, result.correlation)
         progress.line(f"  {len(result.parameter_names)} laser and pose parameters, largest |ρ| "
                       f"{top['value']:.3f} ({' / '.join(top['parameters'])}); median σ {np.median(sigma):.3g}")
+    precision = report.predicted_precision(result)
+    if "rms_m" in precision:
+        progress.line(f"  predicted point error (covariance, 2–100 m, rigid alignment) "
+                      f"{precision['rms_m'] * 1000:.2f} mm RMS, of which the scale datum "
+                      f"{precision['scale_rms_m'] * 1000:.2f} mm (scale σ {precision['scale_sigma_ppm']:.1f} ppm)")
+    else:
+        progress.line(f"  predicted point error: not computed ({precision.get('error')})")
     warnings = _weak_geometry(obs, result, poses0)
     for line in warnings:
         progress.line(f"  warning: {line}")
@@ -208,7 +215,7 @@ def run(args) -> int:
         meta["table_out"] = "not written (adjustment did not converge)"
         progress.stage(6, total, f"report {report_dir}")
         report.write_report(report_dir, obs, result, initial_table, poses0, meta=meta, truth=truth,
-                            truth_parameters=truth_parameters)
+                            truth_parameters=truth_parameters, precision=precision)
         print(f"calibrate.py run: error: the adjustment did not converge after {result.iterations} "
               f"iterations; no table written (report in {report_dir})", file=sys.stderr)
         return 1
@@ -229,7 +236,7 @@ def run(args) -> int:
 
     progress.stage(6, total, f"report {report_dir}")
     summary = report.write_report(report_dir, obs, result, initial_table, poses0, meta=meta, truth=truth,
-                            truth_parameters=truth_parameters)
+                            truth_parameters=truth_parameters, precision=precision)
     progress.line(f"  misclosure RMSE {summary['misclosure_rmse_before_m']:.4f} m → "
                   f"{summary['misclosure_rmse_after_m']:.4f} m; variance factor {summary['variance_factor']:.4f}")
     progress.line(f"  {report_dir / 'index.html'}, {report_dir / 'summary.json'}")
@@ -341,6 +348,8 @@ def _versus_truth(job_manifest, job, factory, result, progress):
         after = evaluation.point_error(result.table, true_table)
         out = {"point_error_rms_factory_m": before["rms_m"], "point_error_rms_calibrated_m": after["rms_m"],
                "point_error_max_calibrated_m": after["max_m"],
+               "point_error_rms_calibrated_scale_free_m": after["rms_scale_free_m"],
+               "scale_error_calibrated_ppm": after["scale_error_ppm"],
                "point_error_improvement": before["rms_m"] / after["rms_m"] if after["rms_m"] > 0 else None}
         poses, planes = _truth_poses_planes(truth_json, job)
         if poses is not None:

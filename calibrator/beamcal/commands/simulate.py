@@ -2,12 +2,15 @@
 real HDL-64E S2 captures of it.
 
 Writes into --out: manifest.yaml (the field book: which pcap is which station/azimuth/tilt,
-approximately, and the taped distance between the stations), scans/NAME.pcap (one per scan, UDP
+approximately, and the surveyed distance between the stations), scans/NAME.pcap (one per scan, UDP
 port 2368), labels/NAME.npy (plane id per decoded return, in decode order), factory.xml (the
 Velodyne db.xml the sensor "came with"), truth.yaml (the true Eq. (1) table with dist_scale) and
 truth.json (true poses, planes, stations, configuration and seed). Deterministic for a --seed.
 
-Presets: paper (16 scans, ≈ 1 M returns, ranges to ≈ 50 m) and small (≈ 85 k returns, for tests).
+Presets (all the paper's network of 16 scans, ranges to ≈ 50 m): survey (the default, ≈ 4 M
+returns), paper (≈ 1 M returns, the paper-size job of the benchmark) and small (≈ 85 k returns,
+for tests). The surveyed baseline has σ 0.3 mm (--baseline-sigma): it fixes the scale, and the
+point error at 100 m range grows by ≈ 2.5 mm per mm of it.
 """
 from __future__ import annotations
 
@@ -23,10 +26,11 @@ HELP = "simulate a calibration site and write real HDL-64E S2 pcaps, labels and 
 
 
 def configure(parser) -> None:
-    from ..simulation import PRESETS, STATION_LAYOUT
+    from ..simulation import DEFAULT_PRESET, PRESETS, STATION_LAYOUT
     parser.add_argument("--out", required=True, help="output directory (created)")
     parser.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
-    parser.add_argument("--preset", choices=PRESETS, default="paper", help="default paper")
+    parser.add_argument("--preset", choices=PRESETS, default=DEFAULT_PRESET,
+                        help=f"network size (default {DEFAULT_PRESET}; see above)")
     parser.add_argument("--stations", type=int, metavar="N",
                         help=f"number of stations (2 … {len(STATION_LAYOUT)}, default 2)")
     parser.add_argument("--tilt", type=float, action="append", metavar="DEG",
@@ -38,17 +42,18 @@ def configure(parser) -> None:
     parser.add_argument("--site-scale", type=float, metavar="K",
                         help="scale the courtyard horizontally (longer ranges), default 1")
     parser.add_argument("--revolutions", type=float,
-                        help="head revolutions recorded per scan (paper 4, small 1)")
+                        help="head revolutions recorded per scan (survey and paper 4, small 1)")
     parser.add_argument("--packet-stride", type=int, metavar="N",
-                        help="keep every N-th packet (paper 8, small 24)")
+                        help="keep every N-th packet (survey 2, paper 8, small 24)")
     parser.add_argument("--range-sigma", type=float, metavar="M", help="range noise σ [m] (0.015)")
     parser.add_argument("--range-sigma-growth", type=float, metavar="P",
                         help="σ·max(1, cos 65°/cos α)^P beyond the knee (default 1, 0 = constant)")
     parser.add_argument("--encoder-sigma", type=float, metavar="DEG",
                         help="encoder angle noise σ [deg] (0.026)")
     parser.add_argument("--baseline-sigma", type=float, metavar="M",
-                        help="σ of the measured distance between stations [m] (0.001); the "
-                             "scale of the calibration is only as good as σ/distance")
+                        help="σ of the measured distance between stations [m] (0.0003, a precise "
+                             "total station); the scale of the calibration is only as good as "
+                             "σ/distance")
     parser.add_argument("--factory", metavar="FILE",
                         help="factory table to start from (.yaml/.xml/.bcal; default the "
                              "HDL-64E S2.1 table 64e_s2.1-sztaki.yaml)")

@@ -1,0 +1,89 @@
+"""What the covariance of the adjustment says about the corrected points (no truth needed).
+
+The laser parameters' covariance C (scaled by σ̂0²) is propagated to the figure users care about
+and the one the simulator is judged by (beamcal.evaluation.point_error): the RMS 3-D error of the
+points a table gives for raw observations (all lasers, all azimuths, ranges 2–100 m) after one
+rigid alignment. Linearised: with J = ∂(points)/∂(s, D, δ, β, H, V) and G the six rigid motions of
+the cloud, the aligned error of δp is P⊥·J·δp (P⊥ projects out the columns of G), so
+
+    E[RMS²] = tr(C · Jᵀ P⊥ J) / N,    Jᵀ P⊥ J = JᵀJ − JᵀG (GᵀG)⁻¹ GᵀJ.
+
+JᵀJ is block diagonal (a point depends on its own laser only), so this costs one pass over the
+grid. With the cloud's own coordinates added to G (a similarity instead of a rigid motion) the
+same formula gives the part that does not come from the scale datum; the difference is the scale
+datum's share. With a measured baseline of σ over d that share is ≈ σ/d times the RMS range of the
+grid (45 m): 1 mm over 23.5 m gives ≈ 1.9 mm, so the scale datum, not the scans, often limits
+the point error.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .evaluation import DEFAULT_RANGES_M, table_points
+from .jacobians import point_partials
+from .model import CalibrationTable
+
+
+def point_jacobian(table: CalibrationTable, laser, range_m, encoder_rad) -> np.ndarray:
+    """∂(scanner-frame point)/∂(s, D, δ, β, H, V) of Eq. (1): (N, 3, 6)."""
+    laser = np.asarray(laser, dtype=np.intp)
+    params = table.parameters()
+    out = np.empty((len(laser), 3, 6))
+    for axis in range(3):
+        m = np.zeros((len(laser), 3))
+        m[:, axis] = 1.0
+        out[:, axis, :] = point_partials(params, laser, range_m, encoder_rad, m)[3]
+    return out
+
+
+def predicted_point_error(table: CalibrationTable, covariance: np.ndarray, ranges_m=DEFAULT_RANGES_M,
+                          azimuth_step_deg: float = 1.0) -> dict:
+    """Expected point error of ``table`` given the (6L, 6L) covariance of its s, D, δ, β, H, V
+    (laser-major: the first block of AdjustmentResult.covariance). Returns the RMS after a rigid
+    alignment (``rms_m``, comparable with evaluation.point_error's rms_m), after a similarity
+    (``rms_scale_free_m``), the scale datum's share (``scale_rms_m``) and the σ of the scale
+    [ppm] (``scale_sigma_ppm``)."""
+    laser_count = table.laser_count
+    covariance = np.asarray(covariance, dtype=np.float64)
+    if covariance.shape != (6 * laser_count, 6 * laser_count):
+        raise ValueError(f"covariance is {covariance.shape}, expected ({6 * laser_count}, {6 * laser_count})")
+    if not np.all(np.isfinite(covariance)):
+        raise ValueError("covariance has non-finite entries")
+    base = table.as_eq1()
+    lasers = np.flatnonzero(~base.disabled)
+    enc = np.radians(np.arange(0.0, 360.0, azimuth_step_deg))
+    ll, ee, rr = (a.ravel() for a in np.meshgrid(lasers, enc, np.asarray(ranges_m, float), indexing="ij"))
+    points = table_points(base, ll, rr, ee)
+    points = points - points.mean(axis=0)        # G is better conditioned about the centroid
+    jac = point_jacobian(base, ll, rr, ee)       # (N, 3, 6)
+    n = len(ll)
+    # G per point: translations, rotations (δr = ω × p) and scale (δr = k·p): (N, 3, 7)
+    x, y, z = points.T
+    zero, one = np.zeros(n), np.ones(n)
+    g = np.stack([np.stack([one, zero, zero, zero, z, -y, x], -1),
+                  np.stack([zero, one, zero, -z, zero, x, y], -1),
+                  np.stack([zero, zero, one, y, -x, zero, z], -1)], axis=1)
+    jtj = np.zeros((laser_count, 6, 6))
+    jtg = np.zeros((laser_count, 6, 7))
+    np.add.at(jtj, ll, np.einsum("nai,naj->nij", jac, jac))
+    np.add.at(jtg, ll, np.einsum("nai,naj->nij", jac, g))
+    gtg = np.einsum("nai,naj->ij", g, g)
+    jtj_full = np.zeros((6 * laser_count, 6 * laser_count))
+    for l in range(laser_count):
+        jtj_full[6 * l:6 * l + 6, 6 * l:6 * l + 6] = jtj[l]
+    jtg = jtg.reshape(6 * laser_count, 7)
+
+    def aligned_mean_square(columns) -> float:
+        a = jtg[:, columns]
+        m = jtj_full - a @ np.linalg.solve(gtg[np.ix_(columns, columns)], a.T)
+        return max(float(np.sum(covariance * m)) / n, 0.0)
+
+    rigid = aligned_mean_square(list(range(6)))
+    free = aligned_mean_square(list(range(7)))
+    # σ of the scale: the least-squares scale of J·δp against the cloud, after the rigid part
+    a = jtg[:, 6] - jtg[:, :6] @ np.linalg.solve(gtg[:6, :6], gtg[:6, 6])
+    gs = gtg[6, 6] - gtg[6, :6] @ np.linalg.solve(gtg[:6, :6], gtg[:6, 6])
+    scale_var = float(a @ covariance @ a) / gs ** 2
+    return {"rms_m": float(np.sqrt(rigid)), "rms_scale_free_m": float(np.sqrt(free)),
+            "scale_rms_m": float(np.sqrt(max(rigid - free, 0.0))),
+            "scale_sigma_ppm": float(np.sqrt(max(scale_var, 0.0)) * 1e6), "n_points": int(n)}
