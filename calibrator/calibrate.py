@@ -3,9 +3,23 @@
 import pathlib
 import sys
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+ROOT = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(ROOT))
 
-from beamcal.cli import main  # noqa: E402
+
+def _run() -> int:
+    from beamcal.cli import main
+    try:
+        return main()
+    except ModuleNotFoundError as error:
+        if (error.name or "").startswith("beamcal"):
+            raise
+        # numpy, scipy, yaml, … are installed into the project's venv by `make setup`
+        venv = ROOT.parent / ".venv" / "bin" / "python"
+        print(f"calibrate.py: error: Python module {error.name!r} is missing for {sys.executable}; "
+              f"run 'make setup' and use {venv}", file=sys.stderr)
+        return 2
+
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(_run())

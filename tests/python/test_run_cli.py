@@ -16,7 +16,7 @@ from beamcal import calfiles, pcap, table_io  # noqa: E402
 CALIBRATE = [sys.executable, str(ROOT / "calibrator" / "calibrate.py")]
 SUMMARY_KEYS = ("misclosure_rmse_before_m", "misclosure_rmse_after_m", "variance_factor", "range_residual_rmse_m",
                 "encoder_residual_rmse_deg", "n_points", "n_planes", "n_scans", "redundancy", "iterations",
-                "converged", "max_abs_correlation")
+                "converged", "max_abs_correlation", "predicted_point_error")
 
 
 def _run(*args, timeout=120):
@@ -174,3 +174,13 @@ def test_bench_delegates_to_the_tool():
     r = _run("bench", "--", "--help", timeout=60)
     assert r.returncode == 0, r.stderr
     assert "--points" in r.stdout
+
+
+def test_missing_dependency_names_the_module_and_the_set_up():
+    # as if calibrate.py were started with a Python that lacks the venv's packages
+    code = ("import runpy, sys; sys.modules['numpy'] = None; sys.argv = ['calibrate.py', '--help']; "
+            f"runpy.run_path({CALIBRATE[1]!r}, run_name='__main__')")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert "'numpy' is missing" in done.stderr and "make setup" in done.stderr
+    assert "Traceback" not in done.stderr
