@@ -22,9 +22,10 @@ build-sanitize: setup
 	@cmake -S . -B build-sanitize $(CMAKE_COMMON) -DCMAKE_C_COMPILER=clang -DCMAKE_BUILD_TYPE=Debug -DBEAMCAL_SANITIZE=address,undefined >/dev/null
 	@cmake --build build-sanitize -j $(JOBS)
 
-# gcc with -Werror, so both compilers stay warning-free.
+# gcc with -Werror, so both compilers stay warning-free; portable (no -march=native), so its ctest
+# runs the kernel's generic paths (no AVX-512 lookup or compaction) against the same golden vectors.
 build-gcc: setup
-	@cmake -S . -B build-gcc $(CMAKE_COMMON) -DCMAKE_C_COMPILER=gcc -DCMAKE_BUILD_TYPE=RelWithDebInfo >/dev/null
+	@cmake -S . -B build-gcc $(CMAKE_COMMON) -DCMAKE_C_COMPILER=gcc -DCMAKE_BUILD_TYPE=RelWithDebInfo -DBEAMCAL_NATIVE=OFF >/dev/null
 	@cmake --build build-gcc -j $(JOBS)
 
 build: build-release
@@ -40,8 +41,10 @@ test-c: build-release build-sanitize build-gcc
 	ctest --test-dir build-gcc --output-on-failure -j $(JOBS)
 
 # one BLAS thread: the adjustment's dense algebra is small, and threads only fight on 2 cores
-test-python: build-release build-sanitize
+test-python: build-release build-sanitize build-gcc
 	OPENBLAS_NUM_THREADS=1 BEAMCAL_BUILD=$(CURDIR)/build $(PY) -m pytest -q tests/python
+	@echo "firmware against the float64 reference again with the portable gcc build (generic kernel paths):"
+	OPENBLAS_NUM_THREADS=1 BEAMCAL_BUILD=$(CURDIR)/build-gcc $(PY) -m pytest -q tests/python/test_firmware_vs_reference.py
 	@echo "daemon, replay and CAN tests again against the ASan+UBSan binaries:"
 	OPENBLAS_NUM_THREADS=1 BEAMCAL_BUILD=$(CURDIR)/build-sanitize $(PY) -m pytest -q \
 		tests/python/test_daemon.py tests/python/test_daemon_can.py tests/python/test_replay.py \
