@@ -7,7 +7,6 @@
 #include <getopt.h>
 #include <math.h>
 #include <netinet/in.h>
-#include <netinet/udp.h>
 #include <pthread.h>
 #include <sched.h>
 #include <signal.h>
@@ -25,13 +24,8 @@
 #include "beamcal/bc_stream.h"
 #include "beamcal/bc_table.h"
 #include "bench.h"
+#include "udp_offload.h"
 
-#ifndef UDP_SEGMENT
-#define UDP_SEGMENT 103
-#endif
-#ifndef UDP_GRO
-#define UDP_GRO 104
-#endif
 
 #define TEMPLATES 16u
 #define GPS_STEP_US 288u            /* synthetic sensor clock: one packet per 288 us */
