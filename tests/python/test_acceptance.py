@@ -1,0 +1,49 @@
+"""Issue 4's acceptance on the default simulated campaign, end to end through the real commands
+(calibrate.py simulate with its defaults, then calibrate.py run with its defaults), for seed 1.
+tools/accuracy_study.py --check runs the same criteria over seeds 1–4 (or more)."""
+import json
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+CALIBRATE = [sys.executable, str(ROOT / "calibrator" / "calibrate.py")]
+sys.path.insert(0, str(ROOT / "tools"))
+
+from accuracy_study import acceptance  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def summary(tmp_path_factory):
+    out = tmp_path_factory.mktemp("acceptance")
+    site = out / "site"
+    done = subprocess.run(CALIBRATE + ["simulate", "--out", str(site), "--seed", "1", "--quiet"],
+                          capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr
+    done = subprocess.run(CALIBRATE + ["run", str(site / "manifest.yaml"), "--factory", str(site / "factory.xml"),
+                                       "--labels", str(site / "labels"), "--out", str(out / "calibrated.bcal"),
+                                       "--report", str(out / "report")],
+                          capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return json.loads((out / "report" / "summary.json").read_text())
+
+
+def test_default_campaign_meets_the_acceptance(summary):
+    truth = summary["truth"]
+    row = {"point_error_m": truth["point_error_rms_calibrated_m"], "improvement": truth["point_error_improvement"],
+           "variance_factor": summary["variance_factor"],
+           "laser_parameters_within_3sigma": truth["laser_parameters_within_3sigma"],
+           "misclosure_rmse_after_m": summary["misclosure_rmse_after_m"],
+           "misclosure_rmse_true_table_m": truth["misclosure_rmse_true_table_m"]}
+    verdict = acceptance([row])
+    assert all(verdict.values()), (verdict, row)
+
+
+def test_the_covariance_predicts_the_point_error(summary):
+    predicted = summary["predicted_point_error"]
+    actual = summary["truth"]["point_error_rms_calibrated_m"]
+    assert 0.5 < actual / predicted["rms_m"] < 2.0, (actual, predicted)
+    # the scale datum's share matches the simulated survey: 0.3 mm over ≈ 23.5 m ≈ 13 ppm
+    assert 8.0 < predicted["scale_sigma_ppm"] < 20.0
