@@ -257,12 +257,15 @@ def test_default_65_degree_rejection_on_the_site_is_refused_clearly(site):
 def test_gauss_helmert_is_scale_invariant_but_plain_weighted_lsq_is_not(site):
     """The issue's prototype finding: weighted LSQ on the conditions without the observation
     corrections changes its answer when the a-priori σ are scaled jointly (against a fixed
-    baseline σ); the Gauss-Helmert iteration does not."""
+    baseline σ); the Gauss-Helmert iteration does not. The baseline is held at a 1 mm σ: the
+    plain method's drift shrinks with the baseline's σ, the Gauss-Helmert answer does not move."""
     p0 = _rough_poses(site)
+    obs = dataclasses.replace(site.observations, baselines=[dataclasses.replace(b, sigma_m=0.001)
+                                                            for b in site.observations.baselines])
     means = {}
     for gh in (True, False):
         for k in (1.0, 10.0):
-            r = adj.adjust(site.observations, site.factory_table, p0, None,
+            r = adj.adjust(obs, site.factory_table, p0, None,
                            _opts(observation_corrections=gh, range_sigma_m=0.015 * k,
                                  encoder_sigma_rad=math.radians(0.026) * k))
             means[gh, k] = r.table.dist_scale.mean()
