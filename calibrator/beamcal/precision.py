@@ -42,7 +42,8 @@ def predicted_point_error(table: CalibrationTable, covariance: np.ndarray, range
     (laser-major: the first block of AdjustmentResult.covariance). Returns the RMS after a rigid
     alignment (``rms_m``, comparable with evaluation.point_error's rms_m), after a similarity
     (``rms_scale_free_m``), the scale datum's share (``scale_rms_m``) and the σ of the scale
-    [ppm] (``scale_sigma_ppm``)."""
+    [ppm] (``scale_sigma_ppm``), and both RMS per range of the grid (``by_range``; the alignment
+    is still the one fitted on the whole cloud)."""
     laser_count = table.laser_count
     covariance = np.asarray(covariance, dtype=np.float64)
     if covariance.shape != (6 * laser_count, 6 * laser_count):
@@ -51,11 +52,13 @@ def predicted_point_error(table: CalibrationTable, covariance: np.ndarray, range
         raise ValueError("covariance has non-finite entries")
     base = table.as_eq1()
     lasers = np.flatnonzero(~base.disabled)
+    ranges_m = np.asarray(ranges_m, dtype=np.float64)
     enc = np.radians(np.arange(0.0, 360.0, azimuth_step_deg))
-    ll, ee, rr = (a.ravel() for a in np.meshgrid(lasers, enc, np.asarray(ranges_m, float), indexing="ij"))
+    ll, ee, rr = (a.ravel() for a in np.meshgrid(lasers, enc, ranges_m, indexing="ij"))
+    bins = np.searchsorted(ranges_m, rr)       # one bin per range of the grid
     points = table_points(base, ll, rr, ee)
-    points = points - points.mean(axis=0)        # G is better conditioned about the centroid
-    jac = point_jacobian(base, ll, rr, ee)       # (N, 3, 6)
+    points = points - points.mean(axis=0)      # G is better conditioned about the centroid
+    jac = point_jacobian(base, ll, rr, ee)     # (N, 3, 6)
     n = len(ll)
     # G per point: translations, rotations (δr = ω × p) and scale (δr = k·p): (N, 3, 7)
     x, y, z = points.T
@@ -63,27 +66,39 @@ def predicted_point_error(table: CalibrationTable, covariance: np.ndarray, range
     g = np.stack([np.stack([one, zero, zero, zero, z, -y, x], -1),
                   np.stack([zero, one, zero, -z, zero, x, y], -1),
                   np.stack([zero, zero, one, y, -x, zero, z], -1)], axis=1)
-    jtj = np.zeros((laser_count, 6, 6))
-    jtg = np.zeros((laser_count, 6, 7))
-    np.add.at(jtj, ll, np.einsum("nai,naj->nij", jac, jac))
-    np.add.at(jtg, ll, np.einsum("nai,naj->nij", jac, g))
-    gtg = np.einsum("nai,naj->ij", g, g)
-    jtj_full = np.zeros((6 * laser_count, 6 * laser_count))
-    for l in range(laser_count):
-        jtj_full[6 * l:6 * l + 6, 6 * l:6 * l + 6] = jtj[l]
-    jtg = jtg.reshape(6 * laser_count, 7)
+    nb, nl = len(ranges_m), laser_count
+    jtj = np.zeros((nb, nl, 6, 6))
+    jtg = np.zeros((nb, nl, 6, 7))
+    gtg = np.zeros((nb, 7, 7))
+    np.add.at(jtj, (bins, ll), np.einsum("nai,naj->nij", jac, jac))
+    np.add.at(jtg, (bins, ll), np.einsum("nai,naj->nij", jac, g))
+    np.add.at(gtg, bins, np.einsum("nai,naj->nij", g, g))
+    count = np.bincount(bins, minlength=nb)
+    jtg = jtg.reshape(nb, 6 * nl, 7)
+    # tr(C·JᵀJ) per bin without forming the block-diagonal JᵀJ
+    c_blocks = covariance.reshape(nl, 6, nl, 6)[np.arange(nl), :, np.arange(nl), :]   # (L, 6, 6)
+    tr_jtj = np.einsum("blij,lji->b", jtj, c_blocks)
+    jtg_all, gtg_all = jtg.sum(axis=0), gtg.sum(axis=0)
 
-    def aligned_mean_square(columns) -> float:
-        a = jtg[:, columns]
-        m = jtj_full - a @ np.linalg.solve(gtg[np.ix_(columns, columns)], a.T)
-        return max(float(np.sum(covariance * m)) / n, 0.0)
+    def aligned_sums(columns) -> np.ndarray:
+        """Σ over each bin of E|P⊥·J·δp|² with the alignment fitted on the whole cloud."""
+        k = np.linalg.solve(gtg_all[np.ix_(columns, columns)], jtg_all[:, columns].T)   # (c, 6L)
+        ck = covariance @ k.T                                                        # (6L, c)
+        cross = np.einsum("bpc,pc->b", jtg[:, :, columns], ck)                       # tr(C·JᵀG·K)
+        quad = np.einsum("bcd,dc->b", gtg[np.ix_(range(nb), columns, columns)], k @ ck)   # tr(C·KᵀGᵀG·K)
+        return np.maximum(tr_jtj - 2.0 * cross + quad, 0.0)
 
-    rigid = aligned_mean_square(list(range(6)))
-    free = aligned_mean_square(list(range(7)))
+    rigid_b = aligned_sums(list(range(6)))
+    free_b = aligned_sums(list(range(7)))
+    rigid, free = float(rigid_b.sum()) / n, float(free_b.sum()) / n
+    by_range = [{"range_m": float(r), "rms_m": float(np.sqrt(rigid_b[b] / count[b])),
+                 "rms_scale_free_m": float(np.sqrt(free_b[b] / count[b]))}
+                for b, r in enumerate(ranges_m) if count[b]]
     # σ of the scale: the least-squares scale of J·δp against the cloud, after the rigid part
-    a = jtg[:, 6] - jtg[:, :6] @ np.linalg.solve(gtg[:6, :6], gtg[:6, 6])
-    gs = gtg[6, 6] - gtg[6, :6] @ np.linalg.solve(gtg[:6, :6], gtg[:6, 6])
+    a = jtg_all[:, 6] - jtg_all[:, :6] @ np.linalg.solve(gtg_all[:6, :6], gtg_all[:6, 6])
+    gs = gtg_all[6, 6] - gtg_all[6, :6] @ np.linalg.solve(gtg_all[:6, :6], gtg_all[:6, 6])
     scale_var = float(a @ covariance @ a) / gs ** 2
     return {"rms_m": float(np.sqrt(rigid)), "rms_scale_free_m": float(np.sqrt(free)),
             "scale_rms_m": float(np.sqrt(max(rigid - free, 0.0))),
-            "scale_sigma_ppm": float(np.sqrt(max(scale_var, 0.0)) * 1e6), "n_points": int(n)}
+            "scale_sigma_ppm": float(np.sqrt(max(scale_var, 0.0)) * 1e6), "n_points": int(n),
+            "by_range": by_range}

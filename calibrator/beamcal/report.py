@@ -314,6 +314,33 @@ def _mean_vs_delta(path, delta_deg, mean_abs_m):
     return _save(fig, path)
 
 
+def _precision_figure(path, precision: dict, observed_range_m=None):
+    """Predicted point error versus range (beamcal.precision), with the scale datum's share and
+    the range up to which the calibration site was observed (beyond: extrapolation)."""
+    rows = precision.get("by_range") or []
+    if not rows:
+        return None
+    r = np.array([row["range_m"] for row in rows])
+    rigid = np.array([row["rms_m"] for row in rows]) * 1e3
+    free = np.array([row["rms_scale_free_m"] for row in rows]) * 1e3
+    fig = Figure(figsize=(8, 4.5), layout="constrained")
+    ax = fig.add_subplot(1, 1, 1)
+    ax.plot(r, rigid, "o-", color="tab:blue", label="predicted point error RMS (rigid alignment)")
+    ax.plot(r, free, "s--", color="tab:green", label="without the scale datum (similarity alignment)")
+    ax.fill_between(r, free, rigid, color="tab:orange", alpha=0.25, label="scale datum's share")
+    ax.set_xlabel("range [m]")
+    ax.set_ylabel("RMS 3-D point error [mm]")
+    ax.set_title("Predicted point error of the calibrated table versus range (from the covariance)")
+    if observed_range_m is not None and np.isfinite(observed_range_m):
+        ax.axvline(observed_range_m, color="tab:gray", ls=":",
+                   label=f"99 % of the adjusted points are closer than {observed_range_m:.0f} m")
+    ax.set_xlim(0, r.max() * 1.02)
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
+    return _save(fig, path)
+
+
 def _corrections_figure(path, initial_table, table, sigmas_by_param, truth_parameters=None):
     fig = Figure(figsize=(11, 8), layout="constrained")
     fig.suptitle("Laser parameter corrections (adjusted − factory) with ±1σ (a posteriori)"
@@ -515,6 +542,12 @@ def write_report(out_dir, observations: Observations, result: AdjustmentResult,
         figures["pairs"] = _pair_correlation_figure(out / "correlation_pairs.png", delta_deg, curves)
     figures["corrections"] = _corrections_figure(out / "corrections.png", initial_table, result.table, sigmas,
                                                  truth_parameters)
+    used_ranges = np.asarray(observations.range_m)[np.asarray(result.used, dtype=bool)]
+    observed = float(np.percentile(used_ranges, 99)) if len(used_ranges) else None
+    precision_png = _precision_figure(out / "predicted_point_error.png", summary.get("predicted_point_error") or {},
+                                      observed)
+    if precision_png:
+        figures["precision"] = precision_png
     summary["figures"] = figures
     (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2, allow_nan=False) + "\n")
     (out / "index.html").write_text(_html(summary, arrays["table5"], result, observations))
@@ -722,6 +755,17 @@ Created {e(s['created_utc'])}.</p>"""]
     parts.append(_table(["unknown", "max correction", "min correction", "mean correction", "mean σ",
                          "estimated", "units", "paper: max / min / mean / σ"], rows))
     parts.append(_img(s["figures"]["corrections"], "Per-laser corrections with ±1σ"))
+    pp = s.get("predicted_point_error") or {}
+    if "precision" in s["figures"]:
+        parts.append("<h2>Predicted accuracy of the corrected points</h2><p>The covariance of the laser "
+                     "parameters propagated to the points the calibrated table gives (all lasers, all "
+                     "azimuths), after one rigid alignment: what the adjustment expects its point error to "
+                     "be, without any truth. The gap between the two curves is the scale datum (the "
+                     f"measured baseline): scale σ {_f(pp.get('scale_sigma_ppm', math.nan), 1)} ppm.</p>")
+        parts.append(_table(["range [m]", "predicted RMS [mm]", "without the scale datum [mm]"],
+                            [[_f(row["range_m"], 1), _f(row["rms_m"] * 1e3, 2), _f(row["rms_scale_free_m"] * 1e3, 2)]
+                             for row in pp.get("by_range", [])]))
+        parts.append(_img(s["figures"]["precision"], "Predicted point error versus range"))
     if result.log:
         parts.append("<h2>Adjustment log</h2><pre>" + e("\n".join(str(x) for x in result.log)) + "</pre>")
     parts.append("<h2>Scans</h2>")

@@ -115,3 +115,16 @@ def test_prediction_tracks_the_actual_error_of_an_adjustment():
     pred = precision.predicted_point_error(r.table, r.covariance[:48, :48])["rms_m"]
     # one realisation of a many-parameter error: within a factor of two of its expectation
     assert 0.5 < actual / pred < 2.0, (actual, pred)
+
+
+def test_by_range_adds_up_and_grows_with_range(table):
+    rng = np.random.default_rng(3)
+    pred = precision.predicted_point_error(table, _random_covariance(rng, SIGMA), azimuth_step_deg=10.0)
+    rows = pred["by_range"]
+    assert [r["range_m"] for r in rows] == list(ev.DEFAULT_RANGES_M)
+    # equal numbers of points per range: the mean of the squares is the total
+    assert np.mean([r["rms_m"] ** 2 for r in rows]) == pytest.approx(pred["rms_m"] ** 2, rel=1e-9)
+    assert np.mean([r["rms_scale_free_m"] ** 2 for r in rows]) == pytest.approx(pred["rms_scale_free_m"] ** 2,
+                                                                               rel=1e-9)
+    # angular and scale terms dominate far away
+    assert rows[-1]["rms_m"] > 5 * rows[0]["rms_m"]

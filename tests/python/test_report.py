@@ -45,8 +45,10 @@ def test_files_exist_and_html_references_every_figure(written):
         assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
         assert f'src="{name}"' in html
     for heading in ("Table 2", "Table 3", "Fig. 4", "Table 4", "Fig. 5", "Fig. 6", "Fig. 7", "Fig. 8", "Table 5",
-                    "Table 6", "Versus truth"):
+                    "Table 6", "Versus truth", "Predicted accuracy"):
         assert heading in html
+    assert "precision" in summary["figures"]
+    assert summary["predicted_point_error"]["rms_m"] > 0
 
 
 def test_summary_json_has_the_contract_keys(written):
