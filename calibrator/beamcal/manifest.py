@@ -275,20 +275,26 @@ def _join_labels(info, found, decoded, plane, keys) -> np.ndarray:
 
 
 def load_job(manifest: Manifest, labels_dir=None, *, min_planar_points: int = MIN_PLANAR_POINTS,
-             keep_unlabelled: bool = False,
+             keep_unlabelled: bool = False, without_labels: bool = False,
              progress: Optional[Callable[[str], None]] = None) -> Job:
-    """Read every scan into one Observations (plane labels renumbered 0..P-1)."""
+    """Read every scan into one Observations (plane labels renumbered 0..P-1).
+
+    without_labels: read no labels at all; every return is kept with plane −1 (for
+    beamcal.segmentation, which labels them)."""
     say = progress or (lambda message: None)
-    labels_dir = pathlib.Path(labels_dir) if labels_dir else manifest.labels_dir
-    if labels_dir is None:
-        raise ManifestError("no plane labels: pass --labels DIR (automatic plane extraction is not "
-                            "implemented yet)")
-    if not labels_dir.is_dir():
+    labels_dir = None if without_labels else (pathlib.Path(labels_dir) if labels_dir else manifest.labels_dir)
+    if labels_dir is None and not without_labels:
+        raise ManifestError("no plane labels: pass --labels DIR, or leave the labels out for "
+                            "automatic plane extraction (calibrate.py run does that)")
+    if labels_dir is not None and not labels_dir.is_dir():
         raise ManifestError(f"labels directory {labels_dir} does not exist")
+    if without_labels:
+        keep_unlabelled, min_planar_points = True, 0
     parts, loads = [], []
     for j, info in enumerate(manifest.scans):
         decoded = read_scan(info)
-        plane = read_labels(info, labels_dir, decoded)
+        plane = (np.full(len(decoded), -1, np.int64) if without_labels
+                 else read_labels(info, labels_dir, decoded))
         labelled = plane >= 0
         planes_seen = np.unique(plane[labelled])
         load = ScanLoad(info.name, decoded.packet_count, int(np.count_nonzero(decoded.valid_packets)),
@@ -297,7 +303,8 @@ def load_job(manifest: Manifest, labels_dir=None, *, min_planar_points: int = MI
         loads.append(load)
         rejected = f", rejected {load.rejected}" if load.rejected else ""
         say(f"  scan {j + 1}/{len(manifest.scans)} {info.name}: {load.valid_packets}/{load.packets} "
-            f"packets{rejected}, {load.returns} returns, {load.labelled} on {load.planes} planes")
+            f"packets{rejected}, {load.returns} returns"
+            + ("" if without_labels else f", {load.labelled} on {load.planes} planes"))
         if load.labelled < min_planar_points:
             raise ManifestError(f"scan {info.name}: only {load.labelled} points on labelled planes "
                                 f"(at least {min_planar_points} needed)")

@@ -31,7 +31,12 @@ def configure(parser) -> None:
     parser.add_argument("--out", required=True, metavar="TABLE.bcal",
                         help="calibrated table; .yaml and .xml exports are written next to it")
     parser.add_argument("--report", metavar="DIR", help="report directory (default: TABLE_report/)")
-    parser.add_argument("--labels", metavar="DIR", help="per-point plane labels (the simulator's labels/)")
+    parser.add_argument("--labels", metavar="DIR",
+                        help="per-point plane labels (the simulator's labels/); without it (and without "
+                             "'labels:' in the manifest) the planes are extracted automatically, which "
+                             "needs approximate station coordinates in the manifest")
+    parser.add_argument("--extract-planes", action="store_true",
+                        help="extract the planes automatically even if the manifest names a labels directory")
     parser.add_argument("--datum", choices=("minimal", "paper"), default="minimal",
                         help="minimal (default): scan 1 pose, one laser's β and V, scale from a "
                              "measured baseline; paper: as Glennie & Lichti fixed it")
@@ -132,14 +137,23 @@ def run(args) -> int:
     kwargs = {}
     if args.min_planar_points is not None:
         kwargs["min_planar_points"] = args.min_planar_points
+    extract = not args.labels and (args.extract_planes or job_manifest.labels_dir is None)
+    if args.labels and args.extract_planes:
+        raise UserError("give either --labels DIR or --extract-planes, not both")
     try:
-        job = manifest_io.load_job(job_manifest, args.labels, progress=progress.line, **kwargs)
+        job = manifest_io.load_job(job_manifest, args.labels, progress=progress.line,
+                                   without_labels=extract, **({} if extract else kwargs))
     except manifest_io.ManifestError as error:
         raise UserError(str(error)) from None
     obs = job.observations
     if int(obs.laser.max()) >= factory.laser_count:
         raise UserError(f"laser {int(obs.laser.max())} in the scans but the factory table has "
                         f"{factory.laser_count} lasers")
+    extraction = None
+    if extract:
+        extraction = _extract_planes(job, job_manifest, factory, progress,
+                                     kwargs.get("min_planar_points", manifest_io.MIN_PLANAR_POINTS))
+        obs = job.observations
     progress.line(f"  {len(obs)} labelled points on {len(job.plane_ids)} planes in {len(obs.scans)} scans")
 
     progress.stage(2, total, "initial poses and planes")
@@ -208,6 +222,8 @@ def run(args) -> int:
             "registration_rms_m": [float(x) for x in rms],
             "plane_ids": [int(x) for x in job.plane_ids],
             "dropped_planes": [{"plane": k, "reason": r} for k, r in dropped],
+            "plane_source": "automatic extraction" if extraction else "labels",
+            "plane_extraction": extraction,
             "warnings": warnings}
 
     if not result.converged:
@@ -241,6 +257,38 @@ def run(args) -> int:
                   f"{summary['misclosure_rmse_after_m']:.4f} m; variance factor {summary['variance_factor']:.4f}")
     progress.line(f"  {report_dir / 'index.html'}, {report_dir / 'summary.json'}")
     return 0
+
+
+def _extract_planes(job, job_manifest, factory, progress, min_planar_points):
+    """Label the job's returns with beamcal.segmentation (no labels given); keeps the labelled
+    returns only, like load_job with labels. Returns the extraction counts (for the report)."""
+    from .. import manifest as manifest_io, segmentation
+    progress.line("  automatic plane extraction (no labels given)")
+    start = time.monotonic()
+    obs = job.observations
+    try:
+        found = segmentation.extract_planes(obs, factory, manifest_io.prior_poses(job_manifest),
+                                            manifest=job_manifest, progress=progress.line)
+    except segmentation.ExtractionError as error:
+        raise UserError(f"automatic plane extraction: {error}") from None
+    seconds = time.monotonic() - start
+    progress.line(f"  extraction: {found.summary()} in {seconds:.1f} s")
+    labels = found.labels
+    for j, load in enumerate(job.loads):
+        mine = labels[obs.scan == j]
+        load.labelled = int(np.count_nonzero(mine >= 0))
+        load.planes = int(len(np.unique(mine[mine >= 0])))
+        if load.labelled < min_planar_points:
+            raise UserError(f"scan {load.name}: automatic plane extraction found only {load.labelled} points "
+                            f"on planes shared with other scans (at least {min_planar_points} needed); "
+                            "check its station and azimuth in the manifest, or pass --labels DIR")
+    obs.plane = labels
+    job.observations = obs.subset(labels >= 0)
+    job.plane_ids = np.arange(len(found.planes))
+    job.extracted = True
+    counts = dict(found.counts)
+    counts["seconds"] = round(seconds, 2)
+    return counts
 
 
 def _drop_weak_planes(adjustment, obs, plane_ids, planes, table, poses, max_incidence_deg, min_points):
@@ -357,6 +405,9 @@ def _versus_truth(job_manifest, job, factory, result, progress):
             out["laser_parameters_within_3sigma"] = check["laser_within"]
             out["_truth_parameters"] = check["truth_parameters"]
             out["pose_parameters_within_3sigma"] = check["pose_within"]
+            if planes is None and getattr(job, "extracted", False):
+                from .. import adjustment
+                planes = np.asarray(adjustment.initial_planes_from_points(job.observations, true_table, poses))
             if planes is not None:
                 out["misclosure_rmse_true_table_m"] = evaluation.misclosure_floor(
                     job.observations, true_table, poses, planes, mask=np.asarray(result.used, bool))
@@ -383,6 +434,8 @@ def _truth_poses_planes(path, job):
     from ..geometry import POSE_NAMES
     poses = np.array([[p[k] for k in POSE_NAMES] if isinstance(p, dict) else p for p in poses], dtype=np.float64)
     planes = data.get("planes")
+    if getattr(job, "extracted", False):
+        return poses, None      # extracted planes have no truth ids; the caller fits them
     if isinstance(planes, list) and planes:
         if isinstance(planes[0], dict):
             by_id = {int(p.get("id", k)): p for k, p in enumerate(planes)}

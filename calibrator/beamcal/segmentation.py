@@ -1,0 +1,547 @@
+"""Automatic plane extraction: per-point plane labels for a calibration job without labels.
+
+1. Per scan, in the scanner frame with the starting (factory) table: the returns are binned into
+   angular cells (θ = ε − β by the laser's vertical angle δ); every cell with enough points gets a
+   PCA plane, and neighbouring planar cells with similar normals that lie on each other's plane
+   are joined (connected components). Each component's plane is refitted and every return of it
+   and of the neighbouring non-planar cells (edges) is assigned to the nearest segment plane
+   within a distance threshold. Small, rough or line-like segments are dropped.
+2. Across scans: the segment planes are moved into the site frame with the manifest's prior poses
+   and joined into global planes when they are coplanar within the prior poses' uncertainty and
+   their points touch (coplanar but separate patches, e.g. the ceilings of two recesses, stay
+   apart). A global plane needs points in at least two scans; others are dropped and counted.
+3. Refinement (twice): beamcal.manifest.register_scans on the provisional labels gives better
+   poses; the segments are clustered again with tight thresholds, segments off their global plane
+   (window glass behind a facade) are split off, and every return keeps its label only within a
+   few factory-table RMS of its global plane.
+
+The thresholds assume a survey-grade setting: an HDL-64E-class scanner, a factory table good to a
+few centimetres (≈ 4 cm point-to-plane RMS, up to ≈ 0.15 m at long range), and prior poses from a
+field book (station within ≈ 0.3 m, azimuth ±1–2°, tilt ±0.2°). Everything is float64 numpy.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable, Optional
+
+import numpy as np
+
+from . import geometry, model
+from .observations import Observations
+
+
+class ExtractionError(ValueError):
+    """Planes cannot be extracted from this input; the message names the scan or station."""
+
+
+@dataclasses.dataclass
+class ExtractionOptions:
+    cell_deg: float = 1.5                # angular cell (θ and δ) for the local planes
+    min_cell_points: int = 6
+    cell_rms_m: float = 0.05             # + cell_rms_per_m · range: max RMS of a planar cell
+    cell_rms_per_m: float = 0.001
+    merge_angle_deg: float = 10.0        # neighbouring cells: normals within this …
+    merge_offset_m: float = 0.06         # … and each centroid within this (+ per m of range) of the other's plane
+    merge_offset_per_m: float = 0.0015
+    point_offset_m: float = 0.10         # a return joins a segment within this (+ per m of range)
+    point_offset_per_m: float = 0.002
+    min_segment_points: int = 40
+    min_segment_spread_m: float = 0.06   # √(middle eigenvalue): a patch, not a line
+    segment_rms_m: float = 0.06          # + segment_rms_per_m · mean range
+    segment_rms_per_m: float = 0.0015
+    prior_angle_deg: float = 5.0         # segments → global planes with the prior poses
+    prior_offset_m: float = 0.4
+    refined_angle_deg: float = 4.0       # … and with the registered poses
+    refined_offset_m: float = 0.07
+    touch_m: float = 1.0                 # segments of one plane must come this close (voxel size)
+    relabel_m: float = 0.12              # final: a return keeps its label within this of its plane
+    min_scan_points: int = 30            # points of a global plane in a scan for that scan to count
+    min_scans: int = 2
+    rounds: int = 2
+    sample_per_segment: int = 400        # points per segment for the touch test
+    subsample: int = 20000               # RANSAC: hypotheses scored on this many returns per scan
+    neighbours: int = 20                 # local PCA of a hypothesis seed
+    hypotheses: int = 200                # per RANSAC round
+    component_voxel_m: float = 0.5       # inliers connected through voxels of this size
+    max_planes_per_scan: int = 200
+    score_radius_m: float = 3.0          # hypotheses scored on the support within this of the seed
+    score_radius_per_m: float = 0.15
+    max_misses: int = 40                 # rounds without a new segment before giving up
+
+
+@dataclasses.dataclass
+class Extraction:
+    labels: np.ndarray                   # (N,) global plane index per return, −1 = none
+    planes: np.ndarray                   # (P, 4) site-frame planes at the registered poses
+    poses: np.ndarray                    # (S, 6) poses of the last registration
+    counts: dict                         # for the log and the report
+
+    def summary(self) -> str:
+        c = self.counts
+        return (f"{c['segments']} segments in {c['scans']} scans → {c['planes']} planes "
+                f"({c['dropped_single_scan']} seen by one scan only dropped), "
+                f"{c['points_labelled']} of {c['points']} returns labelled")
+
+
+def _scanner_points(table, laser, range_m, encoder_rad) -> np.ndarray:
+    if table.model == "eq1":
+        return model.eq1_points(table, laser, range_m, encoder_rad)
+    return model.factory_points(table, laser, range_m, encoder_rad)
+
+
+def _group_pca(points: np.ndarray, group: np.ndarray, groups: int, weight=None):
+    """Per group: count, centroid (G,3), eigenvalues (G,3) ascending, eigenvectors (G,3,3)."""
+    w = np.ones(len(points)) if weight is None else weight
+    count = np.bincount(group, w, minlength=groups).astype(np.float64)
+    mean = np.stack([np.bincount(group, w * points[:, a], groups) for a in range(3)], axis=1).astype(np.float64)
+    mean /= np.maximum(count, 1e-12)[:, None]
+    c = points - mean[group]
+    cov = np.empty((groups, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            cov[:, a, b] = cov[:, b, a] = np.bincount(group, w * c[:, a] * c[:, b], groups)
+    cov /= np.maximum(count, 1e-12)[:, None, None]
+    cov[count <= 0] = np.eye(3)
+    values, vectors = np.linalg.eigh(cov)
+    return count, mean, np.clip(values, 0, None), vectors
+
+
+def _oriented(normal, centroid):
+    """Normals turned towards the origin of their frame (the scanner): n·c < 0, d > 0."""
+    d = -np.einsum("ij,ij->i", normal, centroid)
+    flip = d < 0
+    normal = np.where(flip[:, None], -normal, normal)
+    return normal, np.abs(d)
+
+
+# ----------------------------------------------------------------------------- one scan
+
+@dataclasses.dataclass
+class ScanSegments:
+    segment: np.ndarray      # (n,) segment index per return of the scan, −1 = none
+    normal: np.ndarray       # (G, 3) scanner frame, towards the scanner
+    d: np.ndarray            # (G,)
+    count: np.ndarray        # (G,)
+    rms: np.ndarray          # (G,)
+
+
+def _empty_segments(n: int) -> ScanSegments:
+    return ScanSegments(np.full(n, -1, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64),
+                        np.zeros(0))
+
+
+def _components(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Connected components of points through occupied voxels (26-neighbourhood)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    v = np.floor(points / voxel_m).astype(np.int64)
+    v -= v.min(axis=0) - 1
+    dims = v.max(axis=0) + 2
+    key = (v[:, 0] * dims[1] + v[:, 1]) * dims[2] + v[:, 2]
+    keys, inverse = np.unique(key, return_inverse=True)
+    a_list, b_list = [], []
+    for dx in (0, 1):
+        for dy in (-1, 0, 1):
+            for dz in (-1, 0, 1):
+                if (dx, dy, dz) <= (0, 0, 0):
+                    continue
+                other = keys + (dx * dims[1] + dy) * dims[2] + dz
+                at = np.searchsorted(keys, other)
+                at = np.minimum(at, len(keys) - 1)
+                hit = keys[at] == other
+                a_list.append(np.flatnonzero(hit))
+                b_list.append(at[hit])
+    a, b = np.concatenate(a_list), np.concatenate(b_list)
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(len(keys), len(keys)))
+    _, label = connected_components(graph, directed=False)
+    return label[inverse]
+
+
+def _plane_lsq(points: np.ndarray):
+    mean = points.mean(axis=0)
+    _, vec = np.linalg.eigh(np.cov((points - mean).T, bias=True))
+    n = vec[:, 0]
+    d = -n @ mean
+    if d < 0:
+        n, d = -n, -d
+    return n, d
+
+
+def segment_scan(points: np.ndarray, laser=None, encoder_rad=None, table=None,
+                 options: Optional[ExtractionOptions] = None, seed: int = 0) -> ScanSegments:
+    """Planar segments of one scan (scanner-frame points of the starting table) by sequential
+    RANSAC: plane hypotheses from local PCA on a subsample, scored on the subsample, inliers taken
+    from the whole cloud and split into spatially connected components."""
+    from scipy.spatial import cKDTree
+    opt = options or ExtractionOptions()
+    n = len(points)
+    rng_m = np.linalg.norm(points, axis=1) if n else np.zeros(0)
+    finite = np.all(np.isfinite(points), axis=1) & (rng_m > 0.1) if n else np.zeros(0, bool)
+    if np.count_nonzero(finite) < opt.min_segment_points:
+        return _empty_segments(n)
+    rng = np.random.default_rng(seed)
+    idx_ok = np.flatnonzero(finite)
+    sub = idx_ok if len(idx_ok) <= opt.subsample else np.sort(rng.choice(idx_ok, opt.subsample, replace=False))
+    sp = points[sub]
+    k = min(opt.neighbours, len(sub))
+    tree = cKDTree(sp)
+    _, nb = tree.query(sp, k=k)
+    nb = nb.reshape(len(sub), k)
+    local = sp[nb]                                            # (M, k, 3)
+    mean = local.mean(axis=1)
+    c = local - mean[:, None, :]
+    cov = np.einsum("mki,mkj->mij", c, c) / k
+    val, vec = np.linalg.eigh(cov)
+    val = np.clip(val, 0, None)
+    seed_ok = (np.sqrt(val[:, 0]) < opt.cell_rms_m + opt.cell_rms_per_m * rng_m[sub]) & \
+        (val[:, 0] < 0.1 * val[:, 1])
+    h_normal, h_d = _oriented(vec[:, :, 0], mean)
+    tol_full = opt.point_offset_m + opt.point_offset_per_m * rng_m
+    tol_sub = tol_full[sub]
+    scale = len(idx_ok) / len(sub)
+    pool_sub = np.ones(len(sub), bool)
+    pool = finite.copy()
+    segment = np.full(n, -1, np.int64)
+    normals, ds, counts, rmss = [], [], [], []
+    position = np.full(n, -1, np.int64)
+    position[sub] = np.arange(len(sub))
+    misses = 0
+    for _ in range(opt.max_planes_per_scan * 3):
+        cand = np.flatnonzero(seed_ok & pool_sub)
+        if len(cand) == 0 or np.count_nonzero(pool_sub) * scale < opt.min_segment_points:
+            break
+        pick = cand if len(cand) <= opt.hypotheses else rng.choice(cand, opt.hypotheses, replace=False)
+        live = np.flatnonzero(pool_sub)
+        dist = np.abs(sp[live] @ h_normal[pick].T + h_d[pick][None, :])   # (L, H)
+        # score only the support near the seed: a far-reaching plane through scattered leftovers
+        # must not win over a compact patch
+        radius = opt.score_radius_m + opt.score_radius_per_m * rng_m[sub][pick]
+        near = (np.einsum("li,li->l", sp[live], sp[live])[:, None] - 2 * sp[live] @ sp[pick].T
+                + np.einsum("hi,hi->h", sp[pick], sp[pick])[None, :]) < radius[None, :] ** 2
+        score = np.count_nonzero((dist < tol_sub[live][:, None]) & near, axis=0)
+        best = int(np.argmax(score))
+        if score[best] * scale < opt.min_segment_points:
+            break
+        nrm, d0 = h_normal[pick[best]], h_d[pick[best]]
+        for _ in range(2):      # least squares on the subsample inliers
+            inl = live[np.abs(sp[live] @ nrm + d0) < tol_sub[live]]
+            if len(inl) < 3:
+                break
+            nrm, d0 = _plane_lsq(sp[inl])
+        cand_full = np.flatnonzero(pool)
+        inliers = cand_full[np.abs(points[cand_full] @ nrm + d0) < tol_full[cand_full]]
+        found = False
+        if len(inliers) >= opt.min_segment_points:
+            comp = _components(points[inliers], opt.component_voxel_m)
+            sizes = np.bincount(comp)
+            for cidx in np.flatnonzero(sizes >= opt.min_segment_points):
+                members = inliers[comp == cidx]
+                nn, dd = _plane_lsq(points[members])
+                res = points[members] @ nn + dd
+                keep = np.abs(res) < tol_full[members]
+                members = members[keep]
+                if len(members) < opt.min_segment_points:
+                    continue
+                nn, dd = _plane_lsq(points[members])
+                cen = points[members] - points[members].mean(axis=0)
+                ev = np.linalg.eigvalsh(np.cov(cen.T, bias=True))
+                rms = math.sqrt(max(ev[0], 0.0))
+                limit = opt.segment_rms_m + opt.segment_rms_per_m * float(np.mean(rng_m[members]))
+                if math.sqrt(max(ev[1], 0.0)) < opt.min_segment_spread_m or rms > limit:
+                    continue
+                segment[members] = len(counts)
+                normals.append(nn)
+                ds.append(dd)
+                counts.append(len(members))
+                rmss.append(rms)
+                pool[members] = False
+                found = True
+        # the hypothesis' seed neighbourhood never seeds again; taken points leave the pool
+        pool_sub &= pool[sub]
+        seed_ok[nb[pick[best]]] = False
+        seed_ok[pick[best]] = False
+        misses = 0 if found else misses + 1
+        if misses >= opt.max_misses or len(counts) >= opt.max_planes_per_scan:
+            break
+    if not counts:
+        return _empty_segments(n)
+    return ScanSegments(segment=segment, normal=np.array(normals), d=np.array(ds),
+                        count=np.array(counts, np.int64), rms=np.array(rmss))
+
+
+# ----------------------------------------------------------------------------- across scans
+
+def _site_planes(seg_normal, seg_d, seg_scan, poses):
+    """Scanner-frame segment planes n·l + d = 0 → site frame with the poses."""
+    rot = np.stack([geometry.rotation_matrix(*p[:3]) for p in poses])
+    n = np.einsum("sij,sj->si", rot[seg_scan], seg_normal)
+    d = seg_d - np.einsum("si,si->s", n, poses[seg_scan, 3:])
+    return n, d
+
+
+def _touching_pairs(site_points, seg_of_point, voxel_m):
+    """Segment pairs whose (sampled) points share a voxel or neighbouring voxels."""
+    if len(site_points) == 0:
+        return np.zeros((0, 2), np.int64)
+    v = np.floor(site_points / voxel_m).astype(np.int64)
+    v -= v.min(axis=0)
+    dims = v.max(axis=0) + 3
+    key = ((v[:, 0] + 1) * dims[1] + (v[:, 1] + 1)) * dims[2] + (v[:, 2] + 1)
+    base = np.unique(np.stack([key, seg_of_point], axis=1), axis=0)
+    offsets = np.array([(a * dims[1] + b) * dims[2] + c for a in (-1, 0, 1) for b in (-1, 0, 1)
+                        for c in (-1, 0, 1)])
+    grown_key = (base[:, 0][:, None] + offsets[None, :]).reshape(-1)
+    grown_seg = np.repeat(base[:, 1], len(offsets))
+    order = np.argsort(base[:, 0], kind="stable")
+    keys, segs = base[order, 0], base[order, 1]
+    lo = np.searchsorted(keys, grown_key, "left")
+    hi = np.searchsorted(keys, grown_key, "right")
+    many = hi - lo
+    take = many > 0
+    a = np.repeat(grown_seg[take], many[take])
+    starts = np.repeat(lo[take], many[take])
+    within = np.arange(len(starts)) - np.repeat(np.cumsum(many[take]) - many[take], many[take])
+    b = segs[starts + within]
+    pairs = np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    return np.unique(pairs, axis=0) if len(pairs) else np.zeros((0, 2), np.int64)
+
+
+def _moments(points, group, groups):
+    """Per group: count, sum (G,3), sum of outer products (G,3,3)."""
+    cnt = np.bincount(group, minlength=groups).astype(np.float64)
+    s1 = np.stack([np.bincount(group, points[:, a], groups) for a in range(3)], axis=1).astype(np.float64)
+    s2 = np.empty((groups, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            s2[:, a, b] = s2[:, b, a] = np.bincount(group, points[:, a] * points[:, b], groups)
+    return cnt, s1, s2
+
+
+def cluster_segments(normal, moments, pairs, angle_deg, offset_m):
+    """Connected components of touching segment pairs that one plane explains: the plane fitted
+    to both segments' points is within angle_deg of each segment's own plane and each segment's
+    mean lies within offset_m of it. Returns the cluster index per segment."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    G = len(normal)
+    if G == 0:
+        return np.zeros(0, np.int64)
+    cnt, s1, s2 = moments
+    own_mean = s1 / np.maximum(cnt, 1)[:, None]
+    own_cov = s2 / np.maximum(cnt, 1)[:, None, None] - np.einsum("pi,pj->pij", own_mean, own_mean)
+    own_val = np.clip(np.linalg.eigvalsh(own_cov), 0, None)
+    own_rms = np.sqrt(own_val[:, 0])
+    # normal uncertainty of a narrow or small segment [deg]
+    sigma_deg = np.degrees(own_rms / np.maximum(np.sqrt(own_val[:, 1] * np.maximum(cnt, 1)), 1e-9))
+    angle_limit = np.minimum(angle_deg + 3 * sigma_deg, 20.0)
+    a, b = pairs[:, 0], pairs[:, 1]
+    cos_ab = np.einsum("ij,ij->i", normal[a], normal[b])
+    close = cos_ab > np.cos(np.radians(angle_limit[a] + angle_limit[b]))
+    a, b = a[close], b[close]
+    n = cnt[a] + cnt[b]
+    mean = (s1[a] + s1[b]) / n[:, None]
+    cov = (s2[a] + s2[b]) / n[:, None, None] - np.einsum("pi,pj->pij", mean, mean)
+    _, vec = np.linalg.eigh(cov)
+    joint = vec[:, :, 0]
+
+    def fits(x):
+        off = np.abs(np.einsum("ij,ij->i", joint, own_mean[x] - mean))
+        second = np.einsum("pi,pij,pj->p", joint, s2[x] / cnt[x][:, None, None], joint)
+        nm = np.einsum("ij,ij->i", joint, mean)
+        rms = np.sqrt(np.clip(second - 2 * nm * np.einsum("ij,ij->i", joint, own_mean[x]) + nm ** 2, 0, None))
+        angle = np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", joint, normal[x])), 0, 1)))
+        return (off < offset_m) & (rms < own_rms[x] + offset_m) & (angle < angle_limit[x])
+    ok = fits(a) & fits(b)
+    graph = coo_matrix((np.ones(int(np.count_nonzero(ok))), (a[ok], b[ok])), shape=(G, G))
+    _, label = connected_components(graph, directed=False)
+    return label.astype(np.int64)
+
+
+def _check_stations(manifest_like, scans):
+    """Automatic extraction places the scans with the manifest's station coordinates."""
+    stations = getattr(manifest_like, "stations", None) or {}
+    missing = [s for s in scans if s.station not in stations]
+    if missing:
+        s = missing[0]
+        more = f" (and {len(missing) - 1} more scans)" if len(missing) > 1 else ""
+        raise ExtractionError(
+            f"scan {s.name}: station {s.station!r} has no approximate position in the manifest{more}; "
+            "automatic plane extraction needs approximate station coordinates (stations: NAME: "
+            "{x_m, y_m, z_m}, within ≈ 0.5 m) — add them or pass --labels DIR")
+
+
+def extract_planes(observations: Observations, table: model.CalibrationTable, prior: np.ndarray,
+                   options: Optional[ExtractionOptions] = None, manifest=None,
+                   progress: Optional[Callable[[str], None]] = None) -> Extraction:
+    """Per-return plane labels (−1 = none) for every return of ``observations``.
+
+    ``prior``: (S, 6) approximate poses (beamcal.manifest.prior_poses). If ``manifest`` is given,
+    every scan's station must have approximate coordinates there (ExtractionError otherwise)."""
+    from . import manifest as manifest_io
+    say = progress or (lambda message: None)
+    opt = options or ExtractionOptions()
+    scans = observations.scans
+    S = len(scans)
+    if manifest is not None:
+        _check_stations(manifest, scans)
+    prior = np.asarray(prior, dtype=np.float64)
+    if prior.shape != (S, 6) or not np.all(np.isfinite(prior)):
+        raise ExtractionError(f"prior poses: expected finite ({S}, 6), got shape {prior.shape}")
+    N = len(observations)
+    laser = np.asarray(observations.laser, np.int64)
+    if N and (laser.min() < 0 or laser.max() >= table.laser_count):
+        raise ExtractionError(f"laser {int(laser.max())} in the scans but the table has {table.laser_count} lasers")
+    with np.errstate(invalid="ignore", over="ignore"):
+        local = _scanner_points(table, laser, observations.range_m, observations.encoder_rad)
+    scan_of = np.asarray(observations.scan, np.int64)
+
+    # 1. segments per scan
+    seg_global = np.full(N, -1, np.int64)
+    normals, ds, counts, seg_scan, per_scan, skipped = [], [], [], [], [], []
+    offset = 0
+    order = np.argsort(scan_of, kind="stable")
+    bounds = np.searchsorted(scan_of[order], np.arange(S + 1))
+    for j in range(S):
+        idx = order[bounds[j]:bounds[j + 1]]
+        segs = segment_scan(local[idx], options=opt, seed=j)
+        G = len(segs.count)
+        per_scan.append(G)
+        if G == 0:
+            skipped.append(scans[j].name)
+            say(f"  scan {j + 1}/{S} {scans[j].name}: no planar segments in {len(idx)} returns (skipped)")
+            continue
+        seg_global[idx] = np.where(segs.segment >= 0, segs.segment + offset, -1)
+        normals.append(segs.normal)
+        ds.append(segs.d)
+        counts.append(segs.count)
+        seg_scan.append(np.full(G, j, np.int64))
+        offset += G
+        say(f"  scan {j + 1}/{S} {scans[j].name}: {G} planar segments, "
+            f"{int(np.count_nonzero(segs.segment >= 0))} of {len(idx)} returns")
+    counts_out = {"scans": S, "points": int(N), "segments": int(offset),
+                  "segments_per_scan": {scans[j].name: int(per_scan[j]) for j in range(S)},
+                  "scans_without_segments": skipped}
+    if offset == 0:
+        raise ExtractionError("no planar segments in any scan: nothing to calibrate on")
+    seg_normal = np.concatenate(normals)
+    seg_d = np.concatenate(ds)
+    seg_scan = np.concatenate(seg_scan)
+
+    # a fixed sample of every segment's points for the touch test
+    rng = np.random.default_rng(0)
+    labelled_idx = np.flatnonzero(seg_global >= 0)
+    shuffled = labelled_idx[rng.permutation(len(labelled_idx))]
+    s_of = seg_global[shuffled]
+    first = np.argsort(s_of, kind="stable")
+    s_sorted = s_of[first]
+    rank = np.arange(len(s_sorted)) - np.searchsorted(s_sorted, s_sorted)
+    sample = shuffled[first][rank < opt.sample_per_segment]
+
+    poses = prior.copy()
+    labels = np.full(N, -1, np.int64)
+    planes = np.zeros((0, 4))
+    dropped_single = 0
+    registration_rms = None
+    for round_ in range(opt.rounds + 1):
+        refined = round_ > 0
+        site = np.empty_like(local)
+        for j in range(S):
+            sel = scan_of == j
+            site[sel] = geometry.transform(poses[j], local[sel])
+        n_site, d_site = _site_planes(seg_normal, seg_d, seg_scan, poses)
+        pts_lab = seg_global >= 0
+        moments = _moments(site[pts_lab], seg_global[pts_lab], offset)
+        pairs = _touching_pairs(site[sample], seg_global[sample], opt.touch_m)
+        angle = opt.refined_angle_deg if refined else opt.prior_angle_deg
+        off = opt.refined_offset_m if refined else opt.prior_offset_m
+        cluster = cluster_segments(n_site, moments, pairs, angle, off)
+        point_cluster = np.where(pts_lab, cluster[np.maximum(seg_global, 0)], -1)
+        if refined:
+            point_cluster = _split_off_plane(site, point_cluster, seg_global, cluster, opt)
+        labels, planes, dropped_single, dropped_small = _finish(site, point_cluster, scan_of, S, opt)
+        say(f"  round {round_ + 1}: {len(planes)} planes over ≥ {opt.min_scans} scans, "
+            f"{dropped_single} seen by one scan only dropped, {int(np.count_nonzero(labels >= 0))} returns labelled"
+            + (f", point-to-plane RMS {registration_rms_text}" if refined else ""))
+        if round_ == opt.rounds or len(planes) == 0:
+            break
+        provisional = dataclasses.replace(observations, plane=labels)
+        try:
+            poses, registration_rms = manifest_io.register_scans(provisional, table, prior)
+        except (np.linalg.LinAlgError, ValueError) as error:
+            say(f"  registration on the extracted planes failed ({error}); keeping the prior poses")
+            break
+        registration_rms_text = f"{np.nanmin(registration_rms):.3f} … {np.nanmax(registration_rms):.3f} m"
+    counts_out.update({"planes": int(len(planes)), "dropped_single_scan": int(dropped_single),
+                       "dropped_too_few_points": int(dropped_small),
+                       "points_labelled": int(np.count_nonzero(labels >= 0)),
+                       "points_per_scan": {scans[j].name: int(np.count_nonzero((labels >= 0) & (scan_of == j)))
+                                           for j in range(S)}})
+    if registration_rms is not None:
+        counts_out["registration_rms_m"] = [float(x) for x in registration_rms]
+    return Extraction(labels=labels, planes=planes, poses=poses, counts=counts_out)
+
+
+def _split_off_plane(site, point_cluster, seg_global, cluster, opt):
+    """Segments whose points lie off their cluster's plane (|mean offset| above the refined
+    offset: e.g. glass behind a facade) become clusters of their own."""
+    point_cluster = point_cluster.copy()
+    K = int(cluster.max()) + 1 if len(cluster) else 0
+    lab = point_cluster >= 0
+    for _ in range(2):
+        cnt, mean, _, vec = _group_pca(site[lab], point_cluster[lab], K)
+        normal = vec[:, :, 0]
+        d = -np.einsum("ij,ij->i", normal, mean)
+        dist = np.einsum("ij,ij->i", site[lab], normal[point_cluster[lab]]) + d[point_cluster[lab]]
+        seg = seg_global[lab]
+        G = len(cluster)
+        seg_cnt = np.bincount(seg, minlength=G)
+        seg_off = np.bincount(seg, dist, minlength=G) / np.maximum(seg_cnt, 1)
+        off = (seg_cnt > 0) & (np.abs(seg_off) > opt.refined_offset_m)
+        if not np.any(off):
+            break
+        # each split-off segment gets a new cluster; coplanar neighbours among them re-join later
+        new_id = np.full(G, -1, np.int64)
+        new_id[off] = K + np.arange(int(np.count_nonzero(off)))
+        K += int(np.count_nonzero(off))
+        moved = lab.copy()
+        moved[lab] = off[seg]
+        point_cluster[moved] = new_id[seg_global[moved]]
+    return point_cluster
+
+
+def _finish(site, point_cluster, scan_of, S, opt):
+    """Final labels: planes refitted, returns beyond relabel_m dropped, planes seen by fewer than
+    min_scans scans (with min_scan_points each) dropped and counted; renumbered 0..P-1."""
+    lab = point_cluster >= 0
+    K = int(point_cluster.max()) + 1 if np.any(lab) else 0
+    if K == 0:
+        return np.full(len(point_cluster), -1, np.int64), np.zeros((0, 4)), 0, 0
+    label = point_cluster.copy()
+    for _ in range(2):
+        lab = label >= 0
+        cnt, mean, _, vec = _group_pca(site[lab], label[lab], K)
+        normal = vec[:, :, 0]
+        d = -np.einsum("ij,ij->i", normal, mean)
+        dist = np.full(len(label), np.inf)
+        k = point_cluster[point_cluster >= 0]
+        dist[point_cluster >= 0] = np.abs(np.einsum("ij,ij->i", site[point_cluster >= 0], normal[k]) + d[k])
+        label = np.where((point_cluster >= 0) & (dist < opt.relabel_m), point_cluster, -1)
+    lab = label >= 0
+    per_scan = np.bincount(label[lab] * S + scan_of[lab], minlength=K * S).reshape(K, S)
+    scans_seen = np.count_nonzero(per_scan >= opt.min_scan_points, axis=1)
+    present = per_scan.sum(axis=1) > 0
+    single = present & (scans_seen == 1)
+    small = present & (scans_seen == 0)
+    keep = present & (scans_seen >= opt.min_scans)
+    # points of a kept plane in a scan where it has too few of them are dropped too
+    enough = per_scan >= opt.min_scan_points
+    ok = lab.copy()
+    ok[lab] = keep[label[lab]] & enough[label[lab], scan_of[lab]]
+    new_index = np.cumsum(keep) - 1
+    out = np.where(ok, new_index[np.maximum(label, 0)], -1).astype(np.int64)
+    cnt, mean, _, vec = _group_pca(site[ok], out[ok], int(np.count_nonzero(keep)))
+    normal = vec[:, :, 0]
+    planes = np.c_[normal, -np.einsum("ij,ij->i", normal, mean)] if len(cnt) else np.zeros((0, 4))
+    return out, planes, int(np.count_nonzero(single)), int(np.count_nonzero(small))
