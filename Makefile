@@ -5,7 +5,7 @@ JOBS ?= 2
 CMAKE_COMMON := -G Ninja -Wno-dev
 DEMO_OUT ?= out/demo
 
-.PHONY: all setup build build-release build-sanitize build-gcc test test-c test-python demo fuzz test-fuzz bench clean protocol
+.PHONY: all setup build build-release build-sanitize build-gcc build-gcc-native test test-c test-python demo fuzz test-fuzz bench clean protocol
 
 all: build
 
@@ -28,12 +28,17 @@ build-gcc: setup
 	@cmake -S . -B build-gcc $(CMAKE_COMMON) -DCMAKE_C_COMPILER=gcc -DCMAKE_BUILD_TYPE=RelWithDebInfo -DBEAMCAL_NATIVE=OFF >/dev/null
 	@cmake --build build-gcc -j $(JOBS)
 
+# gcc -Werror on the -march=native (AVX-512) paths too: the library only, compile check
+build-gcc-native: setup
+	@cmake -S . -B build-gcc-native $(CMAKE_COMMON) -DCMAKE_C_COMPILER=gcc -DCMAKE_BUILD_TYPE=Release >/dev/null
+	@cmake --build build-gcc-native -j $(JOBS) --target beamcal
+
 build: build-release
 
 protocol:
 	@$(PY) tools/gen_protocol.py
 
-test-c: build-release build-sanitize build-gcc
+test-c: build-release build-sanitize build-gcc build-gcc-native
 	@$(PY) tools/gen_protocol.py --check
 	@$(PY) tools/gen_can.py --check
 	ctest --test-dir build --output-on-failure -j $(JOBS)
@@ -66,4 +71,4 @@ bench: build-release
 	build/bin/beamcal-bench kernel
 
 clean:
-	rm -rf build build-sanitize build-gcc out
+	rm -rf build build-sanitize build-gcc build-gcc-native out

@@ -8,8 +8,8 @@ sys.path.insert(0, str(ROOT))
 
 
 def _run() -> int:
-    from beamcal.cli import main
     try:
+        from beamcal.cli import main
         return main()
     except ModuleNotFoundError as error:
         if (error.name or "").startswith("beamcal"):

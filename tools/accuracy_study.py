@@ -112,7 +112,8 @@ def main(argv=None) -> int:
 def acceptance(rows) -> dict:
     """Issue 4's acceptance criteria over the seeds of one variant."""
     return {"point_error_le_3mm": all(r["point_error_m"] <= 0.003 for r in rows),
-            "improvement_ge_30x": all(r["improvement"] >= 30 for r in rows),
+            # improvement is None when the calibrated error is exactly 0 (run.py): infinitely better
+            "improvement_ge_30x": all(r["improvement"] is None or r["improvement"] >= 30 for r in rows),
             "variance_factor_0.95_1.05": all(0.95 <= r["variance_factor"] <= 1.05 for r in rows),
             "laser_parameters_within_3sigma_ge_97pct": all(r["laser_parameters_within_3sigma"] >= 0.97 for r in rows),
             "misclosure_at_noise_floor": all(r["misclosure_rmse_after_m"] <= 1.01 * r["misclosure_rmse_true_table_m"]

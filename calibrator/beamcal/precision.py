@@ -14,6 +14,11 @@ same formula gives the part that does not come from the scale datum; the differe
 datum's share. With a measured baseline of σ over d that share is ≈ σ/d times the RMS range of the
 grid (45 m): 1 mm over 23.5 m gives ≈ 1.9 mm, so the scale datum, not the scans, often limits
 the point error.
+
+Only what is in the covariance is predicted: what the datum fixes counts as exact. With a
+measured baseline the scale's uncertainty is in the covariance; with the mean-scale datum (no
+baseline) or the paper datum (a second scan position, laser 1's δ, β, H, V held) it is not, and
+the figure is a lower bound (beamcal.report.predicted_precision says which).
 """
 from __future__ import annotations
 
@@ -41,8 +46,9 @@ def predicted_point_error(table: CalibrationTable, covariance: np.ndarray, range
     """Expected point error of ``table`` given the (6L, 6L) covariance of its s, D, δ, β, H, V
     (laser-major: the first block of AdjustmentResult.covariance). Returns the RMS after a rigid
     alignment (``rms_m``, comparable with evaluation.point_error's rms_m), after a similarity
-    (``rms_scale_free_m``), the scale datum's share (``scale_rms_m``) and the σ of the scale
-    [ppm] (``scale_sigma_ppm``), and both RMS per range of the grid (``by_range``; the alignment
+    (``rms_scale_free_m``), the scale's share (``scale_rms_m``; rms_m² = rms_scale_free_m² +
+    scale_rms_m²) and the σ of the scale [ppm] (``scale_sigma_ppm``), the lasers that are enabled
+    but have no variance (``undetermined_lasers``: not estimated, their error is not included), and both RMS per range of the grid (``by_range``; the alignment
     is still the one fitted on the whole cloud)."""
     laser_count = table.laser_count
     covariance = np.asarray(covariance, dtype=np.float64)
@@ -55,7 +61,7 @@ def predicted_point_error(table: CalibrationTable, covariance: np.ndarray, range
     ranges_m = np.asarray(ranges_m, dtype=np.float64)
     enc = np.radians(np.arange(0.0, 360.0, azimuth_step_deg))
     ll, ee, rr = (a.ravel() for a in np.meshgrid(lasers, enc, ranges_m, indexing="ij"))
-    bins = np.searchsorted(ranges_m, rr)       # one bin per range of the grid
+    bins = np.tile(np.arange(len(ranges_m)), len(lasers) * len(enc))   # range is the innermost axis
     points = table_points(base, ll, rr, ee)
     points = points - points.mean(axis=0)      # G is better conditioned about the centroid
     jac = point_jacobian(base, ll, rr, ee)     # (N, 3, 6)
@@ -98,7 +104,11 @@ def predicted_point_error(table: CalibrationTable, covariance: np.ndarray, range
     a = jtg_all[:, 6] - jtg_all[:, :6] @ np.linalg.solve(gtg_all[:6, :6], gtg_all[:6, 6])
     gs = gtg_all[6, 6] - gtg_all[6, :6] @ np.linalg.solve(gtg_all[:6, :6], gtg_all[:6, 6])
     scale_var = float(a @ covariance @ a) / gs ** 2
+    # a laser the adjustment could not estimate keeps its initial values with a zero covariance
+    # block: its (unknown) error is not in this prediction
+    diagonal = np.diag(covariance).reshape(laser_count, 6)
+    undetermined = [int(l) for l in lasers if not np.any(diagonal[l] > 0)]
     return {"rms_m": float(np.sqrt(rigid)), "rms_scale_free_m": float(np.sqrt(free)),
             "scale_rms_m": float(np.sqrt(max(rigid - free, 0.0))),
             "scale_sigma_ppm": float(np.sqrt(max(scale_var, 0.0)) * 1e6), "n_points": int(n),
-            "by_range": by_range}
+            "undetermined_lasers": undetermined, "by_range": by_range}

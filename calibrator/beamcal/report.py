@@ -400,12 +400,42 @@ def _residuals_per_scan_figure(path, scan, misclosure_before, misclosure_after, 
 # ----------------------------------------------------------------------------- report
 
 def predicted_precision(result: AdjustmentResult) -> dict:
-    """beamcal.precision.predicted_point_error of an adjustment result, or {"error": why}."""
+    """beamcal.precision.predicted_point_error of an adjustment result, or {"error": why}, with
+    ``lower_bound``: the reasons why errors are missing from the covariance (empty if none)."""
     n = 6 * result.table.laser_count
     try:
-        return predicted_point_error(result.table, np.asarray(result.covariance)[:n, :n])
+        out = predicted_point_error(result.table, np.asarray(result.covariance)[:n, :n])
     except (ValueError, np.linalg.LinAlgError) as error:
         return {"error": str(error)}
+    counts = dict(result.counts or {})
+    scale_rule = counts.get("datum_scale", "baseline")
+    out["scale_in_covariance"] = scale_rule == "baseline"
+    reasons = []
+    if scale_rule == "mean_scale":
+        reasons.append("the scale is held at the factory mean range scale (no measured baseline); its error "
+                       "is not in the covariance")
+    elif scale_rule == "scan_position":
+        reasons.append("the paper datum holds a second scan position (the scale) and the datum laser's δ, β, "
+                       "H, V as exact; their errors are not in the covariance")
+    elif scale_rule != "baseline":
+        reasons.append(f"the scale is fixed by the datum ({scale_rule}); its error is not in the covariance")
+    if out["undetermined_lasers"]:
+        reasons.append(f"lasers {', '.join(map(str, out['undetermined_lasers']))} were not estimated (initial "
+                       "values kept); their error is not included")
+    out["lower_bound"] = reasons
+    return out
+
+
+def precision_text(precision: dict) -> str:
+    """One line for logs: the predicted point error, its parts, and why it is a lower bound."""
+    if "rms_m" not in precision:
+        return f"not computed ({precision.get('error', 'no covariance')})"
+    text = (f"{precision['rms_m'] * 1000:.2f} mm RMS = {precision['rms_scale_free_m'] * 1000:.2f} mm "
+            f"scale-free ⊕ {precision['scale_rms_m'] * 1000:.2f} mm from the scale "
+            f"(σ {precision['scale_sigma_ppm']:.1f} ppm)")
+    if precision.get("lower_bound"):
+        text += "; a LOWER BOUND: " + "; ".join(precision["lower_bound"])
+    return text
 
 
 def build_summary(observations: Observations, result: AdjustmentResult,
@@ -646,11 +676,8 @@ Created {e(s['created_utc'])}.</p>"""]
         ["largest |correlation|", f"{_f(s['max_abs_correlation']['value'], 3)} ({e(' / '.join(s['max_abs_correlation']['parameters']))})"],
     ]
     pp = s.get("predicted_point_error") or {}
-    if "rms_m" in pp:
-        key_rows.append(["predicted point error RMS (from the covariance; all lasers and azimuths, "
-                         "ranges 2–100 m, after a rigid alignment)",
-                         f"{pp['rms_m'] * 1000:.2f} mm, of which the scale datum {pp['scale_rms_m'] * 1000:.2f} mm "
-                         f"(scale σ {pp['scale_sigma_ppm']:.1f} ppm)"])
+    key_rows.append(["predicted point error RMS (from the covariance; all lasers and azimuths, "
+                     "ranges 2–100 m, after a rigid alignment)", e(precision_text(pp))])
     if s.get("variance_components"):
         vc = s["variance_components"]
         key_rows.append(["estimated σ range / encoder",
@@ -760,8 +787,10 @@ Created {e(s['created_utc'])}.</p>"""]
         parts.append("<h2>Predicted accuracy of the corrected points</h2><p>The covariance of the laser "
                      "parameters propagated to the points the calibrated table gives (all lasers, all "
                      "azimuths), after one rigid alignment: what the adjustment expects its point error to "
-                     "be, without any truth. The gap between the two curves is the scale datum (the "
-                     f"measured baseline): scale σ {_f(pp.get('scale_sigma_ppm', math.nan), 1)} ppm.</p>")
+                     "be, without any truth. The gap between the two curves (in quadrature) is the "
+                     f"uncertainty of the scale: σ {_f(pp.get('scale_sigma_ppm', math.nan), 1)} ppm.</p>")
+        if pp.get("lower_bound"):
+            parts.append('<p class="bad">A lower bound: ' + e("; ".join(pp["lower_bound"])) + ".</p>")
         parts.append(_table(["range [m]", "predicted RMS [mm]", "without the scale datum [mm]"],
                             [[_f(row["range_m"], 1), _f(row["rms_m"] * 1e3, 2), _f(row["rms_scale_free_m"] * 1e3, 2)]
                              for row in pp.get("by_range", [])]))

@@ -79,7 +79,7 @@ class SimulationConfig:
     levelling_sigma_deg: float = 0.2       # true ω, φ deviate from nominal by this
     azimuth_sigma_deg: float = 1.0         # true κ deviates from nominal by this
     revolutions: float = 4.0               # recorded per scan
-    packet_stride: int = 8                 # keep every n-th packet (decimation; 1 = all)
+    packet_stride: int = 2                 # keep every n-th packet (decimation; 1 = all)
     rpm: float = 600.0
     rpm_sigma: float = 3.0                 # per-scan spin rate deviation
     max_range_m: float = 120.0             # ρ beyond this: no return
@@ -91,8 +91,8 @@ class SimulationConfig:
     dropout: float = 0.0                   # probability that a hit gives no return
     # σ of the surveyed distance between the stations: a precise total station (0.6 mm + 1 ppm)
     # averaged over four sets with forced centring. It is the scale datum, and the point error at
-    # 2–100 m carries ≈ 45 m × σ/distance of it (0.6 mm of 2.4 mm here; 1.9 mm for a 1 mm survey):
-    # see beamcal.precision
+    # 2–100 m carries ≈ 45 m × σ/distance of it (0.6 mm of the 1.7 mm predicted for the default
+    # campaign, in quadrature; 1.9 mm for a 1 mm survey): see beamcal.precision
     baseline_sigma_m: float = 0.0003
     min_plane_points: int = 30             # a plane keeps its labels if it has at least this
     min_plane_scans: int = 2               # many points in at least this many scans
@@ -105,7 +105,7 @@ class SimulationConfig:
         scans of 4 revolutions) with every 2nd packet kept: ≈ 4 M returns. With the paper's 65°
         rejection about half of them are used, and the point error is ≈ √4 smaller than with
         the ≈ 1 M of ``paper``."""
-        return dataclasses.replace(cls(revolutions=4.0, packet_stride=2), **changes)
+        return dataclasses.replace(cls(revolutions=4.0, packet_stride=2), **changes)   # = cls()
 
     @classmethod
     def paper(cls, **changes) -> "SimulationConfig":
@@ -335,7 +335,7 @@ def simulate_site(config: Optional[SimulationConfig] = None, seed: int = 0,
     """Simulate the whole campaign. Deterministic for a given (config, seed).
 
     progress: optional callable(str) called once per scan (e.g. print to stderr)."""
-    config = config or SimulationConfig.small()
+    config = config or SimulationConfig.small()      # cheap by default for library callers
     rng = np.random.default_rng(seed)
     site = build_site(dataclasses.replace(config.site))
     factory = factory_table_from(config.factory_path)

@@ -47,3 +47,22 @@ def test_the_covariance_predicts_the_point_error(summary):
     assert 0.5 < actual / predicted["rms_m"] < 2.0, (actual, predicted)
     # the scale datum's share matches the simulated survey: 0.3 mm over ≈ 23.5 m ≈ 13 ppm
     assert 8.0 < predicted["scale_sigma_ppm"] < 20.0
+
+
+GOOD = {"point_error_m": 0.0029, "improvement": 31.0, "variance_factor": 1.0, "laser_parameters_within_3sigma": 0.98,
+        "misclosure_rmse_after_m": 0.0122, "misclosure_rmse_true_table_m": 0.0122}
+
+
+@pytest.mark.parametrize("field, value, criterion", [
+    ("point_error_m", 0.00301, "point_error_le_3mm"),
+    ("improvement", 29.9, "improvement_ge_30x"),
+    ("variance_factor", 0.949, "variance_factor_0.95_1.05"),
+    ("variance_factor", 1.051, "variance_factor_0.95_1.05"),
+    ("laser_parameters_within_3sigma", 0.969, "laser_parameters_within_3sigma_ge_97pct"),
+    ("misclosure_rmse_after_m", 0.0122 * 1.011, "misclosure_at_noise_floor")])
+def test_acceptance_thresholds(field, value, criterion):
+    assert all(acceptance([GOOD]).values())
+    verdict = acceptance([GOOD, dict(GOOD, **{field: value})])     # one bad seed fails the variant
+    assert not verdict[criterion]
+    assert all(ok for name, ok in verdict.items() if name != criterion)
+    assert acceptance([dict(GOOD, improvement=None)])["improvement_ge_30x"]

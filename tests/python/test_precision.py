@@ -128,3 +128,32 @@ def test_by_range_adds_up_and_grows_with_range(table):
                                                                                rel=1e-9)
     # angular and scale terms dominate far away
     assert rows[-1]["rms_m"] > 5 * rows[0]["rms_m"]
+
+
+def test_unsorted_ranges_and_undetermined_lasers(table):
+    rng = np.random.default_rng(4)
+    cov = _random_covariance(rng, SIGMA)
+    ordered = precision.predicted_point_error(table, cov, ranges_m=(2.0, 50.0, 100.0), azimuth_step_deg=10.0)
+    shuffled = precision.predicted_point_error(table, cov, ranges_m=(100.0, 2.0, 50.0), azimuth_step_deg=10.0)
+    assert shuffled["rms_m"] == pytest.approx(ordered["rms_m"], rel=1e-12)
+    assert {r["range_m"]: r["rms_m"] for r in shuffled["by_range"]} == pytest.approx(
+        {r["range_m"]: r["rms_m"] for r in ordered["by_range"]}, rel=1e-12)
+    assert ordered["undetermined_lasers"] == []
+    cov[18:24, :] = cov[:, 18:24] = 0.0       # laser 3 not estimated
+    assert precision.predicted_point_error(table, cov, azimuth_step_deg=10.0)["undetermined_lasers"] == [3]
+
+
+def test_report_says_when_the_prediction_is_a_lower_bound():
+    from beamcal import report
+    net = ev.synthetic_network(points_per_scan=1500, n_lasers=8, n_planes=14, seed=6)
+    with_baseline = adj.adjust(net.observations, net.factory_table, net.approx_poses, None, adj.AdjustmentOptions())
+    assert with_baseline.counts["datum_scale"] == "baseline"
+    p = report.predicted_precision(with_baseline)
+    assert p["scale_in_covariance"] and p["lower_bound"] == [] and "LOWER BOUND" not in report.precision_text(p)
+    import dataclasses
+    no_baseline = dataclasses.replace(net.observations, baselines=[])
+    r = adj.adjust(no_baseline, net.factory_table, net.approx_poses, None, adj.AdjustmentOptions())
+    p = report.predicted_precision(r)
+    assert not p["scale_in_covariance"] and "factory mean range scale" in p["lower_bound"][0]
+    assert "LOWER BOUND" in report.precision_text(p)
+    assert report.precision_text({"error": "covariance is (5, 5)"}).startswith("not computed")

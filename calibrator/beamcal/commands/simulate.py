@@ -9,8 +9,8 @@ truth.json (true poses, planes, stations, configuration and seed). Deterministic
 
 Presets (all the paper's network of 16 scans, ranges to ≈ 50 m): survey (the default, ≈ 4 M
 returns), paper (≈ 1 M returns, the paper-size job of the benchmark) and small (≈ 85 k returns,
-for tests). The surveyed baseline has σ 0.3 mm (--baseline-sigma): it fixes the scale, and the
-point error at 100 m range grows by ≈ 2.5 mm per mm of it.
+for tests). The surveyed baseline has σ 0.3 mm (--baseline-sigma): it fixes the scale, and every
+mm of it adds ≈ 1.9 mm RMS to the point error over 2–100 m (≈ 4.3 mm at 100 m).
 """
 from __future__ import annotations
 
