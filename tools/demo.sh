@@ -73,7 +73,7 @@ say "misclosure RMSE before → after (same poses): $(json "$S" '"%.1f mm → %.
 say "variance factor σ̂0²: $(json "$S" '"%.4f" % d["variance_factor"]'), redundancy $(json "$S" 'd["redundancy"]'), $(json "$S" 'd["iterations"]') iterations, converged $(json "$S" 'd["converged"]')"
 say "residual RMSE: range $(json "$S" '"%.1f mm" % (1e3*d["range_residual_rmse_m"])'), encoder $(json "$S" '"%.4f°" % d["encoder_residual_rmse_deg"]')"
 say "strongest within-laser correlations (Table 5; the paper: δ–V 0.909, β–H 0.879, D–s 0.754): $(json "$S" '", ".join("%s %.3f" % (p["pair"], p["mean_abs_correlation"]) for p in d["table5_laser_pairs"][:3])')"
-say "predicted point error from the covariance (2–100 m, no truth used): $(json "$S" '"%.2f mm, of which the scale datum %.2f mm" % (1e3*d["predicted_point_error"]["rms_m"], 1e3*d["predicted_point_error"]["scale_rms_m"])')"
+say "predicted point error from the covariance (2–100 m, no truth used): $(json "$S" '"%.2f mm = %.2f mm scale-free ⊕ %.2f mm from the scale" % (1e3*d["predicted_point_error"]["rms_m"], 1e3*d["predicted_point_error"]["rms_scale_free_m"], 1e3*d["predicted_point_error"]["scale_rms_m"])')"
 say "largest |correlation|: $(json "$S" '"%.3f (%s)" % (d["max_abs_correlation"]["value"], " / ".join(d["max_abs_correlation"]["parameters"]))')"
 if [ "$(json "$S" 'bool(d.get("truth"))')" = "True" ]; then
     say "point error vs the true table (one rigid alignment): factory $(json "$S" '"%.1f mm" % (1e3*d["truth"]["point_error_rms_factory_m"])') → calibrated $(json "$S" '"%.2f mm" % (1e3*d["truth"]["point_error_rms_calibrated_m"])') ($(json "$S" '"%.0f×" % d["truth"]["point_error_improvement"]') better)"
