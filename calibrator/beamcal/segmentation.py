@@ -46,24 +46,30 @@ class ExtractionOptions:
     merge_offset_per_m: float = 0.0015
     point_offset_m: float = 0.10         # a return joins a segment within this (+ per m of range)
     point_offset_per_m: float = 0.002
-    min_segment_points: int = 40
+    min_segment_points: int = 25
     min_segment_spread_m: float = 0.06   # √(middle eigenvalue): a patch, not a line
     segment_rms_m: float = 0.06          # + segment_rms_per_m · mean range
     segment_rms_per_m: float = 0.0015
     prior_angle_deg: float = 5.0         # segments → global planes with the prior poses
     prior_offset_m: float = 0.4
     refined_angle_deg: float = 4.0       # … and with the registered poses
-    refined_offset_m: float = 0.07
+    refined_offset_m: float = 0.12
     touch_m: float = 1.0                 # segments of one plane must come this close (voxel size)
-    relabel_m: float = 0.12              # final: a return keeps its label within this of its plane
-    min_scan_points: int = 30            # points of a global plane in a scan for that scan to count
+    relabel_m: float = 0.12              # final: a return keeps its label within this in front of its plane
+    relabel_behind_m: float = 0.08       # … and within this behind it
+    relabel_min_m: float = 0.05          # (or 3 robust σ of the plane if smaller, not below this)
+    min_scan_points: int = 20            # points of a global plane in a scan for that scan to count
     min_scans: int = 2
     rounds: int = 2
     sample_per_segment: int = 400        # points per segment for the touch test
     subsample: int = 20000               # RANSAC: hypotheses scored on this many returns per scan
     neighbours: int = 20                 # local PCA of a hypothesis seed
+    check_neighbours: int = 12           # local PCA of every return (normal check), large scans
+    normal_check_deg: float = 25.0       # a return with a planar neighbourhood turned more than
+                                         # this from its plane is not on it (intersection lines)
     hypotheses: int = 200                # per RANSAC round
-    component_voxel_m: float = 0.5       # inliers connected through voxels of this size
+    component_deg: float = 3.0           # inliers connected through angular cells of this size …
+    component_log_range: float = 0.15    # … and of this relative range
     max_planes_per_scan: int = 200
     score_radius_m: float = 3.0          # hypotheses scored on the support within this of the seed
     score_radius_per_m: float = 0.15
@@ -124,11 +130,38 @@ class ScanSegments:
     d: np.ndarray            # (G,)
     count: np.ndarray        # (G,)
     rms: np.ndarray          # (G,)
+    local_normal: Optional[np.ndarray] = None   # (n, 3) PCA normal of each return's neighbourhood
+    local_planar: Optional[np.ndarray] = None   # (n,) that neighbourhood is planar
 
 
 def _empty_segments(n: int) -> ScanSegments:
     return ScanSegments(np.full(n, -1, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64),
-                        np.zeros(0))
+                        np.zeros(0), np.zeros((n, 3)), np.zeros(n, bool))
+
+
+def _local_normals(points: np.ndarray, finite: np.ndarray, k: int, rms_m: float, rms_per_m: float,
+                   chunk: int = 50000):
+    """PCA normal of every return's k nearest neighbours and whether that neighbourhood is planar."""
+    from scipy.spatial import cKDTree
+    n = len(points)
+    normal = np.zeros((n, 3))
+    planar = np.zeros(n, bool)
+    idx = np.flatnonzero(finite)
+    k = min(k, len(idx))
+    if k < 3:
+        return normal, planar
+    tree = cKDTree(points[idx])
+    for start in range(0, len(idx), chunk):
+        part = idx[start:start + chunk]
+        _, nb = tree.query(points[part], k=k)
+        local = points[idx[nb.reshape(len(part), k)]]
+        c = local - local.mean(axis=1)[:, None, :]
+        val, vec = np.linalg.eigh(np.einsum("mki,mkj->mij", c, c) / k)
+        val = np.clip(val, 0, None)
+        normal[part] = vec[:, :, 0]
+        r = np.linalg.norm(points[part], axis=1)
+        planar[part] = (np.sqrt(val[:, 0]) < rms_m + rms_per_m * r) & (val[:, 0] < 0.1 * val[:, 1])
+    return normal, planar
 
 
 def _components(points: np.ndarray, voxel_m: float) -> np.ndarray:
@@ -158,6 +191,17 @@ def _components(points: np.ndarray, voxel_m: float) -> np.ndarray:
     return label[inverse]
 
 
+def _polar_cells(points: np.ndarray, opt) -> np.ndarray:
+    """Scanner-frame points in units of the connectivity cells: azimuth and elevation in
+    component_deg, log range in component_log_range (sparse scans are sampled in angle, so
+    connectivity is angular; a planar patch at grazing incidence spans ranges)."""
+    r = np.linalg.norm(points, axis=1)
+    az = np.arctan2(points[:, 0], points[:, 1])
+    el = np.arcsin(np.clip(points[:, 2] / np.maximum(r, 1e-9), -1, 1))
+    step = math.radians(opt.component_deg)
+    return np.c_[az / step, el / step, np.log(np.maximum(r, 1e-3)) / opt.component_log_range]
+
+
 def _plane_lsq(points: np.ndarray):
     mean = points.mean(axis=0)
     _, vec = np.linalg.eigh(np.cov((points - mean).T, bias=True))
@@ -169,7 +213,7 @@ def _plane_lsq(points: np.ndarray):
 
 
 def segment_scan(points: np.ndarray, laser=None, encoder_rad=None, table=None,
-                 options: Optional[ExtractionOptions] = None, seed: int = 0) -> ScanSegments:
+                 options: Optional[ExtractionOptions] = None, seed: int = 0, trace=None) -> ScanSegments:
     """Planar segments of one scan (scanner-frame points of the starting table) by sequential
     RANSAC: plane hypotheses from local PCA on a subsample, scored on the subsample, inliers taken
     from the whole cloud and split into spatially connected components."""
@@ -233,7 +277,7 @@ def segment_scan(points: np.ndarray, laser=None, encoder_rad=None, table=None,
         inliers = cand_full[np.abs(points[cand_full] @ nrm + d0) < tol_full[cand_full]]
         found = False
         if len(inliers) >= opt.min_segment_points:
-            comp = _components(points[inliers], opt.component_voxel_m)
+            comp = _components(_polar_cells(points[inliers], opt), 1.0)
             sizes = np.bincount(comp)
             for cidx in np.flatnonzero(sizes >= opt.min_segment_points):
                 members = inliers[comp == cidx]
@@ -261,13 +305,24 @@ def segment_scan(points: np.ndarray, laser=None, encoder_rad=None, table=None,
         pool_sub &= pool[sub]
         seed_ok[nb[pick[best]]] = False
         seed_ok[pick[best]] = False
+        if trace is not None:
+            trace.append((int(sub[pick[best]]), int(score[best]), len(inliers), found))
         misses = 0 if found else misses + 1
         if misses >= opt.max_misses or len(counts) >= opt.max_planes_per_scan:
             break
     if not counts:
         return _empty_segments(n)
+    if len(sub) == len(idx_ok):
+        l_normal = np.zeros((n, 3))
+        l_planar = np.zeros(n, bool)
+        l_normal[sub] = vec[:, :, 0]
+        l_planar[sub] = (np.sqrt(val[:, 0]) < opt.cell_rms_m + opt.cell_rms_per_m * rng_m[sub]) & \
+            (val[:, 0] < 0.1 * val[:, 1])
+    else:
+        l_normal, l_planar = _local_normals(points, finite, opt.check_neighbours, opt.cell_rms_m, opt.cell_rms_per_m)
     return ScanSegments(segment=segment, normal=np.array(normals), d=np.array(ds),
-                        count=np.array(counts, np.int64), rms=np.array(rmss))
+                        count=np.array(counts, np.int64), rms=np.array(rmss),
+                        local_normal=l_normal, local_planar=l_planar)
 
 
 # ----------------------------------------------------------------------------- across scans
@@ -399,6 +454,8 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
 
     # 1. segments per scan
     seg_global = np.full(N, -1, np.int64)
+    local_normal = np.zeros((N, 3))
+    local_planar = np.zeros(N, bool)
     normals, ds, counts, seg_scan, per_scan, skipped = [], [], [], [], [], []
     offset = 0
     order = np.argsort(scan_of, kind="stable")
@@ -408,6 +465,9 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
         segs = segment_scan(local[idx], options=opt, seed=j)
         G = len(segs.count)
         per_scan.append(G)
+        if segs.local_normal is not None:
+            local_normal[idx] = segs.local_normal
+            local_planar[idx] = segs.local_planar
         if G == 0:
             skipped.append(scans[j].name)
             say(f"  scan {j + 1}/{S} {scans[j].name}: no planar segments in {len(idx)} returns (skipped)")
@@ -447,9 +507,11 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
     for round_ in range(opt.rounds + 1):
         refined = round_ > 0
         site = np.empty_like(local)
+        site_normal = np.empty_like(local)
         for j in range(S):
             sel = scan_of == j
             site[sel] = geometry.transform(poses[j], local[sel])
+            site_normal[sel] = local_normal[sel] @ geometry.rotation_matrix(*poses[j, :3]).T
         n_site, d_site = _site_planes(seg_normal, seg_d, seg_scan, poses)
         pts_lab = seg_global >= 0
         moments = _moments(site[pts_lab], seg_global[pts_lab], offset)
@@ -460,7 +522,8 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
         point_cluster = np.where(pts_lab, cluster[np.maximum(seg_global, 0)], -1)
         if refined:
             point_cluster = _split_off_plane(site, point_cluster, seg_global, cluster, opt)
-        labels, planes, dropped_single, dropped_small = _finish(site, point_cluster, scan_of, S, opt)
+        labels, planes, dropped_single, dropped_small = _finish(site, point_cluster, scan_of, S, opt, poses[:, 3:],
+                                                                site_normal, local_planar)
         say(f"  round {round_ + 1}: {len(planes)} planes over ≥ {opt.min_scans} scans, "
             f"{dropped_single} seen by one scan only dropped, {int(np.count_nonzero(labels >= 0))} returns labelled"
             + (f", point-to-plane RMS {registration_rms_text}" if refined else ""))
@@ -511,23 +574,45 @@ def _split_off_plane(site, point_cluster, seg_global, cluster, opt):
     return point_cluster
 
 
-def _finish(site, point_cluster, scan_of, S, opt):
-    """Final labels: planes refitted, returns beyond relabel_m dropped, planes seen by fewer than
-    min_scans scans (with min_scan_points each) dropped and counted; renumbered 0..P-1."""
+def _finish(site, point_cluster, scan_of, S, opt, origins=None, point_normal=None, point_planar=None):
+    """Final labels: planes refitted, returns beyond relabel_m in front of their plane (towards
+    the scanners at ``origins``, (S, 3)) or beyond relabel_behind_m behind it (glass behind a
+    facade, what is seen through gaps) dropped; planes seen by fewer than min_scans scans (with
+    min_scan_points each) dropped and counted; renumbered 0..P-1."""
     lab = point_cluster >= 0
     K = int(point_cluster.max()) + 1 if np.any(lab) else 0
     if K == 0:
         return np.full(len(point_cluster), -1, np.int64), np.zeros((0, 4)), 0, 0
     label = point_cluster.copy()
+    member = point_cluster >= 0
+    k = point_cluster[member]
     for _ in range(2):
         lab = label >= 0
         cnt, mean, _, vec = _group_pca(site[lab], label[lab], K)
         normal = vec[:, :, 0]
         d = -np.einsum("ij,ij->i", normal, mean)
-        dist = np.full(len(label), np.inf)
-        k = point_cluster[point_cluster >= 0]
-        dist[point_cluster >= 0] = np.abs(np.einsum("ij,ij->i", site[point_cluster >= 0], normal[k]) + d[k])
-        label = np.where((point_cluster >= 0) & (dist < opt.relabel_m), point_cluster, -1)
+        signed = np.einsum("ij,ij->i", site[member], normal[k]) + d[k]
+        if origins is not None:
+            side = np.einsum("ij,ij->i", origins[scan_of[member]], normal[k]) + d[k]
+            facing = np.bincount(k, np.sign(side), minlength=K)
+            signed = signed * np.where(facing[k] < 0, -1.0, 1.0)
+            # per plane: 3 robust σ of its current members, within the fixed limits
+            cur = label[member] >= 0
+            order = np.lexsort((np.abs(signed[cur]), k[cur]))
+            kk, aa = k[cur][order], np.abs(signed[cur])[order]
+            start = np.searchsorted(kk, np.arange(K))
+            size = np.bincount(kk, minlength=K)
+            median = np.where(size > 0, aa[np.minimum(start + size // 2, max(len(aa) - 1, 0))] if len(aa) else 0, np.inf)
+            front = np.clip(3 * 1.4826 * median, opt.relabel_min_m, opt.relabel_m)
+            ok = (signed < front[k]) & (signed > -np.minimum(front[k], opt.relabel_behind_m))
+        else:
+            ok = np.abs(signed) < opt.relabel_m
+        if point_normal is not None:
+            turned = np.abs(np.einsum("ij,ij->i", point_normal[member], normal[k])) < \
+                math.cos(math.radians(opt.normal_check_deg))
+            ok &= ~(point_planar[member] & turned)
+        label = np.full(len(point_cluster), -1, np.int64)
+        label[member] = np.where(ok, k, -1)
     lab = label >= 0
     per_scan = np.bincount(label[lab] * S + scan_of[lab], minlength=K * S).reshape(K, S)
     scans_seen = np.count_nonzero(per_scan >= opt.min_scan_points, axis=1)

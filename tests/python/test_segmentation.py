@@ -45,14 +45,14 @@ def test_extracted_planes_match_the_truth(extracted):
     wrong = 0
     for k in range(labels.max() + 1):
         t = truth[labels == k]
-        values, counts = np.unique(t, return_counts=True)
-        assert values[np.argmax(counts)] >= 0, f"extracted plane {k} is mostly not a calibration plane"
-        wrong += len(t) - counts.max()
+        values, counts = np.unique(t[t >= 0], return_counts=True)
+        # right = on the plane's majority truth plane; a return on no truth plane is wrong
+        wrong += len(t) - (counts.max() if len(counts) else 0)
     purity = 1 - wrong / np.count_nonzero(labels >= 0)
     recall = np.mean(labels[truth >= 0] >= 0)
-    # measured on this site: purity 0.978, recall 0.65 (the brief's target is 0.98 / 0.80)
-    assert purity > 0.97, purity
-    assert recall > 0.6, recall
+    # measured on this site: purity 0.9845, recall 0.87 (all truth planes; 0.8707 on those the labelled run keeps)
+    assert purity > 0.98, purity
+    assert recall > 0.8, recall
     # the ground (truth plane 0) is one of the extracted planes and mostly found
     assert np.mean(labels[truth == 0] >= 0) > 0.7
 

@@ -166,8 +166,8 @@ def run(args) -> int:
     planes0 = _initial_planes(adjustment, obs, initial_table, poses0)
     progress.line(f"  {len(planes0)} initial planes fitted")
     dropped = []
+    min_points = getattr(adjustment.AdjustmentOptions, "min_points_per_plane", 20)
     if not args.strict_planes:
-        min_points = getattr(adjustment.AdjustmentOptions, "min_points_per_plane", 20)
         obs, job.plane_ids, planes0, dropped = _drop_weak_planes(
             adjustment, obs, job.plane_ids, planes0, initial_table, poses0, args.max_incidence, min_points)
         job.observations = obs
@@ -188,6 +188,34 @@ def run(args) -> int:
         return 1
     progress.line(f"  {result.iterations} iterations, converged {result.converged}, "
                   f"variance factor {result.variance_factor:.4f}, redundancy {result.redundancy}")
+    if extraction is not None and result.converged:
+        # extracted labels hold some returns of neighbouring surfaces that the factory table's
+        # errors hid; the adjusted table shows them: drop them and adjust once more
+        keep, limit = _clean_extracted(result)
+        dropped_points = int(np.count_nonzero(~keep))
+        extraction["points_dropped_after_adjustment"] = dropped_points
+        extraction["clean_limit_m"] = limit
+        progress.line(f"  extracted planes: {dropped_points} returns farther than {limit * 1000:.1f} mm from "
+                      "their adjusted plane dropped; adjusting again")
+        if dropped_points:
+            obs = obs.subset(keep)
+            planes0 = _initial_planes(adjustment, obs, initial_table, poses0)
+            if not args.strict_planes:
+                obs, job.plane_ids, planes0, more = _drop_weak_planes(
+                    adjustment, obs, job.plane_ids, planes0, initial_table, poses0, args.max_incidence, min_points)
+                dropped += more
+                for plane_id, reason in more:
+                    progress.line(f"  warning: plane {plane_id} dropped: {reason}")
+            job.observations = obs
+            try:
+                result = adjustment.adjust(obs, initial_table, poses0, planes0, options)
+            except adjustment.AdjustmentError as error:
+                message = _label_planes(str(error), job.plane_ids)
+                progress.line(f"  adjustment failed: {message}")
+                print(f"calibrate.py run: error: adjustment failed: {message}; no table written", file=sys.stderr)
+                return 1
+            progress.line(f"  {result.iterations} iterations, converged {result.converged}, "
+                          f"variance factor {result.variance_factor:.4f}, redundancy {result.redundancy}")
     if result.variance_components:
         progress.line("  variance components: " + ", ".join(f"{k} {v:.6g}" for k, v in result.variance_components.items()))
 
@@ -289,6 +317,23 @@ def _extract_planes(job, job_manifest, factory, progress, min_planar_points):
     counts = dict(found.counts)
     counts["seconds"] = round(seconds, 2)
     return counts
+
+
+#: after a first adjustment on extracted planes, returns beyond this many robust σ of their
+#: adjusted plane are dropped (never closer than CLEAN_MIN_M)
+CLEAN_SIGMAS = 4.0
+CLEAN_MIN_M = 0.02
+
+
+def _clean_extracted(result):
+    """(keep mask over the observations, limit [m]) from the adjusted table's misclosures."""
+    mis = np.asarray(result.misclosure_after_m, dtype=np.float64)
+    used = np.asarray(result.used, bool) & np.isfinite(mis)
+    if not np.any(used):
+        return np.ones(len(mis), bool), math.inf
+    limit = max(CLEAN_SIGMAS * 1.4826 * float(np.median(np.abs(mis[used]))), CLEAN_MIN_M)
+    keep = ~(np.isfinite(mis) & (np.abs(mis) > limit))
+    return keep, limit
 
 
 def _drop_weak_planes(adjustment, obs, plane_ids, planes, table, poses, max_incidence_deg, min_points):
