@@ -65,6 +65,7 @@ class ExtractionOptions:
     subsample: int = 20000               # RANSAC: hypotheses scored on this many returns per scan
     neighbours: int = 20                 # local PCA of a hypothesis seed
     check_neighbours: int = 12           # local PCA of every return (normal check), large scans
+    normal_check_min_deg: float = 10.0   # (or 3 robust σ of the plane's deviations if larger)
     normal_check_deg: float = 25.0       # a return with a planar neighbourhood turned more than
                                          # this from its plane is not on it (intersection lines)
     hypotheses: int = 200                # per RANSAC round
@@ -153,7 +154,7 @@ def _local_normals(points: np.ndarray, finite: np.ndarray, k: int, rms_m: float,
     tree = cKDTree(points[idx])
     for start in range(0, len(idx), chunk):
         part = idx[start:start + chunk]
-        _, nb = tree.query(points[part], k=k)
+        _, nb = tree.query(points[part], k=k, workers=-1)
         local = points[idx[nb.reshape(len(part), k)]]
         c = local - local.mean(axis=1)[:, None, :]
         val, vec = np.linalg.eigh(np.einsum("mki,mkj->mij", c, c) / k)
@@ -230,7 +231,7 @@ def segment_scan(points: np.ndarray, laser=None, encoder_rad=None, table=None,
     sp = points[sub]
     k = min(opt.neighbours, len(sub))
     tree = cKDTree(sp)
-    _, nb = tree.query(sp, k=k)
+    _, nb = tree.query(sp, k=k, workers=-1)
     nb = nb.reshape(len(sub), k)
     local = sp[nb]                                            # (M, k, 3)
     mean = local.mean(axis=1)
@@ -241,6 +242,7 @@ def segment_scan(points: np.ndarray, laser=None, encoder_rad=None, table=None,
     seed_ok = (np.sqrt(val[:, 0]) < opt.cell_rms_m + opt.cell_rms_per_m * rng_m[sub]) & \
         (val[:, 0] < 0.1 * val[:, 1])
     h_normal, h_d = _oriented(vec[:, :, 0], mean)
+    sub_planar = seed_ok.copy()
     tol_full = opt.point_offset_m + opt.point_offset_per_m * rng_m
     tol_sub = tol_full[sub]
     scale = len(idx_ok) / len(sub)
@@ -312,14 +314,16 @@ def segment_scan(points: np.ndarray, laser=None, encoder_rad=None, table=None,
             break
     if not counts:
         return _empty_segments(n)
+    # every return gets the neighbourhood normal of its nearest subsample point (the subsample's
+    # neighbourhoods span several lasers; a dense scan's own k nearest often lie on one or two)
+    l_normal = np.zeros((n, 3))
+    l_planar = np.zeros(n, bool)
     if len(sub) == len(idx_ok):
-        l_normal = np.zeros((n, 3))
-        l_planar = np.zeros(n, bool)
-        l_normal[sub] = vec[:, :, 0]
-        l_planar[sub] = (np.sqrt(val[:, 0]) < opt.cell_rms_m + opt.cell_rms_per_m * rng_m[sub]) & \
-            (val[:, 0] < 0.1 * val[:, 1])
+        nearest = np.arange(len(sub))
     else:
-        l_normal, l_planar = _local_normals(points, finite, opt.check_neighbours, opt.cell_rms_m, opt.cell_rms_per_m)
+        _, nearest = tree.query(points[idx_ok], k=1, workers=-1)
+    l_normal[idx_ok if len(sub) != len(idx_ok) else sub] = vec[nearest, :, 0]
+    l_planar[idx_ok if len(sub) != len(idx_ok) else sub] = sub_planar[nearest]
     return ScanSegments(segment=segment, normal=np.array(normals), d=np.array(ds),
                         count=np.array(counts, np.int64), rms=np.array(rmss),
                         local_normal=l_normal, local_planar=l_planar)
@@ -608,9 +612,20 @@ def _finish(site, point_cluster, scan_of, S, opt, origins=None, point_normal=Non
         else:
             ok = np.abs(signed) < opt.relabel_m
         if point_normal is not None:
-            turned = np.abs(np.einsum("ij,ij->i", point_normal[member], normal[k])) < \
-                math.cos(math.radians(opt.normal_check_deg))
-            ok &= ~(point_planar[member] & turned)
+            # per plane: 3 robust σ of its members' neighbourhood-normal deviation, within
+            # normal_check_min_deg … normal_check_deg
+            dev = np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", point_normal[member], normal[k])), 0, 1)))
+            planar_m = point_planar[member]
+            limit_deg = np.full(K, opt.normal_check_deg)
+            if np.any(planar_m):
+                kk, dd = k[planar_m], dev[planar_m]
+                order = np.lexsort((dd, kk))
+                kk, dd = kk[order], dd[order]
+                start = np.searchsorted(kk, np.arange(K))
+                size = np.bincount(kk, minlength=K)
+                med = np.where(size > 0, dd[np.minimum(start + size // 2, len(dd) - 1)], opt.normal_check_deg)
+                limit_deg = np.clip(3 * 1.4826 * med, opt.normal_check_min_deg, opt.normal_check_deg)
+            ok &= ~(planar_m & (dev > limit_deg[k]))
         label = np.full(len(point_cluster), -1, np.int64)
         label[member] = np.where(ok, k, -1)
     lab = label >= 0
