@@ -1,19 +1,20 @@
 """Automatic plane extraction: per-point plane labels for a calibration job without labels.
 
-1. Per scan, in the scanner frame with the starting (factory) table: the returns are binned into
-   angular cells (θ = ε − β by the laser's vertical angle δ); every cell with enough points gets a
-   PCA plane, and neighbouring planar cells with similar normals that lie on each other's plane
-   are joined (connected components). Each component's plane is refitted and every return of it
-   and of the neighbouring non-planar cells (edges) is assigned to the nearest segment plane
-   within a distance threshold. Small, rough or line-like segments are dropped.
+1. Per scan, in the scanner frame with the starting (factory) table: sequential RANSAC. Plane
+   hypotheses are the PCA planes of the k nearest neighbours of seed returns (a subsample), scored
+   by their support near the seed; the best one takes every return of the scan within a
+   range-dependent distance, split into components connected in angle and log range (sparse
+   scans are sampled in angle). Components with enough returns, a patch-like spread and a small
+   RMS become segments.
 2. Across scans: the segment planes are moved into the site frame with the manifest's prior poses
    and joined into global planes when they are coplanar within the prior poses' uncertainty and
    their points touch (coplanar but separate patches, e.g. the ceilings of two recesses, stay
    apart). A global plane needs points in at least two scans; others are dropped and counted.
 3. Refinement (twice): beamcal.manifest.register_scans on the provisional labels gives better
-   poses; the segments are clustered again with tight thresholds, segments off their global plane
-   (window glass behind a facade) are split off, and every return keeps its label only within a
-   few factory-table RMS of its global plane.
+   poses; the segments are clustered again with tighter thresholds, segments off their global
+   plane are split off, and every return keeps its label only within a few factory-table RMS of
+   its global plane (asymmetric: less behind it, where window glass and what is seen through gaps
+   lie) and only if its neighbourhood normal is not turned from the plane (intersection lines).
 
 The thresholds assume a survey-grade setting: an HDL-64E-class scanner, a factory table good to a
 few centimetres (≈ 4 cm point-to-plane RMS, up to ≈ 0.15 m at long range), and prior poses from a
@@ -37,13 +38,8 @@ class ExtractionError(ValueError):
 
 @dataclasses.dataclass
 class ExtractionOptions:
-    cell_deg: float = 1.5                # angular cell (θ and δ) for the local planes
-    min_cell_points: int = 6
-    cell_rms_m: float = 0.05             # + cell_rms_per_m · range: max RMS of a planar cell
-    cell_rms_per_m: float = 0.001
-    merge_angle_deg: float = 10.0        # neighbouring cells: normals within this …
-    merge_offset_m: float = 0.06         # … and each centroid within this (+ per m of range) of the other's plane
-    merge_offset_per_m: float = 0.0015
+    seed_rms_m: float = 0.05             # + seed_rms_per_m · range: max RMS of a seed neighbourhood
+    seed_rms_per_m: float = 0.001
     point_offset_m: float = 0.10         # a return joins a segment within this (+ per m of range)
     point_offset_per_m: float = 0.002
     min_segment_points: int = 25
@@ -64,7 +60,6 @@ class ExtractionOptions:
     sample_per_segment: int = 400        # points per segment for the touch test
     subsample: int = 20000               # RANSAC: hypotheses scored on this many returns per scan
     neighbours: int = 20                 # local PCA of a hypothesis seed
-    check_neighbours: int = 12           # local PCA of every return (normal check), large scans
     normal_check_min_deg: float = 10.0   # (or 3 robust σ of the plane's deviations if larger)
     normal_check_deg: float = 25.0       # a return with a planar neighbourhood turned more than
                                          # this from its plane is not on it (intersection lines)
@@ -80,6 +75,7 @@ class ExtractionOptions:
 @dataclasses.dataclass
 class Extraction:
     labels: np.ndarray                   # (N,) global plane index per return, −1 = none
+    candidates: np.ndarray               # (N,) the same planes before the distance filters
     planes: np.ndarray                   # (P, 4) site-frame planes at the registered poses
     poses: np.ndarray                    # (S, 6) poses of the last registration
     counts: dict                         # for the log and the report
@@ -140,31 +136,6 @@ def _empty_segments(n: int) -> ScanSegments:
                         np.zeros(0), np.zeros((n, 3)), np.zeros(n, bool))
 
 
-def _local_normals(points: np.ndarray, finite: np.ndarray, k: int, rms_m: float, rms_per_m: float,
-                   chunk: int = 50000):
-    """PCA normal of every return's k nearest neighbours and whether that neighbourhood is planar."""
-    from scipy.spatial import cKDTree
-    n = len(points)
-    normal = np.zeros((n, 3))
-    planar = np.zeros(n, bool)
-    idx = np.flatnonzero(finite)
-    k = min(k, len(idx))
-    if k < 3:
-        return normal, planar
-    tree = cKDTree(points[idx])
-    for start in range(0, len(idx), chunk):
-        part = idx[start:start + chunk]
-        _, nb = tree.query(points[part], k=k, workers=-1)
-        local = points[idx[nb.reshape(len(part), k)]]
-        c = local - local.mean(axis=1)[:, None, :]
-        val, vec = np.linalg.eigh(np.einsum("mki,mkj->mij", c, c) / k)
-        val = np.clip(val, 0, None)
-        normal[part] = vec[:, :, 0]
-        r = np.linalg.norm(points[part], axis=1)
-        planar[part] = (np.sqrt(val[:, 0]) < rms_m + rms_per_m * r) & (val[:, 0] < 0.1 * val[:, 1])
-    return normal, planar
-
-
 def _components(points: np.ndarray, voxel_m: float) -> np.ndarray:
     """Connected components of points through occupied voxels (26-neighbourhood)."""
     from scipy.sparse import coo_matrix
@@ -213,8 +184,8 @@ def _plane_lsq(points: np.ndarray):
     return n, d
 
 
-def segment_scan(points: np.ndarray, laser=None, encoder_rad=None, table=None,
-                 options: Optional[ExtractionOptions] = None, seed: int = 0, trace=None) -> ScanSegments:
+def segment_scan(points: np.ndarray, options: Optional[ExtractionOptions] = None, seed: int = 0,
+                 trace: Optional[list] = None) -> ScanSegments:
     """Planar segments of one scan (scanner-frame points of the starting table) by sequential
     RANSAC: plane hypotheses from local PCA on a subsample, scored on the subsample, inliers taken
     from the whole cloud and split into spatially connected components."""
@@ -239,7 +210,7 @@ def segment_scan(points: np.ndarray, laser=None, encoder_rad=None, table=None,
     cov = np.einsum("mki,mkj->mij", c, c) / k
     val, vec = np.linalg.eigh(cov)
     val = np.clip(val, 0, None)
-    seed_ok = (np.sqrt(val[:, 0]) < opt.cell_rms_m + opt.cell_rms_per_m * rng_m[sub]) & \
+    seed_ok = (np.sqrt(val[:, 0]) < opt.seed_rms_m + opt.seed_rms_per_m * rng_m[sub]) & \
         (val[:, 0] < 0.1 * val[:, 1])
     h_normal, h_d = _oriented(vec[:, :, 0], mean)
     sub_planar = seed_ok.copy()
@@ -505,6 +476,7 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
 
     poses = prior.copy()
     labels = np.full(N, -1, np.int64)
+    candidates = labels.copy()
     planes = np.zeros((0, 4))
     dropped_single = 0
     registration_rms = None
@@ -526,7 +498,7 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
         point_cluster = np.where(pts_lab, cluster[np.maximum(seg_global, 0)], -1)
         if refined:
             point_cluster = _split_off_plane(site, point_cluster, seg_global, cluster, opt)
-        labels, planes, dropped_single, dropped_small = _finish(site, point_cluster, scan_of, S, opt, poses[:, 3:],
+        labels, planes, dropped_single, dropped_small, candidates = _finish(site, point_cluster, scan_of, S, opt, poses[:, 3:],
                                                                 site_normal, local_planar)
         say(f"  round {round_ + 1}: {len(planes)} planes over ≥ {opt.min_scans} scans, "
             f"{dropped_single} seen by one scan only dropped, {int(np.count_nonzero(labels >= 0))} returns labelled"
@@ -547,7 +519,7 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
                                            for j in range(S)}})
     if registration_rms is not None:
         counts_out["registration_rms_m"] = [float(x) for x in registration_rms]
-    return Extraction(labels=labels, planes=planes, poses=poses, counts=counts_out)
+    return Extraction(labels=labels, candidates=candidates, planes=planes, poses=poses, counts=counts_out)
 
 
 def _split_off_plane(site, point_cluster, seg_global, cluster, opt):
@@ -586,7 +558,8 @@ def _finish(site, point_cluster, scan_of, S, opt, origins=None, point_normal=Non
     lab = point_cluster >= 0
     K = int(point_cluster.max()) + 1 if np.any(lab) else 0
     if K == 0:
-        return np.full(len(point_cluster), -1, np.int64), np.zeros((0, 4)), 0, 0
+        none = np.full(len(point_cluster), -1, np.int64)
+        return none, np.zeros((0, 4)), 0, 0, none.copy()
     label = point_cluster.copy()
     member = point_cluster >= 0
     k = point_cluster[member]
@@ -625,7 +598,10 @@ def _finish(site, point_cluster, scan_of, S, opt, origins=None, point_normal=Non
                 size = np.bincount(kk, minlength=K)
                 med = np.where(size > 0, dd[np.minimum(start + size // 2, len(dd) - 1)], opt.normal_check_deg)
                 limit_deg = np.clip(3 * 1.4826 * med, opt.normal_check_min_deg, opt.normal_check_deg)
-            ok &= ~(planar_m & (dev > limit_deg[k]))
+            normal_ok = ~(planar_m & (dev > limit_deg[k]))
+            ok &= normal_ok
+        else:
+            normal_ok = np.ones(len(k), bool)
         label = np.full(len(point_cluster), -1, np.int64)
         label[member] = np.where(ok, k, -1)
     lab = label >= 0
@@ -644,4 +620,9 @@ def _finish(site, point_cluster, scan_of, S, opt, origins=None, point_normal=Non
     cnt, mean, _, vec = _group_pca(site[ok], out[ok], int(np.count_nonzero(keep)))
     normal = vec[:, :, 0]
     planes = np.c_[normal, -np.einsum("ij,ij->i", normal, mean)] if len(cnt) else np.zeros((0, 4))
-    return out, planes, int(np.count_nonzero(single)), int(np.count_nonzero(small))
+    # candidates: members of a kept plane with an agreeing neighbourhood normal, whatever their
+    # distance (the caller may select on distance again with a better table)
+    candidates = np.full(len(point_cluster), -1, np.int64)
+    cand = keep[k] & normal_ok
+    candidates[np.flatnonzero(member)[cand]] = new_index[k[cand]]
+    return out, planes, int(np.count_nonzero(single)), int(np.count_nonzero(small)), candidates

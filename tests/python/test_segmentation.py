@@ -76,9 +76,10 @@ def test_a_plane_seen_by_one_scan_only_is_dropped_and_counted():
     site[2 * n:, 2] = 3.0 + 0.01 * xy[2 * n:, 0]          # a second plane, seen by scan 0 only
     scan_of = np.r_[np.zeros(n), np.ones(n), np.zeros(n)].astype(np.int64)
     cluster = np.r_[np.zeros(2 * n), np.ones(n)].astype(np.int64)
-    labels, planes, single, small = segmentation._finish(site, cluster, scan_of, 2, segmentation.ExtractionOptions())
+    labels, planes, single, small, candidates = segmentation._finish(site, cluster, scan_of, 2, segmentation.ExtractionOptions())
     assert single == 1 and small == 0 and len(planes) == 1
     assert np.all(labels[:2 * n] == 0) and np.all(labels[2 * n:] == -1)
+    assert np.array_equal(candidates, labels)
     assert abs(abs(planes[0, 2]) - 1) < 1e-9
 
 

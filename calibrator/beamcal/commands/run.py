@@ -4,7 +4,11 @@
         --out calibrated.bcal --report report/
 
 Input is a manifest.yaml (scans with station / azimuth / tilt, measured baselines, labels
-directory; see beamcal.manifest) or a list of pcaps. Progress per stage goes to stderr. No table
+directory; see beamcal.manifest) or a list of pcaps. Without labels (no --labels and no
+'labels:' in the manifest, or with --extract-planes) the planes are extracted automatically
+(beamcal.segmentation; needs approximate station coordinates in the manifest), and after a first
+adjustment the returns farther than 4 robust σ from their adjusted plane are dropped and the
+adjustment is repeated once. Progress per stage goes to stderr. No table
 is written from a failed or non-converged adjustment (exit status 1; bad input: 2).
 """
 from __future__ import annotations
@@ -149,10 +153,10 @@ def run(args) -> int:
     if int(obs.laser.max()) >= factory.laser_count:
         raise UserError(f"laser {int(obs.laser.max())} in the scans but the factory table has "
                         f"{factory.laser_count} lasers")
-    extraction = None
+    extraction = candidates = None
     if extract:
-        extraction = _extract_planes(job, job_manifest, factory, progress,
-                                     kwargs.get("min_planar_points", manifest_io.MIN_PLANAR_POINTS))
+        extraction, candidates = _extract_planes(job, job_manifest, factory, progress,
+                                                 kwargs.get("min_planar_points", manifest_io.MIN_PLANAR_POINTS))
         obs = job.observations
     progress.line(f"  {len(obs)} labelled points on {len(job.plane_ids)} planes in {len(obs.scans)} scans")
 
@@ -188,34 +192,45 @@ def run(args) -> int:
         return 1
     progress.line(f"  {result.iterations} iterations, converged {result.converged}, "
                   f"variance factor {result.variance_factor:.4f}, redundancy {result.redundancy}")
-    if extraction is not None and result.converged:
-        # extracted labels hold some returns of neighbouring surfaces that the factory table's
-        # errors hid; the adjusted table shows them: drop them and adjust once more
-        keep, limit = _clean_extracted(result)
-        dropped_points = int(np.count_nonzero(~keep))
-        extraction["points_dropped_after_adjustment"] = dropped_points
-        extraction["clean_limit_m"] = limit
-        progress.line(f"  extracted planes: {dropped_points} returns farther than {limit * 1000:.1f} mm from "
-                      "their adjusted plane dropped; adjusting again")
-        if dropped_points:
-            obs = obs.subset(keep)
-            planes0 = _initial_planes(adjustment, obs, initial_table, poses0)
-            if not args.strict_planes:
-                obs, job.plane_ids, planes0, more = _drop_weak_planes(
-                    adjustment, obs, job.plane_ids, planes0, initial_table, poses0, args.max_incidence, min_points)
-                dropped += more
-                for plane_id, reason in more:
-                    progress.line(f"  warning: plane {plane_id} dropped: {reason}")
-            job.observations = obs
-            try:
-                result = adjustment.adjust(obs, initial_table, poses0, planes0, options)
-            except adjustment.AdjustmentError as error:
-                message = _label_planes(str(error), job.plane_ids)
-                progress.line(f"  adjustment failed: {message}")
-                print(f"calibrate.py run: error: adjustment failed: {message}; no table written", file=sys.stderr)
-                return 1
-            progress.line(f"  {result.iterations} iterations, converged {result.converged}, "
-                          f"variance factor {result.variance_factor:.4f}, redundancy {result.redundancy}")
+    for clean_pass in range(CLEAN_PASSES if extraction is not None else 0):
+        if not result.converged:
+            break
+        # the extracted labels were selected on distances with the factory table: they hold
+        # returns of neighbouring surfaces that its errors hid, and their residuals are truncated
+        # unevenly (a biased selection). Select again among all candidates of the extracted
+        # planes, symmetrically about the adjusted planes with the adjusted table, and adjust again.
+        kept_ids = np.asarray(job.plane_ids)
+        pool = candidates.subset(np.isin(candidates.plane, kept_ids))
+        pool.plane = np.searchsorted(kept_ids, pool.plane)
+        mis = adjustment.misclosures(pool, result.table, result.poses, result.planes)
+        limit = _clean_limit(result)
+        keep = np.isfinite(mis) & (np.abs(mis) <= limit)
+        extraction.setdefault("reselected_points", []).append(int(np.count_nonzero(keep)))
+        extraction.setdefault("clean_limit_m", []).append(limit)
+        progress.line(f"  extracted planes, pass {clean_pass + 1}/{CLEAN_PASSES}: {int(np.count_nonzero(keep))} of "
+                      f"{len(pool)} candidate returns within {limit * 1000:.1f} mm of their adjusted plane "
+                      f"(were {len(obs)}); adjusting again")
+        obs = pool.subset(keep)
+        obs.plane = kept_ids[obs.plane]    # back to the extraction's numbering …
+        _, obs.plane = np.unique(obs.plane, return_inverse=True)   # … renumbered 0..P-1
+        job.plane_ids = np.unique(kept_ids[pool.plane[keep]])
+        planes0 = _initial_planes(adjustment, obs, initial_table, poses0)
+        if not args.strict_planes:
+            obs, job.plane_ids, planes0, more = _drop_weak_planes(
+                adjustment, obs, job.plane_ids, planes0, initial_table, poses0, args.max_incidence, min_points)
+            dropped += more
+            for plane_id, reason in more:
+                progress.line(f"  warning: plane {plane_id} dropped: {reason}")
+        job.observations = obs
+        try:
+            result = adjustment.adjust(obs, initial_table, poses0, planes0, options)
+        except adjustment.AdjustmentError as error:
+            message = _label_planes(str(error), job.plane_ids)
+            progress.line(f"  adjustment failed: {message}")
+            print(f"calibrate.py run: error: adjustment failed: {message}; no table written", file=sys.stderr)
+            return 1
+        progress.line(f"  {result.iterations} iterations, converged {result.converged}, "
+                      f"variance factor {result.variance_factor:.4f}, redundancy {result.redundancy}")
     if result.variance_components:
         progress.line("  variance components: " + ", ".join(f"{k} {v:.6g}" for k, v in result.variance_components.items()))
 
@@ -316,24 +331,25 @@ def _extract_planes(job, job_manifest, factory, progress, min_planar_points):
     job.extracted = True
     counts = dict(found.counts)
     counts["seconds"] = round(seconds, 2)
-    return counts
+    candidates = obs.subset(found.candidates >= 0)
+    candidates.plane = found.candidates[found.candidates >= 0]
+    return counts, candidates
 
 
 #: after a first adjustment on extracted planes, returns beyond this many robust σ of their
 #: adjusted plane are dropped (never closer than CLEAN_MIN_M)
 CLEAN_SIGMAS = 4.0
+CLEAN_PASSES = 1
 CLEAN_MIN_M = 0.02
 
 
-def _clean_extracted(result):
-    """(keep mask over the observations, limit [m]) from the adjusted table's misclosures."""
+def _clean_limit(result) -> float:
+    """CLEAN_SIGMAS robust σ of the adjusted table's misclosures [m] (at least CLEAN_MIN_M)."""
     mis = np.asarray(result.misclosure_after_m, dtype=np.float64)
     used = np.asarray(result.used, bool) & np.isfinite(mis)
     if not np.any(used):
-        return np.ones(len(mis), bool), math.inf
-    limit = max(CLEAN_SIGMAS * 1.4826 * float(np.median(np.abs(mis[used]))), CLEAN_MIN_M)
-    keep = ~(np.isfinite(mis) & (np.abs(mis) > limit))
-    return keep, limit
+        return math.inf
+    return max(CLEAN_SIGMAS * 1.4826 * float(np.median(np.abs(mis[used]))), CLEAN_MIN_M)
 
 
 def _drop_weak_planes(adjustment, obs, plane_ids, planes, table, poses, max_incidence_deg, min_points):
