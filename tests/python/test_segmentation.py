@@ -154,3 +154,26 @@ def test_segment_scan_of_one_plane():
     assert len(segs.count) >= 1 and np.mean(segs.segment >= 0) > 0.95
     assert np.all(np.abs(np.abs(segs.normal[:, 2]) - 1) < 0.01)
     assert segmentation.segment_scan(np.zeros((0, 3))).count.size == 0
+
+
+def test_run_without_labels_calibrates(site, tmp_path):
+    """`calibrate.py run` on a manifest without labels: planes extracted, the adjustment converges,
+    the table is far better than the factory one, and the report says where the planes came from."""
+    import json
+    import yaml
+    data = yaml.safe_load((site / "manifest.yaml").read_text())
+    data.pop("labels")
+    (site / "manifest_nolabels.yaml").write_text(yaml.safe_dump(data))
+    r = subprocess.run(CALIBRATE + ["run", str(site / "manifest_nolabels.yaml"), "--factory", str(site / "factory.xml"),
+                                    "--out", str(tmp_path / "t.bcal"), "--report", str(tmp_path / "report")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "automatic plane extraction" in r.stderr and "candidate returns" in r.stderr
+    summary = json.loads((tmp_path / "report" / "summary.json").read_text())
+    assert summary["converged"] is True and 0.9 < summary["variance_factor"] < 1.1
+    meta = summary["meta"]
+    assert meta["plane_source"] == "automatic extraction" and meta["plane_extraction"]["planes"] >= 5
+    truth = summary["truth"]
+    # measured: 14.3 mm (11.5 mm with the simulator's labels), factory 145 mm
+    assert truth["point_error_rms_calibrated_m"] < truth["point_error_rms_factory_m"] / 6
+    assert truth["laser_parameters_within_3sigma"] > 0.9
