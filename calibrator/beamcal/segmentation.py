@@ -505,7 +505,8 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
             + (f", point-to-plane RMS {registration_rms_text}" if refined else ""))
         if round_ == opt.rounds or len(planes) == 0:
             break
-        provisional = dataclasses.replace(observations, plane=labels)
+        provisional = observations.subset(labels >= 0)
+        provisional.plane = labels[labels >= 0]
         try:
             poses, registration_rms = manifest_io.register_scans(provisional, table, prior)
         except (np.linalg.LinAlgError, ValueError) as error:
@@ -563,6 +564,7 @@ def _finish(site, point_cluster, scan_of, S, opt, origins=None, point_normal=Non
     label = point_cluster.copy()
     member = point_cluster >= 0
     k = point_cluster[member]
+    stride = max(1, len(k) // 500000)
     for _ in range(2):
         lab = label >= 0
         cnt, mean, _, vec = _group_pca(site[lab], label[lab], K)
@@ -574,7 +576,7 @@ def _finish(site, point_cluster, scan_of, S, opt, origins=None, point_normal=Non
             facing = np.bincount(k, np.sign(side), minlength=K)
             signed = signed * np.where(facing[k] < 0, -1.0, 1.0)
             # per plane: 3 robust σ of its current members, within the fixed limits
-            cur = label[member] >= 0
+            cur = np.flatnonzero(label[member] >= 0)[::stride]     # medians from a subsample
             order = np.lexsort((np.abs(signed[cur]), k[cur]))
             kk, aa = k[cur][order], np.abs(signed[cur])[order]
             start = np.searchsorted(kk, np.arange(K))
@@ -591,7 +593,7 @@ def _finish(site, point_cluster, scan_of, S, opt, origins=None, point_normal=Non
             planar_m = point_planar[member]
             limit_deg = np.full(K, opt.normal_check_deg)
             if np.any(planar_m):
-                kk, dd = k[planar_m], dev[planar_m]
+                kk, dd = k[planar_m][::stride], dev[planar_m][::stride]
                 order = np.lexsort((dd, kk))
                 kk, dd = kk[order], dd[order]
                 start = np.searchsorted(kk, np.arange(K))

@@ -6,9 +6,9 @@
 Input is a manifest.yaml (scans with station / azimuth / tilt, measured baselines, labels
 directory; see beamcal.manifest) or a list of pcaps. Without labels (no --labels and no
 'labels:' in the manifest, or with --extract-planes) the planes are extracted automatically
-(beamcal.segmentation; needs approximate station coordinates in the manifest), and after a first
-adjustment the returns farther than 4 robust σ from their adjusted plane are dropped and the
-adjustment is repeated once. Progress per stage goes to stderr. No table
+(beamcal.segmentation; needs approximate station coordinates in the manifest); after a first
+adjustment the returns of the extracted planes are selected again, within 4 robust σ of the
+adjusted planes with the adjusted table, and the adjustment is repeated once. Progress per stage goes to stderr. No table
 is written from a failed or non-converged adjustment (exit status 1; bad input: 2).
 """
 from __future__ import annotations
