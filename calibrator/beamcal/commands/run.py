@@ -242,12 +242,7 @@ def run(args) -> int:
         progress.line(f"  {len(result.parameter_names)} laser and pose parameters, largest |ρ| "
                       f"{top['value']:.3f} ({' / '.join(top['parameters'])}); median σ {np.median(sigma):.3g}")
     precision = report.predicted_precision(result)
-    if "rms_m" in precision:
-        progress.line(f"  predicted point error (covariance, 2–100 m, rigid alignment) "
-                      f"{precision['rms_m'] * 1000:.2f} mm RMS, of which the scale datum "
-                      f"{precision['scale_rms_m'] * 1000:.2f} mm (scale σ {precision['scale_sigma_ppm']:.1f} ppm)")
-    else:
-        progress.line(f"  predicted point error: not computed ({precision.get('error')})")
+    progress.line("  predicted point error (covariance, 2–100 m, rigid alignment): " + report.precision_text(precision))
     warnings = _weak_geometry(obs, result, poses0)
     for line in warnings:
         progress.line(f"  warning: {line}")
