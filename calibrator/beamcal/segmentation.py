@@ -57,6 +57,10 @@ class ExtractionOptions:
     min_scan_points: int = 20            # points of a global plane in a scan for that scan to count
     min_scans: int = 2
     rounds: int = 2
+    yaw_search_deg: float = 5.0          # prior azimuth searched within ± this …
+    yaw_step_deg: float = 0.25           # … in these steps, by plane agreement with the other scans
+    yaw_match_angle_deg: float = 2.0
+    yaw_match_offset_m: float = 0.25
     sample_per_segment: int = 400        # points per segment for the touch test
     subsample: int = 20000               # RANSAC: hypotheses scored on this many returns per scan
     neighbours: int = 20                 # local PCA of a hypothesis seed
@@ -302,6 +306,46 @@ def segment_scan(points: np.ndarray, options: Optional[ExtractionOptions] = None
 
 # ----------------------------------------------------------------------------- across scans
 
+def _yaw_search(seg_normal, seg_d, seg_scan, seg_count, prior, opt):
+    """Correct each scan's prior azimuth (a field book gives it to a degree or two; 2.5° moves a
+    wall 20 m away by 0.9 m, beyond the clustering's offset tolerance) by the rotation about the
+    vertical that makes most of its segment planes (weighted by returns) agree with the segments of
+    the other scans. Scan 0 keeps its prior. Returns (poses, correction per scan [deg])."""
+    poses = np.array(prior, dtype=np.float64, copy=True)
+    S = len(poses)
+    steps = np.radians(np.arange(-opt.yaw_search_deg, opt.yaw_search_deg + 1e-9, opt.yaw_step_deg))
+    correction = np.zeros(S)
+    cos_limit = math.cos(math.radians(opt.yaw_match_angle_deg))
+
+    def score(j, n_j, d_j, n_o, d_o, w_j):
+        agree = (n_j @ n_o.T > cos_limit) & (np.abs(d_j[:, None] - d_o[None, :]) < opt.yaw_match_offset_m)
+        return float(np.sum(w_j * agree.any(axis=1)))
+
+    for _ in range(2):
+        n_site, d_site = _site_planes(seg_normal, seg_d, seg_scan, poses)
+        for j in range(1, S):
+            mine = seg_scan == j
+            others = ~mine
+            if not mine.any() or not others.any():
+                continue
+            n_local = seg_normal[mine]
+            rot0 = geometry.rotation_matrix(*poses[j, :3])
+            best, best_step = -1.0, 0.0
+            for step in steps:
+                c, s_ = math.cos(step), math.sin(step)
+                rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+                n_j = n_local @ (rz @ rot0).T
+                d_j = seg_d[mine] - n_j @ poses[j, 3:]
+                value = score(j, n_j, d_j, n_site[others], d_site[others], seg_count[mine])
+                if value > best * (1.0 + 1e-9) or (value == best and abs(step) < abs(best_step)):
+                    best, best_step = value, step
+            if best_step != 0.0:
+                poses[j, 2] += best_step
+                correction[j] += math.degrees(best_step)
+                n_site, d_site = _site_planes(seg_normal, seg_d, seg_scan, poses)
+    return poses, correction
+
+
 def _site_planes(seg_normal, seg_d, seg_scan, poses):
     """Scanner-frame segment planes n·l + d = 0 → site frame with the poses."""
     rot = np.stack([geometry.rotation_matrix(*p[:3]) for p in poses])
@@ -474,7 +518,14 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
     rank = np.arange(len(s_sorted)) - np.searchsorted(s_sorted, s_sorted)
     sample = shuffled[first][rank < opt.sample_per_segment]
 
-    poses = prior.copy()
+    seg_count = np.concatenate(counts).astype(np.float64)
+    poses, yaw_deg = _yaw_search(seg_normal, seg_d, seg_scan, seg_count, prior, opt)
+    moved = {scans[j].name: round(float(yaw_deg[j]), 2) for j in range(S) if yaw_deg[j] != 0.0}
+    counts_out["prior_azimuth_corrections_deg"] = moved
+    if moved:
+        say("  prior azimuths corrected by plane agreement: "
+            + ", ".join(f"{name} {value:+.2f}°" for name, value in moved.items()))
+    start_poses = poses.copy()
     labels = np.full(N, -1, np.int64)
     candidates = labels.copy()
     planes = np.zeros((0, 4))
@@ -508,7 +559,7 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
         provisional = observations.subset(labels >= 0)
         provisional.plane = labels[labels >= 0]
         try:
-            poses, registration_rms = manifest_io.register_scans(provisional, table, prior)
+            poses, registration_rms = manifest_io.register_scans(provisional, table, start_poses)
         except (np.linalg.LinAlgError, ValueError) as error:
             say(f"  registration on the extracted planes failed ({error}); keeping the prior poses")
             break

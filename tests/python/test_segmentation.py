@@ -177,3 +177,24 @@ def test_run_without_labels_calibrates(site, tmp_path):
     # measured: 14.3 mm (11.5 mm with the simulator's labels), factory 145 mm
     assert truth["point_error_rms_calibrated_m"] < truth["point_error_rms_factory_m"] / 6
     assert truth["laser_parameters_within_3sigma"] > 0.9
+
+
+def test_a_wrong_prior_azimuth_is_corrected(site):
+    """A field-book azimuth 3° off (a wall 20 m away moves by 1 m): the yaw search brings it back
+    to within a degree of the truth relative to scan 0, so the scan keeps its planes."""
+    import json
+    m = manifest.read_manifest(site / "manifest.yaml")
+    bare = manifest.load_job(m, without_labels=True)
+    factory = calfiles.read_calibration(site / "factory.xml")
+    prior = manifest.prior_poses(m)
+    j = 5
+    prior[j, 2] += np.radians(3.0)
+    result = segmentation.extract_planes(bare.observations, factory, prior, manifest=m)
+    true_kappa = np.array([p["kappa_rad"] for p in json.loads((site / "truth.json").read_text())["poses"]])
+    relative_error = lambda k: np.degrees((k[j] - k[0]) - (true_kappa[j] - true_kappa[0]))  # noqa: E731
+    corrected = prior[:, 2] + np.radians([result.counts["prior_azimuth_corrections_deg"].get(s.name, 0.0)
+                                          for s in m.scans])
+    assert abs(relative_error(prior[:, 2])) > 2.0
+    assert abs(relative_error(corrected)) < 1.0, relative_error(corrected)
+    on_planes = np.count_nonzero((result.labels >= 0) & (bare.observations.scan == j))
+    assert on_planes > 0.5 * np.count_nonzero(bare.observations.scan == j)

@@ -48,7 +48,10 @@ def configure(parser) -> None:
                         help="reject points with a larger incidence angle (default 65)")
     parser.add_argument("--incidence-weighting", action="store_true",
                         help="down-weight by incidence angle instead of rejecting only")
-    parser.add_argument("--robust", choices=("huber",), default=None, help="robust reweighting (IRLS)")
+    parser.add_argument("--robust", choices=("huber", "none"), default=None,
+                        help="robust reweighting (IRLS): huber or none (default none with labels, huber "
+                             "with automatic plane extraction, whose labels hold a few returns of "
+                             "neighbouring surfaces near plane intersections)")
     parser.add_argument("--variance-components", action="store_true",
                         help="estimate separate variance components for range and encoder")
     parser.add_argument("--range-sigma", type=float, default=0.015, metavar="M",
@@ -144,6 +147,13 @@ def run(args) -> int:
     extract = not args.labels and (args.extract_planes or job_manifest.labels_dir is None)
     if args.labels and args.extract_planes:
         raise UserError("give either --labels DIR or --extract-planes, not both")
+    if args.robust is None:
+        args.robust = "huber" if extract else "none"
+        if extract:
+            progress.line("  robust reweighting (Huber) on, the default with automatic plane extraction "
+                          "(--robust none to turn it off)")
+    if args.robust == "none":
+        args.robust = None
     try:
         job = manifest_io.load_job(job_manifest, args.labels, progress=progress.line,
                                    without_labels=extract, **({} if extract else kwargs))
