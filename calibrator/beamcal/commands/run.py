@@ -193,15 +193,9 @@ def run(args) -> int:
     progress.stage(3, total, f"adjustment (datum {args.datum}, incidence ≤ {args.max_incidence:g}°"
                    + (", huber" if args.robust else "") + (", variance components" if args.variance_components else "") + ")")
     options = _options(args, progress)
-    try:
-        result = adjustment.adjust(obs, initial_table, poses0, planes0, options)
-    except adjustment.AdjustmentError as error:
-        message = _label_planes(str(error), job.plane_ids)
-        progress.line(f"  adjustment failed: {message}")
-        print(f"calibrate.py run: error: adjustment failed: {message}; no table written", file=sys.stderr)
+    result = _adjust(adjustment, obs, initial_table, poses0, planes0, options, job.plane_ids, progress)
+    if result is None:
         return 1
-    progress.line(f"  {result.iterations} iterations, converged {result.converged}, "
-                  f"variance factor {result.variance_factor:.4f}, redundancy {result.redundancy}")
     for clean_pass in range(CLEAN_PASSES if extraction is not None else 0):
         if not result.converged:
             break
@@ -232,15 +226,9 @@ def run(args) -> int:
             for plane_id, reason in more:
                 progress.line(f"  warning: plane {plane_id} dropped: {reason}")
         job.observations = obs
-        try:
-            result = adjustment.adjust(obs, initial_table, poses0, planes0, options)
-        except adjustment.AdjustmentError as error:
-            message = _label_planes(str(error), job.plane_ids)
-            progress.line(f"  adjustment failed: {message}")
-            print(f"calibrate.py run: error: adjustment failed: {message}; no table written", file=sys.stderr)
+        result = _adjust(adjustment, obs, initial_table, poses0, planes0, options, job.plane_ids, progress)
+        if result is None:
             return 1
-        progress.line(f"  {result.iterations} iterations, converged {result.converged}, "
-                      f"variance factor {result.variance_factor:.4f}, redundancy {result.redundancy}")
     if result.variance_components:
         progress.line("  variance components: " + ", ".join(f"{k} {v:.6g}" for k, v in result.variance_components.items()))
 
@@ -305,6 +293,20 @@ def run(args) -> int:
                   f"{summary['misclosure_rmse_after_m']:.4f} m; variance factor {summary['variance_factor']:.4f}")
     progress.line(f"  {report_dir / 'index.html'}, {report_dir / 'summary.json'}")
     return 0
+
+
+def _adjust(adjustment, obs, initial_table, poses0, planes0, options, plane_ids, progress):
+    """One adjustment with its log line; None (after saying why) if it failed."""
+    try:
+        result = adjustment.adjust(obs, initial_table, poses0, planes0, options)
+    except adjustment.AdjustmentError as error:
+        message = _label_planes(str(error), plane_ids)
+        progress.line(f"  adjustment failed: {message}")
+        print(f"calibrate.py run: error: adjustment failed: {message}; no table written", file=sys.stderr)
+        return None
+    progress.line(f"  {result.iterations} iterations, converged {result.converged}, "
+                  f"variance factor {result.variance_factor:.4f}, redundancy {result.redundancy}")
+    return result
 
 
 def _extract_planes(job, job_manifest, factory, progress, min_planar_points):
