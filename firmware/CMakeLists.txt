@@ -34,11 +34,12 @@ find_package(Threads REQUIRED)
 target_link_libraries(beamcal-bench PRIVATE beamcal Threads::Threads)
 
 file(GLOB BEAMCALD_SOURCES CONFIGURE_DEPENDS ${BEAMCAL_APPS}/beamcald/*.c)
-add_executable(beamcald ${BEAMCALD_SOURCES})
+add_executable(beamcald ${BEAMCALD_SOURCES} ${BEAMCAL_APPS}/udp_addr.c)
 target_include_directories(beamcald PRIVATE ${BEAMCAL_APPS}/beamcald ${BEAMCAL_APPS})
 target_link_libraries(beamcald PRIVATE beamcal Threads::Threads)
 
-add_executable(beamcal-replay ${BEAMCAL_APPS}/beamcal-replay.c)
+add_executable(beamcal-replay ${BEAMCAL_APPS}/beamcal-replay.c ${BEAMCAL_APPS}/udp_addr.c)
+target_include_directories(beamcal-replay PRIVATE ${BEAMCAL_APPS})
 target_link_libraries(beamcal-replay PRIVATE beamcal)
 
 # CAN status frames of the C encoder as candump lines (tests/python/test_can_dbc.py)

@@ -16,6 +16,7 @@
 
 #include "beamcal/bc_pcap_reader.h"
 #include "beamcal/bc_protocol.h"
+#include "udp_addr.h"
 
 static const char USAGE[] =
     "usage: beamcal-replay IN.pcap --to ADDR:PORT [--speed N | --max] [--loop K]\n"
@@ -33,46 +34,6 @@ static uint64_t mono_ns(void)
     struct timespec ts;
     clock_gettime(CLOCK_MONOTONIC, &ts);
     return (uint64_t)ts.tv_sec * 1000000000u + (uint64_t)ts.tv_nsec;
-}
-
-static int parse_addr(const char *text, struct sockaddr_storage *ss, socklen_t *len)
-{
-    char host[64];
-    const char *port;
-    if (text[0] == '[') {
-        const char *end = strchr(text, ']');
-        if (!end || end[1] != ':' || (size_t)(end - text - 1) >= sizeof host)
-            return -1;
-        memcpy(host, text + 1, (size_t)(end - text - 1));
-        host[end - text - 1] = 0;
-        port = end + 2;
-    } else {
-        const char *colon = strrchr(text, ':');
-        if (!colon || (size_t)(colon - text) >= sizeof host)
-            return -1;
-        memcpy(host, text, (size_t)(colon - text));
-        host[colon - text] = 0;
-        port = colon + 1;
-    }
-    char *e;
-    unsigned long p = strtoul(port, &e, 10);
-    if (!*port || *e || p == 0 || p > 65535)
-        return -1;
-    memset(ss, 0, sizeof *ss);
-    struct sockaddr_in *a4 = (struct sockaddr_in *)(void *)ss;
-    struct sockaddr_in6 *a6 = (struct sockaddr_in6 *)(void *)ss;
-    if (inet_pton(AF_INET, host, &a4->sin_addr) == 1) {
-        a4->sin_family = AF_INET;
-        a4->sin_port = htons((uint16_t)p);
-        *len = sizeof *a4;
-    } else if (inet_pton(AF_INET6, host, &a6->sin6_addr) == 1) {
-        a6->sin6_family = AF_INET6;
-        a6->sin6_port = htons((uint16_t)p);
-        *len = sizeof *a6;
-    } else {
-        return -1;
-    }
-    return 0;
 }
 
 static int number(const char *s, double lo, double hi, double *out)
@@ -131,14 +92,13 @@ int main(int argc, char **argv)
     if (have_max)
         speed = 0;
     const char *path = argv[optind];
-    struct sockaddr_storage ss;
-    socklen_t sl;
-    if (parse_addr(to, &ss, &sl) != 0) {
+    bcd_addr dest;   /* the port is required (no default) and must not be 0 */
+    if (bcd_parse_addr(to, 0, &dest) != 0 || bcd_port(&dest) == 0) {
         fprintf(stderr, "beamcal-replay: --to %s: expected ADDR:PORT or [IPv6]:PORT\n", to);
         return 2;
     }
-    int fd = socket(ss.ss_family, SOCK_DGRAM | SOCK_CLOEXEC, 0);
-    if (fd < 0 || connect(fd, (struct sockaddr *)&ss, sl) != 0) {
+    int fd = socket(dest.ss.ss_family, SOCK_DGRAM | SOCK_CLOEXEC, 0);
+    if (fd < 0 || connect(fd, (struct sockaddr *)&dest.ss, dest.len) != 0) {
         fprintf(stderr, "beamcal-replay: %s: %s\n", to, strerror(errno));
         return 1;
     }

@@ -160,13 +160,8 @@ int bcd_tx_open(bcd_tx *tx, const bcd_addr *dests, size_t count, unsigned port_o
         bcd_tx_dest *d = &tx->dest[i];
         d->addr = dests[i];
         struct sockaddr *sa = (struct sockaddr *)&d->addr.ss;
-        if (port_override) {
-            if (sa->sa_family == AF_INET)
-                ((struct sockaddr_in *)(void *)sa)->sin_port = htons((uint16_t)port_override);
-            else
-                ((struct sockaddr_in6 *)(void *)sa)->sin6_port = htons((uint16_t)port_override);
-            bcd_format_addr(sa, d->addr.text, sizeof d->addr.text);
-        }
+        if (port_override)
+            bcd_set_port(&d->addr, port_override);
         d->family = sa->sa_family;
         d->fd = socket(sa->sa_family, SOCK_DGRAM | SOCK_CLOEXEC, IPPROTO_UDP);
         if (d->fd < 0) {

@@ -3,15 +3,10 @@
 #define BCD_OPTIONS_H
 
 #include <stddef.h>
-#include <sys/socket.h>
+
+#include "udp_addr.h"
 
 #define BCD_MAX_FORWARD 8
-
-typedef struct bcd_addr {
-    struct sockaddr_storage ss;
-    socklen_t len;
-    char text[80];
-} bcd_addr;
 
 typedef struct bcd_options {
     const char *table_path;
@@ -39,10 +34,6 @@ typedef struct bcd_options {
     const char *can_iface;       /* --can: CAN interface or unix:PATH (test transport); NULL = off */
     double can_interval_s;       /* --can-interval, default 1 s */
 } bcd_options;
-
-/* Parse "A.B.C.D:PORT", "[v6]:PORT" (and "HOST" with default_port if no colon). 0 on success. */
-int bcd_parse_addr(const char *text, unsigned default_port, bcd_addr *out);
-void bcd_format_addr(const struct sockaddr *sa, char *out, size_t cap);
 
 /* 0: run; 1: exit 0 (help printed); 2: usage error (message printed to stderr). */
 int bcd_parse_options(int argc, char **argv, bcd_options *opt);
