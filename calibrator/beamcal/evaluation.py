@@ -52,6 +52,14 @@ def similarity(source: np.ndarray, target: np.ndarray, with_scale: bool = True):
     return rot, ct - k * rot @ cs, k
 
 
+def evaluation_grid(lasers, ranges_m=DEFAULT_RANGES_M, azimuth_step_deg: float = 1.0):
+    """The raw observations point errors are evaluated on: every laser × encoder angle × range,
+    flattened laser-major with the range innermost. Returns (laser, range_m, encoder_rad)."""
+    enc = np.radians(np.arange(0.0, 360.0, azimuth_step_deg))
+    ll, ee, rr = np.meshgrid(np.asarray(lasers), enc, np.asarray(ranges_m, float), indexing="ij")
+    return ll.ravel(), rr.ravel(), ee.ravel()
+
+
 def point_error(table: CalibrationTable, reference: CalibrationTable, ranges_m=DEFAULT_RANGES_M,
                 azimuth_step_deg: float = 1.0, lasers=None) -> dict:
     """RMS / max 3-D difference of the points of ``table`` and ``reference`` for the same raw
@@ -59,9 +67,7 @@ def point_error(table: CalibrationTable, reference: CalibrationTable, ranges_m=D
     ``scale_error_ppm`` is the scale of ``table`` relative to ``reference`` (from a similarity fit)."""
     if lasers is None:
         lasers = np.flatnonzero(~(table.disabled | reference.disabled))
-    enc = np.radians(np.arange(0.0, 360.0, azimuth_step_deg))
-    ll, ee, rr = np.meshgrid(np.asarray(lasers), enc, np.asarray(ranges_m, float), indexing="ij")
-    ll, ee, rr = ll.ravel(), ee.ravel(), rr.ravel()
+    ll, rr, ee = evaluation_grid(lasers, ranges_m, azimuth_step_deg)
     a = table_points(table, ll, rr, ee)
     b = table_points(reference, ll, rr, ee)
     rot, t = kabsch(a, b)

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .evaluation import DEFAULT_RANGES_M, table_points
+from .evaluation import DEFAULT_RANGES_M, evaluation_grid, table_points
 from .jacobians import point_partials
 from .model import CalibrationTable
 
@@ -59,9 +59,8 @@ def predicted_point_error(table: CalibrationTable, covariance: np.ndarray, range
     base = table.as_eq1()
     lasers = np.flatnonzero(~base.disabled)
     ranges_m = np.asarray(ranges_m, dtype=np.float64)
-    enc = np.radians(np.arange(0.0, 360.0, azimuth_step_deg))
-    ll, ee, rr = (a.ravel() for a in np.meshgrid(lasers, enc, ranges_m, indexing="ij"))
-    bins = np.tile(np.arange(len(ranges_m)), len(lasers) * len(enc))   # range is the innermost axis
+    ll, rr, ee = evaluation_grid(lasers, ranges_m, azimuth_step_deg)
+    bins = np.tile(np.arange(len(ranges_m)), len(ll) // len(ranges_m))   # range is the innermost axis
     points = table_points(base, ll, rr, ee)
     points = points - points.mean(axis=0)      # G is better conditioned about the centroid
     jac = point_jacobian(base, ll, rr, ee)     # (N, 3, 6)
