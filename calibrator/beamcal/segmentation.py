@@ -317,7 +317,7 @@ def _yaw_search(seg_normal, seg_d, seg_scan, seg_count, prior, opt):
     correction = np.zeros(S)
     cos_limit = math.cos(math.radians(opt.yaw_match_angle_deg))
 
-    def score(j, n_j, d_j, n_o, d_o, w_j):
+    def score(n_j, d_j, n_o, d_o, w_j):
         agree = (n_j @ n_o.T > cos_limit) & (np.abs(d_j[:, None] - d_o[None, :]) < opt.yaw_match_offset_m)
         return float(np.sum(w_j * agree.any(axis=1)))
 
@@ -332,11 +332,9 @@ def _yaw_search(seg_normal, seg_d, seg_scan, seg_count, prior, opt):
             rot0 = geometry.rotation_matrix(*poses[j, :3])
             best, best_step = -1.0, 0.0
             for step in steps:
-                c, s_ = math.cos(step), math.sin(step)
-                rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-                n_j = n_local @ (rz @ rot0).T
+                n_j = n_local @ (geometry.rotation_matrix(0.0, 0.0, step) @ rot0).T
                 d_j = seg_d[mine] - n_j @ poses[j, 3:]
-                value = score(j, n_j, d_j, n_site[others], d_site[others], seg_count[mine])
+                value = score(n_j, d_j, n_site[others], d_site[others], seg_count[mine])
                 if value > best * (1.0 + 1e-9) or (value == best and abs(step) < abs(best_step)):
                     best, best_step = value, step
             if best_step != 0.0:
