@@ -80,19 +80,8 @@ def main(argv=None) -> int:
                               "--labels", str(site / "labels"), "--out", str(run_dir / "calibrated.bcal"),
                               "--report", str(run_dir / "report"), *shlex.split(options)], site.parent / f"{name}.log")
             summary = json.loads((run_dir / "report" / "summary.json").read_text())
-            truth = summary["truth"]
-            row = {"seed": seed, "variant": name, "run_options": options,
-                   "point_error_m": truth["point_error_rms_calibrated_m"],
-                   "point_error_factory_m": truth["point_error_rms_factory_m"],
-                   "improvement": truth["point_error_improvement"],
-                   "laser_parameters_within_3sigma": truth["laser_parameters_within_3sigma"],
-                   "variance_factor": summary["variance_factor"],
-                   "misclosure_rmse_after_m": summary["misclosure_rmse_after_m"],
-                   "misclosure_rmse_true_table_m": truth["misclosure_rmse_true_table_m"],
-                   "baseline_error_m": baseline_error,
-                   "point_error_scale_free_m": truth["point_error_rms_calibrated_scale_free_m"],
-                   "predicted_point_error_m": (summary.get("predicted_point_error") or {}).get("rms_m", math.nan),
-                   "seconds": time.monotonic() - started}
+            row = {"seed": seed, "variant": name, "run_options": options, **summary_row(summary),
+                   "baseline_error_m": baseline_error, "seconds": time.monotonic() - started}
             rows.append(row)
             print(f"{seed:>4} {name:<22} {1e3 * row['point_error_m']:7.2f}mm {1e3 * row['point_error_factory_m']:7.1f}mm "
                   f"{row['improvement']:5.0f}× {100 * row['laser_parameters_within_3sigma']:5.1f}% "
@@ -107,6 +96,20 @@ def main(argv=None) -> int:
                       "acceptance": verdicts}))
     first = verdicts[variants[0][0]]
     return 1 if args.check and not all(first.values()) else 0
+
+
+def summary_row(summary: dict) -> dict:
+    """The figures of one run that the acceptance and the table use, from its summary.json."""
+    truth = summary["truth"]
+    return {"point_error_m": truth["point_error_rms_calibrated_m"],
+            "point_error_factory_m": truth["point_error_rms_factory_m"],
+            "improvement": truth["point_error_improvement"],
+            "laser_parameters_within_3sigma": truth["laser_parameters_within_3sigma"],
+            "variance_factor": summary["variance_factor"],
+            "misclosure_rmse_after_m": summary["misclosure_rmse_after_m"],
+            "misclosure_rmse_true_table_m": truth["misclosure_rmse_true_table_m"],
+            "point_error_scale_free_m": truth["point_error_rms_calibrated_scale_free_m"],
+            "predicted_point_error_m": (summary.get("predicted_point_error") or {}).get("rms_m", math.nan)}
 
 
 def acceptance(rows) -> dict:

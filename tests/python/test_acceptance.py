@@ -12,7 +12,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[2]
 CALIBRATE = [sys.executable, str(ROOT / "calibrator" / "calibrate.py")]
 sys.path.insert(0, str(ROOT / "tools"))
 
-from accuracy_study import acceptance  # noqa: E402
+from accuracy_study import acceptance, summary_row  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -31,12 +31,7 @@ def summary(tmp_path_factory):
 
 
 def test_default_campaign_meets_the_acceptance(summary):
-    truth = summary["truth"]
-    row = {"point_error_m": truth["point_error_rms_calibrated_m"], "improvement": truth["point_error_improvement"],
-           "variance_factor": summary["variance_factor"],
-           "laser_parameters_within_3sigma": truth["laser_parameters_within_3sigma"],
-           "misclosure_rmse_after_m": summary["misclosure_rmse_after_m"],
-           "misclosure_rmse_true_table_m": truth["misclosure_rmse_true_table_m"]}
+    row = summary_row(summary)
     verdict = acceptance([row])
     assert all(verdict.values()), (verdict, row)
 
