@@ -9,7 +9,7 @@ import importlib
 import logging
 import sys
 
-COMMANDS = ("convert", "simulate", "run", "bench", "export", "batch")
+COMMANDS = ("convert", "simulate", "run", "bench", "export", "batch", "simulate-drive")
 
 
 class UserError(Exception):
@@ -24,7 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
-        module = importlib.import_module(f"beamcal.commands.{name}")
+        module = importlib.import_module(f"beamcal.commands.{name.replace('-', '_')}")
         command = sub.add_parser(name, help=module.HELP, description=module.__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
         module.configure(command)
