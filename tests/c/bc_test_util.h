@@ -131,8 +131,9 @@ static inline unsigned t_ref_azimuth(const uint8_t *p, unsigned b, unsigned j)
     return (unsigned)(lround(az2) % 36000);
 }
 
-/* float64 reference of both models (protocol/calibration-table.md). */
-static inline void t_ref_point(const bc_table *t, unsigned l, unsigned raw, unsigned az,
+/* float64 reference of both models (protocol/calibration-table.md); az: the firing angle in
+ * 0.01 deg (epsilon + phi, or the rounded epsilon). */
+static inline void t_ref_point(const bc_table *t, unsigned l, unsigned raw, double az,
                                double out[3])
 {
     const double R = raw * 0.002, eps = az * (T_PI / 18000.0);
