@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from _daemon import (Daemon, Sink, VECTORS, assert_matches, binary, check_accounting, expected_rows,
+from _daemon import (Daemon, Sink, VECTORS, assert_matches, binary, check_accounting, expected_rows, free_port,
                      packets, slot_lut, table_id)
 from beamcal.pcap import write_pcap
 
@@ -406,3 +406,93 @@ def test_rpm_is_in_sensor_time_even_when_replayed_as_fast_as_possible(tmp_path):
     final = json.loads(result.stdout.strip().splitlines()[-1])
     assert final["packets_in"] == count
     assert abs(final["rpm"] - 600.0) < 6.0, final["rpm"]
+
+
+def _sensor_packets(gps_base_us, n=120):
+    """n packets of one simulated sensor: its own GPS time range tells its points apart."""
+    template = packets("single_all_lasers")[0]
+    out = []
+    for k in range(n):
+        p = bytearray(template)
+        p[1200:1204] = int(gps_base_us + k * 288).to_bytes(4, "little")
+        out.append(bytes(p))
+    return out
+
+
+def test_two_sensors_on_one_port_split_by_source_address():
+    """Two daemons bind the same port, --source 127.0.0.2 and --source 127.0.0.3; two senders on
+    those addresses (and a third, 127.0.0.4, that neither daemon wants) send to the port. Each daemon
+    corrects exactly its sensor's packets: 0 mixed datagrams, nothing of the other counted as its own."""
+    port = free_port()
+    listen = f"127.0.0.1:{port}"
+    sinks = {src: Sink() for src in ("127.0.0.2", "127.0.0.3")}
+    base = {"127.0.0.2": 1_000_000, "127.0.0.3": 2_000_000_000}
+    daemons = {src: Daemon(TABLES / "identity.bcal", sinks[src].addr, "--source", src, listen=listen)
+               for src in sinks}
+    try:
+        for src in daemons:
+            assert f"listening on {listen} from {src}" in daemons[src].stderr()
+        senders = {}
+        for src in ("127.0.0.2", "127.0.0.3", "127.0.0.4"):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind((src, 0))
+            senders[src] = s
+        stray = _sensor_packets(3_000_000_000, 20)
+        streams = {src: _sensor_packets(base[src]) for src in sinks}
+        for k in range(120):
+            for src in sinks:
+                senders[src].sendto(streams[src][k], ("127.0.0.1", port))
+            if k < 20:
+                senders["127.0.0.4"].sendto(stray[k], ("127.0.0.1", port))
+            if k % 16 == 15:
+                time.sleep(0.005)
+        for s in senders.values():
+            s.close()
+        for sink in sinks.values():
+            sink.drain()
+    finally:
+        results = {src: d.stop() for src, d in daemons.items()}
+        for sink in sinks.values():
+            sink.close()
+    per_packet = len(expected_rows("single_all_lasers__identity")[0])
+    for src, (rc, stats, err, _) in results.items():
+        assert rc == 0, err
+        check_accounting(stats)
+        assert stats["packets_in"] == 120 and stats["kernel_drops"] == 0, (src, stats)
+        assert stats["source_mismatch"] == 0, stats  # the kernel split them; nothing foreign reached it
+        dgs = sinks[src].datagrams
+        assert sum(len(dg.points) for dg in dgs) == 120 * per_packet == stats["points_sent"]
+        lo, hi = base[src], base[src] + 120 * 288
+        mixed = [dg for dg in dgs if not lo <= dg.sensor_time_us < hi]
+        assert not mixed, f"{len(mixed)} datagrams of another sensor reached the daemon for {src}"
+
+
+def test_source_filter_counts_foreign_datagrams_queued_before_connect():
+    """A multicast-free check of the user-space guard: a daemon with --source 127.0.0.2 and a
+    sender on 127.0.0.1 gets nothing corrected from it (the kernel refuses it; any that was queued
+    would be counted in source_mismatch, never corrected)."""
+    sink = Sink()
+    d = Daemon(TABLES / "identity.bcal", sink.addr, "--source", "127.0.0.2")
+    d.send(packets("single_all_lasers"))  # from 127.0.0.1
+    good = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    good.bind(("127.0.0.2", 0))
+    for p in packets("single_all_lasers"):
+        good.sendto(p, d.target)
+    good.close()
+    sink.drain()
+    rc, stats, err, _ = d.stop()
+    sink.close()
+    assert rc == 0, err
+    assert stats["packets_in"] == len(packets("single_all_lasers"))
+    assert stats["datagrams_in"] == stats["packets_in"]
+
+
+def test_source_option_errors():
+    exe = str(binary("beamcald"))
+    table = str(TABLES / "identity.bcal")
+    for args, text in ((["--source", "nowhere"], "--source nowhere"),
+                       (["--source", "[::1]", "--listen", "127.0.0.1:2368"], "is IPv6"),
+                       (["--source", "127.0.0.2", "--pcap", "x.pcap"], "not --pcap")):
+        p = subprocess.run([exe, "--table", table, "--forward", "127.0.0.1:9", *args], capture_output=True,
+                           text=True, timeout=10)
+        assert p.returncode == 2 and text in p.stderr, (args, p.stderr)

@@ -15,8 +15,11 @@
 #include "beamcal/bc_correct.h"
 #include "beamcal/bc_pcap_reader.h"
 #include "beamcal/bc_stream.h"
+#include "beamcal/bc_version.h"
 #include "can_out.h"
+#include "events.h"
 #include "net.h"
+#include "notify.h"
 #include "options.h"
 #include "pcap_out.h"
 #include "reload.h"
@@ -51,6 +54,8 @@ typedef struct daemon_state {
     uint64_t start_ns, last_stats_ns, last_watch_ns;
     int have_can;
     bcd_can can;                        /* --can status channel */
+    bcd_notify notify;                  /* systemd: READY=1, WATCHDOG=1, RELOADING=1, STOPPING=1 */
+    bcd_events events;                  /* event log lines: loss bursts, CAN down/up */
     bcd_rx_msg msgs[BCD_MAX_BATCH];
 } daemon_state;
 
@@ -131,8 +136,20 @@ static void print_stats(daemon_state *s, const char *kind)
     s->last_stats_ns = t;
 }
 
+static void notify_status(daemon_state *s, const char *state)
+{
+    char msg[256];
+    snprintf(msg, sizeof msg, "%sSTATUS=%s, table %s id %08x", state, s->c.table_reload_failures &&
+             s->can.reload_refused ? "running (last reload refused)" : "running", s->opt.table_path,
+             bc_kernel_table_id(bcd_tables_active(&s->tables)));
+    bcd_notify_send(&s->notify, msg);
+}
+
 static void reload(daemon_state *s, const char *why)
 {
+    char msg[96];
+    snprintf(msg, sizeof msg, "RELOADING=1\nMONOTONIC_USEC=%llu", (unsigned long long)(now_ns(CLOCK_MONOTONIC) / 1000u));
+    bcd_notify_send(&s->notify, msg);
     flush(s);  /* the old table's points leave before the swap */
     if (bcd_tables_load(&s->tables, why) == 0) {
         s->c.table_reloads++;
@@ -141,6 +158,7 @@ static void reload(daemon_state *s, const char *why)
         s->c.table_reload_failures++;
         s->can.reload_refused = 1;
     }
+    notify_status(s, "READY=1\n");
 }
 
 /* Signals, stats, file watch, time limit. Returns 1 to stop. */
@@ -165,6 +183,10 @@ static int housekeeping(daemon_state *s)
         bcd_can_tick(&s->can, &s->c, t, (uint64_t)(s->opt.can_interval_s * 1e9), (double)(t - s->start_ns) * 1e-9,
                      bc_kernel_table_id(bcd_tables_active(&s->tables)));
     }
+    bcd_events_tick(&s->events, &s->c, t, s->have_can ? s->opt.can_iface : NULL);
+    /* the watchdog is fed here and only here: a stalled loop stops feeding it */
+    bcd_notify_watchdog(&s->notify, t);
+    /* (a monitor hook called once per housekeeping pass belongs here) */
     if (s->opt.max_seconds > 0 && (double)(t - s->start_ns) * 1e-9 >= s->opt.max_seconds)
         return 1;
     return g_stop != 0;
@@ -196,17 +218,25 @@ static void forward_position(daemon_state *s, int n)
 
 static int run_network(daemon_state *s)
 {
-    if (bcd_rx_open(&s->rx, &s->opt.listen, s->opt.batch, s->opt.gro, s->opt.rcvbuf_bytes, 0.1) != 0)
+    const bcd_addr *source = s->opt.have_source ? &s->opt.source : NULL;
+    if (bcd_rx_open(&s->rx, &s->opt.listen, s->opt.batch, s->opt.gro, s->opt.rcvbuf_bytes, 0.1, source) != 0)
         return 1;
-    fprintf(stderr, "beamcald: listening on %s (SO_RCVBUF %d bytes, batch %u%s)\n", s->opt.listen.text,
-            s->rx.rcvbuf_bytes, s->rx.batch, s->opt.gro ? ", GRO" : "");
+    fprintf(stderr, "beamcald: listening on %s%s%s (SO_RCVBUF %d bytes, batch %u%s)\n", s->opt.listen.text,
+            source ? " from " : "", source ? source->text : "", s->rx.rcvbuf_bytes, s->rx.batch,
+            s->opt.gro ? ", GRO" : "");
     if (s->opt.forward_position) {
-        if (bcd_rx_open(&s->rx_pos, &s->opt.position_listen, 32, 0, 1u << 20, 0.1) != 0)
+        bcd_addr pos_source;
+        if (source) {
+            pos_source = *source;
+            bcd_set_port(&pos_source, 0);  /* the sensor's address; position packets have their own port */
+        }
+        if (bcd_rx_open(&s->rx_pos, &s->opt.position_listen, 32, 0, 1u << 20, 0.1, source ? &pos_source : NULL) != 0)
             return 1;
         s->have_pos = 1;
         fprintf(stderr, "beamcald: position packets from %s forwarded to port %u\n",
                 s->opt.position_listen.text, s->opt.position_port);
     }
+    notify_status(s, "READY=1\n");  /* socket bound, table loaded */
     for (;;) {
         if (housekeeping(s))
             break;
@@ -271,6 +301,7 @@ static int run_pcap(daemon_state *s)
     }
     if (!s->opt.forward_position)
         bc_pcap_set_port_filter(r, BC_PKT_DATA_PORT);
+    notify_status(s, "READY=1\n");  /* capture open, table loaded */
     int rc = 0, in_batch = 0;
     const bc_pcap_counters *pc = bc_pcap_get_counters(r);
     uint64_t first_ts = 0, start = now_ns(CLOCK_MONOTONIC);
@@ -357,10 +388,26 @@ int main(int argc, char **argv)
             fprintf(stderr, "beamcald: out of memory\n");
         return 1;
     }
-    if (bcd_tables_load(&s->tables, "start") != 0) {
-        fprintf(stderr, "beamcald: refusing to start without a valid table\n");
+    s->tables.origin = s->opt.table_origin;
+    if (bcd_tables_load(&s->tables, s->opt.check_config ? "check" : "start") != 0) {
+        fprintf(stderr, "beamcald: %s\n", s->opt.check_config ? "configuration refused: the table is not valid"
+                                                                : "refusing to start without a valid table");
+        bcd_tables_free(&s->tables);
         return 1;
     }
+    if (s->opt.check_config) {
+        printf("beamcald: configuration OK%s%s: table %s (id %08x), %s %s%s%s, %zu forward destination(s)%s%s\n",
+               s->opt.config_path ? " in " : "", s->opt.config_path ? s->opt.config_path : "", s->opt.table_path,
+               bc_kernel_table_id(bcd_tables_active(&s->tables)), s->opt.pcap_in ? "pcap" : "listen",
+               s->opt.pcap_in ? s->opt.pcap_in : s->opt.listen.text, s->opt.have_source ? " from " : "",
+               s->opt.have_source ? s->opt.source.text : "", s->opt.forward_count,
+               s->opt.can_iface ? ", CAN " : "", s->opt.can_iface ? s->opt.can_iface : "");
+        bcd_tables_free(&s->tables);
+        return 0;
+    }
+    bcd_notify_init(&s->notify);
+    fprintf(stderr, "beamcald %s: starting%s%s\n", BC_VERSION_STRING, s->opt.config_path ? " with --config " : "",
+            s->opt.config_path ? s->opt.config_path : "");
     size_t max_points = bc_stream_points_per_datagram(s->opt.datagram_bytes);
     size_t slots = (s->opt.batch * BC_PKT_POINTS_PER_PACKET) / max_points + 8;
     if (slots > BCD_MAX_BATCH)
@@ -421,6 +468,8 @@ int main(int argc, char **argv)
         rc = 1;
     s->pcap_out = NULL;
     print_stats(s, "final");
+    bcd_notify_send(&s->notify, "STOPPING=1");
+    bcd_notify_close(&s->notify);
     if (g_stop)
         fprintf(stderr, "beamcald: %s, exiting\n", g_stop == SIGINT ? "SIGINT" : "SIGTERM");
     bcd_tx_close(&s->tx);

@@ -14,8 +14,47 @@
 #include "udp_offload.h"
 
 
+/* The source in the family of the receive socket: an IPv4 source on an IPv6 socket is v4-mapped. */
+static int source_for_socket(const bcd_addr *src, int family, struct sockaddr_storage *out, socklen_t *len)
+{
+    memset(out, 0, sizeof *out);
+    if (src->ss.ss_family == family) {
+        memcpy(out, &src->ss, src->len);
+        *len = src->len;
+        return 0;
+    }
+    if (src->ss.ss_family == AF_INET && family == AF_INET6) {
+        const struct sockaddr_in *a = (const struct sockaddr_in *)(const void *)&src->ss;
+        struct sockaddr_in6 *m = (struct sockaddr_in6 *)(void *)out;
+        m->sin6_family = AF_INET6;
+        m->sin6_port = a->sin_port;
+        m->sin6_addr.s6_addr[10] = 0xff;
+        m->sin6_addr.s6_addr[11] = 0xff;
+        memcpy(&m->sin6_addr.s6_addr[12], &a->sin_addr, 4);
+        *len = sizeof *m;
+        return 0;
+    }
+    return -1;
+}
+
+/* 1 if the datagram's sender (name) is the source: same address, and same port unless it is 0. */
+static int from_source(const struct sockaddr_storage *want, const struct sockaddr_storage *name)
+{
+    if (want->ss_family != name->ss_family)
+        return 0;
+    if (want->ss_family == AF_INET) {
+        const struct sockaddr_in *w = (const struct sockaddr_in *)(const void *)want;
+        const struct sockaddr_in *n = (const struct sockaddr_in *)(const void *)name;
+        return w->sin_addr.s_addr == n->sin_addr.s_addr && (!w->sin_port || w->sin_port == n->sin_port);
+    }
+    const struct sockaddr_in6 *w = (const struct sockaddr_in6 *)(const void *)want;
+    const struct sockaddr_in6 *n = (const struct sockaddr_in6 *)(const void *)name;
+    return memcmp(&w->sin6_addr, &n->sin6_addr, sizeof w->sin6_addr) == 0 &&
+           (!w->sin6_port || w->sin6_port == n->sin6_port);
+}
+
 int bcd_rx_open(bcd_rx *rx, const bcd_addr *addr, unsigned batch, int gro, unsigned rcvbuf_bytes,
-                double timeout_s)
+                double timeout_s, const bcd_addr *source)
 {
     memset(rx, 0, sizeof *rx);
     rx->fd = -1;
@@ -42,6 +81,18 @@ int bcd_rx_open(bcd_rx *rx, const bcd_addr *addr, unsigned batch, int gro, unsig
          IN6_IS_ADDR_MULTICAST(&((const struct sockaddr_in6 *)(const void *)sa)->sin6_addr));
     if (multicast)
         setsockopt(fd, SOL_SOCKET, SO_REUSEADDR, &one, sizeof one);
+    socklen_t source_len = 0;
+    if (source) {
+        if (source_for_socket(source, sa->sa_family, &rx->source, &source_len) != 0) {
+            fprintf(stderr, "beamcald: --source %s cannot reach a socket listening on %s\n", source->text,
+                    addr->text);
+            return -1;
+        }
+        rx->have_source = 1;
+        /* every daemon of the group filters by its own source; same uid required by the kernel */
+        if (setsockopt(fd, SOL_SOCKET, SO_REUSEPORT, &one, sizeof one) != 0)
+            fprintf(stderr, "beamcald: SO_REUSEPORT: %s\n", strerror(errno));
+    }
     if (sa->sa_family == AF_INET6) {
         int zero = 0;  /* [::] also receives IPv4 */
         setsockopt(fd, IPPROTO_IPV6, IPV6_V6ONLY, &zero, sizeof zero);
@@ -79,6 +130,10 @@ int bcd_rx_open(bcd_rx *rx, const bcd_addr *addr, unsigned batch, int gro, unsig
         fprintf(stderr, "beamcald: bind %s: %s\n", addr->text, strerror(errno));
         return -1;
     }
+    if (rx->have_source && connect(fd, (const struct sockaddr *)&rx->source, source_len) != 0) {
+        fprintf(stderr, "beamcald: --source %s: connect: %s\n", source->text, strerror(errno));
+        return -1;
+    }
     for (unsigned i = 0; i < rx->batch; i++) {
         rx->iov[i].iov_base = rx->buffers + i * rx->buffer_bytes;
         rx->iov[i].iov_len = rx->buffer_bytes;
@@ -104,13 +159,20 @@ int bcd_rx_recv(bcd_rx *rx, int flags, bcd_rx_msg *out, bcd_counters *c)
         h->msg_iovlen = 1;
         h->msg_control = rx->control[i];
         h->msg_controllen = BCD_CONTROL_BYTES;
+        if (rx->have_source) {
+            h->msg_name = &rx->names[i];
+            h->msg_namelen = sizeof rx->names[i];
+        }
     }
     int n = recvmmsg(rx->fd, rx->msgs, rx->batch, flags, NULL);
     if (n <= 0)
         return 0;
+    int kept = 0;
     for (int i = 0; i < n; i++) {
         struct msghdr *h = &rx->msgs[i].msg_hdr;
-        bcd_rx_msg *m = &out[i];
+        /* queued between bind and connect, or a multicast copy: not this daemon's sensor */
+        int foreign = rx->have_source && !from_source(&rx->source, &rx->names[i]);
+        bcd_rx_msg *m = &out[kept];
         m->data = rx->iov[i].iov_base;
         m->length = rx->msgs[i].msg_len;
         if (h->msg_flags & MSG_TRUNC)
@@ -142,8 +204,12 @@ int bcd_rx_recv(bcd_rx *rx, int flags, bcd_rx_msg *out, bcd_counters *c)
             clock_gettime(CLOCK_REALTIME, &ts);
             m->rx_ns = (uint64_t)ts.tv_sec * 1000000000u + (uint64_t)ts.tv_nsec;
         }
+        if (foreign)
+            c->source_mismatch++;  /* after the cmsg loop: its SO_RXQ_OVFL still counts */
+        else
+            kept++;
     }
-    return n;
+    return kept;
 }
 
 int bcd_tx_open(bcd_tx *tx, const bcd_addr *dests, size_t count, unsigned port_override, int gso,

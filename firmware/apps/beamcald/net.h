@@ -24,6 +24,9 @@ typedef struct bcd_rx {
     uint32_t last_ovfl;          /* SO_RXQ_OVFL is cumulative per socket */
     int have_ovfl;
     int rcvbuf_bytes;            /* effective, as reported by getsockopt */
+    int have_source;             /* --source: connected to it; anything else is counted, dropped */
+    struct sockaddr_storage source;  /* in the socket's family (IPv4 as v4-mapped on [::]) */
+    struct sockaddr_storage names[BCD_MAX_BATCH];
 } bcd_rx;
 
 /* One received message after recv: data, length, kernel time, GRO segment size (0: single). */
@@ -34,11 +37,15 @@ typedef struct bcd_rx_msg {
     size_t segment;
 } bcd_rx_msg;
 
+/* source: NULL, or only datagrams from it (its port 0: any port). The socket then joins a
+ * SO_REUSEPORT group and is connected to the source, so that several daemons can bind one port and
+ * the kernel hands each the datagrams of its own sensor (a connected socket wins the lookup). */
 int bcd_rx_open(bcd_rx *rx, const bcd_addr *addr, unsigned batch, int gro, unsigned rcvbuf_bytes,
-                double timeout_s);
+                double timeout_s, const bcd_addr *source);
 void bcd_rx_close(bcd_rx *rx);
 /* Receive up to rx->batch datagrams; blocks until one arrives or the timeout (returns 0), or a
- * signal (returns 0). flags: MSG_WAITFORONE or MSG_DONTWAIT. Fills out[]; kernel drops into c. */
+ * signal (returns 0). flags: MSG_WAITFORONE or MSG_DONTWAIT. Fills out[]; kernel drops into c;
+ * with a source filter, datagrams from elsewhere are counted in c->source_mismatch and left out. */
 int bcd_rx_recv(bcd_rx *rx, int flags, bcd_rx_msg *out, bcd_counters *c);
 
 typedef struct bcd_tx_dest {

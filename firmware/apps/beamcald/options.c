@@ -3,6 +3,7 @@
 #include "options.h"
 
 #include <arpa/inet.h>
+#include <errno.h>
 #include <getopt.h>
 #include <net/if.h>
 #include <netinet/in.h>
@@ -16,7 +17,8 @@
 
 static const char USAGE[] =
     "usage: beamcald --table PATH --forward ADDR:PORT [--forward ADDR:PORT ...]\n"
-    "                [--listen ADDR:PORT] [--datagram-bytes B] [--stats-interval S]\n"
+    "       beamcald --config FILE [OPTION ...] [--check-config]\n"
+    "                [--listen ADDR:PORT] [--source ADDR[:PORT]] [--datagram-bytes B] [--stats-interval S]\n"
     "                [--pcap IN.pcap [--speed N | --max]] [--out-pcap OUT.pcap]\n"
     "                [--forward-position] [--position-listen ADDR:PORT] [--position-port P]\n"
     "                [--watch-table] [--gro] [--no-gso] [--batch N] [--multicast-ttl N] [--multicast-if IF]\n"
@@ -29,8 +31,20 @@ static const char USAGE[] =
     "first; a bad table is refused and the old one keeps running). Stats: one JSON line on stdout\n"
     "per --stats-interval and at exit (SIGINT/SIGTERM). Logs go to stderr.\n"
     "\n"
+    "  --config FILE         read options from FILE first: one 'key = value' per line, the keys\n"
+    "                        are the long option names below ('table = /var/lib/beamcal/tables/\n"
+    "                        front.bcal', 'forward = 127.0.0.1:2369' (repeatable), flags as\n"
+    "                        'gro = true'); '#' starts a comment line; options given on the\n"
+    "                        command line override the file (--forward replaces its list).\n"
+    "                        An unknown key or bad value is refused naming file, line and key\n"
+    "  --check-config        validate the options and load the table, print the result, exit\n"
+    "                        (0 valid, 1 table refused, 2 bad option or file)\n"
     "  --table PATH          calibration table (.bcal); refused at start if invalid\n"
     "  --listen ADDR:PORT    receive address (default 0.0.0.0:2368)\n"
+    "  --source ADDR[:PORT]  only datagrams sent from ADDR (and PORT if given): two sensors\n"
+    "                        sending to one port are split between two daemons by the kernel\n"
+    "                        (a connected socket in a SO_REUSEPORT group); anything else that\n"
+    "                        reaches the socket is counted in source_mismatch, not corrected\n"
     "  --forward ADDR:PORT   destination of the corrected stream (repeatable, up to 8)\n"
     "  --datagram-bytes B    output UDP payload size, 48..65507 (default 1472)\n"
     "  --stats-interval S    seconds between stats lines (default 0: only at exit)\n"
@@ -93,42 +107,312 @@ static int parse_double(const char *s, double lo, double hi, double *out)
     return 0;
 }
 
+enum { O_TABLE = 256, O_LISTEN, O_FORWARD, O_DGRAM, O_STATS, O_PCAP, O_SPEED, O_MAX, O_OUT_PCAP,
+       O_FWD_POS, O_POS_LISTEN, O_POS_PORT, O_WATCH, O_GRO, O_NO_GSO, O_BATCH, O_TTL, O_RCVBUF,
+       O_MAX_SECONDS, O_REALTIME, O_HOLD, O_MCIF, O_CAN, O_CAN_INTERVAL, O_KERNEL_PATH, O_SOURCE,
+       O_CONFIG, O_CHECK_CONFIG, O_VERSION, O_HELP };
+
+static const struct option longopts[] = {
+    {"table", required_argument, 0, O_TABLE},
+    {"listen", required_argument, 0, O_LISTEN},
+    {"source", required_argument, 0, O_SOURCE},
+    {"forward", required_argument, 0, O_FORWARD},
+    {"datagram-bytes", required_argument, 0, O_DGRAM},
+    {"stats-interval", required_argument, 0, O_STATS},
+    {"pcap", required_argument, 0, O_PCAP},
+    {"speed", required_argument, 0, O_SPEED},
+    {"max", no_argument, 0, O_MAX},
+    {"out-pcap", required_argument, 0, O_OUT_PCAP},
+    {"forward-position", no_argument, 0, O_FWD_POS},
+    {"position-listen", required_argument, 0, O_POS_LISTEN},
+    {"position-port", required_argument, 0, O_POS_PORT},
+    {"watch-table", no_argument, 0, O_WATCH},
+    {"gro", no_argument, 0, O_GRO},
+    {"no-gso", no_argument, 0, O_NO_GSO},
+    {"batch", required_argument, 0, O_BATCH},
+    {"multicast-ttl", required_argument, 0, O_TTL},
+    {"rcvbuf", required_argument, 0, O_RCVBUF},
+    {"max-seconds", required_argument, 0, O_MAX_SECONDS},
+    {"realtime", required_argument, 0, O_REALTIME},
+    {"hold-us", required_argument, 0, O_HOLD},
+    {"multicast-if", required_argument, 0, O_MCIF},
+    {"can", required_argument, 0, O_CAN},
+    {"can-interval", required_argument, 0, O_CAN_INTERVAL},
+    {"kernel-path", required_argument, 0, O_KERNEL_PATH},
+    {"config", required_argument, 0, O_CONFIG},
+    {"check-config", no_argument, 0, O_CHECK_CONFIG},
+    {"version", no_argument, 0, O_VERSION},
+    {"help", no_argument, 0, O_HELP},
+    {0, 0, 0, 0},
+};
+
+/* What the consistency checks need to know about where options came from. */
+typedef struct parse_state {
+    int have_pos_listen, have_speed, have_max, have_can_interval, version;
+    int forward_from_command_line;   /* the first --forward replaces the config file's list */
+} parse_state;
+
+/* Apply one option (by id) with its argument. 0, or -1 with the reason in why (the value is named
+ * by the caller). enabled: 1 for a flag given on the command line; a config flag's true/false. */
+static int apply_option(bcd_options *opt, parse_state *ps, int id, const char *arg, int enabled,
+                        char *why, size_t cap)
+{
+    double v;
+    switch (id) {
+    case O_TABLE: opt->table_path = arg; return 0;
+    case O_LISTEN:
+        if (bcd_parse_addr(arg, BC_PKT_DATA_PORT, &opt->listen) == 0)
+            return 0;
+        snprintf(why, cap, "expected ADDR:PORT or [IPv6]:PORT");
+        return -1;
+    case O_SOURCE:
+        if (bcd_parse_addr(arg, 0, &opt->source) == 0) {
+            opt->have_source = 1;
+            return 0;
+        }
+        snprintf(why, cap, "expected the sensor's address, ADDR or ADDR:PORT ([IPv6] or [IPv6]:PORT)");
+        return -1;
+    case O_FORWARD:
+        if (opt->forward_count == BCD_MAX_FORWARD) {
+            snprintf(why, cap, "at most %d forward destinations", BCD_MAX_FORWARD);
+            return -1;
+        }
+        if (bcd_parse_addr(arg, BC_STREAM_DEFAULT_PORT, &opt->forward[opt->forward_count]) != 0) {
+            snprintf(why, cap, "expected ADDR:PORT or [IPv6]:PORT");
+            return -1;
+        }
+        opt->forward_count++;
+        return 0;
+    case O_DGRAM:
+        if (parse_double(arg, BC_STREAM_HEADER_BYTES + BC_STREAM_POINT_BYTES, BC_STREAM_MAX_DATAGRAM_BYTES, &v)) {
+            snprintf(why, cap, "must be %u..%u", BC_STREAM_HEADER_BYTES + BC_STREAM_POINT_BYTES,
+                     BC_STREAM_MAX_DATAGRAM_BYTES);
+            return -1;
+        }
+        opt->datagram_bytes = (size_t)v;
+        return 0;
+    case O_STATS:
+        if (parse_double(arg, 0.0, 86400.0, &opt->stats_interval_s) == 0)
+            return 0;
+        snprintf(why, cap, "must be 0..86400 seconds");
+        return -1;
+    case O_PCAP: opt->pcap_in = arg; return 0;
+    case O_SPEED:
+        if (parse_double(arg, 1e-3, 1e6, &opt->speed)) {
+            snprintf(why, cap, "must be 0.001..1e6");
+            return -1;
+        }
+        ps->have_speed = 1;
+        return 0;
+    case O_MAX: ps->have_max = enabled; return 0;
+    case O_OUT_PCAP: opt->pcap_out = arg; return 0;
+    case O_FWD_POS: opt->forward_position = enabled; return 0;
+    case O_POS_LISTEN:
+        if (bcd_parse_addr(arg, BC_PKT_POSITION_PORT, &opt->position_listen)) {
+            snprintf(why, cap, "expected ADDR:PORT");
+            return -1;
+        }
+        ps->have_pos_listen = 1;
+        return 0;
+    case O_POS_PORT:
+        if (parse_double(arg, 1, 65535, &v)) {
+            snprintf(why, cap, "must be 1..65535");
+            return -1;
+        }
+        opt->position_port = (unsigned)v;
+        return 0;
+    case O_WATCH: opt->watch_table = enabled; return 0;
+    case O_GRO: opt->gro = enabled; return 0;
+    case O_NO_GSO: opt->gso = !enabled; return 0;
+    case O_BATCH:
+        if (parse_double(arg, 1, 256, &v)) {
+            snprintf(why, cap, "must be 1..256");
+            return -1;
+        }
+        opt->batch = (unsigned)v;
+        return 0;
+    case O_TTL:
+        if (parse_double(arg, 0, 255, &v)) {
+            snprintf(why, cap, "must be 0..255");
+            return -1;
+        }
+        opt->multicast_ttl = (unsigned)v;
+        return 0;
+    case O_RCVBUF:
+        if (parse_double(arg, 4096, 1 << 30, &v)) {
+            snprintf(why, cap, "must be 4096..2^30");
+            return -1;
+        }
+        opt->rcvbuf_bytes = (unsigned)v;
+        return 0;
+    case O_MAX_SECONDS:
+        if (parse_double(arg, 0, 1e9, &opt->max_seconds) == 0)
+            return 0;
+        snprintf(why, cap, "must be >= 0");
+        return -1;
+    case O_REALTIME:
+        if (parse_double(arg, 1, 99, &v)) {
+            snprintf(why, cap, "must be 1..99");
+            return -1;
+        }
+        opt->realtime = (unsigned)v;
+        return 0;
+    case O_MCIF:
+        opt->multicast_ifindex = if_nametoindex(arg);
+        if (opt->multicast_ifindex)
+            return 0;
+        snprintf(why, cap, "no such interface");
+        return -1;
+    case O_HOLD:
+        if (parse_double(arg, 0, 100000, &v)) {
+            snprintf(why, cap, "must be 0..100000");
+            return -1;
+        }
+        opt->hold_us = (unsigned)v;
+        return 0;
+    case O_CAN:
+        if (!*arg || strcmp(arg, "unix:") == 0) {
+            snprintf(why, cap, "needs an interface name (e.g. can0) or unix:PATH");
+            return -1;
+        }
+        opt->can_iface = arg;
+        return 0;
+    case O_CAN_INTERVAL:
+        if (parse_double(arg, 0.01, 3600.0, &opt->can_interval_s)) {
+            snprintf(why, cap, "must be 0.01..3600 seconds");
+            return -1;
+        }
+        ps->have_can_interval = 1;
+        return 0;
+    case O_KERNEL_PATH:
+        opt->kernel_path = bc_kernel_path_from_name(arg);
+        if (opt->kernel_path != BC_KERNEL_PATH_COUNT)
+            return 0;
+        snprintf(why, cap, "%s", bc_strerror(BC_ERR_KERNEL_PATH_UNKNOWN));
+        return -1;
+    default:
+        snprintf(why, cap, "not an option");
+        return -1;
+    }
+}
+
+/* ---- configuration file: "key = value" lines, keys are the long option names ---- */
+
+#define BCD_CONFIG_MAX_BYTES (64u * 1024u)
+static char config_text[BCD_CONFIG_MAX_BYTES + 1];   /* values point into it: no allocation */
+static char table_origin[BCD_CONFIG_PATH_MAX + 32];
+
+static char *trim(char *s)
+{
+    while (*s == ' ' || *s == '\t')
+        s++;
+    char *e = s + strlen(s);
+    while (e > s && (e[-1] == ' ' || e[-1] == '\t' || e[-1] == '\r'))
+        *--e = 0;
+    return s;
+}
+
+static int parse_bool(const char *s, int *out)
+{
+    static const char *const yes[] = {"true", "yes", "on", "1"}, *const no[] = {"false", "no", "off", "0"};
+    for (size_t i = 0; i < 4; i++) {
+        if (strcmp(s, yes[i]) == 0) {
+            *out = 1;
+            return 0;
+        }
+        if (strcmp(s, no[i]) == 0) {
+            *out = 0;
+            return 0;
+        }
+    }
+    return -1;
+}
+
+/* Read and apply the file. 0, or 2 (usage error, message printed: file, line, key). */
+static int load_config(const char *path, bcd_options *opt, parse_state *ps)
+{
+    FILE *f = fopen(path, "rb");
+    if (!f) {
+        fprintf(stderr, "beamcald: --config %s: cannot open: %s\n", path, strerror(errno));
+        return 2;
+    }
+    size_t n = fread(config_text, 1, sizeof config_text, f);
+    int err = ferror(f) ? errno : 0;
+    fclose(f);
+    if (err) {
+        fprintf(stderr, "beamcald: --config %s: cannot read: %s\n", path, strerror(err));
+        return 2;
+    }
+    if (n > BCD_CONFIG_MAX_BYTES) {
+        fprintf(stderr, "beamcald: --config %s: larger than %u bytes, refused\n", path, BCD_CONFIG_MAX_BYTES);
+        return 2;
+    }
+    config_text[n] = 0;
+    if (memchr(config_text, 0, n)) {
+        fprintf(stderr, "beamcald: --config %s: contains a NUL byte (not a text file)\n", path);
+        return 2;
+    }
+    opt->config_path = path;
+    unsigned line_no = 0;
+    for (char *line = config_text; line && *line;) {
+        char *next = strchr(line, '\n');
+        if (next)
+            *next++ = 0;
+        line_no++;
+        char *t = trim(line);
+        line = next;
+        if (!*t || *t == '#')
+            continue;
+        char *eq = strchr(t, '=');
+        if (!eq) {
+            fprintf(stderr, "beamcald: %s:%u: expected 'key = value', got '%s'\n", path, line_no, t);
+            return 2;
+        }
+        *eq = 0;
+        char *key = trim(t), *value = trim(eq + 1);
+        size_t vl = strlen(value);
+        if (vl >= 2 && value[0] == '"' && value[vl - 1] == '"') {
+            value[vl - 1] = 0;
+            value++;
+        }
+        const struct option *o = NULL;
+        for (const struct option *c = longopts; c->name; c++)
+            if (strcmp(c->name, key) == 0)
+                o = c;
+        if (!o) {
+            fprintf(stderr, "beamcald: %s:%u: unknown key '%s' (the keys are the long option names; "
+                    "see beamcald --help)\n", path, line_no, key);
+            return 2;
+        }
+        if (o->val == O_CONFIG || o->val == O_CHECK_CONFIG || o->val == O_VERSION || o->val == O_HELP) {
+            fprintf(stderr, "beamcald: %s:%u: key '%s' is a command-line option only\n", path, line_no, key);
+            return 2;
+        }
+        if (!*value) {
+            fprintf(stderr, "beamcald: %s:%u: key '%s' has no value\n", path, line_no, key);
+            return 2;
+        }
+        int enabled = 1;
+        char why[160] = "";
+        if (o->has_arg == no_argument && parse_bool(value, &enabled) != 0) {
+            fprintf(stderr, "beamcald: %s:%u: key '%s': bad value '%s': expected true or false\n", path,
+                    line_no, key, value);
+            return 2;
+        }
+        if (apply_option(opt, ps, o->val, value, enabled, why, sizeof why) != 0) {
+            fprintf(stderr, "beamcald: %s:%u: key '%s': bad value '%s': %s\n", path, line_no, key, value, why);
+            return 2;
+        }
+        if (o->val == O_TABLE) {
+            snprintf(table_origin, sizeof table_origin, "%s:%u: key 'table'", path, line_no);
+            opt->table_origin = table_origin;
+        }
+    }
+    return 0;
+}
+
 int bcd_parse_options(int argc, char **argv, bcd_options *opt)
 {
-    enum { O_TABLE = 256, O_LISTEN, O_FORWARD, O_DGRAM, O_STATS, O_PCAP, O_SPEED, O_MAX, O_OUT_PCAP,
-           O_FWD_POS, O_POS_LISTEN, O_POS_PORT, O_WATCH, O_GRO, O_NO_GSO, O_BATCH, O_TTL, O_RCVBUF,
-           O_MAX_SECONDS, O_REALTIME, O_HOLD, O_MCIF, O_CAN, O_CAN_INTERVAL, O_KERNEL_PATH,
-           O_VERSION, O_HELP };
-    static const struct option longopts[] = {
-        {"table", required_argument, 0, O_TABLE},
-        {"listen", required_argument, 0, O_LISTEN},
-        {"forward", required_argument, 0, O_FORWARD},
-        {"datagram-bytes", required_argument, 0, O_DGRAM},
-        {"stats-interval", required_argument, 0, O_STATS},
-        {"pcap", required_argument, 0, O_PCAP},
-        {"speed", required_argument, 0, O_SPEED},
-        {"max", no_argument, 0, O_MAX},
-        {"out-pcap", required_argument, 0, O_OUT_PCAP},
-        {"forward-position", no_argument, 0, O_FWD_POS},
-        {"position-listen", required_argument, 0, O_POS_LISTEN},
-        {"position-port", required_argument, 0, O_POS_PORT},
-        {"watch-table", no_argument, 0, O_WATCH},
-        {"gro", no_argument, 0, O_GRO},
-        {"no-gso", no_argument, 0, O_NO_GSO},
-        {"batch", required_argument, 0, O_BATCH},
-        {"multicast-ttl", required_argument, 0, O_TTL},
-        {"rcvbuf", required_argument, 0, O_RCVBUF},
-        {"max-seconds", required_argument, 0, O_MAX_SECONDS},
-        {"realtime", required_argument, 0, O_REALTIME},
-        {"hold-us", required_argument, 0, O_HOLD},
-        {"multicast-if", required_argument, 0, O_MCIF},
-        {"can", required_argument, 0, O_CAN},
-        {"can-interval", required_argument, 0, O_CAN_INTERVAL},
-        {"kernel-path", required_argument, 0, O_KERNEL_PATH},
-        {"version", no_argument, 0, O_VERSION},
-        {"help", no_argument, 0, O_HELP},
-        {0, 0, 0, 0},
-    };
     memset(opt, 0, sizeof *opt);
     opt->datagram_bytes = BC_STREAM_DEFAULT_DATAGRAM_BYTES;
     opt->speed = 1.0;
@@ -139,183 +423,108 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
     opt->position_port = BC_PKT_POSITION_PORT;
     bcd_parse_addr("0.0.0.0", BC_PKT_DATA_PORT, &opt->listen);
     opt->can_interval_s = 1.0;
-    int have_pos_listen = 0, have_speed = 0, have_max = 0, have_can_interval = 0, version = 0;
-    double v;
+    parse_state ps;
+    memset(&ps, 0, sizeof ps);
     opterr = 0;
+    /* pass 1: --config, --help (the file is applied first, so that flags override it) */
+    const char *config = NULL;
     optind = 1;
     for (;;) {
         int c = getopt_long(argc, argv, "h", longopts, NULL);
         if (c == -1)
             break;
-        const char *arg = optarg;
-        switch (c) {
-        case O_TABLE: opt->table_path = arg; break;
-        case O_LISTEN:
-            if (bcd_parse_addr(arg, BC_PKT_DATA_PORT, &opt->listen)) {
-                fprintf(stderr, "beamcald: --listen %s: expected ADDR:PORT or [IPv6]:PORT\n", arg);
+        if (c == 'h' || c == O_HELP) {
+            fputs(USAGE, stdout);
+            return 1;
+        }
+        if (c == O_CONFIG) {
+            if (config) {
+                fprintf(stderr, "beamcald: --config given twice\n");
                 return 2;
             }
+            config = optarg;
+        }
+    }
+    if (config) {
+        int rc = load_config(config, opt, &ps);
+        if (rc)
+            return rc;
+    }
+    optind = 1;
+    for (;;) {
+        int c = getopt_long(argc, argv, "h", longopts, NULL);
+        if (c == -1)
             break;
-        case O_FORWARD:
-            if (opt->forward_count == BCD_MAX_FORWARD) {
-                fprintf(stderr, "beamcald: at most %d --forward destinations\n", BCD_MAX_FORWARD);
-                return 2;
-            }
-            if (bcd_parse_addr(arg, BC_STREAM_DEFAULT_PORT, &opt->forward[opt->forward_count])) {
-                fprintf(stderr, "beamcald: --forward %s: expected ADDR:PORT or [IPv6]:PORT\n", arg);
-                return 2;
-            }
-            opt->forward_count++;
-            break;
-        case O_DGRAM:
-            if (parse_double(arg, BC_STREAM_HEADER_BYTES + BC_STREAM_POINT_BYTES, BC_STREAM_MAX_DATAGRAM_BYTES, &v)) {
-                fprintf(stderr, "beamcald: --datagram-bytes %s: must be %u..%u\n", arg,
-                        BC_STREAM_HEADER_BYTES + BC_STREAM_POINT_BYTES, BC_STREAM_MAX_DATAGRAM_BYTES);
-                return 2;
-            }
-            opt->datagram_bytes = (size_t)v;
-            break;
-        case O_STATS:
-            if (parse_double(arg, 0.0, 86400.0, &opt->stats_interval_s)) {
-                fprintf(stderr, "beamcald: --stats-interval %s: must be 0..86400 seconds\n", arg);
-                return 2;
-            }
-            break;
-        case O_PCAP: opt->pcap_in = arg; break;
-        case O_SPEED:
-            if (parse_double(arg, 1e-3, 1e6, &opt->speed)) {
-                fprintf(stderr, "beamcald: --speed %s: must be 0.001..1e6\n", arg);
-                return 2;
-            }
-            have_speed = 1;
-            break;
-        case O_MAX: have_max = 1; break;
-        case O_OUT_PCAP: opt->pcap_out = arg; break;
-        case O_FWD_POS: opt->forward_position = 1; break;
-        case O_POS_LISTEN:
-            if (bcd_parse_addr(arg, BC_PKT_POSITION_PORT, &opt->position_listen)) {
-                fprintf(stderr, "beamcald: --position-listen %s: expected ADDR:PORT\n", arg);
-                return 2;
-            }
-            have_pos_listen = 1;
-            break;
-        case O_POS_PORT:
-            if (parse_double(arg, 1, 65535, &v)) {
-                fprintf(stderr, "beamcald: --position-port %s: must be 1..65535\n", arg);
-                return 2;
-            }
-            opt->position_port = (unsigned)v;
-            break;
-        case O_WATCH: opt->watch_table = 1; break;
-        case O_GRO: opt->gro = 1; break;
-        case O_NO_GSO: opt->gso = 0; break;
-        case O_BATCH:
-            if (parse_double(arg, 1, 256, &v)) {
-                fprintf(stderr, "beamcald: --batch %s: must be 1..256\n", arg);
-                return 2;
-            }
-            opt->batch = (unsigned)v;
-            break;
-        case O_TTL:
-            if (parse_double(arg, 0, 255, &v)) {
-                fprintf(stderr, "beamcald: --multicast-ttl %s: must be 0..255\n", arg);
-                return 2;
-            }
-            opt->multicast_ttl = (unsigned)v;
-            break;
-        case O_RCVBUF:
-            if (parse_double(arg, 4096, 1 << 30, &v)) {
-                fprintf(stderr, "beamcald: --rcvbuf %s: must be 4096..2^30\n", arg);
-                return 2;
-            }
-            opt->rcvbuf_bytes = (unsigned)v;
-            break;
-        case O_MAX_SECONDS:
-            if (parse_double(arg, 0, 1e9, &opt->max_seconds)) {
-                fprintf(stderr, "beamcald: --max-seconds %s: must be >= 0\n", arg);
-                return 2;
-            }
-            break;
-        case O_REALTIME:
-            if (parse_double(arg, 1, 99, &v)) {
-                fprintf(stderr, "beamcald: --realtime %s: must be 1..99\n", arg);
-                return 2;
-            }
-            opt->realtime = (unsigned)v;
-            break;
-        case O_MCIF:
-            opt->multicast_ifindex = if_nametoindex(arg);
-            if (!opt->multicast_ifindex) {
-                fprintf(stderr, "beamcald: --multicast-if %s: no such interface\n", arg);
-                return 2;
-            }
-            break;
-        case O_HOLD:
-            if (parse_double(arg, 0, 100000, &v)) {
-                fprintf(stderr, "beamcald: --hold-us %s: must be 0..100000\n", arg);
-                return 2;
-            }
-            opt->hold_us = (unsigned)v;
-            break;
-        case O_CAN:
-            if (!*arg || strcmp(arg, "unix:") == 0) {
-                fprintf(stderr, "beamcald: --can needs an interface name (e.g. can0) or unix:PATH\n");
-                return 2;
-            }
-            opt->can_iface = arg;
-            break;
-        case O_CAN_INTERVAL:
-            if (parse_double(arg, 0.01, 3600.0, &opt->can_interval_s)) {
-                fprintf(stderr, "beamcald: --can-interval %s: must be 0.01..3600 seconds\n", arg);
-                return 2;
-            }
-            have_can_interval = 1;
-            break;
-        case O_KERNEL_PATH:
-            opt->kernel_path = bc_kernel_path_from_name(arg);
-            if (opt->kernel_path == BC_KERNEL_PATH_COUNT) {
-                fprintf(stderr, "beamcald: --kernel-path %s: %s\n", arg,
-                        bc_strerror(BC_ERR_KERNEL_PATH_UNKNOWN));
-                return 2;
-            }
-            break;
-        case O_VERSION: version = 1; break;
-        case 'h':
-        case O_HELP: fputs(USAGE, stdout); return 1;
-        default:
+        if (c == O_CONFIG)
+            continue;
+        if (c == O_CHECK_CONFIG) {
+            opt->check_config = 1;
+            continue;
+        }
+        if (c == O_VERSION) {
+            ps.version = 1;
+            continue;
+        }
+        if (c == '?' || c == ':') {
             fprintf(stderr, "beamcald: unknown or incomplete option '%s'\n%s", argv[optind - 1], USAGE);
             return 2;
         }
+        if (c == O_FORWARD && !ps.forward_from_command_line) {
+            ps.forward_from_command_line = 1;
+            opt->forward_count = 0;  /* the command line's destinations replace the file's */
+        }
+        if (c == O_TABLE)
+            opt->table_origin = NULL;
+        char why[160] = "";
+        if (apply_option(opt, &ps, c, optarg, 1, why, sizeof why) != 0) {
+            const char *name = "?";
+            for (const struct option *o = longopts; o->name; o++)
+                if (o->val == c)
+                    name = o->name;
+            fprintf(stderr, "beamcald: --%s %s: %s\n", name, optarg ? optarg : "", why);
+            return 2;
+        }
     }
-    if (version)
+    if (ps.version)
         return print_version(opt->kernel_path) == 0 ? 1 : 3;
     if (optind < argc) {
         fprintf(stderr, "beamcald: unexpected argument '%s'\n", argv[optind]);
         return 2;
     }
+    const char *in = config ? " (command line or --config file)" : "";
     if (!opt->table_path) {
-        fprintf(stderr, "beamcald: --table PATH is required\n");
+        fprintf(stderr, "beamcald: --table PATH is required%s\n", config ? " (key 'table' in the --config file)" : "");
         return 2;
     }
     if (opt->forward_count == 0 && !opt->pcap_out) {
-        fprintf(stderr, "beamcald: at least one --forward ADDR:PORT (or --out-pcap) is required\n");
+        fprintf(stderr, "beamcald: at least one --forward ADDR:PORT (or --out-pcap) is required%s\n", in);
         return 2;
     }
-    if (have_speed && have_max) {
-        fprintf(stderr, "beamcald: --speed and --max exclude each other\n");
+    if (ps.have_speed && ps.have_max) {
+        fprintf(stderr, "beamcald: --speed and --max exclude each other%s\n", in);
         return 2;
     }
-    if ((have_speed || have_max) && !opt->pcap_in) {
-        fprintf(stderr, "beamcald: --speed/--max only apply to --pcap input\n");
+    if ((ps.have_speed || ps.have_max) && !opt->pcap_in) {
+        fprintf(stderr, "beamcald: --speed/--max only apply to --pcap input%s\n", in);
         return 2;
     }
-    if (have_can_interval && !opt->can_iface) {
-        fprintf(stderr, "beamcald: --can-interval only applies with --can IFACE\n");
+    if (ps.have_can_interval && !opt->can_iface) {
+        fprintf(stderr, "beamcald: --can-interval only applies with --can IFACE%s\n", in);
         return 2;
     }
-    if (have_max)
+    if (opt->have_source && opt->source.ss.ss_family != opt->listen.ss.ss_family &&
+        opt->listen.ss.ss_family == AF_INET) {
+        fprintf(stderr, "beamcald: --source %s is IPv6 but --listen %s is IPv4%s\n", opt->source.text,
+                opt->listen.text, in);
+        return 2;
+    }
+    if (opt->have_source && opt->pcap_in) {
+        fprintf(stderr, "beamcald: --source applies to network input, not --pcap%s\n", in);
+        return 2;
+    }
+    if (ps.have_max)
         opt->speed = 0.0;
-    if (!have_pos_listen) {
+    if (!ps.have_pos_listen) {
         opt->position_listen = opt->listen;
         bcd_set_port(&opt->position_listen, BC_PKT_POSITION_PORT);
     }

@@ -1,4 +1,5 @@
-/* beamcald command line. */
+/* beamcald command line and configuration file (--config FILE: the same options as
+ * 'key = value' lines; the command line overrides the file). */
 #ifndef BCD_OPTIONS_H
 #define BCD_OPTIONS_H
 
@@ -8,6 +9,7 @@
 #include "udp_addr.h"
 
 #define BCD_MAX_FORWARD 8
+#define BCD_CONFIG_PATH_MAX 4096
 
 typedef struct bcd_options {
     const char *table_path;
@@ -35,6 +37,11 @@ typedef struct bcd_options {
     const char *can_iface;       /* --can: CAN interface or unix:PATH (test transport); NULL = off */
     double can_interval_s;       /* --can-interval, default 1 s */
     bc_kernel_path_id kernel_path; /* --kernel-path; AUTO: BEAMCAL_KERNEL_PATH or the best */
+    int have_source;             /* --source: only datagrams from this address (port 0: any port) */
+    bcd_addr source;
+    const char *config_path;     /* --config FILE, or NULL */
+    const char *table_origin;    /* "FILE:LINE: key 'table'" when the table came from the file */
+    int check_config;            /* --check-config: validate options and table, then exit */
 } bcd_options;
 
 /* 0: run; 1: exit 0 (help or version printed); 2: usage error (message printed to stderr);

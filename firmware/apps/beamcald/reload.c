@@ -17,6 +17,9 @@
 static uint8_t file_buffer[BCD_TABLE_FILE_MAX];
 static bc_table parsed;
 
+/* "FILE:LINE: key 'table': " in front of a message when the path came from --config */
+#define ORIGIN(t) ((t)->origin ? (t)->origin : ""), ((t)->origin ? ": " : "")
+
 int bcd_tables_init(bcd_tables *t, const char *path, bc_kernel_path_id kernel_path)
 {
     memset(t, 0, sizeof *t);
@@ -73,7 +76,7 @@ int bcd_tables_load(bcd_tables *t, const char *why)
 {
     int fd = open(t->path, O_RDONLY | O_CLOEXEC);
     if (fd < 0) {
-        fprintf(stderr, "beamcald: table %s (%s): cannot open: %s%s\n", t->path, why, strerror(errno),
+        fprintf(stderr, "beamcald: %s%stable %s (%s): cannot open: %s%s\n", ORIGIN(t), t->path, why, strerror(errno),
                 t->active >= 0 ? "; keeping the current table" : "");
         return -1;
     }
@@ -100,7 +103,7 @@ int bcd_tables_load(bcd_tables *t, const char *why)
     }
     close(fd);
     if (err) {
-        fprintf(stderr, "beamcald: table %s (%s): cannot read: %s%s\n", t->path, why, strerror(err),
+        fprintf(stderr, "beamcald: %s%stable %s (%s): cannot read: %s%s\n", ORIGIN(t), t->path, why, strerror(err),
                 t->active >= 0 ? "; keeping the current table" : "");
         return -1;
     }
@@ -111,7 +114,7 @@ int bcd_tables_load(bcd_tables *t, const char *why)
     bc_status st_init = st_parse == BC_OK ? bc_kernel_init_path(t->memory[spare], bc_kernel_size(), &parsed, t->kernel_path, &k) : st_parse;
     if (st_init != BC_OK) {
         char where[96];
-        fprintf(stderr, "beamcald: table %s (%s) refused: %s%s%s\n", t->path, why, bc_strerror(st_init),
+        fprintf(stderr, "beamcald: %s%stable %s (%s) refused: %s%s%s\n", ORIGIN(t), t->path, why, bc_strerror(st_init),
                 bc_table_diagnostic_text(st_parse != BC_OK ? &diag : NULL, where, sizeof where),
                 t->active >= 0 ? "; keeping the current table" : "");
         return -1;

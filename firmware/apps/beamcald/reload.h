@@ -13,6 +13,7 @@ typedef struct bcd_tables {
     bc_kernel *kernel[2];
     int active;                 /* index of the kernel in use */
     const char *path;
+    const char *origin;         /* "FILE:LINE: key 'table'" if the path came from --config, else NULL */
     bc_kernel_path_id kernel_path; /* resolved at start (never AUTO) */
     /* identity of the file last loaded, for --watch-table */
     dev_t dev;

@@ -130,7 +130,8 @@ void bcd_stats_print(FILE *out, const char *kind, double uptime_s, double interv
     BC_PKT_REJECT_REASONS(BCD_REASON)
 #undef BCD_REASON
     fprintf(out, "\"other\":%llu}", (unsigned long long)other);
-    fprintf(out, ",\"dropped_at_exit\":%llu", (unsigned long long)c->dropped_at_exit);
+    fprintf(out, ",\"dropped_at_exit\":%llu,\"source_mismatch\":%llu", (unsigned long long)c->dropped_at_exit,
+            (unsigned long long)c->source_mismatch);
     fprintf(out, ",\"malformed_total\":%llu,\"kernel_drops\":%llu,\"rotation_gaps\":%llu,\"missing_packets\":%llu",
             (unsigned long long)malformed_total, (unsigned long long)c->kernel_drops,
             (unsigned long long)c->rotation_gaps, (unsigned long long)c->missing_packets);

@@ -16,7 +16,9 @@ typedef struct bcd_latency {
 } bcd_latency;
 
 typedef struct bcd_counters {
-    uint64_t datagrams_in;          /* every datagram received on the data port */
+    uint64_t datagrams_in;          /* every datagram received on the data port (from --source) */
+    uint64_t source_mismatch;       /* datagrams from another sender than --source: not corrected */
+    uint64_t time_jumps;            /* sensor time steps that disagree with the packet spacing */
     uint64_t bytes_in;
     bc_correct_counters correct;    /* packets (valid), points, no_return, malformed by reason */
     uint64_t kernel_drops;          /* SO_RXQ_OVFL */
