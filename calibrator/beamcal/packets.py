@@ -28,7 +28,16 @@ GROUP_US = _P["firing_group_us"]
 PATTERN_US = np.array(_P["firing_pattern_us"], dtype=np.float64)
 DATA_PORT = _P["data_port"]
 
-REJECT_REASONS = ("bad_length", "bad_block_id", "bad_rotation")
+#: reject-reason names, in protocol.json's order, and the name of each firmware status
+REJECT_REASONS = tuple(r["name"] for r in _P["reject_reasons"])
+_REASON_OF_STATUS = {r["status"]: r["name"] for r in _P["reject_reasons"]}
+BAD_LENGTH = _REASON_OF_STATUS["BC_ERR_PACKET_LENGTH"]
+BAD_BLOCK_ID = _REASON_OF_STATUS["BC_ERR_PACKET_BLOCK_ID"]
+BAD_ROTATION = _REASON_OF_STATUS["BC_ERR_PACKET_ROTATION"]
+#: the firing angle used for points (sensor-packet.md): ε + φ without rounding (default), or the
+#: velodyne-decoder 3.1 rounding to 0.01° (ε alone), for agreement with it
+AZIMUTH_MODES = tuple(_P["azimuth_modes"])
+AZIMUTH_INTERPOLATED, AZIMUTH_ROUNDED = AZIMUTH_MODES
 #: block id expected at each block position (upper/lower alternate in both return modes)
 EXPECTED_BLOCK_ID = np.where(np.arange(BLOCKS) % 2 == 0, BLOCK_ID_UPPER, BLOCK_ID_LOWER).astype(np.uint16)
 
@@ -61,6 +70,14 @@ def encoder_angle_cdeg(rotation, dual) -> np.ndarray:
 
     rotation: (P, 12) block rotations; dual: (P,) bool return mode of each packet.
     """
+    return encoder_angle(rotation, dual)[0]
+
+
+def encoder_angle(rotation, dual) -> tuple:
+    """(ε, φ) of every slot by the rule of sensor-packet.md: ε (P, 12, 32) int64 in 0…35999 and
+    the fraction φ (P, 12, 32) float32 [0.01°], |φ| ≤ 1/2 + 2⁻⁷: the interpolated firing angle
+    without the 0.01° rounding is ε + φ (φ = step − n in binary32, exact).
+    """
     rotation = np.asarray(rotation).astype(np.int64).reshape(-1, BLOCKS)
     dual = np.broadcast_to(np.asarray(dual, dtype=bool), (rotation.shape[0],))
     diff = (rotation[:, BLOCKS - 1] - rotation[:, 0] + ROTATION_UNITS) % ROTATION_UNITS
@@ -83,7 +100,11 @@ def encoder_angle_cdeg(rotation, dual) -> np.ndarray:
     a = block_rotation.astype(np.float32)[:, :, None] + (rate[:, None, None] * dt)  # no FMA
     a = a.astype(np.float32)
     shifted = (a + np.float32(ROTATION_UNITS)).astype(np.float32)
-    return np.mod(_lround(shifted), ROTATION_UNITS)
+    unwrapped = _lround(shifted)                      # ε + 36000 (+ 36000 past a wrap)
+    step = (rate[:, None, None] * dt).astype(np.float32)
+    n = unwrapped - ROTATION_UNITS - block_rotation[:, :, None]
+    frac = (step - n.astype(np.float32)).astype(np.float32)
+    return np.mod(unwrapped, ROTATION_UNITS), frac
 
 
 def encode_packets(range_raw, intensity, rotation, gps_timestamp_us, block_id=None,
@@ -165,7 +186,7 @@ class DecodedPoints:
     block: np.ndarray
     laser: np.ndarray
     position: np.ndarray
-    azimuth_cdeg: np.ndarray
+    azimuth_cdeg: np.ndarray      # ε, int64: the rounded angle (both modes)
     range_raw: np.ndarray
     intensity: np.ndarray
     time_offset_us: np.ndarray
@@ -176,6 +197,10 @@ class DecodedPoints:
     packet_count: int = 0                 # datagrams given to the decoder
     valid_packets: np.ndarray = None      # (packet_count,) bool
     gps_timestamp_us: np.ndarray = None   # (packet_count,) uint32, 0 for rejected ones
+    #: φ [0.01°] of each return (float64 of the binary32 value; 0 in the rounded mode): the
+    #: firing angle used for the points is ε + φ
+    azimuth_frac: np.ndarray = None
+    azimuth_mode: str = AZIMUTH_INTERPOLATED
 
     def __len__(self) -> int:
         return len(self.range_raw)
@@ -185,8 +210,15 @@ class DecodedPoints:
         return self.range_raw.astype(np.float64) * _P["distance_unit_m"]
 
     @property
+    def encoder_cdeg(self) -> np.ndarray:
+        """The firing angle used for the points [0.01°], float64: ε + φ (ε in the rounded mode)."""
+        if self.azimuth_frac is None:
+            return self.azimuth_cdeg.astype(np.float64)
+        return self.azimuth_cdeg.astype(np.float64) + self.azimuth_frac
+
+    @property
     def encoder_rad(self) -> np.ndarray:
-        return self.azimuth_cdeg.astype(np.float64) * (np.pi / 18000.0)
+        return self.encoder_cdeg * (np.pi / 18000.0)
 
 
 def reject_reasons(payloads) -> np.ndarray:
@@ -196,8 +228,8 @@ def reject_reasons(payloads) -> np.ndarray:
     reason = np.full(raw.rotation.shape[0], "", dtype=object)
     bad_rotation = np.any(raw.rotation >= ROTATION_UNITS, axis=1)
     bad_id = np.any(raw.block_id != EXPECTED_BLOCK_ID[None, :], axis=1)
-    reason[bad_rotation] = "bad_rotation"
-    reason[bad_id] = "bad_block_id"
+    reason[bad_rotation] = BAD_ROTATION
+    reason[bad_id] = BAD_BLOCK_ID
     return reason
 
 
@@ -215,14 +247,20 @@ def _as_array(payloads) -> tuple:
     return array.reshape(len(keep), PACKET_BYTES), np.array(keep, dtype=np.intp), len(payloads) - len(keep), len(payloads)
 
 
-def decode_packets(payloads: Union[np.ndarray, Iterable[bytes]]) -> DecodedPoints:
-    """Validate and decode sensor payloads; invalid datagrams are counted in ``rejected``."""
+def decode_packets(payloads: Union[np.ndarray, Iterable[bytes]],
+                   azimuth: str = AZIMUTH_INTERPOLATED) -> DecodedPoints:
+    """Validate and decode sensor payloads; invalid datagrams are counted in ``rejected``.
+
+    azimuth: "interpolated" (default: ``encoder_cdeg`` = ε + φ) or "rounded" (velodyne-decoder's
+    0.01° rounding: φ = 0); ``azimuth_cdeg`` is ε in both."""
+    if azimuth not in AZIMUTH_MODES:
+        raise ValueError(f"azimuth mode {azimuth!r}: not one of {', '.join(AZIMUTH_MODES)}")
     array, index, bad_length, total = _as_array(payloads)
     rejected = {reason: 0 for reason in REJECT_REASONS}
-    rejected["bad_length"] = int(bad_length)
+    rejected[BAD_LENGTH] = int(bad_length)
     raw = split_fields(array)
     reason = reject_reasons(raw)
-    for name in ("bad_block_id", "bad_rotation"):
+    for name in (BAD_BLOCK_ID, BAD_ROTATION):
         rejected[name] = int(np.sum(reason == name))
     ok = reason == ""
     if not ok.all():
@@ -237,7 +275,10 @@ def decode_packets(payloads: Union[np.ndarray, Iterable[bytes]]) -> DecodedPoint
     parts = [_decode_chunk(raw, index, lo, min(lo + _CHUNK, n)) for lo in range(0, n, _CHUNK)]
     parts = parts or [_decode_chunk(raw, index, 0, 0)]
     fields = {k: np.concatenate([part[k] for part in parts]) for k in parts[0] if not k.startswith("_")}
+    if azimuth == AZIMUTH_ROUNDED:
+        fields["azimuth_frac"] = np.zeros_like(fields["azimuth_frac"])
     return DecodedPoints(
+        azimuth_mode=azimuth,
         **fields, rejected=rejected,
         no_return=int(sum(part["_no_return"] for part in parts)),
         dual_duplicate=int(sum(part["_duplicate"] for part in parts)),
@@ -256,7 +297,11 @@ def _decode_chunk(raw: RawPackets, index: np.ndarray, lo: int, hi: int) -> dict:
     rotation, range_raw = raw.rotation[lo:hi], raw.range_raw[lo:hi]
     p = hi - lo
     dual = rotation[:, 0] == rotation[:, 2]
-    azimuth = encoder_angle_cdeg(rotation, dual) if p else np.zeros((0, BLOCKS, LASERS_PER_BLOCK), np.int64)
+    if p:
+        azimuth, frac = encoder_angle(rotation, dual)
+    else:
+        azimuth = np.zeros((0, BLOCKS, LASERS_PER_BLOCK), np.int64)
+        frac = np.zeros((0, BLOCKS, LASERS_PER_BLOCK), np.float32)
     is_last = (_BLOCK % 4 >= 2)[None, :, None] & dual[:, None, None]
     duplicate = is_last & (range_raw == range_raw[:, _STRONGEST_OF, :]) & (range_raw != 0)
     emit = (range_raw != 0) & ~duplicate
@@ -269,6 +314,7 @@ def _decode_chunk(raw: RawPackets, index: np.ndarray, lo: int, hi: int) -> dict:
         "laser": np.broadcast_to(_LASER_GRID[None].astype(np.int64), shape)[emit],
         "position": np.broadcast_to(np.arange(LASERS_PER_BLOCK, dtype=np.int64)[None, None, :], shape)[emit],
         "azimuth_cdeg": azimuth[emit].astype(np.int64),
+        "azimuth_frac": frac[emit].astype(np.float64),
         "range_raw": range_raw[emit].astype(np.int64),
         "intensity": raw.intensity[lo:hi][emit].astype(np.uint8),
         "time_offset_us": time_us[emit],

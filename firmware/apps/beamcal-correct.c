@@ -21,6 +21,9 @@ static void usage(FILE *f)
             "  --csv OUT.csv    output, '-' for stdout: packet,block,laser,azimuth_cdeg,\n"
             "                   range_raw,intensity,x,y,z (metres, sensor frame of Eq. (1))\n"
             "  --port N         sensor data port (default %u)\n"
+            "  --azimuth MODE   firing angle for the points (protocol/sensor-packet.md):\n"
+            "                   interpolated (default, no rounding) or rounded (to 0.01 deg, as\n"
+            "                   velodyne-decoder 3.1); the azimuth_cdeg column is the rounded one\n"
             "  --kernel-paths   list the correction kernel paths (built, run by this CPU) and exit;\n"
             "                   BEAMCAL_KERNEL_PATH=generic|avx2|avx512|avx512vbmi2|neon forces one\n"
             "  --help           this text\n"
@@ -58,6 +61,7 @@ int main(int argc, char **argv)
 {
     const char *table_path = NULL, *pcap_path = NULL, *csv_path = NULL;
     unsigned long port = BC_PKT_DATA_PORT;
+    bc_azimuth_mode azimuth_mode = BC_AZIMUTH_INTERPOLATED;
     for (int i = 1; i < argc; i++) {
         const char *a = argv[i];
         if (strcmp(a, "--kernel-paths") == 0) {
@@ -82,6 +86,17 @@ int main(int argc, char **argv)
             port = strtoul(argv[++i], &end, 10);
             if (*end != '\0' || port == 0 || port > 65535) {
                 fprintf(stderr, "beamcal-correct: bad --port '%s'\n", argv[i]);
+                usage(stderr);
+                return 2;
+            }
+        } else if (strcmp(a, "--azimuth") == 0 && i + 1 < argc) {
+            const char *m = argv[++i];
+            if (strcmp(m, "interpolated") == 0) {
+                azimuth_mode = BC_AZIMUTH_INTERPOLATED;
+            } else if (strcmp(m, "rounded") == 0) {
+                azimuth_mode = BC_AZIMUTH_ROUNDED;
+            } else {
+                fprintf(stderr, "beamcal-correct: bad --azimuth '%s' (interpolated or rounded)\n", m);
                 usage(stderr);
                 return 2;
             }
@@ -128,6 +143,7 @@ int main(int argc, char **argv)
         free(kmem);
         return 1;
     }
+    bc_kernel_set_azimuth_mode(kernel, azimuth_mode);
 
     bc_pcap_reader *reader = bc_pcap_open(pcap_path, err);
     if (reader == NULL) {

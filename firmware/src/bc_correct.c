@@ -229,8 +229,20 @@ bc_status bc_kernel_init_path(void *memory, size_t size, const bc_table *table,
     }
     k->table_id = table->table_id;
     k->model_id = table->model_id;
+    bc_kernel_set_azimuth_mode(k, BC_AZIMUTH_INTERPOLATED);
     *kernel = k;
     return BC_OK;
+}
+
+void bc_kernel_set_azimuth_mode(bc_kernel *kernel, bc_azimuth_mode mode)
+{
+    if (kernel)
+        kernel->frac_scale = mode == BC_AZIMUTH_ROUNDED ? 0.0f : (float)(BC_PI / 18000.0);
+}
+
+bc_azimuth_mode bc_kernel_azimuth_mode(const bc_kernel *kernel)
+{
+    return kernel && kernel->frac_scale == 0.0f ? BC_AZIMUTH_ROUNDED : BC_AZIMUTH_INTERPOLATED;
 }
 
 /* laser_id[i] == i % 64 for every decoded packet (banks alternate upper, lower) */

@@ -64,6 +64,9 @@ struct bc_kernel {
     _Alignas(64) uint8_t lpack8[256][8];
     _Alignas(64) uint8_t enabled[BC_NLASER];
     const bc_kernel_ops *ops;
+    /* the scale of the angle fraction phi [0.01 deg] into radians: pi/18000 (interpolated,
+     * the default) or 0 (rounded: the grid entries exactly, bc_angle_refine) */
+    float frac_scale;
     int all_enabled;
     uint32_t table_id;
     uint8_t model_id;

@@ -24,6 +24,11 @@ uint16_t bc_packet_encoder_angle(uint16_t rotation, float rate, float dt_s)
     return bc_encoder_angle(rotation, rate, dt_s);
 }
 
+uint16_t bc_packet_encoder_angle_frac(uint16_t rotation, float rate, float dt_s, float *frac)
+{
+    return bc_encoder_angle_frac(rotation, rate, dt_s, frac);
+}
+
 bc_status bc_packet_validate(const uint8_t *bytes, size_t length)
 {
     return bc_packet_validate_inline(bytes, length);
@@ -36,7 +41,7 @@ bc_status bc_packet_decode(const uint8_t *bytes, size_t length, bc_decoded_packe
     unsigned zero = 0, dup = 0;
     int dual = 0;
     const bc_status st = bc_decode_core(bytes, length, out->range_raw, out->azimuth_cdeg,
-                                               out->intensity, out->block_rotation, &zero,
+                                               out->azimuth_frac, out->intensity, out->block_rotation, &zero,
                                                &dual);
     if (st != BC_OK)
         return st;

@@ -19,17 +19,41 @@
  * a < 36000 + 3.8e8 * 46e-6 < 2^17, so x = a + 36000 lies in [2^15, 2^18): there 0.5 is a
  * multiple of the ulp, x + 0.5f is exact, and truncation equals lround (half away from zero).
  * The truncation goes through int32 (exact below 2^31): x86 before AVX-512 has no vector
- * float -> uint32 conversion, only float -> int32. */
-static inline uint16_t bc_encoder_angle(uint16_t rotation, float rate, float dt)
+ * float -> uint32 conversion, only float -> int32.
+ * *frac (may be NULL): the interpolated angle's fraction phi = step - n [0.01 deg], with
+ * n = (unwrapped epsilon) - rotation, an integer >= 0 within 1/2 + 2^-7 of step, so the binary32
+ * subtraction is exact (Sterbenz) and |phi| <= 1/2 + 2^-7: the angle without the rounding is
+ * epsilon + phi (protocol/sensor-packet.md). */
+static inline uint16_t bc_encoder_angle_frac(uint16_t rotation, float rate, float dt, float *frac)
 {
     const float step = rate * dt;
     const float a = (float)rotation + step;
     const float x = a + 36000.0f;
     const float xh = x + 0.5f;
     uint32_t v = (uint32_t)(int32_t)xh;
+    if (frac)
+        *frac = step - (float)((int32_t)v - (int32_t)BC_REV - (int32_t)rotation);
     v -= (v >= 2u * BC_REV) ? 2u * BC_REV : 0u;
     v -= (v >= BC_REV) ? BC_REV : 0u;
     return (uint16_t)v;
+}
+
+static inline uint16_t bc_encoder_angle(uint16_t rotation, float rate, float dt)
+{
+    return bc_encoder_angle_frac(rotation, rate, dt, NULL);
+}
+
+/* The first-order correction of a grid entry (c, s) = (cos, sin)(epsilon) to the angle
+ * epsilon + phi: d = phi * scale (scale = pi/18000 rad, or 0 for the rounded mode, which gives
+ * (c, s) exactly), c' = c - d s, s' = s + d c; the error is (d^2)/2 <= 3.9e-9 (|phi| <= 1/2).
+ * Plain binary32 operations in this order (generic and neon bit-identical). */
+static inline void bc_angle_refine(float phi, float scale, float *c, float *s)
+{
+    const float d = phi * scale;
+    const float c0 = *c, s0 = *s;
+    const float ds = d * s0, dc = d * c0;
+    *c = c0 - ds;
+    *s = s0 + dc;
 }
 
 /* Branch-free over the blocks (one branch per packet); a wrong block id is reported before a
@@ -58,27 +82,40 @@ static inline uint32_t bc_rotation_diff(uint16_t first, uint16_t last)
     return d >= BC_REV ? d - BC_REV : d;
 }
 
-/* Validates; fills range, epsilon, intensity (arrays of BC_PKT_POINTS_PER_PACKET);
- * block_rotation (12) may be NULL; counts zero ranges. */
-static inline bc_status bc_decode_core(const uint8_t *bytes, size_t length,
-                                       uint16_t *range_raw, uint16_t *azimuth_cdeg,
-                                       uint8_t *intensity_out, uint16_t *block_rotation,
-                                       unsigned *zero_count, int *dual_return)
+/* The head of every decoder: validation, the block rotations, the return mode and the packet's
+ * rotation rate [0.01 deg/s] (steps 1-3 of the epsilon rule). */
+static inline bc_status bc_decode_head(const uint8_t *bytes, size_t length,
+                                       uint16_t rot[BC_PKT_BLOCK_COUNT], int *dual, float *rate)
 {
     const bc_status st = bc_packet_validate_inline(bytes, length);
     if (st != BC_OK)
         return st;
-    uint16_t rot[BC_PKT_BLOCK_COUNT];
     for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++)
         rot[b] = bc_le_u16(bytes + b * BC_PKT_BLOCK_BYTES + 2);
+    *dual = rot[0] == rot[2];
+    const uint32_t diff = bc_rotation_diff(rot[0], rot[11]);
+    const float duration = *dual ? bc_firing_t_s[2][0] - bc_firing_t_s[0][0]
+                                 : bc_firing_t_s[5][0] - bc_firing_t_s[0][0];
+    *rate = (float)diff / duration;
+    return BC_OK;
+}
+
+/* Validates; fills range, epsilon, its fraction phi, intensity (arrays of
+ * BC_PKT_POINTS_PER_PACKET); block_rotation (12) may be NULL; counts zero ranges. */
+static inline bc_status bc_decode_core(const uint8_t *bytes, size_t length,
+                                       uint16_t *range_raw, uint16_t *azimuth_cdeg,
+                                       float *azimuth_frac, uint8_t *intensity_out,
+                                       uint16_t *block_rotation, unsigned *zero_count,
+                                       int *dual_return)
+{
+    uint16_t rot[BC_PKT_BLOCK_COUNT];
+    int dual;
+    float rate;
+    const bc_status st = bc_decode_head(bytes, length, rot, &dual, &rate);
+    if (st != BC_OK)
+        return st;
     if (block_rotation)
         memcpy(block_rotation, rot, sizeof rot);
-    const int dual = rot[0] == rot[2];
-
-    const uint32_t diff = bc_rotation_diff(rot[0], rot[11]);
-    const float duration = dual ? bc_firing_t_s[2][0] - bc_firing_t_s[0][0]
-                                : bc_firing_t_s[5][0] - bc_firing_t_s[0][0];
-    const float rate = (float)diff / duration;
 
     /* Simple per-block loops over restrict pointers, so that clang and gcc vectorise them. */
     unsigned nonzero = 0;
@@ -92,16 +129,19 @@ static inline bc_status bc_decode_core(const uint8_t *bytes, size_t length,
         uint16_t *restrict range = range_raw + base;
         uint8_t *restrict intensity = intensity_out + base;
         uint16_t *restrict azimuth = azimuth_cdeg + base;
+        float *restrict frac = azimuth_frac + base;
         for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++) {
             range[j] = (uint16_t)(p[3u * j] | (p[3u * j + 1u] << 8));
             intensity[j] = p[3u * j + 2u];
         }
-        if (!dual && (b & 1u) && rb == rot[b - 1]) /* same column, rotation and firing times */
+        if (!dual && (b & 1u) && rb == rot[b - 1]) { /* same column, rotation and firing times */
             memcpy(azimuth, azimuth - BC_PKT_LASERS_PER_BLOCK,
                    sizeof(uint16_t) * BC_PKT_LASERS_PER_BLOCK);
-        else
+            memcpy(frac, frac - BC_PKT_LASERS_PER_BLOCK, sizeof(float) * BC_PKT_LASERS_PER_BLOCK);
+        } else {
             for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++)
-                azimuth[j] = bc_encoder_angle(rb, rate, dt[j]);
+                azimuth[j] = bc_encoder_angle_frac(rb, rate, dt[j], &frac[j]);
+        }
         unsigned nz = 0;
         for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++)
             nz += range[j] != 0;

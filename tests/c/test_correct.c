@@ -32,6 +32,11 @@ static double check_packets(const bc_table *t, int packets, unsigned lo, unsigne
         if (n % 5 == 3) /* banks of a column at different rotations: no shared epsilon */
             for (unsigned b = 1; b < 12; b += 2)
                 t_put16(pkt + 100 * b + 2, (t_get16(pkt + 100 * b + 2) + 1 + b) % 36000u);
+        /* every third packet with velodyne-decoder's rounded firing angle */
+        const int rounded = n % 3 == 2;
+        bc_kernel_set_azimuth_mode(k, rounded ? BC_AZIMUTH_ROUNDED : BC_AZIMUTH_INTERPOLATED);
+        assert_int_equal(bc_kernel_azimuth_mode(k),
+                         rounded ? BC_AZIMUTH_ROUNDED : BC_AZIMUTH_INTERPOLATED);
         t_points_init(&tp);
         bc_correct_counters c;
         memset(&c, 0, sizeof c);
@@ -49,7 +54,9 @@ static double check_packets(const bc_table *t, int packets, unsigned lo, unsigne
             assert_int_equal(tp.intensity[m], dec.intensity[i]);
             assert_int_equal(tp.toff[m], dec.time_offset_100ns[i]);
             double ref[3];
-            t_ref_point(t, i % 64, dec.range_raw[i], dec.azimuth_cdeg[i], ref);
+            assert_true(fabs(dec.azimuth_frac[i]) <= 0.5 + 0x1p-7);
+            t_ref_point(t, i % 64, dec.range_raw[i],
+                        dec.azimuth_cdeg[i] + (rounded ? 0.0 : (double)dec.azimuth_frac[i]), ref);
             const double e[3] = {fabs(tp.x[m] - ref[0]), fabs(tp.y[m] - ref[1]),
                                  fabs(tp.z[m] - ref[2])};
             for (int a = 0; a < 3; a++) {
@@ -113,9 +120,11 @@ static void test_two_point_boundary(void **state)
         t_make_packet(pkt, 4500, 17, raw, raw, 0);
         t_points_init(&tp);
         assert_int_equal(bc_correct_packet(k, pkt, sizeof pkt, &tp.p, NULL), BC_OK);
+        assert_int_equal(bc_packet_decode(pkt, sizeof pkt, &dec), BC_OK);
+        assert_int_equal(tp.p.count, 384);
         for (size_t m = 0; m < tp.p.count; m++) {
             double ref[3];
-            t_ref_point(&t, tp.laser[m], raw, tp.az[m], ref);
+            t_ref_point(&t, tp.laser[m], raw, tp.az[m] + (double)dec.azimuth_frac[m], ref);
             assert_true(fabs(tp.x[m] - ref[0]) <= TOL_M);
             assert_true(fabs(tp.y[m] - ref[1]) <= TOL_M);
             assert_true(fabs(tp.z[m] - ref[2]) <= TOL_M);

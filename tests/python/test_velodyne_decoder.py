@@ -63,9 +63,11 @@ def _velodyne(calib, payloads, **limits):
     return np.asarray(cloud)
 
 
-def _beamcal(table, payloads):
-    d = packets.decode_packets(payloads)
-    xyz = sensor_points(table, d.laser, d.range_raw, d.azimuth_cdeg)
+def _beamcal(table, payloads, azimuth=packets.AZIMUTH_ROUNDED):
+    """beamcal's points in velodyne-decoder's frame; by default with its 0.01° rounding of the
+    firing angle (the "rounded" mode of sensor-packet.md), which the agreement needs."""
+    d = packets.decode_packets(payloads, azimuth=azimuth)
+    xyz = sensor_points(table, d.laser, d.range_raw, d.encoder_cdeg)
     ros = np.stack([xyz[:, 1], -xyz[:, 0], xyz[:, 2]], axis=1)
     return d, ros
 
@@ -96,6 +98,21 @@ def test_points_agree_to_a_millimetre(calibration, mode):
     if mode == "dual":
         return_type = theirs[:, 7].astype(int)
         assert len(set(return_type.tolist())) == 3     # last, strongest, both (equal)
+
+
+def test_default_interpolated_angle_differs_by_the_rounding(calibration):
+    """The default (interpolated, unrounded) firing angle differs from velodyne-decoder's by its
+    rounding: up to 0.005° (≈ 11 mm at 131 m), so the agreement above needs the rounded mode."""
+    table, calib = calibration
+    payloads = _zero_gps(SINGLE)
+    theirs = _velodyne(calib, payloads, min_range=-1e6, max_range=1e6)
+    d, ours = _beamcal(table, payloads, azimuth=packets.AZIMUTH_INTERPOLATED)
+    ours = ours[_velodyne_order(d)]
+    error = np.linalg.norm(theirs[:, :3] - ours, axis=1)
+    horizontal = d.range_m * np.cos(table.vert_correction_rad[d.laser])
+    bound = horizontal * np.radians(0.005 + 2 ** -7 * 0.01) + TOLERANCE_M
+    assert error.max() > 3 * TOLERANCE_M
+    assert np.all(error <= bound[_velodyne_order(d)])
 
 
 def test_counts_with_velodyne_default_range_filter(calibration):

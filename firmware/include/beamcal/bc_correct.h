@@ -54,6 +54,19 @@ BC_MUST_USE bc_status bc_kernel_init(void *memory, const bc_table *table, bc_ker
 BC_MUST_USE bc_status bc_kernel_init_path(void *memory, size_t size, const bc_table *table,
                                           bc_kernel_path_id path, bc_kernel **kernel);
 uint32_t bc_kernel_table_id(const bc_kernel *kernel);
+
+/* The firing angle used for the points (protocol/sensor-packet.md, "The encoder angle"):
+ * INTERPOLATED (the default after init): epsilon + phi, the interpolated angle without rounding;
+ * ROUNDED: epsilon, rounded to 0.01 deg as velodyne-decoder 3.1 does (for agreement with it).
+ * The integer output azimuth_cdeg is epsilon in both modes. */
+typedef enum bc_azimuth_mode {
+    BC_AZIMUTH_INTERPOLATED = BC_PKT_AZIMUTH_MODE_INTERPOLATED,
+    BC_AZIMUTH_ROUNDED = BC_PKT_AZIMUTH_MODE_ROUNDED
+} bc_azimuth_mode;
+/* Any mode other than ROUNDED selects INTERPOLATED; a NULL kernel is ignored. Not thread-safe
+ * against a concurrent correction with the same kernel (set it before sharing the kernel). */
+void bc_kernel_set_azimuth_mode(bc_kernel *kernel, bc_azimuth_mode mode);
+bc_azimuth_mode bc_kernel_azimuth_mode(const bc_kernel *kernel);
 /* Name of the path an initialised kernel runs ("generic", "avx2", ...); for NULL the name of
  * the path bc_kernel_init would choose now, or "unsupported" if that is an error. */
 const char *bc_kernel_path(const bc_kernel *kernel);

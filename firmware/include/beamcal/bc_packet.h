@@ -17,6 +17,10 @@ extern "C" {
 typedef struct bc_decoded_packet {
     uint16_t range_raw[BC_PKT_POINTS_PER_PACKET];     /* [2 mm] */
     uint16_t azimuth_cdeg[BC_PKT_POINTS_PER_PACKET];  /* encoder angle epsilon [0.01 deg], 0..35999 */
+    /* the interpolated angle's fraction phi [0.01 deg], |phi| <= 0.5 + 2^-7: the firing angle
+     * without the 0.01 deg rounding is epsilon + phi (protocol/sensor-packet.md); the kernel
+     * uses it unless set to BC_AZIMUTH_ROUNDED (bc_correct.h) */
+    float azimuth_frac[BC_PKT_POINTS_PER_PACKET];
     uint16_t time_offset_100ns[BC_PKT_POINTS_PER_PACKET]; /* firing time t(b, j) [0.1 us] */
     uint8_t intensity[BC_PKT_POINTS_PER_PACKET];
     uint8_t laser_id[BC_PKT_POINTS_PER_PACKET];       /* 0..63 */
@@ -40,6 +44,8 @@ BC_MUST_USE bc_status bc_packet_validate(const uint8_t *bytes, size_t length);
 /* The encoder angle rule of protocol/sensor-packet.md for one firing: block rotation, packet
  * rotation rate [0.01 deg/s] and in-column firing offset dt [s], all binary32. */
 uint16_t bc_packet_encoder_angle(uint16_t rotation, float rate, float dt_s);
+/* The same, and the fraction phi of the unrounded angle epsilon + phi in *frac (may be NULL). */
+uint16_t bc_packet_encoder_angle_frac(uint16_t rotation, float rate, float dt_s, float *frac);
 
 #ifdef __cplusplus
 }

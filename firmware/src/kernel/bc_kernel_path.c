@@ -211,25 +211,29 @@ static inline void bc_cos_sin(const uint64_t *restrict cos_sin_eps, uint16_t azi
     BC_NOINLINE static void bc_kernel_loop_##model(                                            \
         const bc_kernel *restrict k, const uint64_t *restrict cos_sin_eps,                     \
         const uint16_t *restrict range_raw, const uint16_t *restrict azimuth,                  \
-        float *restrict x, float *restrict y, float *restrict z)                               \
+        const float *restrict frac, float *restrict x, float *restrict y, float *restrict z)   \
     {                                                                                          \
+        const float scale = k->frac_scale;                                                     \
         BC_VECTORIZE                                                                           \
         for (unsigned l = 0; l < BC_NLASER; l++) {                                             \
             float ce, se;                                                                      \
             bc_cos_sin(cos_sin_eps, azimuth[l], &ce, &se);                                     \
+            bc_angle_refine(frac[l], scale, &ce, &se);                                         \
             bc_point_##model(k, l, ce, se, range_raw[l], &x[l], &y[l], &z[l]);                 \
         }                                                                                      \
     }                                                                                          \
     BC_NOINLINE static void bc_kernel_loop_##model##_pair(                                     \
         const bc_kernel *restrict k, const uint64_t *restrict cos_sin_eps,                     \
         const uint16_t *restrict range_raw, const uint16_t *restrict azimuth,                  \
-        float *restrict x, float *restrict y, float *restrict z)                               \
+        const float *restrict frac, float *restrict x, float *restrict y, float *restrict z)   \
     {                                                                                          \
         const unsigned h = BC_NLASER / 2;                                                      \
+        const float scale = k->frac_scale;                                                     \
         BC_VECTORIZE                                                                           \
         for (unsigned j = 0; j < h; j++) {                                                     \
             float ce, se;                                                                      \
             bc_cos_sin(cos_sin_eps, azimuth[j], &ce, &se);                                     \
+            bc_angle_refine(frac[j], scale, &ce, &se);                                         \
             bc_point_##model(k, j, ce, se, range_raw[j], &x[j], &y[j], &z[j]);                 \
             bc_point_##model(k, j + h, ce, se, range_raw[j + h], &x[j + h], &y[j + h],         \
                              &z[j + h]);                                                       \
@@ -250,10 +254,16 @@ BC_DEFINE_LOOPS(factory)
  * interleaved table, two permutes each to split cos and sin, one two-register permute per
  * 16 angles and component. Returns 0 (caller falls back to the gathers) otherwise. */
 static int bc_cos_sin_window(const uint64_t *restrict cos_sin_eps, const uint16_t *restrict az,
-                             float *restrict ce, float *restrict se)
+                             const float *restrict frac, float scale, float *restrict ce,
+                             float *restrict se)
 {
     const __m512i bank0 = _mm512_loadu_si512((const void *)az);
     if (_mm512_cmpneq_epi16_mask(bank0, _mm512_loadu_si512((const void *)(az + 32))))
+        return 0;
+    const __m512i f0 = _mm512_loadu_si512((const void *)frac);
+    const __m512i f1 = _mm512_loadu_si512((const void *)(frac + 16));
+    if (_mm512_cmpneq_epi32_mask(f0, _mm512_loadu_si512((const void *)(frac + 32))) |
+        _mm512_cmpneq_epi32_mask(f1, _mm512_loadu_si512((const void *)(frac + 48))))
         return 0;
     const __m256i m256 = _mm256_min_epu16(_mm512_castsi512_si256(bank0),
                                           _mm512_extracti64x4_epi64(bank0, 1));
@@ -278,10 +288,18 @@ static int bc_cos_sin_window(const uint64_t *restrict cos_sin_eps, const uint16_
     const __m512 s_hi = _mm512_permutex2var_ps(q2, odd, q3);
     const __m512i d0 = _mm512_cvtepu16_epi32(_mm512_castsi512_si256(d));
     const __m512i d1 = _mm512_cvtepu16_epi32(_mm512_extracti64x4_epi64(d, 1));
-    _mm512_store_ps(ce, _mm512_permutex2var_ps(c_lo, d0, c_hi));
-    _mm512_store_ps(ce + 16, _mm512_permutex2var_ps(c_lo, d1, c_hi));
-    _mm512_store_ps(se, _mm512_permutex2var_ps(s_lo, d0, s_hi));
-    _mm512_store_ps(se + 16, _mm512_permutex2var_ps(s_lo, d1, s_hi));
+    /* the fraction: c - d s, s + d c with d = phi * scale (bc_angle_refine) */
+    const __m512 vs = _mm512_set1_ps(scale);
+    const __m512 dd0 = _mm512_mul_ps(_mm512_castsi512_ps(f0), vs);
+    const __m512 dd1 = _mm512_mul_ps(_mm512_castsi512_ps(f1), vs);
+    const __m512 c0 = _mm512_permutex2var_ps(c_lo, d0, c_hi);
+    const __m512 c1 = _mm512_permutex2var_ps(c_lo, d1, c_hi);
+    const __m512 s0 = _mm512_permutex2var_ps(s_lo, d0, s_hi);
+    const __m512 s1 = _mm512_permutex2var_ps(s_lo, d1, s_hi);
+    _mm512_store_ps(ce, _mm512_sub_ps(c0, _mm512_mul_ps(dd0, s0)));
+    _mm512_store_ps(ce + 16, _mm512_sub_ps(c1, _mm512_mul_ps(dd1, s1)));
+    _mm512_store_ps(se, _mm512_add_ps(s0, _mm512_mul_ps(dd0, c0)));
+    _mm512_store_ps(se + 16, _mm512_add_ps(s1, _mm512_mul_ps(dd1, c1)));
     return 1;
 }
 
@@ -344,42 +362,51 @@ typedef struct bc_angles {
  * permutevar8x32 uses bits 0-2 of the offset d and bit 3 picks the second register
  * (blendv on the sign bit). lo + 15 < 36000 + BC_EPS_PAD keeps both loads in the padded grids,
  * and every entry used is the angle itself. Scalar loads when an offset is outside [0, 16). */
-static inline void bc_lookup8(const bc_kernel *restrict k, __m256i a, float *restrict ce,
-                              float *restrict se)
+static inline void bc_grid8(const bc_kernel *restrict k, __m256i a, __m256 *vc, __m256 *vs)
 {
     const unsigned lo = (unsigned)_mm256_cvtsi256_si32(a);
     const __m256i d = _mm256_sub_epi32(a, _mm256_set1_epi32((int)lo));
     const float *c = k->cos_eps + lo, *s = k->sin_eps + lo;
     if (_mm256_testz_si256(d, _mm256_set1_epi32(~7))) { /* one register: up to ~1400 rpm */
-        _mm256_store_ps(ce, _mm256_permutevar8x32_ps(_mm256_loadu_ps(c), d));
-        _mm256_store_ps(se, _mm256_permutevar8x32_ps(_mm256_loadu_ps(s), d));
+        *vc = _mm256_permutevar8x32_ps(_mm256_loadu_ps(c), d);
+        *vs = _mm256_permutevar8x32_ps(_mm256_loadu_ps(s), d);
         return;
     }
     if (_mm256_testz_si256(d, _mm256_set1_epi32(~15))) {
         const __m256 upper = _mm256_castsi256_ps(_mm256_slli_epi32(d, 28));
-        _mm256_store_ps(ce, _mm256_blendv_ps(_mm256_permutevar8x32_ps(_mm256_loadu_ps(c), d),
-                                             _mm256_permutevar8x32_ps(_mm256_loadu_ps(c + 8), d),
-                                             upper));
-        _mm256_store_ps(se, _mm256_blendv_ps(_mm256_permutevar8x32_ps(_mm256_loadu_ps(s), d),
-                                             _mm256_permutevar8x32_ps(_mm256_loadu_ps(s + 8), d),
-                                             upper));
+        *vc = _mm256_blendv_ps(_mm256_permutevar8x32_ps(_mm256_loadu_ps(c), d),
+                               _mm256_permutevar8x32_ps(_mm256_loadu_ps(c + 8), d), upper);
+        *vs = _mm256_blendv_ps(_mm256_permutevar8x32_ps(_mm256_loadu_ps(s), d),
+                               _mm256_permutevar8x32_ps(_mm256_loadu_ps(s + 8), d), upper);
         return;
     }
-    _Alignas(32) uint32_t az[8];
-    _mm256_store_si256((__m256i *)(void *)az, a);
-    for (unsigned j = 0; j < 8; j++) {
-        ce[j] = k->cos_eps[az[j]];
-        se[j] = k->sin_eps[az[j]];
-    }
+    const __m256i rev = _mm256_set1_epi32(BC_REV - 1);
+    a = _mm256_min_epu32(a, rev); /* the angles are < 36000; the clamp only keeps the index safe */
+    *vc = _mm256_i32gather_ps(k->cos_eps, a, 4);
+    *vs = _mm256_i32gather_ps(k->sin_eps, a, 4);
+}
+
+/* The grid entries of 8 angles refined by their fractions phi (bc_angle_refine, fused):
+ * c - d s, s + d c with d = phi * scale. */
+static inline void bc_lookup8(const bc_kernel *restrict k, __m256i a, __m256 phi,
+                              float *restrict ce, float *restrict se)
+{
+    __m256 c, s;
+    bc_grid8(k, a, &c, &s);
+    const __m256 d = _mm256_mul_ps(phi, _mm256_set1_ps(k->frac_scale));
+    _mm256_store_ps(ce, _mm256_fnmadd_ps(d, s, c));
+    _mm256_store_ps(se, _mm256_fmadd_ps(d, c, s));
 }
 
 /* The lookups from a decoded packet's azimuth array (bc_correct_decoded). */
 static void bc_angles_from_azimuth(const bc_kernel *restrict k, const uint16_t *restrict azimuth,
-                                   bc_angles *restrict ang)
+                                   const float *restrict frac, bc_angles *restrict ang)
 {
     for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
         const uint16_t *az = azimuth + b * BC_PKT_LASERS_PER_BLOCK;
-        if (b > 0 && memcmp(az, az - BC_PKT_LASERS_PER_BLOCK, 2 * BC_PKT_LASERS_PER_BLOCK) == 0) {
+        const float *fr = frac + b * BC_PKT_LASERS_PER_BLOCK;
+        if (b > 0 && memcmp(az, az - BC_PKT_LASERS_PER_BLOCK, 2 * BC_PKT_LASERS_PER_BLOCK) == 0 &&
+            memcmp(fr, fr - BC_PKT_LASERS_PER_BLOCK, 4 * BC_PKT_LASERS_PER_BLOCK) == 0) {
             ang->src[b] = ang->src[b - 1];
             continue;
         }
@@ -387,8 +414,8 @@ static void bc_angles_from_azimuth(const bc_kernel *restrict k, const uint16_t *
         for (unsigned q = 0; q < 4; q++)
             bc_lookup8(k,
                        _mm256_cvtepu16_epi32(
-                           _mm_load_si128((const __m128i *)(const void *)(az + 8 * q))),
-                       ang->c[b] + 8 * q, ang->s[b] + 8 * q);
+                           _mm_loadu_si128((const __m128i *)(const void *)(az + 8 * q))),
+                       _mm256_loadu_ps(fr + 8 * q), ang->c[b] + 8 * q, ang->s[b] + 8 * q);
     }
 }
 #endif
@@ -398,7 +425,7 @@ static void bc_angles_from_azimuth(const bc_kernel *restrict k, const uint16_t *
 /* (cos, sin) of the 4 angles az[0..3] from the 8 grid entries starting at az[0] by one
  * two-register byte lookup each; 0 if one lies outside (az[j] - az[0] not in [0, 8)). */
 static inline int bc_window8(const bc_kernel *restrict k, const uint16_t *restrict az,
-                             float *restrict ce, float *restrict se)
+                             const float *restrict frac, float *restrict ce, float *restrict se)
 {
     const unsigned lo = az[0];
     const uint16x4_t d = vsub_u16(vld1_u16(az), vdup_n_u16((uint16_t)lo));
@@ -412,17 +439,25 @@ static inline int bc_window8(const bc_kernel *restrict k, const uint16_t *restri
                               vreinterpretq_u8_f32(vld1q_f32(c + 4))}};
     const uint8x16x2_t ts = {{vreinterpretq_u8_f32(vld1q_f32(s)),
                               vreinterpretq_u8_f32(vld1q_f32(s + 4))}};
-    vst1q_f32(ce, vreinterpretq_f32_u8(vqtbl2q_u8(tc, idx)));
-    vst1q_f32(se, vreinterpretq_f32_u8(vqtbl2q_u8(ts, idx)));
+    const float32x4_t c0 = vreinterpretq_f32_u8(vqtbl2q_u8(tc, idx));
+    const float32x4_t s0 = vreinterpretq_f32_u8(vqtbl2q_u8(ts, idx));
+    /* bc_angle_refine: the same binary32 operations, not fused */
+    const float32x4_t d = vmulq_n_f32(vld1q_f32(frac), k->frac_scale);
+    vst1q_f32(ce, vsubq_f32(c0, vmulq_f32(d, s0)));
+    vst1q_f32(se, vaddq_f32(s0, vmulq_f32(d, c0)));
     return 1;
 }
 
-static inline int bc_banks_equal(const uint16_t *restrict az)
+static inline int bc_banks_equal(const uint16_t *restrict az, const float *restrict frac)
 {
     uint16x8_t x = vdupq_n_u16(0);
     for (unsigned j = 0; j < BC_NLASER / 2; j += 8)
         x = vorrq_u16(x, veorq_u16(vld1q_u16(az + j), vld1q_u16(az + j + BC_NLASER / 2)));
-    return vmaxvq_u16(x) == 0;
+    uint32x4_t f = vdupq_n_u32(0);
+    for (unsigned j = 0; j < BC_NLASER / 2; j += 4)
+        f = vorrq_u32(f, veorq_u32(vreinterpretq_u32_f32(vld1q_f32(frac + j)),
+                                   vreinterpretq_u32_f32(vld1q_f32(frac + j + BC_NLASER / 2))));
+    return vmaxvq_u16(x) == 0 && vmaxvq_u32(f) == 0;
 }
 #endif
 
@@ -430,15 +465,16 @@ static inline int bc_banks_equal(const uint16_t *restrict az)
 /* ce, se [64]: the angles of lasers 0..31 (and 32..63 when the banks differ); returns 1 when
  * the banks agree (only 0..31 filled). Groups that do not fit a window take scalar loads. */
 static int bc_lookup_column(const bc_kernel *restrict k, const uint16_t *restrict az,
-                            float *restrict ce, float *restrict se)
+                            const float *restrict frac, float *restrict ce, float *restrict se)
 {
-    const int pair = bc_banks_equal(az);
+    const int pair = bc_banks_equal(az, frac);
     const unsigned n = pair ? BC_NLASER / 2 : BC_NLASER;
     for (unsigned g = 0; g < n; g += BC_GROUP)
-        if (!bc_window8(k, az + g, ce + g, se + g))
+        if (!bc_window8(k, az + g, frac + g, ce + g, se + g))
             for (unsigned j = g; j < g + BC_GROUP; j++) {
                 ce[j] = k->cos_eps[az[j]];
                 se[j] = k->sin_eps[az[j]];
+                bc_angle_refine(frac[j], k->frac_scale, &ce[j], &se[j]);
             }
     return pair;
 }
@@ -466,48 +502,77 @@ static const uint8_t bc_slot_block[BC_NSLOT] = {
 #error "bc_slot_block assumes 12 blocks of 32 lasers"
 #endif
 
+#if BC_KIND_GENERIC || BC_KIND_AVX512
+/* One column by the gather loops: the _pair loop when both banks carry the same angles. */
+static void bc_run_column_gather(const bc_kernel *kernel, const uint16_t *range_raw,
+                                 const uint16_t *azimuth, const float *frac, float *x, float *y,
+                                 float *z)
+{
+    unsigned differ = 0;
+    uint32_t fr[BC_NLASER];
+    memcpy(fr, frac, sizeof fr);
+    for (unsigned j = 0; j < BC_NLASER / 2; j++)
+        differ |= (unsigned)(azimuth[j] ^ azimuth[j + BC_NLASER / 2]) | (fr[j] ^ fr[j + BC_NLASER / 2]);
+    const int pair = differ == 0;
+    if (kernel->model_id == BC_MODEL_EQ1)
+        (pair ? bc_kernel_loop_eq1_pair : bc_kernel_loop_eq1)(kernel, kernel->cos_sin_eps,
+                                                              range_raw, azimuth, frac, x, y, z);
+    else
+        (pair ? bc_kernel_loop_factory_pair : bc_kernel_loop_factory)(
+            kernel, kernel->cos_sin_eps, range_raw, azimuth, frac, x, y, z);
+}
+#endif
+
+#if BC_KIND_AVX512 || BC_KIND_NEON
+/* One column on angles already looked up: ce, se [64] hold lasers 0..31 (pair: both banks) or
+ * 0..63. The NEON path has the per-laser loop; avx512 never calls it with pair == 0. */
+static void bc_run_column_looked_up(const bc_kernel *kernel, int pair, const float *ce,
+                                    const float *se, const uint16_t *range_raw, float *x,
+                                    float *y, float *z)
+{
+    const int eq1 = kernel->model_id == BC_MODEL_EQ1;
+#if BC_KIND_NEON
+    if (!pair) {
+        (eq1 ? bc_kernel_loop_eq1_angles : bc_kernel_loop_factory_angles)(kernel, ce, se,
+                                                                          range_raw, x, y, z);
+        return;
+    }
+#else
+    (void)pair;
+#endif
+    (eq1 ? bc_kernel_loop_eq1_window : bc_kernel_loop_factory_window)(kernel, ce, se, range_raw,
+                                                                      x, y, z);
+}
+#endif
+
 #if BC_KIND_GENERIC
 static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
-                          const uint16_t *azimuth, const bc_angles *angles, float *x, float *y,
-                          float *z)
+                          const uint16_t *azimuth, const float *frac, const bc_angles *angles,
+                          float *x, float *y, float *z)
 {
     (void)angles;
     for (unsigned c = 0; c < BC_NCOLUMN; c++) {
         const unsigned o = c * BC_NLASER;
-        unsigned differ = 0;
-        for (unsigned j = 0; j < BC_NLASER / 2; j++)
-            differ |= (unsigned)(azimuth[o + j] ^ azimuth[o + j + BC_NLASER / 2]);
-        const int pair = differ == 0;
-        if (kernel->model_id == BC_MODEL_EQ1)
-            (pair ? bc_kernel_loop_eq1_pair : bc_kernel_loop_eq1)(
-                kernel, kernel->cos_sin_eps, range_raw + o, azimuth + o, x + o, y + o, z + o);
-        else
-            (pair ? bc_kernel_loop_factory_pair : bc_kernel_loop_factory)(
-                kernel, kernel->cos_sin_eps, range_raw + o, azimuth + o, x + o, y + o, z + o);
+        bc_run_column_gather(kernel, range_raw + o, azimuth + o, frac + o, x + o, y + o, z + o);
     }
 }
 #endif
 
 #if BC_KIND_NEON
 static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
-                          const uint16_t *azimuth, const bc_angles *angles, float *x, float *y,
-                          float *z)
+                          const uint16_t *azimuth, const float *frac, const bc_angles *angles,
+                          float *x, float *y, float *z)
 {
     (void)angles;
     /* all six lookups first: independent load-permute chains that overlap */
     _Alignas(64) float ce[BC_NCOLUMN][BC_NLASER], se[BC_NCOLUMN][BC_NLASER];
     int pair[BC_NCOLUMN];
     for (unsigned c = 0; c < BC_NCOLUMN; c++)
-        pair[c] = bc_lookup_column(kernel, azimuth + c * BC_NLASER, ce[c], se[c]);
-    const int eq1 = kernel->model_id == BC_MODEL_EQ1;
+        pair[c] = bc_lookup_column(kernel, azimuth + c * BC_NLASER, frac + c * BC_NLASER, ce[c],
+                                   se[c]);
     for (unsigned c = 0; c < BC_NCOLUMN; c++) {
         const unsigned o = c * BC_NLASER;
-        if (pair[c])
-            (eq1 ? bc_kernel_loop_eq1_window : bc_kernel_loop_factory_window)(
-                kernel, ce[c], se[c], range_raw + o, x + o, y + o, z + o);
-        else
-            (eq1 ? bc_kernel_loop_eq1_angles : bc_kernel_loop_factory_angles)(
-                kernel, ce[c], se[c], range_raw + o, x + o, y + o, z + o);
+        bc_run_column_looked_up(kernel, pair[c], ce[c], se[c], range_raw + o, x + o, y + o, z + o);
     }
 }
 #endif
@@ -571,18 +636,13 @@ static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *byte
                                 uint8_t *restrict intensity_out, bc_angles *restrict ang,
                                 unsigned *zero_count, int *dual_return)
 {
-    const bc_status st = bc_packet_validate_inline(bytes, length);
-    if (st != BC_OK)
-        return st;
     /* the rate first: its chain (integer, conversion, division) overlaps the record split */
     uint16_t rot[BC_PKT_BLOCK_COUNT];
-    for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++)
-        rot[b] = bc_le_u16(bytes + b * BC_PKT_BLOCK_BYTES + 2);
-    const int dual = rot[0] == rot[2];
-    const uint32_t diff = bc_rotation_diff(rot[0], rot[11]);
-    const float duration = dual ? bc_firing_t_s[2][0] - bc_firing_t_s[0][0]
-                                : bc_firing_t_s[5][0] - bc_firing_t_s[0][0];
-    const float rate = (float)diff / duration;
+    int dual;
+    float rate;
+    const bc_status st = bc_decode_head(bytes, length, rot, &dual, &rate);
+    if (st != BC_OK)
+        return st;
 
     /* per 128-bit lane of 4 records (12 bytes): ranges to bytes 0-7, intensities to 8-11 */
     const __m256i split = _mm256_setr_epi8(0, 1, 3, 4, 6, 7, 9, 10, 2, 5, 8, 11, -1, -1, -1, -1,
@@ -629,6 +689,7 @@ static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *byte
         ang->src[b] = (uint8_t)b;
         const float *dt = bc_firing_dt_s[column];
         const __m256 vrot = _mm256_set1_ps((float)rb);
+        const __m256i vbase = _mm256_set1_epi32((int)BC_REV + (int)rb);
         __m256i v[4];
         for (unsigned q = 0; q < 4; q++) {
             const __m256 step = _mm256_mul_ps(vrate, _mm256_loadu_ps(dt + 8 * q));
@@ -636,11 +697,14 @@ static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *byte
             const __m256 x = _mm256_add_ps(a, _mm256_set1_ps(36000.0f));
             const __m256 xh = _mm256_add_ps(x, _mm256_set1_ps(0.5f));
             __m256i w = _mm256_cvttps_epi32(xh);
+            /* phi = step - (w - 36000 - rotation), exact (bc_encoder_angle_frac) */
+            const __m256 phi = _mm256_sub_ps(
+                step, _mm256_cvtepi32_ps(_mm256_sub_epi32(w, vbase)));
             /* v -= v >= c ? c : 0 as min(v, v - c) unsigned (v - c wraps when v < c) */
             w = _mm256_min_epu32(w, _mm256_sub_epi32(w, _mm256_set1_epi32(2 * BC_REV)));
             w = _mm256_min_epu32(w, _mm256_sub_epi32(w, _mm256_set1_epi32(BC_REV)));
             v[q] = w;
-            bc_lookup8(k, w, ang->c[b] + 8 * q, ang->s[b] + 8 * q);
+            bc_lookup8(k, w, phi, ang->c[b] + 8 * q, ang->s[b] + 8 * q);
         }
         _mm256_store_si256((__m256i *)(void *)azimuth,
                            _mm256_permute4x64_epi64(_mm256_packus_epi32(v[0], v[1]), 0xd8));
@@ -750,10 +814,11 @@ BC_DEFINE_RUN_AVX2(eq1)
 BC_DEFINE_RUN_AVX2(factory)
 
 static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
-                          const uint16_t *azimuth, const bc_angles *angles, float *x, float *y,
-                          float *z)
+                          const uint16_t *azimuth, const float *frac, const bc_angles *angles,
+                          float *x, float *y, float *z)
 {
     (void)azimuth;
+    (void)frac;
     (kernel->model_id == BC_MODEL_EQ1 ? bc_run_eq1 : bc_run_factory)(kernel, range_raw, angles,
                                                                      x, y, z);
 }
@@ -761,33 +826,23 @@ static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
 
 #if BC_KIND_AVX512
 static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
-                          const uint16_t *azimuth, const bc_angles *angles, float *x, float *y,
-                          float *z)
+                          const uint16_t *azimuth, const float *frac, const bc_angles *angles,
+                          float *x, float *y, float *z)
 {
     (void)angles;
     /* all six window lookups first: independent load-permute chains that overlap */
     _Alignas(64) float ce[BC_NCOLUMN][BC_WINDOW], se[BC_NCOLUMN][BC_WINDOW];
     int window[BC_NCOLUMN];
     for (unsigned c = 0; c < BC_NCOLUMN; c++)
-        window[c] = bc_cos_sin_window(kernel->cos_sin_eps, azimuth + c * BC_NLASER, ce[c], se[c]);
+        window[c] = bc_cos_sin_window(kernel->cos_sin_eps, azimuth + c * BC_NLASER,
+                                      frac + c * BC_NLASER, kernel->frac_scale, ce[c], se[c]);
     for (unsigned c = 0; c < BC_NCOLUMN; c++) {
         const unsigned o = c * BC_NLASER;
-        if (window[c]) {
-            (kernel->model_id == BC_MODEL_EQ1 ? bc_kernel_loop_eq1_window
-                                              : bc_kernel_loop_factory_window)(
-                kernel, ce[c], se[c], range_raw + o, x + o, y + o, z + o);
-            continue;
-        }
-        unsigned differ = 0;
-        for (unsigned j = 0; j < BC_NLASER / 2; j++)
-            differ |= (unsigned)(azimuth[o + j] ^ azimuth[o + j + BC_NLASER / 2]);
-        const int pair = differ == 0;
-        if (kernel->model_id == BC_MODEL_EQ1)
-            (pair ? bc_kernel_loop_eq1_pair : bc_kernel_loop_eq1)(
-                kernel, kernel->cos_sin_eps, range_raw + o, azimuth + o, x + o, y + o, z + o);
+        if (window[c])
+            bc_run_column_looked_up(kernel, 1, ce[c], se[c], range_raw + o, x + o, y + o, z + o);
         else
-            (pair ? bc_kernel_loop_factory_pair : bc_kernel_loop_factory)(
-                kernel, kernel->cos_sin_eps, range_raw + o, azimuth + o, x + o, y + o, z + o);
+            bc_run_column_gather(kernel, range_raw + o, azimuth + o, frac + o, x + o, y + o,
+                                 z + o);
     }
 }
 #endif
@@ -1141,7 +1196,8 @@ static size_t bc_compact(const bc_kernel *restrict kernel, const bc_slot_arrays 
  * scratch copy, then compacted (bc_compact). time_offset == NULL: the single/dual-return
  * firing-time table. */
 static void bc_correct_slots(const bc_kernel *restrict kernel, const uint16_t *restrict range,
-                             const uint16_t *restrict azimuth, const bc_angles *angles,
+                             const uint16_t *restrict azimuth, const float *restrict frac,
+                             const bc_angles *angles,
                              const uint8_t *restrict intensity,
                              const uint16_t *time_offset, int dual,
                              const uint8_t *restrict emit, const bc_keep *keep, unsigned zero,
@@ -1162,7 +1218,7 @@ static void bc_correct_slots(const bc_kernel *restrict kernel, const uint16_t *r
     size_t n = BC_NSLOT;
     unsigned disabled = 0;
     if (clean) {
-        bc_kernel_run(kernel, range, azimuth, angles, out->x_m, out->y_m, out->z_m);
+        bc_kernel_run(kernel, range, azimuth, frac, angles, out->x_m, out->y_m, out->z_m);
         if (out->intensity)
             memcpy(out->intensity, intensity, BC_NSLOT);
         if (out->laser_id)
@@ -1188,7 +1244,7 @@ static void bc_correct_slots(const bc_kernel *restrict kernel, const uint16_t *r
 #else
         (void)keep;
         _Alignas(64) float sx[BC_NSLOT], sy[BC_NSLOT], sz[BC_NSLOT];
-        bc_kernel_run(kernel, range, azimuth, angles, sx, sy, sz);
+        bc_kernel_run(kernel, range, azimuth, frac, angles, sx, sy, sz);
         const bc_slot_arrays s = {sx, sy, sz, range, azimuth, time_offset, intensity, emit};
         n = bc_compact(kernel, &s, out, &disabled);
 #endif
@@ -1208,12 +1264,13 @@ static void bc_correct_decoded_path(const bc_kernel *kernel, const bc_decoded_pa
 {
 #if BC_KIND_AVX2
     bc_angles angles_local;
-    bc_angles_from_azimuth(kernel, packet->azimuth_cdeg, &angles_local);
+    bc_angles_from_azimuth(kernel, packet->azimuth_cdeg, packet->azimuth_frac, &angles_local);
     const bc_angles *angles = &angles_local;
 #else
     const bc_angles *angles = NULL;
 #endif
-    bc_correct_slots(kernel, packet->range_raw, packet->azimuth_cdeg, angles, packet->intensity,
+    bc_correct_slots(kernel, packet->range_raw, packet->azimuth_cdeg, packet->azimuth_frac, angles,
+                     packet->intensity,
                      packet->time_offset_100ns, packet->dual_return, packet->emit, NULL,
                      (unsigned)(packet->no_return_count - packet->dual_duplicate_count),
                      packet->dual_duplicate_count, out, counters);
@@ -1231,15 +1288,17 @@ static bc_status bc_correct_packet_path(const bc_kernel *kernel, const uint8_t *
     bc_angles angles;
     const bc_angles *ang = &angles;
     const uint8_t *emit = NULL; /* the kept slots come as bit masks (bc_keep_from_range) */
+    const float *frac = NULL;   /* applied by the decoder's lookups (bc_lookup8) */
 #else
     const bc_angles *ang = NULL;
     _Alignas(64) uint8_t emit[BC_NSLOT];
+    _Alignas(64) float frac[BC_NSLOT];
 #endif
     unsigned zero = 0, dup = 0;
     int dual = 0;
 #ifndef BC_DECODE
 #define BC_DECODE(bytes, length, range, azimuth, intensity, zero, dual)                        \
-    bc_decode_core(bytes, length, range, azimuth, intensity, NULL, zero, dual)
+    bc_decode_core(bytes, length, range, azimuth, frac, intensity, NULL, zero, dual)
 #endif
     const bc_status st = BC_DECODE(bytes, length, range, azimuth, intensity, &zero, &dual);
     if (st != BC_OK) {
@@ -1259,7 +1318,8 @@ static bc_status bc_correct_packet_path(const bc_kernel *kernel, const uint8_t *
     if (zero != 0 || dual || !kernel->all_enabled)
         dup = bc_emit_inline(range, dual, emit);
 #endif
-    bc_correct_slots(kernel, range, azimuth, ang, intensity, NULL, dual, emit, kp, zero, dup, out,
+    bc_correct_slots(kernel, range, azimuth, frac, ang, intensity, NULL, dual, emit, kp, zero, dup,
+                     out,
                      counters);
     return BC_OK;
 }
