@@ -144,7 +144,8 @@ def _assemble(table, laser, theta, rx, ry, rz) -> np.ndarray:
 
 
 def sensor_points(table: CalibrationTable, laser, range_raw, azimuth_cdeg) -> np.ndarray:
-    """Points for raw packet values: range in 2 mm units and ε in 0.01° (the firmware's inputs)."""
+    """Points for raw packet values: range in 2 mm units and the firing angle in 0.01° (the
+    firmware's inputs; float: ε + φ, or the rounded ε)."""
     range_m = np.asarray(range_raw, dtype=np.float64) * DISTANCE_UNIT_M
     encoder_rad = np.asarray(azimuth_cdeg, dtype=np.float64) * CDEG_TO_RAD
     if table.model == "eq1":
@@ -161,5 +162,5 @@ def decoded_points(table: CalibrationTable, decoded) -> tuple:
     keep = laser < table.laser_count
     keep[keep] = ~table.disabled[laser[keep]]
     xyz = sensor_points(table, laser[keep], np.asarray(decoded.range_raw)[keep],
-                        np.asarray(decoded.azimuth_cdeg)[keep])
+                        np.asarray(decoded.encoder_cdeg)[keep])
     return keep, xyz

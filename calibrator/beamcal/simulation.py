@@ -4,8 +4,8 @@ producing the raw packet fields of real sensor packets.
 
 Per scan (one station, one nominal azimuth κ and tilt ω): the head spins at ~600 rpm; each packet
 holds 6 firing columns 48 µs apart; the block rotation is the head angle at the column's first
-firing quantised to 0.01°; the decoded encoder angle ε comes from beamcal.packets.encoder_angle_cdeg
-(the firmware's rule); the true beam direction is ε + encoder noise. Laser i fires from its Eq. (1)
+firing quantised to 0.01°; the decoded firing angle ε + φ (interpolated, not rounded) comes from
+beamcal.packets.encoder_angle (the firmware's rule); the true beam direction is ε + φ + encoder noise. Laser i fires from its Eq. (1)
 origin (−H cosθ, H sinθ, V) along (cosδ sinθ, cosδ cosθ, sinδ), θ = ε − β, mapped to the site by the
 scan pose r = R(ω, φ, κ)·l + t. The raw range is R = (ρ − D)/s plus noise (σ grows with the
 incidence angle past a knee), quantised to 2 mm; no return (0) where nothing is hit within range.
@@ -405,7 +405,10 @@ def _simulate_scan(config, site, table, pose, info, scan_index, rng, velocity=No
     angle_cdeg = start_cdeg + rate_cdeg_per_us * block_us
     rotation = np.mod(np.rint(angle_cdeg), UNITS_PER_REV).astype(np.uint16)       # (P, 12)
     n_packets = len(keep)
-    eps_cdeg = packets.encoder_angle_cdeg(rotation, np.zeros(n_packets, bool))  # (P, 12, 32)
+    # the firing angle the decoder gives (sensor-packet.md): ε + φ, the interpolation without
+    # the 0.01° rounding
+    eps_int, eps_frac = packets.encoder_angle(rotation, np.zeros(n_packets, bool))  # (P, 12, 32)
+    eps_cdeg = eps_int + eps_frac.astype(np.float64)
 
     laser = (np.arange(POSITIONS)[None, :] + POSITIONS * (np.arange(BLOCKS)[:, None] % 2))
     laser = np.broadcast_to(laser, eps_cdeg.shape).reshape(-1)
