@@ -162,5 +162,5 @@ def decoded_points(table: CalibrationTable, decoded) -> tuple:
     keep = laser < table.laser_count
     keep[keep] = ~table.disabled[laser[keep]]
     xyz = sensor_points(table, laser[keep], np.asarray(decoded.range_raw)[keep],
-                        np.asarray(decoded.encoder_cdeg)[keep])
+                        np.asarray(getattr(decoded, "encoder_cdeg", decoded.azimuth_cdeg))[keep])
     return keep, xyz
