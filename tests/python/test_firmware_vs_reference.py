@@ -61,8 +61,9 @@ def correct_binary(request) -> CorrectBinary:
     return CorrectBinary(binary, request.param)
 
 
-def run_correct(binary, table_path, capture_path, expect_ok=True):
-    result = subprocess.run([str(binary), "--table", str(table_path), str(capture_path), "--csv", "-"],
+def run_correct(binary, table_path, capture_path, expect_ok=True, options=()):
+    result = subprocess.run([str(binary), "--table", str(table_path), str(capture_path), "--csv", "-",
+                             *options],
                             capture_output=True, text=True, timeout=60, env=binary.env)
     assert result.returncode >= 0, f"beamcal-correct crashed (signal {-result.returncode}): {result.stderr}"
     if expect_ok:
@@ -99,6 +100,21 @@ def test_golden_vectors(correct_binary, manifest):
             worst[case["model"]] = max(worst.get(case["model"], 0.0), error)
     print("C vs float64 reference on the golden vectors, max |Δ| per model [mm]:",
           {k: round(v * 1e3, 5) for k, v in worst.items()})
+
+
+def test_golden_vectors_rounded_mode(correct_binary, manifest):
+    """`--azimuth rounded` (velodyne-decoder's 0.01° rounding) against the float64 reference on
+    the packets decoded with the same mode; the integer columns are those of the default."""
+    for case in manifest["cases"]:
+        table = table_io.read_table(VECTORS / case["table"])
+        capture = VECTORS / case["packets"]
+        ints_c, xyz_c = parse_csv(run_correct(correct_binary, VECTORS / case["table"], capture,
+                                              options=("--azimuth", "rounded")).stdout)
+        d = packets.decode_packets(pcap.read_udp_payloads(capture).payloads, azimuth="rounded")
+        keep, xyz_ref = decoded_points(table, d)
+        with open(VECTORS / case["expected"]) as handle:
+            ints_ref, _ = parse_csv(handle.read())
+        compare(ints_c, xyz_c, ints_ref, xyz_ref, f"{case['name']} (rounded)")
 
 
 def test_bad_tables_are_refused_cleanly(correct_binary, manifest):

@@ -68,6 +68,42 @@ def test_encoder_angle_matches_scalar_rule(start, step, dual, wild, noise):
             assert eps[0, b, j] == scalar_epsilon(rot.tolist(), b, j, dual), (b, j)
 
 
+@settings(max_examples=examples(40), deadline=None)
+@given(start=st.integers(0, 35999), step=st.integers(0, 40), dual=st.booleans(), wild=st.booleans(),
+       noise=rotations)
+def test_fraction_is_the_unrounded_interpolation(start, step, dual, wild, noise):
+    """ε + φ = rotation + rate·dt (the binary32 step, exactly), |φ| ≤ ½ + 2⁻⁷, and the decoded
+    points carry it: encoder_cdeg = ε + φ by default, ε in the rounded mode."""
+    rot = noise if wild else (start + step * (np.repeat(np.arange(3), 4) if dual
+                                              else np.repeat(np.arange(6), 2))) % 36000
+    rot = np.asarray(rot).copy()
+    if dual:
+        rot[2] = rot[0]
+    eps, frac = packets.encoder_angle(rot[None, :].astype(np.uint16), np.array([dual]))
+    assert frac.dtype == np.float32 and np.all(np.abs(frac) <= 0.5 + 2 ** -7)
+    diff = (int(rot[11]) - int(rot[0])) % 36000
+    f32 = np.float32
+    rate = f32(diff) / (f32((96.0 if dual else 240.0) * 1e-6) - f32(0.0))
+    for b in range(12):
+        source = (b // 4) * 4 + (b % 2) if dual else b
+        column = b // 4 if dual else b // 2
+        for j in (0, 5, 31):
+            t = f32((48.0 * column + 6.0 * (j // 4) + [0, 1.26, 2.46, 3.66][j % 4]) * 1e-6)
+            dt = f32(t - f32(48.0 * column * 1e-6))
+            exact = float(rot[source]) + float(f32(rate * dt))
+            got = float(eps[0, b, j]) + float(frac[0, b, j])
+            assert abs((got - exact + 18000) % 36000 - 18000) == 0.0, (b, j)
+    payloads = packets.encode_packets(np.full((1, 12, 32), 1000), np.zeros((1, 12, 32)), rot[None], [0])
+    d = packets.decode_packets(payloads)
+    eps, frac = packets.encoder_angle(rot[None, :].astype(np.uint16), np.array([rot[0] == rot[2]]))
+    emitted = np.ones(384, bool) if rot[0] != rot[2] else (np.arange(384) // 32) % 4 < 2
+    assert np.array_equal(d.encoder_cdeg, (eps.reshape(-1) + frac.reshape(-1).astype(np.float64))[emitted])
+    r = packets.decode_packets(payloads, azimuth="rounded")
+    assert np.array_equal(r.azimuth_cdeg, d.azimuth_cdeg) and np.array_equal(r.encoder_cdeg, d.azimuth_cdeg)
+    with pytest.raises(ValueError):
+        packets.decode_packets(payloads, azimuth="nearest")
+
+
 def test_encoder_wrap_and_interpolation():
     rot = np.array([[35899 + 17 * (b // 2) for b in range(12)]]) % 36000
     eps = packets.encoder_angle_cdeg(rot, np.array([False]))
