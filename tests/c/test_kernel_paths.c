@@ -121,6 +121,10 @@ static void check_paths(const bc_table *t, unsigned packets, const char *what)
         for (unsigned n = 0; n < packets; n++) {
             make_packet(n);
             const int config = (int)(n % 3);
+            /* every fourth packet with velodyne-decoder's rounded firing angle */
+            const bc_azimuth_mode mode = n % 4 == 3 ? BC_AZIMUTH_ROUNDED : BC_AZIMUTH_INTERPOLATED;
+            bc_kernel_set_azimuth_mode(kref, mode);
+            bc_kernel_set_azimuth_mode(k, mode);
             bc_correct_counters cr, cg;
             memset(&cr, 0, sizeof cr);
             memset(&cg, 0, sizeof cg);

@@ -145,6 +145,33 @@ static void test_encoder_rule_random_packets(void **state)
 }
 
 /* Dual return: blocks 4q, 4q+1 strongest, 4q+2, 4q+3 last of the same firings. */
+/* phi: epsilon + phi is rotation + rate * dt (the binary32 step) exactly, |phi| <= 1/2 + 2^-7,
+ * and bc_packet_decode carries it. */
+static void test_encoder_fraction(void **state)
+{
+    (void)state;
+    for (unsigned n = 0; n < 20000; n++) {
+        const uint16_t rot = (uint16_t)(t_rng() % 36000u);
+        const float rate = (float)(t_rng() % 36000u) / 240e-6f;
+        const float dt = (float)(t_rng() % 47u) * 1e-6f;
+        float frac = 99.0f;
+        const unsigned eps = bc_packet_encoder_angle_frac(rot, rate, dt, &frac);
+        assert_int_equal(eps, bc_packet_encoder_angle(rot, rate, dt));
+        assert_true(fabsf(frac) <= 0.5f + 0x1p-7f);
+        const double exact = (double)rot + (double)(rate * dt);
+        const double delta =
+            fmod((double)eps + (double)frac - exact + 18000.0 + 36000.0 * 4, 36000.0) - 18000.0;
+        if (delta != 0.0)
+            fail_msg("rot %u rate %.9g dt %.9g: eps %u frac %.9g, exact %.9f", rot, (double)rate,
+                     (double)dt, eps, (double)frac, exact);
+    }
+    t_make_packet(pkt, 100, 17, 450, 65535, 0);
+    assert_int_equal(bc_packet_decode(pkt, BC_PKT_PACKET_BYTES, &dec), BC_OK);
+    for (unsigned i = 0; i < 384; i++)
+        assert_true(fabsf(dec.azimuth_frac[i]) <= 0.5f + 0x1p-7f);
+    assert_true(dec.azimuth_frac[0] == 0.0f); /* dt = 0: the rotation itself */
+}
+
 static void test_dual_return(void **state)
 {
     (void)state;
@@ -209,6 +236,7 @@ int main(void)
         cmocka_unit_test(test_rotation_range),
         cmocka_unit_test(test_encoder_wrap),
         cmocka_unit_test(test_encoder_rule_random_packets),
+        cmocka_unit_test(test_encoder_fraction),
         cmocka_unit_test(test_dual_return),
         cmocka_unit_test(test_single_not_dual_when_block2_differs),
     };
