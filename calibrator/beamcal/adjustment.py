@@ -85,6 +85,10 @@ class AdjustmentOptions:
     raise_on_nonconvergence: bool = True
     chunk_points: int = 262144
     coarse_points: int = 125000            # large jobs start on a subsample of this size (0 = off)
+    # the initial values are an adjusted solution of (nearly) this network, e.g. after a screening
+    # removed a few groups: no coarse subsample, and the robust weights start from the initial
+    # misclosures instead of 1 (unit weights would first pull the solution to the outliers)
+    warm_start: bool = False
     observation_corrections: bool = True   # False: plain weighted LSQ on the conditions (comparison only)
     progress: Optional[Callable[[str], None]] = None
 
@@ -310,6 +314,21 @@ class _Solver:
         if with_components:
             mr = self._expand(mr)
         return m, rhs, mr
+
+    def start_misclosures(self) -> np.ndarray:
+        """Misclosure of every point at the current unknowns and v = 0 (and qq, its variance, as
+        accumulate sets it)."""
+        m_g, c0_g = self.group_tables()
+        out = np.empty(len(self.idx))
+        step = self.opt.chunk_points
+        for c0 in range(0, len(self.idx), step):
+            sl = slice(c0, min(len(self.idx), c0 + step))
+            gid = self.gid[sl]
+            _, ml, b, _, _ = jac.point_partials(self.params, self.laser[sl], self.range_m[sl],
+                                                self.enc[sl], m_g[gid])
+            self.qq[sl] = self.var_r * self.rvf[sl] * b[:, 0] ** 2 + self.var_e * b[:, 1] ** 2
+            out[sl] = ml + c0_g[gid]
+        return out
 
     def init_corrections(self, passes: int = 1):
         """Observation corrections for the current unknowns (dx = 0 steps of the GH iteration):
@@ -692,7 +711,11 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
     omega = float("nan")
     it_round = 0
     full = solver
-    coarse = _coarse_solver(full, obs, dat, opt, rvf)
+    coarse = None if opt.warm_start else _coarse_solver(full, obs, dat, opt, rvf)
+    if opt.warm_start and opt.robust == "huber":
+        _robust_weights(solver, solver.start_misclosures(), opt)
+        robust_on, robust_updates = True, 1
+        note("warm start: robust weights from the starting misclosures")
     if coarse is not None:
         solver = coarse
         note(f"coarse iterations on {len(coarse.idx)} of the {n_points} points (every group kept) until "

@@ -336,7 +336,7 @@ def adjust_dropping(obs, start_table, poses0, plane_ids, options: PipelineOption
     earlier adjustment of this network starts the iterations there (the same datum values, so
     the same solution, in fewer iterations); poses0 stay the registration's."""
     say = say or (lambda message: None)
-    adj = options.adjustment
+    adj = options.adjustment if warm is None else dataclasses.replace(options.adjustment, warm_start=True)
     scan_index = np.arange(len(obs.scans))
     for _ in range(max_drops + 1):
         table, poses = (start_table, poses0) if warm is None else (warm[0], warm[1][scan_index >= 0])

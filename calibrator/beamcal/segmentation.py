@@ -57,6 +57,7 @@ class ExtractionOptions:
     min_scan_points: int = 20            # points of a global plane in a scan for that scan to count
     min_scans: int = 2
     rounds: int = 2
+    registration_points: int = 2_500_000  # rounds before the last label ≤ about this many returns
     yaw_search_deg: float = 8.0          # coarse registration: heading searched within ± this …
     yaw_step_deg: float = 0.1            # … in these steps …
     yaw_kernel_deg: float = 0.7          # … by superposing wall normals with this Gaussian width
@@ -673,47 +674,103 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
     planes = np.zeros((0, 4))
     dropped_single = 0
     registration_rms = None
+    # the rounds that only feed the registration label every k-th return (their planes and poses
+    # are the same to well within the registration's own error); the last labels every return
+    k_reg = max(1, -(-N // opt.registration_points)) if opt.registration_points else 1
+    labelled = seg_global >= 0
+    segment_info = (seg_normal, seg_d, seg_scan, _moments(local[labelled], seg_global[labelled], offset))
     for round_ in range(opt.rounds + 1):
         refined = round_ > 0
-        site = np.empty_like(local)
-        site_normal = np.empty_like(local)
-        for j in range(S):
-            sel = scan_of == j
-            site[sel] = geometry.transform(poses[j], local[sel])
-            site_normal[sel] = local_normal[sel] @ geometry.rotation_matrix(*poses[j, :3]).T
-        n_site, d_site = _site_planes(seg_normal, seg_d, seg_scan, poses)
-        pts_lab = seg_global >= 0
-        moments = _moments(site[pts_lab], seg_global[pts_lab], offset)
-        pairs = _touching_pairs(site[sample], seg_global[sample], opt.touch_m)
-        angle = opt.refined_angle_deg if refined else opt.prior_angle_deg
-        off = opt.refined_offset_m if refined else opt.prior_offset_m
-        cluster = cluster_segments(n_site, moments, pairs, angle, off)
-        point_cluster = np.where(pts_lab, cluster[np.maximum(seg_global, 0)], -1)
-        if refined:
-            point_cluster = _split_off_plane(site, point_cluster, seg_global, cluster, opt)
-        labels, planes, dropped_single, dropped_small, candidates = _finish(site, point_cluster, scan_of, S, opt, poses[:, 3:],
-                                                                site_normal, local_planar)
+        last = round_ == opt.rounds
+        pick = None if last or k_reg == 1 else np.arange(0, N, k_reg)
+        found = _label_round(local, local_normal, local_planar, seg_global, scan_of, sample, poses,
+                             segment_info, refined, opt, pick)
+        if pick is not None and len(found[1]) == 0:
+            pick, last = None, True
+            found = _label_round(local, local_normal, local_planar, seg_global, scan_of, sample, poses,
+                                 segment_info, refined, opt, pick)
+        labels, planes, dropped_single, dropped_small, candidates = found
         say(f"  round {round_ + 1}: {len(planes)} planes over ≥ {opt.min_scans} scans, "
             f"{dropped_single} seen by one scan only dropped, {int(np.count_nonzero(labels >= 0))} returns labelled"
+            + (f" (every {k_reg}th return, for the registration)" if pick is not None else "")
             + (f", point-to-plane RMS {registration_rms_text}" if refined else ""))
-        if round_ == opt.rounds or len(planes) == 0:
+        if last or len(planes) == 0:
             break
-        provisional = observations.subset(labels >= 0)
-        provisional.plane = labels[labels >= 0]
+        chosen = labels >= 0
+        provisional = observations.subset(chosen if pick is None else pick[chosen])
+        provisional.plane = labels[chosen]
         try:
             poses, registration_rms = manifest_io.register_scans(provisional, table, start_poses)
         except (np.linalg.LinAlgError, ValueError) as error:
             say(f"  registration on the extracted planes failed ({error}); keeping the prior poses")
+            if pick is not None:
+                labels, planes, dropped_single, dropped_small, candidates = _label_round(
+                    local, local_normal, local_planar, seg_global, scan_of, sample, poses,
+                    segment_info, refined, opt, None)
             break
         registration_rms_text = f"{np.nanmin(registration_rms):.3f} … {np.nanmax(registration_rms):.3f} m"
     counts_out.update({"planes": int(len(planes)), "dropped_single_scan": int(dropped_single),
                        "dropped_too_few_points": int(dropped_small),
                        "points_labelled": int(np.count_nonzero(labels >= 0)),
-                       "points_per_scan": {scans[j].name: int(np.count_nonzero((labels >= 0) & (scan_of == j)))
-                                           for j in range(S)}})
+                       "points_per_scan": dict(zip((scan.name for scan in scans), map(int, np.bincount(
+                           scan_of[labels >= 0], minlength=S))))})
     if registration_rms is not None:
         counts_out["registration_rms_m"] = [float(x) for x in registration_rms]
     return Extraction(labels=labels, candidates=candidates, planes=planes, poses=poses, counts=counts_out)
+
+
+def _to_site(local: np.ndarray, scan_of: np.ndarray, poses: np.ndarray, rows: np.ndarray, rotate_only=False):
+    """Site-frame coordinates (or directions, rotate_only) of local[rows] with each scan's pose."""
+    out = np.empty((len(rows), 3))
+    scan = scan_of[rows]
+    order = np.argsort(scan, kind="stable")
+    bounds = np.searchsorted(scan[order], np.arange(len(poses) + 1))
+    for j in range(len(poses)):
+        mine = order[bounds[j]:bounds[j + 1]]
+        if len(mine) == 0:
+            continue
+        rot = geometry.rotation_matrix(*poses[j, :3])
+        out[mine] = local[rows[mine]] @ rot.T + (0.0 if rotate_only else poses[j, 3:6])
+    return out
+
+
+def _site_moments(local_moments, seg_scan, poses):
+    """Segment moments (count, Σp, Σppᵀ) in the site frame from the scanner-frame ones: each
+    segment lies in one scan, p_site = R·p + t."""
+    cnt, s1, s2 = local_moments
+    rot = np.stack([geometry.rotation_matrix(*p[:3]) for p in poses])[seg_scan]
+    t = poses[seg_scan, 3:6]
+    rs1 = np.einsum("gij,gj->gi", rot, s1)
+    s2_site = (np.einsum("gij,gjk,glk->gil", rot, s2, rot) + np.einsum("gi,gj->gij", rs1, t)
+               + np.einsum("gi,gj->gij", t, rs1) + cnt[:, None, None] * np.einsum("gi,gj->gij", t, t))
+    return cnt, rs1 + cnt[:, None] * t, s2_site
+
+
+def _label_round(local, local_normal, local_planar, seg_global, scan_of, sample, poses, segments, refined,
+                 opt, pick=None):
+    """One labelling of the returns local[pick] (every return if pick is None) with the poses:
+    segments clustered into global planes, planes refitted, labels filtered (_finish). A
+    decimated pick (every k-th return) lowers the per-scan point threshold by k; the segments'
+    moments are always those of all their returns."""
+    seg_normal, seg_d, seg_scan, local_moments = segments
+    rows = np.arange(len(local)) if pick is None else pick
+    k = 1 if pick is None else max(1, int(round(len(local) / max(len(pick), 1))))
+    site = _to_site(local, scan_of, poses, rows)
+    site_normal = _to_site(local_normal, scan_of, poses, rows, rotate_only=True)
+    seg = seg_global[rows]
+    scans = scan_of[rows]
+    n_site, _ = _site_planes(seg_normal, seg_d, seg_scan, poses)
+    pts_lab = seg >= 0
+    moments = _site_moments(local_moments, seg_scan, poses)
+    pairs = _touching_pairs(_to_site(local, scan_of, poses, sample), seg_global[sample], opt.touch_m)
+    angle = opt.refined_angle_deg if refined else opt.prior_angle_deg
+    off = opt.refined_offset_m if refined else opt.prior_offset_m
+    cluster = cluster_segments(n_site, moments, pairs, angle, off)
+    point_cluster = np.where(pts_lab, cluster[np.maximum(seg, 0)], -1)
+    if refined:
+        point_cluster = _split_off_plane(site, point_cluster, seg, cluster, opt)
+    round_opt = opt if k == 1 else dataclasses.replace(opt, min_scan_points=max(1, opt.min_scan_points // k))
+    return _finish(site, point_cluster, scans, len(poses), round_opt, poses[:, 3:], site_normal, local_planar[rows])
 
 
 def _split_off_plane(site, point_cluster, seg_global, cluster, opt):
