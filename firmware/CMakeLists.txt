@@ -152,3 +152,8 @@ if(BEAMCAL_FUZZ)
     target_link_libraries(${name} PRIVATE beamcal)
   endforeach()
 endif()
+
+# The calibration health monitor (C++17 + Eigen, C API bc_monitor.h) and beamcal-monitor
+if(BEAMCAL_MONITOR)
+  add_subdirectory(monitor)
+endif()

@@ -33,6 +33,9 @@ FRAME_BYTES = 8
 COUNTER = ("counter", 52, 4)
 CRC = ("crc", 56, 8)
 PREFIX = "BEAMCAL_"
+#: messages sent by the calibration health monitor (firmware/monitor), not part of the daemon's
+#: status cycle of BC_CAN_FRAME_COUNT frames (bc_can_encode_status)
+MONITOR_MESSAGES = ("BEAMCAL_MONITOR",)
 
 
 class DbcError(Exception):
@@ -93,7 +96,9 @@ def _c_scale(scale) -> str:
 def c_header(db) -> str:
     validate(db)
     out = [f"/* {BANNER} */", "#ifndef BC_CAN_IDS_H", "#define BC_CAN_IDS_H", ""]
-    out.append(f"#define BC_CAN_FRAME_COUNT {len(db.messages)}u")
+    cycle = [m for m in db.messages if m.name not in MONITOR_MESSAGES]
+    out.append(f"#define BC_CAN_FRAME_COUNT {len(cycle)}u /* the daemon's status cycle */")
+    out.append(f"#define BC_CAN_MONITOR_FRAME_COUNT {len(db.messages) - len(cycle)}u")
     out.append(f"#define BC_CAN_FRAME_BYTES {FRAME_BYTES}u")
     out.append(f"#define BC_CAN_CYCLE_TIME_MS {db.messages[0].cycle_time}u")
     out.append(f"#define BC_CAN_ID_FIRST 0x{ID_FIRST:X}u")

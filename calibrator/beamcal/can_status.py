@@ -55,6 +55,16 @@ def database(path: str = str(DBC_PATH)):
     return cantools.database.load_file(path, strict=True)
 
 
+#: sent by the calibration health monitor (firmware/monitor), not part of the daemon's status cycle
+MONITOR_MESSAGES = ("BEAMCAL_MONITOR",)
+
+
+def status_cycle_messages() -> list:
+    """The messages of the daemon's publish cycle (bc_can_encode_status), in id order."""
+    return sorted((m for m in database().messages if m.name not in MONITOR_MESSAGES),
+                  key=lambda m: m.frame_id)
+
+
 def crc8_sae_j1850(data: bytes) -> int:
     """CRC-8/SAE-J1850: poly 0x1D, init 0xFF, no reflection, xorout 0xFF (check '123456789' = 0x4B)."""
     crc = 0xFF
@@ -101,7 +111,7 @@ def encode_status(status: dict) -> list[tuple[int, bytes]]:
     (missing fields are 0, state defaults to 'starting'); returns [(frame_id, 8 bytes)] in id order."""
     counter = int(status.get("counter", 0)) & 0x0F
     frames = []
-    for message in sorted(database().messages, key=lambda m: m.frame_id):
+    for message in status_cycle_messages():
         raw = {COUNTER_SIGNAL: counter, CRC_SIGNAL: 0}
         for signal in message.signals:
             key = (message.name, signal.name)
@@ -212,10 +222,10 @@ class SnapshotAssembler:
 
     def __init__(self):
         self._pending: dict = {}
-        self._count = len(database().messages)
+        self._count = len(status_cycle_messages())
 
     def add(self, frame: DecodedFrame) -> Optional[dict]:
-        if frame is None or not frame.ok:
+        if frame is None or not frame.ok or frame.name in MONITOR_MESSAGES:
             return None
         group = self._pending.setdefault(frame.counter, {})
         group[frame.frame_id] = frame

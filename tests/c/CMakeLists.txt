@@ -7,12 +7,18 @@ if(NOT BEAMCAL_PCAP)  # no pcap reader, no apps: the golden vectors from their .
   list(REMOVE_ITEM BEAMCAL_C_TESTS ${CMAKE_CURRENT_SOURCE_DIR}/test_pcap_reader.c
                                    ${CMAKE_CURRENT_SOURCE_DIR}/test_beamcal_correct.c)
 endif()
+if(NOT TARGET beamcal_monitor)  # the health monitor's tests need its library (BEAMCAL_MONITOR)
+  list(FILTER BEAMCAL_C_TESTS EXCLUDE REGEX "/test_monitor[^/]*\\.c$")
+endif()
 add_library(bc_test_path OBJECT ${CMAKE_CURRENT_SOURCE_DIR}/bc_test_path.c)
 target_link_libraries(bc_test_path PRIVATE beamcal)
 foreach(src ${BEAMCAL_C_TESTS})
   get_filename_component(name ${src} NAME_WE)
   add_executable(${name} ${src} $<TARGET_OBJECTS:bc_test_path>)
   target_link_libraries(${name} PRIVATE beamcal ${BEAMCAL_CMOCKA} m)
+  if(name MATCHES "^test_monitor")
+    target_link_libraries(${name} PRIVATE beamcal_monitor)
+  endif()
   target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
   # the tests compute their float references without contraction, like the library
   target_compile_options(${name} PRIVATE -ffp-contract=off)

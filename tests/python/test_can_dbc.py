@@ -24,6 +24,7 @@ from conftest import examples
 
 DBC = ROOT / "protocol" / "beamcal.dbc"
 IDS = {"BEAMCAL_STATUS": 0x6B0, "BEAMCAL_RATES": 0x6B1, "BEAMCAL_LOSS": 0x6B2, "BEAMCAL_LATENCY": 0x6B3}
+MONITOR_IDS = {"BEAMCAL_MONITOR": 0x6B4}   # the health monitor's frame (tests/python/test_monitor_can.py)
 FLOAT_FIELDS = ("uptime_s", "packet_rate_hz", "points_rate_per_s", "rpm", "latency_p50_us", "latency_p99_us")
 COUNT_FIELDS = ("kernel_drops", "malformed_packets", "rotation_gaps", "send_errors")
 DUMP_OPTIONS = {
@@ -137,7 +138,7 @@ def check_snapshot(status: dict, snapshot: dict) -> None:
 
 def test_dbc_loads_and_follows_the_rules():
     db = cantools.database.load_file(str(DBC), strict=True)
-    assert {m.name: m.frame_id for m in db.messages} == IDS
+    assert {m.name: m.frame_id for m in db.messages} == {**IDS, **MONITOR_IDS}
     for message in db.messages:
         assert message.length == 8 and not message.is_extended_frame
         assert message.cycle_time == 1000

@@ -1,0 +1,308 @@
+/* beamcal-monitor DRIVE.pcap --table T.bcal [--json OUT.json] [--history OUT.csv]
+ * Runs the calibration health monitor (firmware/monitor) over a capture, the same library and
+ * queue as on the vehicle (every packet is queued and drained at once, so none is dropped), and
+ * prints the per-laser table. Works on drives and static captures alike. */
+#include <errno.h>
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "beamcal/bc_correct.h"
+#include "beamcal/bc_monitor.h"
+#include "beamcal/bc_pcap_reader.h"
+
+#define BC_MAX_TABLE_BYTES (1u << 24)
+#define RAD2DEG (180.0 / 3.14159265358979323846)
+
+static void usage(FILE *f)
+{
+    fprintf(f,
+            "usage: beamcal-monitor DRIVE.pcap --table T.bcal [--json OUT.json] [--history OUT.csv]\n"
+            "  --table T.bcal      the office calibration (its covariance: --office-sigma)\n"
+            "  --json OUT.json     {\"lasers\": [{laser, state, estimates ...}], \"common\": {...}, ...}\n"
+            "  --history OUT.csv   one row per window and laser (laser -1: common mode):\n"
+            "                      time_s,laser,state,statistic,delta_deg,beta_deg,D_m,s,\n"
+            "                      window_delta_deg,window_beta_deg,window_D_m,window_s (tools/plot_monitor.py)\n"
+            "  --window S          window of one estimate and CUSUM step (default 1 s)\n"
+            "  --office-sigma d,b,D,s   office sigma of delta [deg], beta [deg], D [m], s [1]\n"
+            "                      (default 0.0075,0.0125,0.005,0.0005: the table carries none)\n"
+            "  --h-stale H, --h-suspect H   CUSUM thresholds (default 18, 12)\n"
+            "  --port N            sensor data port (default %u)\n"
+            "  --quiet             no table on stdout\n"
+            "Exit 0 (whatever the health), 1 bad input, 2 usage.\n", BC_PKT_DATA_PORT);
+}
+
+static uint8_t *read_file(const char *path, size_t *size)
+{
+    FILE *f = fopen(path, "rb");
+    if (f == NULL) {
+        return NULL;
+    }
+    uint8_t *buf = malloc(BC_MAX_TABLE_BYTES + 1u);
+    size_t n = buf ? fread(buf, 1, BC_MAX_TABLE_BYTES + 1u, f) : 0;
+    const int bad = ferror(f) || n > BC_MAX_TABLE_BYTES;
+    fclose(f);
+    if (buf == NULL || bad) {
+        free(buf);
+        return NULL;
+    }
+    *size = n;
+    return buf;
+}
+
+static void json_number(FILE *f, double v)
+{
+    if (isfinite(v)) {
+        fprintf(f, "%.9g", v);
+    } else {
+        fputs("null", f);
+    }
+}
+
+static void write_laser_json(FILE *f, const bc_monitor_laser *l)
+{
+    static const char *keys[4] = {"delta", "beta", "D", "s"};
+    static const double scale[4] = {RAD2DEG, RAD2DEG, 1.0, 1.0};
+    static const char *units[4] = {"_deg", "_deg", "_m", ""};
+    fprintf(f, "{\"laser\": %d, \"state\": \"%s\", \"statistic\": ", l->laser,
+            bc_monitor_state_name(l->state));
+    json_number(f, l->statistic);
+    fprintf(f, ", \"worst_parameter\": \"%s\", \"worst_sign\": %d, \"observations\": %llu",
+            bc_monitor_parameter_name(l->worst_parameter), l->worst_sign,
+            (unsigned long long)l->observations);
+    for (int p = 0; p < 4; ++p) {
+        fprintf(f, ", \"%s%s\": ", keys[p], units[p]);
+        json_number(f, l->estimate[p] * scale[p]);
+        fprintf(f, ", \"%s_sigma%s\": ", keys[p], units[p]);
+        json_number(f, l->sigma[p] * scale[p]);
+        fprintf(f, ", \"window_%s_sigma%s\": ", keys[p], units[p]);
+        json_number(f, l->window_sigma[p] * scale[p]);
+    }
+    fputs("}", f);
+}
+
+static void history_rows(FILE *h, bc_monitor *m)
+{
+    bc_monitor_summary s;
+    if (bc_monitor_get_summary(m, &s) != BC_OK) {
+        return;
+    }
+    for (int laser = 0; laser < bc_monitor_laser_count(m); ++laser) {
+        bc_monitor_laser l;
+        if (bc_monitor_get_laser(m, laser, &l) != BC_OK) {
+            continue;
+        }
+        fprintf(h, "%.3f,%d,%s,%.4g,%.6g,%.6g,%.6g,%.6g,%.6g,%.6g,%.6g,%.6g\n", s.time_s, laser,
+                bc_monitor_state_name(l.state), l.statistic, l.estimate[0] * RAD2DEG,
+                l.estimate[1] * RAD2DEG, l.estimate[2], l.estimate[3], l.window_estimate[0] * RAD2DEG,
+                l.window_estimate[1] * RAD2DEG, l.window_estimate[2], l.window_estimate[3]);
+    }
+    fprintf(h, "%.3f,-1,%s,%.4g,%.6g,nan,nan,nan,%.6g,nan,nan,nan\n", s.time_s,
+            bc_monitor_state_name(s.common_state), s.common_statistic, s.common_delta_rad * RAD2DEG,
+            s.common_window_delta_rad * RAD2DEG);
+}
+
+int main(int argc, char **argv)
+{
+    const char *pcap_path = NULL, *table_path = NULL, *json_path = NULL, *history_path = NULL;
+    int quiet = 0;
+    unsigned port = BC_PKT_DATA_PORT;
+    bc_monitor_config cfg;
+    bc_monitor_default_config(&cfg);
+    for (int i = 1; i < argc; ++i) {
+        const char *a = argv[i];
+        const int has = i + 1 < argc;
+        if (strcmp(a, "--help") == 0 || strcmp(a, "-h") == 0) {
+            usage(stdout);
+            return 0;
+        } else if (strcmp(a, "--table") == 0 && has) {
+            table_path = argv[++i];
+        } else if (strcmp(a, "--json") == 0 && has) {
+            json_path = argv[++i];
+        } else if (strcmp(a, "--history") == 0 && has) {
+            history_path = argv[++i];
+        } else if (strcmp(a, "--window") == 0 && has) {
+            cfg.window_s = atof(argv[++i]);
+        } else if (strcmp(a, "--h-stale") == 0 && has) {
+            cfg.h_stale = atof(argv[++i]);
+        } else if (strcmp(a, "--h-suspect") == 0 && has) {
+            cfg.h_suspect = atof(argv[++i]);
+        } else if (strcmp(a, "--port") == 0 && has) {
+            port = (unsigned)atoi(argv[++i]);
+        } else if (strcmp(a, "--office-sigma") == 0 && has) {
+            double v[4];
+            if (sscanf(argv[++i], "%lf,%lf,%lf,%lf", &v[0], &v[1], &v[2], &v[3]) != 4) {
+                usage(stderr);
+                return 2;
+            }
+            cfg.office_sigma[0] = v[0] / RAD2DEG;
+            cfg.office_sigma[1] = v[1] / RAD2DEG;
+            cfg.office_sigma[2] = v[2];
+            cfg.office_sigma[3] = v[3];
+        } else if (strcmp(a, "--quiet") == 0) {
+            quiet = 1;
+        } else if (a[0] != '-' && pcap_path == NULL) {
+            pcap_path = a;
+        } else {
+            usage(stderr);
+            return 2;
+        }
+    }
+    if (pcap_path == NULL || table_path == NULL) {
+        usage(stderr);
+        return 2;
+    }
+    size_t table_size = 0;
+    uint8_t *table_bytes = read_file(table_path, &table_size);
+    if (table_bytes == NULL) {
+        fprintf(stderr, "beamcal-monitor: %s: cannot read\n", table_path);
+        return 1;
+    }
+    static bc_table table;
+    bc_table_diagnostic diag;
+    bc_status st = bc_table_parse(table_bytes, table_size, &table, &diag);
+    free(table_bytes);
+    if (st != BC_OK) {
+        char where[96];
+        fprintf(stderr, "beamcal-monitor: %s: %s%s\n", table_path, bc_strerror(st),
+                bc_table_diagnostic_text(&diag, where, sizeof where));
+        return 1;
+    }
+    void *kmem = aligned_alloc(64, (bc_kernel_size() + 63u) & ~(size_t)63u);
+    bc_kernel *kernel = NULL;
+    if (kmem == NULL || (st = bc_kernel_init(kmem, &table, &kernel)) != BC_OK) {
+        fprintf(stderr, "beamcal-monitor: kernel: %s\n", kmem ? bc_strerror(st) : "out of memory");
+        free(kmem);
+        return 1;
+    }
+    bc_monitor *mon = NULL;
+    if ((st = bc_monitor_create(&table, &cfg, NULL, &mon)) != BC_OK) {
+        fprintf(stderr, "beamcal-monitor: monitor: %s\n", bc_strerror(st));
+        free(kmem);
+        return 1;
+    }
+    char err[BC_PCAP_ERRBUF_SIZE];
+    bc_pcap_reader *reader = bc_pcap_open(pcap_path, err);
+    if (reader == NULL) {
+        fprintf(stderr, "beamcal-monitor: %s: %s\n", pcap_path, err);
+        bc_monitor_destroy(mon);
+        free(kmem);
+        return 1;
+    }
+    bc_pcap_set_port_filter(reader, (uint16_t)port);
+    FILE *hist = NULL;
+    if (history_path && (hist = fopen(history_path, "w")) == NULL) {
+        fprintf(stderr, "beamcal-monitor: %s: %s\n", history_path, strerror(errno));
+        return 1;
+    }
+    if (hist) {
+        fputs("time_s,laser,state,statistic,delta_deg,beta_deg,D_m,s,window_delta_deg,"
+              "window_beta_deg,window_D_m,window_s\n", hist);
+    }
+    static float x[BC_PKT_POINTS_PER_PACKET], y[BC_PKT_POINTS_PER_PACKET], z[BC_PKT_POINTS_PER_PACKET];
+    static uint8_t inten[BC_PKT_POINTS_PER_PACKET], laser[BC_PKT_POINTS_PER_PACKET], block[BC_PKT_POINTS_PER_PACKET];
+    static uint16_t toff[BC_PKT_POINTS_PER_PACKET], az[BC_PKT_POINTS_PER_PACKET], rng[BC_PKT_POINTS_PER_PACKET];
+    bc_points pts = {x, y, z, inten, laser, toff, az, rng, block, BC_PKT_POINTS_PER_PACKET, 0};
+    bc_correct_counters cnt;
+    memset(&cnt, 0, sizeof cnt);
+    const uint8_t *payload;
+    size_t length;
+    uint64_t ts_ns = 0;
+    int rc;
+    uint64_t windows = 0, packets = 0;
+    while ((rc = bc_pcap_next(reader, &payload, &length, &ts_ns, NULL)) == 1) {
+        if (bc_correct_packet(kernel, payload, length, &pts, &cnt) != BC_OK) {
+            continue;
+        }
+        packets += 1;
+        (void)bc_monitor_push(mon, &pts, (double)ts_ns * 1e-9);
+        bc_monitor_process(mon, 0);
+        bc_monitor_summary s;
+        if (hist && bc_monitor_get_summary(mon, &s) == BC_OK && s.windows != windows) {
+            windows = s.windows;
+            history_rows(hist, mon);
+        }
+    }
+    if (rc < 0) {
+        fprintf(stderr, "beamcal-monitor: %s: %s\n", pcap_path, bc_pcap_error(reader));
+    }
+    bc_pcap_close(reader);
+    bc_monitor_flush(mon);
+    if (hist) {
+        history_rows(hist, mon);
+        fclose(hist);
+    }
+    bc_monitor_summary s;
+    if (bc_monitor_get_summary(mon, &s) != BC_OK) {
+        return 1;
+    }
+    const int n = bc_monitor_laser_count(mon);
+    if (!quiet) {
+        printf("laser state    stat   delta[deg]        beta[deg]          D[mm]          s[%%]        obs\n");
+        for (int i = 0; i < n; ++i) {
+            bc_monitor_laser l;
+            if (bc_monitor_get_laser(mon, i, &l) != BC_OK) {
+                continue;
+            }
+            printf("%5d %-7s %6.1f %+8.4f±%.4f  %+8.4f±%.4f  %+7.2f±%.2f  %+7.3f±%.3f %8llu\n", i,
+                   bc_monitor_state_name(l.state), l.statistic, l.estimate[0] * RAD2DEG,
+                   l.sigma[0] * RAD2DEG, l.estimate[1] * RAD2DEG, l.sigma[1] * RAD2DEG,
+                   l.estimate[2] * 1e3, l.sigma[2] * 1e3, l.estimate[3] * 100, l.sigma[3] * 100,
+                   (unsigned long long)l.observations);
+        }
+        printf("common: %s stat %.1f delta %+.4f±%.4f deg; ground slope x %.3f y %.3f deg\n",
+               bc_monitor_state_name(s.common_state), s.common_statistic, s.common_delta_rad * RAD2DEG,
+               s.common_delta_sigma_rad * RAD2DEG, s.tilt_roll_rad * RAD2DEG, s.tilt_pitch_rad * RAD2DEG);
+        printf("overall: %s, worst laser %d (%s, statistic %.1f); %llu windows, %llu packets, %llu dropped\n",
+               bc_monitor_state_name(s.state), s.worst_laser, bc_monitor_parameter_name(s.worst_parameter),
+               s.worst_statistic, (unsigned long long)s.windows, (unsigned long long)s.packets_processed,
+               (unsigned long long)s.packets_dropped);
+    }
+    if (json_path) {
+        FILE *f = strcmp(json_path, "-") == 0 ? stdout : fopen(json_path, "w");
+        if (f == NULL) {
+            fprintf(stderr, "beamcal-monitor: %s: %s\n", json_path, strerror(errno));
+            return 1;
+        }
+        fprintf(f, "{\"pcap\": \"%s\", \"table_id\": \"%08x\", \"state\": \"%s\", \"worst_laser\": %d, "
+                   "\"worst_parameter\": \"%s\", \"worst_statistic\": ",
+                pcap_path, table.table_id, bc_monitor_state_name(s.state), s.worst_laser,
+                bc_monitor_parameter_name(s.worst_parameter));
+        json_number(f, s.worst_statistic);
+        fprintf(f, ",\n \"windows\": %llu, \"packets\": %llu, \"packets_dropped\": %llu, "
+                   "\"observations\": %llu, \"time_s\": ",
+                (unsigned long long)s.windows, (unsigned long long)packets,
+                (unsigned long long)s.packets_dropped, (unsigned long long)s.observations);
+        json_number(f, s.time_s);
+        fprintf(f, ",\n \"thresholds\": {\"h_suspect\": %g, \"h_stale\": %g, \"m0_sigma\": %g, \"m1_sigma\": %g},",
+                cfg.h_suspect, cfg.h_stale, cfg.m0_sigma, cfg.m1_sigma);
+        fprintf(f, "\n \"common\": {\"state\": \"%s\", \"statistic\": ", bc_monitor_state_name(s.common_state));
+        json_number(f, s.common_statistic);
+        fputs(", \"delta_deg\": ", f);
+        json_number(f, s.common_delta_rad * RAD2DEG);
+        fputs(", \"delta_sigma_deg\": ", f);
+        json_number(f, s.common_delta_sigma_rad * RAD2DEG);
+        fputs(", \"ground_slope_x_deg\": ", f);
+        json_number(f, s.tilt_roll_rad * RAD2DEG);
+        fputs(", \"ground_slope_y_deg\": ", f);
+        json_number(f, s.tilt_pitch_rad * RAD2DEG);
+        fputs("},\n \"lasers\": [\n", f);
+        for (int i = 0; i < n; ++i) {
+            bc_monitor_laser l;
+            if (bc_monitor_get_laser(mon, i, &l) != BC_OK) {
+                continue;
+            }
+            fputs("  ", f);
+            write_laser_json(f, &l);
+            fputs(i + 1 < n ? ",\n" : "\n", f);
+        }
+        fputs(" ]}\n", f);
+        if (f != stdout) {
+            fclose(f);
+        }
+    }
+    bc_monitor_destroy(mon);
+    free(kmem);
+    return 0;
+}

@@ -1,0 +1,19 @@
+# The calibration health monitor: C++17 + Eigen behind the C API include/beamcal/bc_monitor.h
+# (libbeamcal_monitor.a), and the offline tool beamcal-monitor (firmware/apps/beamcal-monitor.c).
+find_package(Eigen3 3.3 REQUIRED NO_MODULE)
+find_package(Threads REQUIRED)
+add_library(beamcal_monitor STATIC ${CMAKE_CURRENT_SOURCE_DIR}/src/bc_monitor.cpp)
+target_include_directories(beamcal_monitor PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
+                                           PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
+target_link_libraries(beamcal_monitor PUBLIC beamcal Threads::Threads PRIVATE Eigen3::Eigen)
+set_target_properties(beamcal_monitor PROPERTIES POSITION_INDEPENDENT_CODE ON CXX_STANDARD 17
+                      CXX_STANDARD_REQUIRED ON CXX_EXTENSIONS OFF)
+if(BEAMCAL_NATIVE)
+  target_compile_options(beamcal_monitor PRIVATE -march=native)
+endif()
+
+if(BEAMCAL_PCAP)
+  add_executable(beamcal-monitor ${CMAKE_CURRENT_SOURCE_DIR}/../apps/beamcal-monitor.c)
+  target_link_libraries(beamcal-monitor PRIVATE beamcal_monitor beamcal)
+  set_target_properties(beamcal-monitor PROPERTIES LINKER_LANGUAGE CXX)
+endif()

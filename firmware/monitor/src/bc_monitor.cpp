@@ -1,0 +1,713 @@
+// Calibration health monitor: see bc_monitor.h and docs/design.md ("Calibration health monitor").
+#include "beamcal/bc_monitor.h"
+
+#include <Eigen/Dense>
+
+#include <algorithm>
+#include <array>
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <cstring>
+#include <mutex>
+#include <new>
+#include <thread>
+#include <vector>
+
+#include "beamcal/bc_protocol.h"
+#include "spsc_queue.hpp"
+
+namespace {
+
+constexpr int kParams = BC_MONITOR_PARAMETERS;
+constexpr int kMaxLasers = BC_MAX_LASERS;
+constexpr int kColumns = BC_PKT_BLOCK_COUNT / 2;
+constexpr double kPi = 3.14159265358979323846;
+constexpr double kCdegToRad = kPi / 18000.0;
+// internal units of the parameters (conditioning): 0.001 deg, 0.001 deg, 1 mm, 1e-5
+constexpr double kUnit[kParams] = {kPi / 180.0 * 1e-3, kPi / 180.0 * 1e-3, 1e-3, 1e-5};
+
+struct Point {
+    float x, y, z;
+    std::uint16_t azimuth_cdeg, range_raw;
+    std::uint8_t laser, block;
+};
+
+struct Packet {
+    double time_s;
+    std::uint32_t count;
+    Point points[BC_PKT_POINTS_PER_PACKET];
+};
+
+struct LaserConst {
+    double cos_d, sin_d, beta, h, s, d;
+    bool used;
+};
+
+struct Cusum {
+    double up[kParams] = {0, 0, 0, 0};
+    double down[kParams] = {0, 0, 0, 0};
+};
+
+struct Ewma {
+    double info[kParams] = {0, 0, 0, 0};
+    double mean[kParams] = {0, 0, 0, 0};
+};
+
+bc_monitor_state worse(bc_monitor_state a, bc_monitor_state b) {
+    if (a == BC_MONITOR_NO_DATA) return b;
+    if (b == BC_MONITOR_NO_DATA) return a;
+    return a > b ? a : b;
+}
+
+}  // namespace
+
+struct bc_monitor {
+    bc_monitor_config config{};
+    int laser_count = 0;
+    LaserConst lasers[kMaxLasers]{};
+    int rank_of[kMaxLasers]{};          // elevation rank of each laser
+    int laser_at[kMaxLasers]{};         // laser of each rank
+    double office_sigma[kMaxLasers][kParams]{};
+    beamcal::SpscQueue<Packet> queue;
+
+    // consumer state
+    Eigen::MatrixXd normal;             // 4L x 4L information of the current window
+    Eigen::VectorXd rhs;
+    std::vector<Eigen::Vector4d> ground;   // x, y, rho_h, z of ground points in the window
+    double window_start = NAN;
+    double last_time = NAN;
+    std::uint64_t window_obs[kMaxLasers]{};
+    std::uint64_t total_obs[kMaxLasers]{};
+    std::uint64_t processed = 0, observations = 0, ground_points = 0, windows = 0;
+    Cusum cusum[kMaxLasers];
+    Ewma ewma[kMaxLasers];
+    bool judged[kMaxLasers]{};
+    bool stale[kMaxLasers]{};
+    double common_up = 0, common_down = 0, common_info = 0, common_mean = 0;
+    bool common_judged = false, common_stale = false;
+
+    // published results
+    std::mutex lock;
+    bc_monitor_laser out[kMaxLasers]{};
+    bc_monitor_summary summary{};
+
+    std::thread thread;
+    std::atomic<bool> running{false};
+
+    explicit bc_monitor(std::size_t capacity) : queue(capacity) {}
+};
+
+namespace {
+
+void fit_plane(const Eigen::Vector3d *pts, int n, Eigen::Vector3d &centroid, Eigen::Matrix3d &vectors,
+               Eigen::Vector3d &values) {
+    centroid.setZero();
+    for (int j = 0; j < n; ++j) centroid += pts[j];
+    centroid /= n;
+    Eigen::Matrix3d cov = Eigen::Matrix3d::Zero();
+    for (int j = 0; j < n; ++j) {
+        const Eigen::Vector3d q = pts[j] - centroid;
+        cov.noalias() += q * q.transpose();
+    }
+    cov /= n;
+    Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> solver;
+    solver.computeDirect(cov);
+    values = solver.eigenvalues();      // ascending
+    vectors = solver.eigenvectors();
+}
+
+// dp/d(delta, beta, D, s) of a point in internal units (office table)
+void jacobian(const LaserConst &k, double eps_rad, double range_m, Eigen::Matrix<double, 3, kParams> &j) {
+    const double theta = eps_rad - k.beta;
+    const double st = std::sin(theta), ct = std::cos(theta);
+    const double r = k.s * range_m + k.d;
+    j.col(0) << -r * k.sin_d * st, -r * k.sin_d * ct, r * k.cos_d;
+    j.col(1) << -(r * k.cos_d * ct + k.h * st), r * k.cos_d * st - k.h * ct, 0.0;
+    const Eigen::Vector3d u(k.cos_d * st, k.cos_d * ct, k.sin_d);
+    j.col(2) = u;
+    j.col(3) = k.s * range_m * u;
+    for (int p = 0; p < kParams; ++p) j.col(p) *= kUnit[p];
+}
+
+void process_packet(bc_monitor *m, const Packet &pkt) {
+    const auto &cfg = m->config;
+    std::int16_t grid[kColumns][kMaxLasers];
+    for (auto &col : grid) std::fill(std::begin(col), std::end(col), std::int16_t(-1));
+    for (std::uint32_t i = 0; i < pkt.count; ++i) {
+        const Point &p = pkt.points[i];
+        if (p.laser >= m->laser_count || !m->lasers[p.laser].used || p.range_raw == 0) continue;
+        const int col = std::min(kColumns - 1, int(p.block) / 2);
+        grid[col][m->rank_of[p.laser]] = std::int16_t(i);
+    }
+    const double sigma = cfg.range_sigma_m;
+    const int rmax = std::max(1, cfg.neighbour_ranks), cmax = std::max(0, cfg.neighbour_columns);
+    Eigen::Vector3d pts[64];
+    int who[64];
+    for (int col = 0; col < kColumns; ++col) {
+        for (int rank = 0; rank < m->laser_count; ++rank) {
+            const int ip = grid[col][rank];
+            if (ip < 0) continue;
+            const Point &p = pkt.points[ip];
+            const double rp = p.range_raw * BC_PKT_DISTANCE_UNIT_M;
+            int n = 0, above = 0, below = 0;
+            for (int dr = -rmax; dr <= rmax; ++dr) {
+                if (dr == 0 || rank + dr < 0 || rank + dr >= m->laser_count) continue;
+                for (int dc = -cmax; dc <= cmax; ++dc) {
+                    if (col + dc < 0 || col + dc >= kColumns || n >= 64) continue;
+                    const int iq = grid[col + dc][rank + dr];
+                    if (iq < 0) continue;
+                    const Point &q = pkt.points[iq];
+                    const double rq = q.range_raw * BC_PKT_DISTANCE_UNIT_M;
+                    if (std::fabs(rq - rp) > 0.08 * rp + 0.1) continue;   // same surface only
+                    pts[n] = Eigen::Vector3d(q.x, q.y, q.z);
+                    who[n++] = iq;
+                    (dr > 0 ? above : below) += 1;
+                }
+            }
+            if (n < 5 || above == 0 || below == 0) continue;
+            Eigen::Vector3d c, values;
+            Eigen::Matrix3d vec;
+            fit_plane(pts, n, c, vec, values);
+            if (values(0) > 4.0 * sigma * sigma || values(1) < 9.0 * values(0) || values(1) < 1e-6) continue;
+            const Eigen::Vector3d normal = vec.col(0), t1 = vec.col(1), t2 = vec.col(2);
+            const Eigen::Vector3d pp(p.x, p.y, p.z);
+            const double e = normal.dot(pp - c);
+            const double tp1 = t1.dot(pp - c), tp2 = t2.dot(pp - c);
+            // the observation row: -n.J_p for p's laser, + w_j n.J_j for the neighbours'
+            int row_laser[64];
+            double row[64][kParams];
+            int nrow = 0;
+            auto add = [&](int laser, const Eigen::Matrix<double, 1, kParams> &v) {
+                for (int k = 0; k < nrow; ++k) {
+                    if (row_laser[k] == laser) {
+                        for (int q = 0; q < kParams; ++q) row[k][q] += v(q);
+                        return;
+                    }
+                }
+                row_laser[nrow] = laser;
+                for (int q = 0; q < kParams; ++q) row[nrow][q] = v(q);
+                ++nrow;
+            };
+            Eigen::Matrix<double, 3, kParams> jac;
+            const LaserConst &kp = m->lasers[p.laser];
+            jacobian(kp, p.azimuth_cdeg * kCdegToRad, p.range_raw * BC_PKT_DISTANCE_UNIT_M, jac);
+            const Eigen::Vector3d up(kp.cos_d * std::sin(p.azimuth_cdeg * kCdegToRad - kp.beta),
+                                     kp.cos_d * std::cos(p.azimuth_cdeg * kCdegToRad - kp.beta), kp.sin_d);
+            double var = std::pow(normal.dot(up), 2);
+            add(p.laser, -(normal.transpose() * jac));
+            for (int j = 0; j < n; ++j) {
+                const Point &q = pkt.points[who[j]];
+                const Eigen::Vector3d d = pts[j] - c;
+                const double w = 1.0 / n + tp1 * t1.dot(d) / (n * values(1)) + tp2 * t2.dot(d) / (n * values(2));
+                const LaserConst &kq = m->lasers[q.laser];
+                jacobian(kq, q.azimuth_cdeg * kCdegToRad, q.range_raw * BC_PKT_DISTANCE_UNIT_M, jac);
+                const double th = q.azimuth_cdeg * kCdegToRad - kq.beta;
+                const Eigen::Vector3d uq(kq.cos_d * std::sin(th), kq.cos_d * std::cos(th), kq.sin_d);
+                var += w * w * std::pow(normal.dot(uq), 2);
+                add(q.laser, w * (normal.transpose() * jac));
+            }
+            var = std::max(var, 0.05) * sigma * sigma;
+            if (std::fabs(e) > 5.0 * std::sqrt(var)) continue;      // an edge, a leaf, a blunder
+            const double weight = 1.0 / var;
+            for (int a = 0; a < nrow; ++a) {
+                for (int pa = 0; pa < kParams; ++pa) {
+                    const int ia = row_laser[a] * kParams + pa;
+                    const double va = row[a][pa] * weight;
+                    m->rhs(ia) += va * e;
+                    for (int b = 0; b < nrow; ++b) {
+                        for (int pb = 0; pb < kParams; ++pb) {
+                            m->normal(ia, row_laser[b] * kParams + pb) += va * row[b][pb];
+                        }
+                    }
+                }
+            }
+            m->window_obs[p.laser] += 1;
+            m->observations += 1;
+            // ground: a near-horizontal local surface below the sensor, 3-40 m away
+            const double rho_h = std::hypot(double(p.x), double(p.y));
+            if (std::fabs(normal(2)) > 0.97 && p.z < -1.0 && rho_h > 3.0 && rho_h < 40.0 &&
+                m->ground.size() < 200000) {
+                m->ground.emplace_back(p.x, p.y, rho_h, p.z);
+            }
+        }
+    }
+}
+
+bool wls(const Eigen::MatrixXd &a, const Eigen::VectorXd &y, const Eigen::VectorXd &w, Eigen::VectorXd &x,
+         Eigen::MatrixXd &cov) {
+    const Eigen::MatrixXd aw = a.transpose() * w.asDiagonal();
+    const Eigen::MatrixXd n = aw * a;
+    Eigen::LDLT<Eigen::MatrixXd> ldlt(n);
+    if (ldlt.info() != Eigen::Success || !(ldlt.vectorD().array() > 0).all()) return false;
+    x = ldlt.solve(aw * y);
+    cov = ldlt.solve(Eigen::MatrixXd::Identity(a.cols(), a.cols()));
+    return true;
+}
+
+void cusum_step(double x, double sd, double m0, double m1, double &up, double &down) {
+    const double var = sd * sd;
+    const double k = (m1 - m0) / var;
+    const double mid = 0.5 * (m0 + m1);
+    up = std::max(0.0, up + k * (x - mid));
+    down = std::max(0.0, down + k * (-x - mid));
+}
+
+bc_monitor_state state_of(double stat, bool stale, const bc_monitor_config &cfg) {
+    if (stale || stat >= cfg.h_stale) return BC_MONITOR_STALE;
+    return stat >= cfg.h_suspect ? BC_MONITOR_SUSPECT : BC_MONITOR_OK;
+}
+
+void close_window(bc_monitor *m) {
+    const auto &cfg = m->config;
+    const int L = m->laser_count;
+    const double alpha = std::exp(-cfg.window_s / std::max(cfg.ewma_tau_s, 1e-3));
+    std::uint64_t window_total = 0;
+    for (int l = 0; l < L; ++l) window_total += m->window_obs[l];
+    bc_monitor_laser res[kMaxLasers];
+    std::memset(res, 0, sizeof res);
+    if (window_total > 0) {
+        // Neighbour comparisons see a laser's change against its neighbours: a change of one
+        // laser (a spike across the elevation order) is seen well, a pattern smooth across the
+        // lasers (common or linear in elevation) hardly at all. So each laser is estimated
+        // conditionally (the others as in the office table), after the lasers that explain the
+        // window best have been estimated jointly and their effect on the others removed.
+        const Eigen::MatrixXd &n = m->normal;
+        Eigen::VectorXd b = m->rhs;
+        auto block_info = [&](int l) {
+            Eigen::Matrix4d nb = n.block<kParams, kParams>(l * kParams, l * kParams);
+            for (int p = 0; p < kParams; ++p) {
+                const double sig = m->office_sigma[l][p] / kUnit[p];
+                nb(p, p) += 1.0 / (1e4 * sig * sig);      // a prior of 100 office sigmas
+            }
+            return nb;
+        };
+        std::vector<int> chosen;
+        Eigen::VectorXd joint;
+        Eigen::MatrixXd joint_cov;
+        for (int round = 0; round < 4; ++round) {
+            double best = 25.0;                 // chi-square (4 dof) of a laser worth explaining
+            int which = -1;
+            for (int l = 0; l < L; ++l) {
+                if (m->window_obs[l] < 20 || std::find(chosen.begin(), chosen.end(), l) != chosen.end()) continue;
+                const Eigen::Vector4d bl = b.segment<kParams>(l * kParams);
+                const double chi2 = bl.dot(block_info(l).ldlt().solve(bl));
+                if (chi2 > best) { best = chi2; which = l; }
+            }
+            if (which < 0) break;
+            chosen.push_back(which);
+            const int k = int(chosen.size()) * kParams;
+            Eigen::MatrixXd ne(k, k);
+            Eigen::VectorXd be(k);
+            for (std::size_t a = 0; a < chosen.size(); ++a) {
+                be.segment<kParams>(a * kParams) = m->rhs.segment<kParams>(chosen[a] * kParams);
+                for (std::size_t c = 0; c < chosen.size(); ++c)
+                    ne.block<kParams, kParams>(a * kParams, c * kParams) =
+                        a == c ? block_info(chosen[a]) : Eigen::Matrix4d(n.block<kParams, kParams>(chosen[a] * kParams, chosen[c] * kParams));
+            }
+            Eigen::LDLT<Eigen::MatrixXd> solver(ne);
+            joint = solver.solve(be);
+            joint_cov = solver.solve(Eigen::MatrixXd::Identity(k, k));
+            b = m->rhs;
+            for (std::size_t a = 0; a < chosen.size(); ++a)
+                b.noalias() -= n.middleCols<kParams>(chosen[a] * kParams) * joint.segment<kParams>(a * kParams);
+        }
+        for (int l = 0; l < L; ++l) {
+            m->total_obs[l] += m->window_obs[l];
+            Eigen::Vector4d est;
+            Eigen::Matrix4d cov;
+            const auto it = std::find(chosen.begin(), chosen.end(), l);
+            if (it != chosen.end()) {
+                const int a = int(it - chosen.begin());
+                est = joint.segment<kParams>(a * kParams);
+                cov = joint_cov.block<kParams, kParams>(a * kParams, a * kParams);
+            } else {
+                const Eigen::LDLT<Eigen::Matrix4d> solver(block_info(l));
+                est = solver.solve(Eigen::Vector4d(b.segment<kParams>(l * kParams)));
+                cov = solver.solve(Eigen::Matrix4d::Identity());
+            }
+            bool informative = false;
+            for (int p = 0; p < kParams; ++p) {
+                const double e = est(p) * kUnit[p];
+                const double sd = std::sqrt(std::max(cov(p, p), 0.0)) * kUnit[p];
+                res[l].window_estimate[p] = e;
+                res[l].window_sigma[p] = sd;
+                const double so = m->office_sigma[l][p];
+                if (m->window_obs[l] >= 20 && sd > 0 && sd < 3.0 * so) {
+                    informative = true;
+                    cusum_step(e, sd, cfg.m0_sigma * so, cfg.m1_sigma * so, m->cusum[l].up[p], m->cusum[l].down[p]);
+                    Ewma &w = m->ewma[l];
+                    const double info = alpha * w.info[p] + 1.0 / (sd * sd);
+                    w.mean[p] = (alpha * w.info[p] * w.mean[p] + e / (sd * sd)) / info;
+                    w.info[p] = info;
+                } else {
+                    m->ewma[l].info[p] *= alpha;
+                }
+            }
+            if (informative) m->judged[l] = true;
+        }
+    }
+    // common mode: the ground seen as a cone z = a + b x + c y + g rho_h; g = -(common delta)
+    double g = NAN, g_sd = NAN, slope_x = NAN, slope_y = NAN;
+    const std::size_t ng = m->ground.size();
+    if (ng >= 200) {
+        Eigen::MatrixXd a(ng, 4);
+        Eigen::VectorXd y(ng), w = Eigen::VectorXd::Ones(ng);
+        for (std::size_t i = 0; i < ng; ++i) {
+            a.row(i) << 1.0, m->ground[i](0), m->ground[i](1), m->ground[i](2);
+            y(i) = m->ground[i](3);
+        }
+        Eigen::VectorXd x;
+        Eigen::MatrixXd cov;
+        double scale = cfg.range_sigma_m;
+        bool ok = false;
+        for (int it = 0; it < 4; ++it) {        // Huber reweighting, scale from the MAD
+            if (!wls(a, y, w, x, cov)) break;
+            ok = true;
+            Eigen::VectorXd r = (y - a * x).cwiseAbs();
+            std::vector<double> sorted(r.data(), r.data() + r.size());
+            std::nth_element(sorted.begin(), sorted.begin() + sorted.size() / 2, sorted.end());
+            scale = std::max(1.4826 * sorted[sorted.size() / 2], 1e-3);
+            for (std::size_t i = 0; i < ng; ++i) w(i) = r(i) <= 1.5 * scale ? 1.0 : 1.5 * scale / r(i);
+        }
+        if (ok) {
+            // neighbouring ground returns share the road's own unevenness: an effective number
+            // of points of one per 20 (documented in design.md)
+            g = x(3);
+            g_sd = std::sqrt(std::max(cov(3, 3), 0.0)) * scale * std::sqrt(20.0);
+            slope_x = std::atan(x(1));
+            slope_y = std::atan(x(2));
+        }
+    }
+    if (std::isfinite(g) && g_sd > 0 && g_sd < 3.0 * cfg.office_sigma_common_delta_rad) {
+        const double so = cfg.office_sigma_common_delta_rad;
+        cusum_step(-g, g_sd, cfg.m0_sigma * so, cfg.m1_sigma * so, m->common_up, m->common_down);
+        const double info = alpha * m->common_info + 1.0 / (g_sd * g_sd);
+        m->common_mean = (alpha * m->common_info * m->common_mean + (-g) / (g_sd * g_sd)) / info;
+        m->common_info = info;
+        m->common_judged = true;
+    } else {
+        m->common_info *= alpha;
+    }
+    m->windows += 1;
+
+    // publish
+    bc_monitor_summary s{};
+    s.state = BC_MONITOR_NO_DATA;
+    s.worst_laser = BC_MONITOR_NO_LASER;
+    s.worst_statistic = 0.0;
+    for (int l = 0; l < L; ++l) {
+        bc_monitor_laser &o = res[l];
+        o.laser = l;
+        double stat = 0.0;
+        int wp = 0, ws = 1;
+        for (int p = 0; p < kParams; ++p) {
+            if (m->cusum[l].up[p] > stat) { stat = m->cusum[l].up[p]; wp = p; ws = 1; }
+            if (m->cusum[l].down[p] > stat) { stat = m->cusum[l].down[p]; wp = p; ws = -1; }
+            o.estimate[p] = m->ewma[l].mean[p];
+            o.sigma[p] = m->ewma[l].info[p] > 0 ? 1.0 / std::sqrt(m->ewma[l].info[p]) : INFINITY;
+        }
+        if (stat >= cfg.h_stale) m->stale[l] = true;
+        o.statistic = stat;
+        o.worst_parameter = wp;
+        o.worst_sign = ws;
+        o.observations = m->total_obs[l];
+        o.state = m->judged[l] ? state_of(stat, m->stale[l], cfg) : BC_MONITOR_NO_DATA;
+        if (!m->lasers[l].used) o.state = BC_MONITOR_NO_DATA;
+        if (o.state == BC_MONITOR_SUSPECT) s.suspect_lasers += 1;
+        if (o.state == BC_MONITOR_STALE) s.stale_lasers += 1;
+        s.state = worse(s.state, o.state);
+        if (o.state != BC_MONITOR_NO_DATA && (s.worst_laser == BC_MONITOR_NO_LASER || stat > s.worst_statistic)) {
+            s.worst_laser = l;
+            s.worst_statistic = stat;
+            s.worst_parameter = wp;
+        }
+    }
+    const double cstat = std::max(m->common_up, m->common_down);
+    if (cstat >= cfg.h_stale) m->common_stale = true;
+    s.common_state = m->common_judged ? state_of(cstat, m->common_stale, cfg) : BC_MONITOR_NO_DATA;
+    s.state = worse(s.state, s.common_state);
+    s.common_statistic = cstat;
+    s.common_delta_rad = m->common_mean;
+    s.common_delta_sigma_rad = m->common_info > 0 ? 1.0 / std::sqrt(m->common_info) : INFINITY;
+    s.common_window_delta_rad = std::isfinite(g) ? -g : NAN;
+    s.common_window_sigma_rad = g_sd;
+    s.tilt_roll_rad = slope_x;
+    s.tilt_pitch_rad = slope_y;
+    s.time_s = m->last_time;
+    s.windows = m->windows;
+    s.packets_processed = m->processed;
+    s.observations = m->observations;
+    s.ground_points = (m->ground_points += ng);
+    {
+        std::lock_guard<std::mutex> guard(m->lock);
+        std::memcpy(m->out, res, sizeof res);
+        m->summary = s;
+    }
+    // next window
+    m->normal.setZero();
+    m->rhs.setZero();
+    m->ground.clear();
+    std::fill(std::begin(m->window_obs), std::end(m->window_obs), 0);
+}
+
+void consume(bc_monitor *m, const Packet &pkt) {
+    if (std::isnan(m->window_start)) m->window_start = pkt.time_s;
+    if (pkt.time_s >= m->window_start + m->config.window_s) {
+        close_window(m);
+        // windows follow the data time (a gap of the input closes one window, not many)
+        m->window_start += m->config.window_s *
+                           std::floor((pkt.time_s - m->window_start) / m->config.window_s);
+    }
+    m->last_time = pkt.time_s;
+    process_packet(m, pkt);
+    m->processed += 1;
+}
+
+}  // namespace
+
+extern "C" {
+
+void bc_monitor_default_config(bc_monitor_config *c) {
+    if (!c) return;
+    c->window_s = 1.0;
+    c->h_suspect = 12.0;
+    c->h_stale = 18.0;
+    c->m0_sigma = 2.0;
+    c->m1_sigma = 4.0;
+    c->office_sigma[0] = 0.0075 * kPi / 180.0;
+    c->office_sigma[1] = 0.0125 * kPi / 180.0;
+    c->office_sigma[2] = 0.005;
+    c->office_sigma[3] = 0.0005;
+    c->office_sigma_common_delta_rad = 0.025 * kPi / 180.0;
+    c->range_sigma_m = 0.015;
+    c->ewma_tau_s = 20.0;
+    c->queue_capacity = 64;
+    c->neighbour_ranks = 2;
+    c->neighbour_columns = 2;
+}
+
+bc_status bc_monitor_create(const bc_table *table, const bc_monitor_config *config, const double *office_sigma,
+                            bc_monitor **monitor) {
+    if (!table || !monitor) return BC_ERR_NULL_ARGUMENT;
+    *monitor = nullptr;
+    bc_monitor_config cfg;
+    bc_monitor_default_config(&cfg);
+    if (config) cfg = *config;
+    if (!(cfg.window_s > 0) || cfg.queue_capacity == 0 || !(cfg.m1_sigma > cfg.m0_sigma) || !(cfg.range_sigma_m > 0) ||
+        table->laser_count == 0 || table->laser_count > kMaxLasers)
+        return BC_ERR_BUFFER_TOO_SMALL;
+    bc_monitor *m = new (std::nothrow) bc_monitor(cfg.queue_capacity);
+    if (!m) return BC_ERR_BUFFER_TOO_SMALL;
+    m->config = cfg;
+    m->laser_count = table->laser_count;
+    for (int l = 0; l < m->laser_count; ++l) {
+        LaserConst &k = m->lasers[l];
+        k.cos_d = std::cos(table->vert_correction_rad[l]);
+        k.sin_d = std::sin(table->vert_correction_rad[l]);
+        k.beta = table->rot_correction_rad[l];
+        k.h = table->horiz_offset_m[l];
+        k.s = table->dist_scale[l];
+        k.d = table->dist_offset_m[l];
+        k.used = !(table->flags[l] & BC_TABLE_RECORD_FLAG_DISABLED);
+        for (int p = 0; p < kParams; ++p) {
+            const double v = office_sigma ? office_sigma[l * kParams + p] : cfg.office_sigma[p];
+            m->office_sigma[l][p] = v > 0 ? v : cfg.office_sigma[p];
+        }
+        m->laser_at[l] = l;
+    }
+    std::stable_sort(m->laser_at, m->laser_at + m->laser_count, [&](int a, int b) {
+        return table->vert_correction_rad[a] < table->vert_correction_rad[b];
+    });
+    for (int r = 0; r < m->laser_count; ++r) m->rank_of[m->laser_at[r]] = r;
+    const int P = m->laser_count * kParams;
+    m->normal = Eigen::MatrixXd::Zero(P, P);
+    m->rhs = Eigen::VectorXd::Zero(P);
+    m->ground.reserve(4096);
+    m->summary.state = BC_MONITOR_NO_DATA;
+    m->summary.common_state = BC_MONITOR_NO_DATA;
+    m->summary.worst_laser = BC_MONITOR_NO_LASER;
+    for (int l = 0; l < kMaxLasers; ++l) {
+        m->out[l].laser = l;
+        m->out[l].state = BC_MONITOR_NO_DATA;
+    }
+    *monitor = m;
+    return BC_OK;
+}
+
+void bc_monitor_destroy(bc_monitor *m) {
+    if (!m) return;
+    bc_monitor_stop(m);
+    delete m;
+}
+
+int bc_monitor_push(bc_monitor *m, const bc_points *pts, double time_s) {
+    if (!m || !pts || !pts->laser_id || !pts->block || !pts->azimuth_cdeg || !pts->range_raw) return 0;
+    return m->queue.push([&](Packet &pkt) {
+        const std::size_t n = std::min<std::size_t>(pts->count, BC_PKT_POINTS_PER_PACKET);
+        pkt.time_s = time_s;
+        pkt.count = std::uint32_t(n);
+        for (std::size_t i = 0; i < n; ++i) {
+            Point &p = pkt.points[i];
+            p.x = pts->x_m[i];
+            p.y = pts->y_m[i];
+            p.z = pts->z_m[i];
+            p.azimuth_cdeg = pts->azimuth_cdeg[i];
+            p.range_raw = pts->range_raw[i];
+            p.laser = pts->laser_id[i];
+            p.block = pts->block[i];
+        }
+    }) ? 1 : 0;
+}
+
+size_t bc_monitor_process(bc_monitor *m, size_t max_items) {
+    if (!m) return 0;
+    size_t done = 0;
+    while (max_items == 0 || done < max_items) {
+        const Packet *pkt = m->queue.front();
+        if (!pkt) break;
+        consume(m, *pkt);
+        m->queue.pop();
+        ++done;
+    }
+    return done;
+}
+
+void bc_monitor_flush(bc_monitor *m) {
+    if (!m || std::isnan(m->window_start)) return;
+    close_window(m);
+    m->window_start = NAN;
+}
+
+bc_status bc_monitor_start(bc_monitor *m) {
+    if (!m) return BC_ERR_NULL_ARGUMENT;
+    if (m->running.exchange(true)) return BC_OK;
+    try {
+        m->thread = std::thread([m] {
+            while (m->running.load(std::memory_order_acquire)) {
+                if (bc_monitor_process(m, 256) == 0)
+                    std::this_thread::sleep_for(std::chrono::milliseconds(1));
+            }
+            bc_monitor_process(m, 0);
+        });
+    } catch (...) {
+        m->running = false;
+        return BC_ERR_IO;
+    }
+    return BC_OK;
+}
+
+void bc_monitor_stop(bc_monitor *m) {
+    if (!m || !m->running.exchange(false)) return;
+    if (m->thread.joinable()) m->thread.join();
+}
+
+bc_status bc_monitor_get_summary(bc_monitor *m, bc_monitor_summary *s) {
+    if (!m || !s) return BC_ERR_NULL_ARGUMENT;
+    std::lock_guard<std::mutex> guard(m->lock);
+    *s = m->summary;
+    s->packets_pushed = m->queue.pushed();
+    s->packets_dropped = m->queue.dropped();
+    return BC_OK;
+}
+
+bc_status bc_monitor_get_laser(bc_monitor *m, int laser, bc_monitor_laser *out) {
+    if (!m || !out) return BC_ERR_NULL_ARGUMENT;
+    if (laser < 0 || laser >= m->laser_count) return BC_ERR_BUFFER_TOO_SMALL;
+    std::lock_guard<std::mutex> guard(m->lock);
+    *out = m->out[laser];
+    return BC_OK;
+}
+
+int bc_monitor_laser_count(const bc_monitor *m) { return m ? m->laser_count : 0; }
+
+const char *bc_monitor_state_name(bc_monitor_state s) {
+    switch (s) {
+    case BC_MONITOR_OK: return "ok";
+    case BC_MONITOR_SUSPECT: return "suspect";
+    case BC_MONITOR_STALE: return "stale";
+    default: return "no_data";
+    }
+}
+
+const char *bc_monitor_parameter_name(int p) {
+    static const char *names[kParams] = {"delta", "beta", "D", "s"};
+    return p >= 0 && p < kParams ? names[p] : "none";
+}
+
+bc_status bc_monitor_fit_plane(const double *xyz, size_t n, double normal[3], double centroid[3],
+                               double eigenvalues[3]) {
+    if (!xyz || !normal || !centroid || !eigenvalues) return BC_ERR_NULL_ARGUMENT;
+    if (n < 3 || n > 4096) return BC_ERR_BUFFER_TOO_SMALL;
+    std::vector<Eigen::Vector3d> pts(n);
+    for (size_t i = 0; i < n; ++i) pts[i] = Eigen::Vector3d(xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2]);
+    Eigen::Vector3d c, values;
+    Eigen::Matrix3d vec;
+    fit_plane(pts.data(), int(n), c, vec, values);
+    for (int k = 0; k < 3; ++k) {
+        normal[k] = vec(k, 0);
+        centroid[k] = c(k);
+        eigenvalues[k] = values(k);
+    }
+    return BC_OK;
+}
+
+bc_status bc_monitor_solve_wls(const double *a, const double *y, const double *w, size_t n, size_t k, double *x,
+                               double *covariance) {
+    if (!a || !y || !x) return BC_ERR_NULL_ARGUMENT;
+    if (k == 0 || k > 8 || n < k) return BC_ERR_BUFFER_TOO_SMALL;
+    Eigen::MatrixXd am(n, k);
+    Eigen::VectorXd ym(n), wm(n);
+    for (size_t i = 0; i < n; ++i) {
+        for (size_t j = 0; j < k; ++j) am(i, j) = a[i * k + j];
+        ym(i) = y[i];
+        wm(i) = w ? w[i] : 1.0;
+    }
+    Eigen::VectorXd xv;
+    Eigen::MatrixXd cov;
+    if (!wls(am, ym, wm, xv, cov)) return BC_ERR_BUFFER_TOO_SMALL;
+    for (size_t j = 0; j < k; ++j) {
+        x[j] = xv(j);
+        if (covariance)
+            for (size_t q = 0; q < k; ++q) covariance[j * k + q] = cov(j, q);
+    }
+    return BC_OK;
+}
+
+static std::uint64_t can_raw(double value, double scale, std::uint64_t raw_max) {
+    if (!(value > 0.0)) return 0;
+    const double scaled = value / scale + 0.5;
+    if (!(scaled < double(raw_max) + 1.0)) return raw_max;
+    const auto raw = std::uint64_t(scaled);
+    return raw > raw_max ? raw_max : raw;
+}
+
+#define BC_MON_PUT(word, prefix, raw) ((word) |= (std::uint64_t(raw) & ((std::uint64_t(1) << prefix##_BITS) - 1)) << prefix##_START)
+
+bc_status bc_monitor_encode_can(const bc_monitor_summary *s, uint8_t counter, bc_can_frame *frame) {
+    if (!s || !frame) return BC_ERR_NULL_ARGUMENT;
+    std::uint64_t word = 0;
+    BC_MON_PUT(word, BC_CAN_MONITOR_STATE, unsigned(s->state) & 3u);
+    BC_MON_PUT(word, BC_CAN_MONITOR_COMMON_STATE, unsigned(s->common_state) & 3u);
+    const unsigned worst = (s->worst_laser >= 0 && s->worst_laser < 64) ? unsigned(s->worst_laser) : BC_MONITOR_NO_LASER;
+    BC_MON_PUT(word, BC_CAN_MONITOR_WORST_LASER, worst);
+    const unsigned param = (s->worst_parameter >= 0 && s->worst_parameter < kParams && worst != BC_MONITOR_NO_LASER)
+                               ? unsigned(s->worst_parameter) : 7u;
+    BC_MON_PUT(word, BC_CAN_MONITOR_WORST_PARAMETER, param);
+    BC_MON_PUT(word, BC_CAN_MONITOR_WORST_STATISTIC,
+               can_raw(s->worst_statistic, BC_CAN_MONITOR_WORST_STATISTIC_SCALE, BC_CAN_MONITOR_WORST_STATISTIC_RAW_MAX));
+    const double common_deg = s->common_delta_rad * 180.0 / kPi;
+    BC_MON_PUT(word, BC_CAN_MONITOR_COMMON_DELTA,
+               can_raw(std::fabs(common_deg), BC_CAN_MONITOR_COMMON_DELTA_SCALE, BC_CAN_MONITOR_COMMON_DELTA_RAW_MAX));
+    BC_MON_PUT(word, BC_CAN_MONITOR_COMMON_DELTA_NEGATIVE, common_deg < 0 ? 1u : 0u);
+    const unsigned flagged = unsigned(std::min(s->suspect_lasers + s->stale_lasers, int(BC_CAN_MONITOR_FLAGGED_LASERS_RAW_MAX)));
+    BC_MON_PUT(word, BC_CAN_MONITOR_FLAGGED_LASERS, flagged);
+    word |= std::uint64_t(counter & 0x0Fu) << BC_CAN_COUNTER_START;
+    frame->id = BC_CAN_MONITOR_ID;
+    frame->dlc = 8;
+    for (int i = 0; i < 8; ++i) frame->data[i] = std::uint8_t(word >> (8 * i));
+    frame->data[7] = bc_can_frame_crc(frame->id, frame->data);
+    return BC_OK;
+}
+
+}  // extern "C"
