@@ -354,7 +354,18 @@ typedef struct bc_angles {
     _Alignas(32) float c[BC_PKT_BLOCK_COUNT][BC_PKT_LASERS_PER_BLOCK];
     _Alignas(32) float s[BC_PKT_BLOCK_COUNT][BC_PKT_LASERS_PER_BLOCK];
     uint8_t src[BC_PKT_BLOCK_COUNT];
+    /* rotate (interpolated mode, rate <= BC_ROTATE_MAX_RATE): no per-slot lookups; the angle of
+     * slot j of block b is rotation(b) + rate dt(0, j) by angle addition,
+     * cos = c0[b] cd[j] - s0[b] sd[j], sin = s0[b] cd[j] + c0[b] sd[j] */
+    int rotate;
+    float c0[BC_PKT_BLOCK_COUNT], s0[BC_PKT_BLOCK_COUNT];
+    _Alignas(32) float cd[BC_PKT_LASERS_PER_BLOCK], sd[BC_PKT_LASERS_PER_BLOCK];
 } bc_angles;
+
+/* The angle addition is used up to this rate [0.01 deg/s] (4130 rpm; the sensor spins at
+ * 300-1200 rpm): then d = rate dt Delta <= 0.0167 rad over a column (46.2 us) and the
+ * polynomials cos d = 1 - d^2/2 + d^4/24, sin d = d - d^3/6 are within 3e-11. */
+#define BC_ROTATE_MAX_RATE 2.48e6f
 
 /* (cos, sin) of 8 angles (< 36000, 32-bit lanes) from the 16 grid entries starting at the
  * first one: the angles of consecutive lasers rise, 8 of them span at most ~5 units at 600 rpm
@@ -402,6 +413,7 @@ static inline void bc_lookup8(const bc_kernel *restrict k, __m256i a, __m256 phi
 static void bc_angles_from_azimuth(const bc_kernel *restrict k, const uint16_t *restrict azimuth,
                                    const float *restrict frac, bc_angles *restrict ang)
 {
+    ang->rotate = 0;
     for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
         const uint16_t *az = azimuth + b * BC_PKT_LASERS_PER_BLOCK;
         const float *fr = frac + b * BC_PKT_LASERS_PER_BLOCK;
@@ -634,7 +646,7 @@ static inline void bc_factory_8(const bc_kernel *restrict k, unsigned l, __m256 
 static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *bytes, size_t length,
                                 uint16_t *restrict range_raw, uint16_t *restrict azimuth_cdeg,
                                 uint8_t *restrict intensity_out, bc_angles *restrict ang,
-                                unsigned *zero_count, int *dual_return)
+                                int want_azimuth, unsigned *zero_count, int *dual_return)
 {
     /* the rate first: its chain (integer, conversion, division) overlaps the record split */
     uint16_t rot[BC_PKT_BLOCK_COUNT];
@@ -672,7 +684,31 @@ static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *byte
     }
 
     const __m256 vrate = _mm256_set1_ps(rate);
-    for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
+    /* the interpolated angle by angle addition (bc_angles.rotate): per slot two products and
+     * two fused multiply-adds in the point loop, no grid lookups; epsilon only if asked for */
+    ang->rotate = k->frac_scale != 0.0f && rate <= BC_ROTATE_MAX_RATE;
+    if (ang->rotate) {
+        const __m256 to_rad = _mm256_set1_ps(k->frac_scale);
+        for (unsigned q = 0; q < 4; q++) {
+            const __m256 step = _mm256_mul_ps(vrate, _mm256_loadu_ps(bc_firing_dt_s[0] + 8 * q));
+            const __m256 d = _mm256_mul_ps(step, to_rad);
+            const __m256 d2 = _mm256_mul_ps(d, d);
+            /* sin d = d (1 - d^2/6), cos d = 1 - d^2/2 (1 - d^2/12) */
+            const __m256 one = _mm256_set1_ps(1.0f);
+            _mm256_store_ps(ang->sd + 8 * q,
+                            _mm256_mul_ps(d, _mm256_fnmadd_ps(d2, _mm256_set1_ps(1.0f / 6.0f), one)));
+            _mm256_store_ps(ang->cd + 8 * q,
+                            _mm256_fnmadd_ps(_mm256_mul_ps(d2, _mm256_set1_ps(0.5f)),
+                                             _mm256_fnmadd_ps(d2, _mm256_set1_ps(1.0f / 12.0f), one),
+                                             one));
+        }
+        for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
+            const uint16_t rb = dual ? rot[(b / 4u) * 4u + (b & 1u)] : rot[b];
+            ang->c0[b] = k->cos_eps[rb];
+            ang->s0[b] = k->sin_eps[rb];
+        }
+    }
+    for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT && (want_azimuth || !ang->rotate); b++) {
         const unsigned column = dual ? b / 4u : b / 2u;
         const uint16_t rb = dual ? rot[(b / 4u) * 4u + (b & 1u)] : rot[b];
         uint16_t *azimuth = azimuth_cdeg + b * BC_PKT_LASERS_PER_BLOCK;
@@ -704,7 +740,8 @@ static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *byte
             w = _mm256_min_epu32(w, _mm256_sub_epi32(w, _mm256_set1_epi32(2 * BC_REV)));
             w = _mm256_min_epu32(w, _mm256_sub_epi32(w, _mm256_set1_epi32(BC_REV)));
             v[q] = w;
-            bc_lookup8(k, w, phi, ang->c[b] + 8 * q, ang->s[b] + 8 * q);
+            if (!ang->rotate)
+                bc_lookup8(k, w, phi, ang->c[b] + 8 * q, ang->s[b] + 8 * q);
         }
         _mm256_store_si256((__m256i *)(void *)azimuth,
                            _mm256_permute4x64_epi64(_mm256_packus_epi32(v[0], v[1]), 0xd8));
@@ -721,7 +758,8 @@ static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *byte
     return BC_OK;
 }
 #define BC_DECODE(bytes, length, range, azimuth, intensity, zero, dual)                        \
-    bc_decode_avx2(kernel, bytes, length, range, azimuth, intensity, &angles, zero, dual)
+    bc_decode_avx2(kernel, bytes, length, range, azimuth, intensity, &angles,                  \
+                   out->azimuth_cdeg != NULL, zero, dual)
 
 /* The other arrays of a packed (not clean) packet, packed chunk by chunk in the same pass as
  * the points: intensity; laser id and block (computed: slot 8 chunk + k is laser
@@ -769,15 +807,26 @@ static inline void bc_pack_chunk(const bc_pack_arrays *restrict pa, unsigned chu
         const bc_kernel *restrict k, const uint16_t *restrict range_raw,                       \
         const bc_angles *restrict ang, float *restrict x, float *restrict y, float *restrict z, \
         const uint8_t *restrict keep8, const uint16_t *restrict pos,                           \
-        const bc_pack_arrays *restrict pa, const int packed)                                   \
+        const bc_pack_arrays *restrict pa, const int packed, const int rotate)                 \
     {                                                                                          \
         for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {                                    \
             const unsigned o = b * BC_PKT_LASERS_PER_BLOCK, l0 = o % BC_NLASER;                \
-            const float *c = ang->c[ang->src[b]], *s = ang->s[ang->src[b]];                    \
+            const float *c = ang->c[rotate ? 0 : ang->src[b]];                                 \
+            const float *s = ang->s[rotate ? 0 : ang->src[b]];                                 \
+            const __m256 c0 = _mm256_broadcast_ss(ang->c0 + b);                                \
+            const __m256 s0 = _mm256_broadcast_ss(ang->s0 + b);                                \
             for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j += 8) {                        \
-                __m256 X, Y, Z;                                                                \
-                bc_##model##_8(k, l0 + j, _mm256_load_ps(c + j), _mm256_load_ps(s + j),       \
-                               range_raw + o + j, &X, &Y, &Z);                                 \
+                __m256 X, Y, Z, C, S;                                                          \
+                if (rotate) {                                                                  \
+                    const __m256 cd = _mm256_load_ps(ang->cd + j);                             \
+                    const __m256 sd = _mm256_load_ps(ang->sd + j);                             \
+                    C = _mm256_fmsub_ps(c0, cd, _mm256_mul_ps(s0, sd));                        \
+                    S = _mm256_fmadd_ps(s0, cd, _mm256_mul_ps(c0, sd));                        \
+                } else {                                                                       \
+                    C = _mm256_load_ps(c + j);                                                 \
+                    S = _mm256_load_ps(s + j);                                                 \
+                }                                                                              \
+                bc_##model##_8(k, l0 + j, C, S, range_raw + o + j, &X, &Y, &Z);                \
                 const unsigned chunk = (o + j) / 8;                                            \
                 unsigned at = o + j;                                                           \
                 if (packed) {                                                                  \
@@ -800,7 +849,10 @@ static inline void bc_pack_chunk(const bc_pack_arrays *restrict pa, unsigned chu
                                const bc_angles *restrict ang, float *restrict x,               \
                                float *restrict y, float *restrict z)                           \
     {                                                                                          \
-        bc_run_##model##_impl(k, range_raw, ang, x, y, z, NULL, NULL, NULL, 0);                \
+        if (ang->rotate)                                                                       \
+            bc_run_##model##_impl(k, range_raw, ang, x, y, z, NULL, NULL, NULL, 0, 1);         \
+        else                                                                                   \
+            bc_run_##model##_impl(k, range_raw, ang, x, y, z, NULL, NULL, NULL, 0, 0);         \
     }                                                                                          \
     static void bc_run_##model##_packed(                                                       \
         const bc_kernel *restrict k, const uint16_t *restrict range_raw,                       \
@@ -808,7 +860,10 @@ static inline void bc_pack_chunk(const bc_pack_arrays *restrict pa, unsigned chu
         const uint8_t *restrict keep8, const uint16_t *restrict pos,                           \
         const bc_pack_arrays *restrict pa)                                                     \
     {                                                                                          \
-        bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep8, pos, pa, 1);                  \
+        if (ang->rotate)                                                                       \
+            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep8, pos, pa, 1, 1);           \
+        else                                                                                   \
+            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep8, pos, pa, 1, 0);           \
     }
 BC_DEFINE_RUN_AVX2(eq1)
 BC_DEFINE_RUN_AVX2(factory)
