@@ -14,18 +14,26 @@ from . import protocol_constants as pc
 
 _SPEC = pc.POINT_STREAM
 MAGIC = _SPEC["magic"].encode("ascii")
-HEADER_BYTES = _SPEC["header_bytes"]
+HEADER_BYTES = _SPEC["header_bytes"]           # 48 (1.1), what encode_datagram writes
+MIN_HEADER_BYTES = _SPEC["min_header_bytes"]   # 32 (1.0), still read
 POINT_BYTES = _SPEC["point_bytes"]
 FLAG_DUAL_RETURN = _SPEC["flag_dual_return"]
 FLAG_END_OF_PACKET = _SPEC["flag_end_of_packet"]
+FLAG_GPS_STATUS_SHIFT = _SPEC["flag_gps_status_shift"]
+FLAG_GPS_STATUS_MASK = _SPEC["flag_gps_status_mask"]
+FLAG_TIME_JUMP = _SPEC["flag_time_jump"]
+#: GPS status codes of flags bits 2-4 (1.1), by name
+GPS_STATUS = {name: _SPEC[f"gps_status_{name}"] for name in ("unknown", "none", "pps", "nmea", "locked", "invalid")}
+GPS_STATUS_NAME = {code: name for name, code in GPS_STATUS.items()}
 _TYPES = {"u8": "u1", "u16": "<u2", "u32": "<u4", "u64": "<u8", "f32": "<f4", "char[4]": "S4"}
 #: numpy dtype of one point; itemsize may be padded to point_bytes when a datagram says so
 POINT_DTYPE = np.dtype({"names": [f["name"] for f in _SPEC["point"]],
                         "formats": [_TYPES[f["type"]] for f in _SPEC["point"]],
                         "offsets": [f["offset"] for f in _SPEC["point"]],
                         "itemsize": POINT_BYTES})
-_HEADER = struct.Struct("<4sBBHIIQIHBB")
-assert _HEADER.size == HEADER_BYTES
+_HEADER = struct.Struct("<4sBBHIIQIHBB")      # the 1.0 part
+_HEADER_1_1 = struct.Struct("<Q8x")          # sensor_time_ns at offset 32, 8 reserved bytes
+assert _HEADER.size == MIN_HEADER_BYTES and _HEADER.size + _HEADER_1_1.size == HEADER_BYTES
 
 
 class StreamError(ValueError):
@@ -41,20 +49,30 @@ class Datagram:
     sensor_time_us: int
     flags: int
     points: np.ndarray  # structured, POINT_DTYPE fields
+    sensor_time_ns: int = 0  # 1.1: resolved sensor time (ns since the epoch); 0 in 1.0 or unresolved
+
+    @property
+    def gps_status(self) -> str:
+        """'unknown', 'none', 'pps', 'nmea', 'locked' or 'invalid' (1.1; 'unknown' in 1.0)."""
+        return GPS_STATUS_NAME.get((self.flags & FLAG_GPS_STATUS_MASK) >> FLAG_GPS_STATUS_SHIFT, "invalid")
+
+    @property
+    def time_jump(self) -> bool:
+        return bool(self.flags & FLAG_TIME_JUMP)
 
 
 def decode_datagram(data: bytes) -> Datagram:
     """One datagram → header fields + structured point array. Raises StreamError."""
-    if len(data) < HEADER_BYTES:
-        raise StreamError(f"datagram of {len(data)} B is shorter than the {HEADER_BYTES} B header")
+    if len(data) < MIN_HEADER_BYTES:
+        raise StreamError(f"datagram of {len(data)} B is shorter than the {MIN_HEADER_BYTES} B header")
     (magic, major, minor, header_bytes, sequence, table_id, receive_ns, sensor_us,
      count, point_bytes, flags) = _HEADER.unpack_from(data, 0)
     if magic != MAGIC:
         raise StreamError(f"bad magic {magic!r} (expected {MAGIC!r})")
     if major != _SPEC["version_major"]:
         raise StreamError(f"unsupported stream version {major}.{minor}")
-    if header_bytes < HEADER_BYTES or point_bytes < POINT_BYTES:
-        raise StreamError(f"header_bytes {header_bytes} / point_bytes {point_bytes} too small")
+    if header_bytes < MIN_HEADER_BYTES or point_bytes < POINT_BYTES or (minor >= 1 and header_bytes < HEADER_BYTES):
+        raise StreamError(f"header_bytes {header_bytes} / point_bytes {point_bytes} too small for version {major}.{minor}")
     if len(data) < header_bytes + count * point_bytes:
         raise StreamError(f"datagram of {len(data)} B too short for {count} points of {point_bytes} B")
     dtype = np.dtype({"names": POINT_DTYPE.names,
@@ -62,18 +80,24 @@ def decode_datagram(data: bytes) -> Datagram:
                       "offsets": [POINT_DTYPE.fields[n][1] for n in POINT_DTYPE.names],
                       "itemsize": point_bytes})
     points = np.frombuffer(data, dtype=dtype, count=count, offset=header_bytes).copy()
-    return Datagram((major, minor), sequence, table_id, receive_ns, sensor_us, flags, points)
+    sensor_ns = 0
+    if minor >= 1:
+        (sensor_ns,) = _HEADER_1_1.unpack_from(data, MIN_HEADER_BYTES)
+    else:
+        flags &= FLAG_DUAL_RETURN | FLAG_END_OF_PACKET  # bits 2-7 reserved in 1.0
+    return Datagram((major, minor), sequence, table_id, receive_ns, sensor_us, flags, points, sensor_ns)
 
 
 def encode_datagram(points: np.ndarray, *, sequence: int = 0, table_id: int = 0,
-                    receive_time_ns: int = 0, sensor_time_us: int = 0, flags: int = 0) -> bytes:
+                    receive_time_ns: int = 0, sensor_time_us: int = 0, flags: int = 0,
+                    sensor_time_ns: int = 0) -> bytes:
     """The inverse of decode_datagram (for tests and tools); points is a POINT_DTYPE-like array."""
     body = np.zeros(len(points), dtype=POINT_DTYPE)
     for name in POINT_DTYPE.names:
         body[name] = points[name]
     header = _HEADER.pack(MAGIC, _SPEC["version_major"], _SPEC["version_minor"], HEADER_BYTES,
                           sequence & 0xFFFFFFFF, table_id, receive_time_ns, sensor_time_us,
-                          len(points), POINT_BYTES, flags)
+                          len(points), POINT_BYTES, flags) + _HEADER_1_1.pack(sensor_time_ns)
     return header + body.tobytes()
 
 

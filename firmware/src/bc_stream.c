@@ -38,6 +38,8 @@ void bc_stream_write_header(const bc_stream_header *h, uint8_t out[BC_STREAM_HEA
     bc_put_u16(out + BC_STREAM_HEADER_POINT_COUNT_OFFSET, h->point_count);
     out[BC_STREAM_HEADER_POINT_BYTES_OFFSET] = h->point_bytes;
     out[BC_STREAM_HEADER_FLAGS_OFFSET] = h->flags;
+    bc_put_u64(out + BC_STREAM_HEADER_SENSOR_TIME_NS_OFFSET, h->sensor_time_ns);
+    bc_put_u64(out + BC_STREAM_HEADER_RESERVED_OFFSET, 0);
 }
 
 bc_status bc_stream_decode_header(const uint8_t *bytes, size_t length, bc_stream_header *h)
@@ -45,7 +47,7 @@ bc_status bc_stream_decode_header(const uint8_t *bytes, size_t length, bc_stream
     if (!bytes || !h)
         return BC_ERR_NULL_ARGUMENT;
     memset(h, 0, sizeof *h);
-    if (length < BC_STREAM_HEADER_BYTES)
+    if (length < BC_STREAM_MIN_HEADER_BYTES)
         return BC_ERR_STREAM_SHORT;
     if (memcmp(bytes + BC_STREAM_HEADER_MAGIC_OFFSET, BC_STREAM_MAGIC, 4) != 0)
         return BC_ERR_STREAM_MAGIC;
@@ -61,10 +63,16 @@ bc_status bc_stream_decode_header(const uint8_t *bytes, size_t length, bc_stream
     h->flags = bytes[BC_STREAM_HEADER_FLAGS_OFFSET];
     if (h->version_major != BC_STREAM_VERSION_MAJOR)
         return BC_ERR_STREAM_VERSION;
-    if (h->header_bytes < BC_STREAM_HEADER_BYTES || h->point_bytes < BC_STREAM_POINT_BYTES)
+    if (h->header_bytes < BC_STREAM_MIN_HEADER_BYTES || h->point_bytes < BC_STREAM_POINT_BYTES ||
+        (h->version_minor >= 1 && h->header_bytes < BC_STREAM_HEADER_BYTES))
         return BC_ERR_STREAM_LAYOUT;
     if ((uint64_t)h->header_bytes + (uint64_t)h->point_count * h->point_bytes != length)
         return BC_ERR_STREAM_LENGTH;
+    /* 1.1 fields; a 1.0 datagram has none (its flags bits 2-7 are reserved, read as 0) */
+    if (h->version_minor >= 1)
+        h->sensor_time_ns = bc_le_u64(bytes + BC_STREAM_HEADER_SENSOR_TIME_NS_OFFSET);
+    else
+        h->flags &= (uint8_t)(BC_STREAM_FLAG_DUAL_RETURN | BC_STREAM_FLAG_END_OF_PACKET);
     return BC_OK;
 }
 
@@ -141,6 +149,7 @@ void bc_stream_close(bc_stream_encoder *enc)
         .point_count = (uint16_t)enc->open_points,
         .point_bytes = BC_STREAM_POINT_BYTES,
         .flags = enc->open_flags,
+        .sensor_time_ns = enc->open_sensor_time_ns,
     };
     bc_stream_write_header(&h, d);
     enc->lengths[enc->done] = (uint32_t)(BC_STREAM_HEADER_BYTES + enc->open_points * BC_STREAM_POINT_BYTES);
@@ -155,13 +164,14 @@ void bc_stream_reset(bc_stream_encoder *enc)
     enc->done = 0;
 }
 
-static void open_datagram(bc_stream_encoder *enc, uint32_t table_id, uint64_t receive_time_ns,
-                          uint32_t gps_timestamp_us, uint8_t dual_flag)
+static void open_datagram(bc_stream_encoder *enc, uint32_t table_id, const bc_stream_packet_info *info,
+                          uint8_t flags)
 {
     enc->open_table_id = table_id;
-    enc->open_receive_time_ns = receive_time_ns;
-    enc->open_sensor_time_us = gps_timestamp_us;
-    enc->open_flags = dual_flag;
+    enc->open_receive_time_ns = info->receive_time_ns;
+    enc->open_sensor_time_us = info->gps_timestamp_us;
+    enc->open_sensor_time_ns = info->sensor_time_ns;
+    enc->open_flags = flags;
 }
 
 /* Write points[first .. first+count) at p while base + time offset fits 16 bits; returns how
@@ -211,6 +221,18 @@ static size_t write_points(uint8_t *restrict p, const bc_points *points, size_t 
 bc_status bc_stream_encode_packet(bc_stream_encoder *enc, const bc_points *points, uint32_t table_id,
                                   uint64_t receive_time_ns, uint32_t gps_timestamp_us, int dual_return)
 {
+    const bc_stream_packet_info info = {receive_time_ns, gps_timestamp_us, 0, BC_STREAM_GPS_STATUS_UNKNOWN, 0,
+                                        dual_return};
+    return bc_stream_encode_packet_info(enc, points, table_id, &info);
+}
+
+bc_status bc_stream_encode_packet_info(bc_stream_encoder *enc, const bc_points *points, uint32_t table_id,
+                                       const bc_stream_packet_info *info)
+{
+    if (!info)
+        return BC_ERR_NULL_ARGUMENT;
+    const uint32_t gps_timestamp_us = info->gps_timestamp_us;
+    const int dual_return = info->dual_return;
     if (!enc || !points)
         return BC_ERR_NULL_ARGUMENT;
     size_t n = points->count;
@@ -222,9 +244,15 @@ bc_status bc_stream_encode_packet(bc_stream_encoder *enc, const bc_points *point
     if (bc_stream_free_slots(enc) < bc_stream_slots_needed(enc, n))
         return BC_ERR_BUFFER_TOO_SMALL;
     const uint8_t dual_flag = dual_return ? BC_STREAM_FLAG_DUAL_RETURN : 0;
-    if (enc->open_points &&
-        (enc->open_table_id != table_id || (enc->open_flags & BC_STREAM_FLAG_DUAL_RETURN) != dual_flag))
+    const uint8_t gps_flags = (uint8_t)((info->gps_status << BC_STREAM_FLAG_GPS_STATUS_SHIFT) &
+                                        BC_STREAM_FLAG_GPS_STATUS_MASK);
+    const uint8_t same_flags = BC_STREAM_FLAG_DUAL_RETURN | BC_STREAM_FLAG_GPS_STATUS_MASK;
+    /* a datagram's flags hold for all its points; a time jump starts a datagram (its flag marks it) */
+    if (enc->open_points && (enc->open_table_id != table_id || info->time_jump ||
+                             (enc->open_flags & same_flags) != (dual_flag | gps_flags)))
         bc_stream_close(enc);
+    const uint8_t first_flags = (uint8_t)(dual_flag | gps_flags | (info->time_jump ? BC_STREAM_FLAG_TIME_JUMP : 0));
+    const uint8_t next_flags = (uint8_t)(dual_flag | gps_flags);
     /* time of this packet after the open datagram's first packet, [0.1 us], modulo the hour */
     uint64_t base = 0;
     if (enc->open_points) {
@@ -234,7 +262,7 @@ bc_status bc_stream_encode_packet(bc_stream_encoder *enc, const bc_points *point
             bc_stream_close(enc);
     }
     if (enc->open_points == 0) {
-        open_datagram(enc, table_id, receive_time_ns, gps_timestamp_us, dual_flag);
+        open_datagram(enc, table_id, info, first_flags);
         base = 0;
     }
     enc->open_flags &= (uint8_t)~BC_STREAM_FLAG_END_OF_PACKET;
@@ -242,7 +270,7 @@ bc_status bc_stream_encode_packet(bc_stream_encoder *enc, const bc_points *point
     while (i < n) {
         if (enc->open_points == enc->max_points) {
             bc_stream_close(enc);
-            open_datagram(enc, table_id, receive_time_ns, gps_timestamp_us, dual_flag);
+            open_datagram(enc, table_id, info, next_flags);
             base = 0;
         }
         /* a run of points that fits the open datagram; the time check stays per point */
@@ -257,7 +285,7 @@ bc_status bc_stream_encode_packet(bc_stream_encoder *enc, const bc_points *point
         if (written < run) {
             /* point i would pass 65535: start a datagram at this packet */
             bc_stream_close(enc);
-            open_datagram(enc, table_id, receive_time_ns, gps_timestamp_us, dual_flag);
+            open_datagram(enc, table_id, info, next_flags);
             base = 0;
         }
     }

@@ -42,10 +42,10 @@ static uint32_t rd32(const uint8_t *p)
 static void test_points_per_datagram(void **state)
 {
     (void)state;
-    assert_int_equal(bc_stream_points_per_datagram(1472), 90);
-    assert_int_equal(bc_stream_points_per_datagram(65507), 4092);
-    assert_int_equal(bc_stream_points_per_datagram(48), 1);
-    assert_int_equal(bc_stream_points_per_datagram(47), 0);
+    assert_int_equal(bc_stream_points_per_datagram(1472), 89);
+    assert_int_equal(bc_stream_points_per_datagram(65507), 4091);
+    assert_int_equal(bc_stream_points_per_datagram(64), 1);
+    assert_int_equal(bc_stream_points_per_datagram(63), 0);
     assert_int_equal(bc_stream_points_per_datagram(65508), 0);
 }
 
@@ -61,12 +61,12 @@ static void test_header_layout(void **state)
     assert_int_equal(bc_stream_encode_packet(&enc, &f.pts, 0xa1b2c3d4u, 0x0102030405060708ull, 123456u, 1), BC_OK);
     bc_stream_close(&enc);
     assert_int_equal(enc.done, 1);
-    assert_int_equal(lengths[0], 32 + 3 * 16);
+    assert_int_equal(lengths[0], 48 + 3 * 16);
     const uint8_t *d = arena;
     assert_memory_equal(d, "BCPT", 4);
     assert_int_equal(d[4], 1);
-    assert_int_equal(d[5], 0);
-    assert_int_equal(d[6] | d[7] << 8, 32);
+    assert_int_equal(d[6] | d[7] << 8, 48);
+    assert_int_equal(d[5], 1);
     assert_int_equal(rd32(d + 8), 0xfffffffeu);
     assert_int_equal(rd32(d + 12), 0xa1b2c3d4u);
     assert_int_equal(rd32(d + 16), 0x05060708u);
@@ -76,7 +76,7 @@ static void test_header_layout(void **state)
     assert_int_equal(d[30], 16);
     assert_int_equal(d[31], BC_STREAM_FLAG_DUAL_RETURN | BC_STREAM_FLAG_END_OF_PACKET);
     /* point 1: x = 2.0f = 0x40000000, y = -0.5f = 0xbf000000, z = 0.25f = 0x3e800000 */
-    const uint8_t *p = d + 32 + 16;
+    const uint8_t *p = d + 48 + 16;
     assert_int_equal(rd32(p), 0x40000000u);
     assert_int_equal(rd32(p + 4), 0xbf000000u);
     assert_int_equal(rd32(p + 8), 0x3e800000u);
@@ -102,7 +102,7 @@ static void test_round_trip_and_packing(void **state)
     fixture f;
     fill(&f, 384, 10.0f);
     assert_int_equal(bc_stream_encoder_init(&enc, arena, lengths, 16, 1472, 7), BC_OK);
-    /* two packets 288 us apart: 768 points = 8 full datagrams + 48 points */
+    /* two packets 288 us apart: 768 points = 8 full datagrams of 89 + 56 points */
     assert_int_equal(bc_stream_encode_packet(&enc, &f.pts, 42, 1000, 5000, 0), BC_OK);
     assert_int_equal(bc_stream_encode_packet(&enc, &f.pts, 42, 2000, 5288, 0), BC_OK);
     bc_stream_close(&enc);
@@ -114,8 +114,8 @@ static void test_round_trip_and_packing(void **state)
         assert_int_equal(bc_stream_decode(bc_stream_datagram(&enc, i), lengths[i], &h, pts, 100), BC_OK);
         assert_int_equal(h.sequence, 7 + i);
         assert_int_equal(h.table_id, 42);
-        assert_int_equal(h.point_count, i < 8 ? 90 : 48);
-        assert_int_equal(lengths[i], i < 8 ? 1472 : 32 + 48 * 16);
+        assert_int_equal(h.point_count, i < 8 ? 89 : 56);
+        assert_int_equal(lengths[i], i < 8 ? 1472 : 48 + 56 * 16);
         for (size_t k = 0; k < h.point_count; k++, total++) {
             size_t pkt = total / 384, slot = total % 384;
             assert_true(pts[k].x_m == f.x[slot]);
@@ -223,20 +223,20 @@ static void test_decoder_refusals(void **state)
     d[30] = 15;
     assert_int_equal(bc_stream_decode(d, n, &h, pts, 8), BC_ERR_STREAM_LAYOUT);
     memcpy(d, arena, n);
-    d[32 + 16 + 13] = 64;
+    d[48 + 16 + 13] = 64;
     assert_int_equal(bc_stream_decode(d, n, &h, pts, 8), BC_ERR_STREAM_LASER_ID);
     memcpy(d, arena, n);
-    d[32 + 3] = 0x7f; d[32 + 2] = 0xc0; /* x of point 0 = NaN */
+    d[48 + 3] = 0x7f; d[48 + 2] = 0xc0; /* x of point 0 = NaN */
     assert_int_equal(bc_stream_decode(d, n, &h, pts, 8), BC_ERR_STREAM_NOT_FINITE);
     /* a newer minor version with a larger header and larger points is still read */
-    uint8_t big[32 + 8 + 4 * 20];
+    uint8_t big[48 + 8 + 4 * 20];
     memset(big, 0xAB, sizeof big);
-    memcpy(big, arena, 32);
+    memcpy(big, arena, 48);
     big[5] = 7;
-    big[6] = 40; big[7] = 0;
+    big[6] = 56; big[7] = 0;
     big[30] = 20;
     for (int i = 0; i < 4; i++)
-        memcpy(big + 40 + 20 * i, arena + 32 + 16 * i, 16);
+        memcpy(big + 56 + 20 * i, arena + 48 + 16 * i, 16);
     assert_int_equal(bc_stream_decode(big, sizeof big, &h, pts, 8), BC_OK);
     assert_int_equal(h.version_minor, 7);
     assert_true(pts[3].x_m == f.x[3]);

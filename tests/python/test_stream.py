@@ -11,7 +11,8 @@ from beamcal import protocol_constants as pc  # noqa: E402
 def test_header_layout_matches_protocol_json():
     spec = pc.POINT_STREAM
     data = stream.encode_datagram(np.zeros(3, stream.POINT_DTYPE), sequence=7, table_id=0xDEADBEEF,
-                                  receive_time_ns=123456789, sensor_time_us=42, flags=2)
+                                  receive_time_ns=123456789, sensor_time_us=42, flags=2,
+                                  sensor_time_ns=1_766_000_000_123_456_789)
     assert len(data) == spec["header_bytes"] + 3 * spec["point_bytes"]
     off = {f["name"]: f["offset"] for f in spec["header"]}
     assert data[:4] == b"BCPT"
@@ -20,20 +21,49 @@ def test_header_layout_matches_protocol_json():
     assert int.from_bytes(data[off["point_count"]:off["point_count"] + 2], "little") == 3
     d = stream.decode_datagram(data)
     assert (d.sequence, d.table_id, d.receive_time_ns, d.sensor_time_us, d.flags) == (7, 0xDEADBEEF, 123456789, 42, 2)
+    assert int.from_bytes(data[off["sensor_time_ns"]:off["sensor_time_ns"] + 8], "little") == d.sensor_time_ns
+    assert d.sensor_time_ns == 1_766_000_000_123_456_789 and d.version == (1, 1)
 
 
 def test_readers_honour_larger_header_and_points():
     pts = np.zeros(2, stream.POINT_DTYPE)
     pts["x_m"] = [1.5, -2.0]
     pts["laser_id"] = [3, 63]
-    data = bytearray(stream.encode_datagram(pts))
-    # rebuild with header 40 B and points 20 B
-    body = b"".join(bytes(data[32 + 16 * i:48 + 16 * i]) + b"\0" * 4 for i in range(2))
-    data = bytearray(data[:32]) + b"\0" * 8 + body
-    data[6:8] = (40).to_bytes(2, "little")
+    data = bytearray(stream.encode_datagram(pts, sensor_time_ns=7))
+    h = stream.HEADER_BYTES
+    # rebuild with header h + 8 B and points 20 B
+    body = b"".join(bytes(data[h + 16 * i:h + 16 + 16 * i]) + b"\0" * 4 for i in range(2))
+    data = bytearray(data[:h]) + b"\0" * 8 + body
+    data[6:8] = (h + 8).to_bytes(2, "little")
     data[30] = 20
     d = stream.decode_datagram(bytes(data))
     assert d.points["x_m"].tolist() == [1.5, -2.0] and d.points["laser_id"].tolist() == [3, 63]
+    assert d.sensor_time_ns == 7
+
+
+def test_version_1_0_datagrams_are_still_read():
+    """A 1.0 datagram (32-byte header, no sensor_time_ns; flags bits 2-7 reserved) decodes."""
+    pts = np.zeros(2, stream.POINT_DTYPE)
+    pts["x_m"] = [1.0, 2.0]
+    new = stream.encode_datagram(pts, sensor_time_us=5, flags=0xFF, sensor_time_ns=99)
+    old = bytearray(new[:32]) + new[stream.HEADER_BYTES:]
+    old[5] = 0              # minor 0
+    old[6:8] = (32).to_bytes(2, "little")
+    d = stream.decode_datagram(bytes(old))
+    assert d.version == (1, 0) and d.sensor_time_ns == 0 and d.flags == 3 and d.gps_status == "unknown"
+    assert d.points["x_m"].tolist() == [1.0, 2.0]
+    # a 1.1 datagram must have the 48-byte header
+    bad = bytearray(old)
+    bad[5] = 1
+    with pytest.raises(stream.StreamError, match="too small"):
+        stream.decode_datagram(bytes(bad))
+
+
+def test_gps_status_and_time_jump_flags():
+    for name, code in stream.GPS_STATUS.items():
+        flags = code << stream.FLAG_GPS_STATUS_SHIFT | stream.FLAG_TIME_JUMP
+        d = stream.decode_datagram(stream.encode_datagram(np.zeros(1, stream.POINT_DTYPE), flags=flags))
+        assert d.gps_status == name and d.time_jump
 
 
 @pytest.mark.parametrize("data, message", [
@@ -68,7 +98,7 @@ def _capture(tmp_path, n=12):
 def _stream_of(table, path, perturb=0.0, drop=0):
     """What a correct daemon would send: points in wire order, 90 per datagram, float32."""
     decoded = packets.decode_packets(pcap.read_udp_payloads(path).payloads)
-    xyz = model.sensor_points(table, decoded.laser, decoded.range_raw, decoded.azimuth_cdeg)
+    xyz = model.decoded_points(table, decoded)[1]  # the firing angle the firmware uses (epsilon + phi)
     t_100ns = decoded.gps_timestamp_us[decoded.packet].astype(np.int64) * 10 + np.round(decoded.time_offset_us * 10).astype(np.int64)
     out = []
     for seq, start in enumerate(range(0, len(xyz), 90)):

@@ -18,6 +18,7 @@
 #include "beamcal/bc_version.h"
 #include "can_out.h"
 #include "events.h"
+#include "gps_time.h"
 #include "net.h"
 #include "notify.h"
 #include "options.h"
@@ -43,6 +44,7 @@ typedef struct daemon_state {
     bcd_counters c, c_prev;
     bcd_latency lat_interval, lat_total;
     bcd_rotation rotation;
+    bcd_gps_time gps;                   /* sensor time resolution, GPS status, time jumps */
     bc_stream_encoder enc;
     bc_points pts;
     bcd_tx tx, tx_pos;
@@ -97,7 +99,8 @@ static void flush(daemon_state *s)
     }
 }
 
-/* One datagram from the data port. rx_ns goes into the stream header, t0_ns starts the latency. */
+/* One datagram from the data port. rx_ns goes into the stream header and is the reference clock
+ * of the sensor time (kernel receive time, or the capture time in --pcap), t0_ns starts the latency. */
 static void process(daemon_state *s, const uint8_t *data, size_t length, uint64_t rx_ns, uint64_t t0_ns)
 {
     s->c.datagrams_in++;
@@ -110,11 +113,21 @@ static void process(daemon_state *s, const uint8_t *data, size_t length, uint64_
     int dual = rot0 == le16(data + 2 * BC_PKT_BLOCK_BYTES + 2);
     uint32_t gps = le32(data + BC_PKT_GPS_TIMESTAMP_OFFSET);
     bcd_rotation_update(&s->rotation, rot0, gps, &s->c);
+    const uint64_t jumps_before = s->gps.jumps;
+    bc_stream_packet_info info;
+    info.receive_time_ns = rx_ns;
+    info.gps_timestamp_us = gps;
+    info.sensor_time_ns = bcd_gps_time_update(&s->gps, gps, rx_ns);
+    info.time_jump = s->gps.jumps != jumps_before;
+    s->c.time_jumps = s->gps.jumps;
+    bcd_gps_status_update(&s->gps, data[BC_PKT_STATUS_TYPE_OFFSET], data[BC_PKT_STATUS_VALUE_OFFSET]);
+    info.gps_status = (uint8_t)s->gps.status;  /* bcd_gps_status codes are the stream's */
+    info.dual_return = dual;
     if (bc_stream_free_slots(&s->enc) < bc_stream_slots_needed(&s->enc, s->pts.count) ||
         s->npending == MAX_PENDING)
         flush(s);
     /* cannot fail after the flush above (enough free slots); counted as dropped if it did */
-    if (bc_stream_encode_packet(&s->enc, &s->pts, bc_kernel_table_id(k), rx_ns, gps, dual) != BC_OK) {
+    if (bc_stream_encode_packet_info(&s->enc, &s->pts, bc_kernel_table_id(k), &info) != BC_OK) {
         s->c.forward_points_dropped += s->pts.count;
         return;
     }
@@ -130,7 +143,7 @@ static void print_stats(daemon_state *s, const char *kind)
     double interval = (double)(t - s->last_stats_ns) * 1e-9;
     bcd_stats_print(stdout, kind, (double)(t - s->start_ns) * 1e-9, interval, &s->c, &s->c_prev,
                     &s->lat_interval, &s->lat_total, bc_kernel_table_id(bcd_tables_active(&s->tables)),
-                    s->opt.table_path, bc_kernel_path(bcd_tables_active(&s->tables)));
+                    s->opt.table_path, bc_kernel_path(bcd_tables_active(&s->tables)), &s->gps);
     bcd_latency_clear(&s->lat_interval);
     s->c_prev = s->c;
     s->last_stats_ns = t;

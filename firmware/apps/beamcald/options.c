@@ -46,7 +46,7 @@ static const char USAGE[] =
     "                        (a connected socket in a SO_REUSEPORT group); anything else that\n"
     "                        reaches the socket is counted in source_mismatch, not corrected\n"
     "  --forward ADDR:PORT   destination of the corrected stream (repeatable, up to 8)\n"
-    "  --datagram-bytes B    output UDP payload size, 48..65507 (default 1472)\n"
+    "  --datagram-bytes B    output UDP payload size, 64..65507 (default 1472)\n"
     "  --stats-interval S    seconds between stats lines (default 0: only at exit)\n"
     "  --pcap IN             read sensor packets from a pcap/pcapng instead of the network\n"
     "  --speed N             pcap at N times the recorded timing (default 1)\n"

@@ -105,7 +105,7 @@ static void json_string(FILE *out, const char *s)
 void bcd_stats_print(FILE *out, const char *kind, double uptime_s, double interval_s,
                      const bcd_counters *c, const bcd_counters *p, const bcd_latency *il,
                      const bcd_latency *tl, uint32_t table_id, const char *table_path,
-                     const char *kernel_path)
+                     const char *kernel_path, const bcd_gps_time *g)
 {
     const uint64_t *m = c->correct.malformed;
     uint64_t malformed_total = 0;
@@ -157,6 +157,17 @@ void bcd_stats_print(FILE *out, const char *kind, double uptime_s, double interv
     json_string(out, kernel_path);
     fprintf(out, ",\"can_frames_sent\":%llu,\"can_send_errors\":%llu", (unsigned long long)c->can_frames_sent,
             (unsigned long long)c->can_send_errors);
+    /* sensor time: GPS status from the status bytes, the resolved time of the last packet and
+     * how far it is from the reference clock (receive or capture time) */
+    fprintf(out, ",\"gps_status\":\"%s\",\"gps_locked\":%s,\"gps_status_bytes\":%llu",
+            bcd_gps_status_name(g->status), g->status == BCD_GPS_LOCKED ? "true" : "false",
+            (unsigned long long)g->status_bytes);
+    fprintf(out, ",\"time_jumps\":%llu,\"time_backward_steps\":%llu,\"hour_rollovers\":%llu",
+            (unsigned long long)g->jumps, (unsigned long long)g->backward_steps,
+            (unsigned long long)g->hour_rollovers);
+    fprintf(out, ",\"sensor_time_first_ns\":%llu,\"sensor_time_last_ns\":%llu,\"sensor_minus_reference_ms\":%.3f",
+            (unsigned long long)(g->have ? g->first_abs_ns : 0), (unsigned long long)(g->have ? g->last_abs_ns : 0),
+            g->have ? (double)g->offset_ns * 1e-6 : 0.0);
     const bcd_latency *ls[2] = {il, tl};
     const char *names[2] = {"latency_us", "latency_total_us"};
     for (int k = 0; k < 2; k++) {

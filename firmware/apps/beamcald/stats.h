@@ -6,6 +6,7 @@
 #include <stdio.h>
 
 #include "beamcal/bc_correct.h"
+#include "gps_time.h"
 
 #define BCD_LAT_BUCKETS 10000u  /* 1 us buckets up to 10 ms, then one overflow bucket */
 
@@ -67,6 +68,6 @@ void bcd_latency_clear(bcd_latency *l);
 void bcd_stats_print(FILE *out, const char *kind, double uptime_s, double interval_s,
                      const bcd_counters *now, const bcd_counters *prev, const bcd_latency *interval_lat,
                      const bcd_latency *total_lat, uint32_t table_id, const char *table_path,
-                     const char *kernel_path);
+                     const char *kernel_path, const bcd_gps_time *gps);
 
 #endif

@@ -26,7 +26,8 @@ typedef struct bc_stream_header {
     uint32_t sensor_time_us;
     uint16_t point_count;
     uint8_t point_bytes;
-    uint8_t flags;               /* BC_STREAM_FLAG_* */
+    uint8_t flags;               /* BC_STREAM_FLAG_*; bits 2-4 the GPS status (1.1) */
+    uint64_t sensor_time_ns;     /* 1.1: the resolved sensor time, ns since the epoch; 0 in 1.0 / unresolved */
 } bc_stream_header;
 
 typedef struct bc_stream_point {
@@ -36,10 +37,10 @@ typedef struct bc_stream_point {
     uint16_t time_offset_100ns;  /* after header.sensor_time_us */
 } bc_stream_point;
 
-/* Points a datagram of datagram_bytes holds; 0 if datagram_bytes is outside [48, 65507]. */
+/* Points a datagram of datagram_bytes holds; 0 if datagram_bytes is outside [64, 65507]. */
 size_t bc_stream_points_per_datagram(size_t datagram_bytes);
 
-/* Write / read the 32-byte v1.0 header. write needs capacity >= 32. */
+/* Write the 48-byte v1.1 header (capacity >= 48) / read a v1.0 (32-byte) or v1.1 header. */
 void bc_stream_write_header(const bc_stream_header *header, uint8_t out[BC_STREAM_HEADER_BYTES]);
 BC_MUST_USE bc_status bc_stream_decode_header(const uint8_t *bytes, size_t length, bc_stream_header *header);
 
@@ -64,6 +65,7 @@ typedef struct bc_stream_encoder {
     uint32_t open_table_id;
     uint64_t open_receive_time_ns;
     uint32_t open_sensor_time_us;
+    uint64_t open_sensor_time_ns;
     uint8_t open_flags;
     uint64_t datagrams_closed;   /* totals since init */
     uint64_t points_encoded;
@@ -82,6 +84,22 @@ size_t bc_stream_free_slots(const bc_stream_encoder *enc);
  * appended) if fewer than bc_stream_slots_needed() slots are free. */
 BC_MUST_USE bc_status bc_stream_encode_packet(bc_stream_encoder *enc, const bc_points *points, uint32_t table_id,
                                   uint64_t receive_time_ns, uint32_t gps_timestamp_us, int dual_return);
+
+/* One sensor packet's time and status for the header (1.1). */
+typedef struct bc_stream_packet_info {
+    uint64_t receive_time_ns;    /* kernel receive time (or capture time) */
+    uint32_t gps_timestamp_us;   /* µs past the hour, as the sensor sent it */
+    uint64_t sensor_time_ns;     /* that time resolved to ns since the epoch; 0 = not resolved */
+    uint8_t gps_status;          /* BC_STREAM_GPS_STATUS_* */
+    int time_jump;               /* the packet's time was re-resolved (a jump): starts a datagram */
+    int dual_return;
+} bc_stream_packet_info;
+
+/* bc_stream_encode_packet with the 1.1 header fields. A datagram is also closed when the GPS
+ * status changes, and before a packet with time_jump (which sets BC_STREAM_FLAG_TIME_JUMP in the
+ * datagram it opens). */
+BC_MUST_USE bc_status bc_stream_encode_packet_info(bc_stream_encoder *enc, const bc_points *points,
+                                                   uint32_t table_id, const bc_stream_packet_info *info);
 
 /* Close the open datagram, if any. */
 void bc_stream_close(bc_stream_encoder *enc);
