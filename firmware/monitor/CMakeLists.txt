@@ -17,3 +17,11 @@ if(BEAMCAL_PCAP)
   target_link_libraries(beamcal-monitor PRIVATE beamcal_monitor beamcal)
   set_target_properties(beamcal-monitor PROPERTIES LINKER_LANGUAGE CXX)
 endif()
+
+# The same library as a shared object for the Python tests (ctypes: tests/python/test_monitor.py)
+add_library(beamcal_monitor_shared SHARED ${CMAKE_CURRENT_SOURCE_DIR}/src/bc_monitor.cpp)
+target_include_directories(beamcal_monitor_shared PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/include
+                                                          ${CMAKE_CURRENT_SOURCE_DIR}/src)
+target_link_libraries(beamcal_monitor_shared PRIVATE beamcal Eigen3::Eigen Threads::Threads)
+set_target_properties(beamcal_monitor_shared PROPERTIES OUTPUT_NAME beamcal_monitor
+                      LIBRARY_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/lib CXX_STANDARD 17)
