@@ -9,6 +9,7 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "bc_firing.h"
 #include "bc_kernel_internal.h"
 
 #define BC_PI 3.14159265358979323846
@@ -180,6 +181,11 @@ bc_status bc_kernel_init_path(void *memory, size_t size, const bc_table *table,
         k->cos_eps[BC_PKT_ROTATION_UNITS_PER_REV + a] = k->cos_eps[a];
         k->sin_eps[BC_PKT_ROTATION_UNITS_PER_REV + a] = k->sin_eps[a];
     }
+    for (unsigned dual = 0; dual < 2; dual++)
+        for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++)
+            memcpy(k->toff_slot[dual] + b * BC_PKT_LASERS_PER_BLOCK,
+                   bc_firing_t_100ns_table[dual ? b / 4u : b / 2u],
+                   sizeof bc_firing_t_100ns_table[0]);
     for (unsigned m = 0; m < 256; m++) {
         unsigned n = 0;
         for (unsigned b = 0; b < 8; b++)

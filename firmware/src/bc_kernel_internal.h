@@ -60,6 +60,8 @@ struct bc_kernel {
     _Alignas(64) float tp_alpha_y[BC_NLASER];  /* Dy - D - 1.93 (D - Dy)/(25.04 - 1.93) */
     _Alignas(64) float tp_beta_y[BC_NLASER];   /* (D - Dy)/(25.04 - 1.93) */
     _Alignas(64) int32_t near_raw[BC_NLASER];  /* two-point region: range_raw < near_raw */
+    /* the firing time t(b, j) [0.1 us] of every slot, single return [0] and dual return [1] */
+    _Alignas(64) uint16_t toff_slot[2][BC_NSLOT];
     /* left-pack table: lpack8[m][k] = index of the k-th set bit of m (0 past popcount(m)) */
     _Alignas(64) uint8_t lpack8[256][8];
     _Alignas(64) uint8_t enabled[BC_NLASER];

@@ -72,6 +72,8 @@
 #include "bc_kernel_internal.h"
 #include "bc_packet_core.h"
 
+#define BC_NCHUNK8 (BC_NSLOT / 8) /* 8-slot chunks of the left-pack compaction */
+
 #define BC_PATH_IS_GENERIC 1
 #define BC_PATH_IS_AVX2 2
 #define BC_PATH_IS_AVX512 3
@@ -646,7 +648,8 @@ static inline void bc_factory_8(const bc_kernel *restrict k, unsigned l, __m256 
 static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *bytes, size_t length,
                                 uint16_t *restrict range_raw, uint16_t *restrict azimuth_cdeg,
                                 uint8_t *restrict intensity_out, bc_angles *restrict ang,
-                                int want_azimuth, unsigned *zero_count, int *dual_return)
+                                int want_azimuth, uint32_t *restrict returns,
+                                unsigned *zero_count, int *dual_return)
 {
     /* the rate first: its chain (integer, conversion, division) overlaps the record split */
     uint16_t rot[BC_PKT_BLOCK_COUNT];
@@ -661,7 +664,7 @@ static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *byte
                                            0, 1, 3, 4, 6, 7, 9, 10, 2, 5, 8, 11, -1, -1, -1, -1);
     /* then across lanes: 8 ranges (16 bytes), 8 intensities (8 bytes), junk */
     const __m256i gather = _mm256_setr_epi32(0, 1, 4, 5, 2, 6, 3, 7);
-    __m256i zeros = _mm256_setzero_si256();
+    unsigned nonzero = 0;
     for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
         const uint8_t *p = bytes + b * BC_PKT_BLOCK_BYTES + 4;
         __m256i r[4];
@@ -679,8 +682,14 @@ static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *byte
         _mm256_store_si256((__m256i *)(void *)range, r0);
         _mm256_store_si256((__m256i *)(void *)(range + 16), r1);
         _mm256_store_si256((__m256i *)(void *)(intensity_out + b * BC_PKT_LASERS_PER_BLOCK), in);
-        zeros = _mm256_sub_epi16(zeros, _mm256_cmpeq_epi16(r0, _mm256_setzero_si256()));
-        zeros = _mm256_sub_epi16(zeros, _mm256_cmpeq_epi16(r1, _mm256_setzero_si256()));
+        /* returns[b]: bit j set if slot 32 b + j has a range (the emit rule before the dual
+         * duplicates, bc_keep_from_returns), from the registers (no pass over the stored array) */
+        const __m256i z = _mm256_permute4x64_epi64(
+            _mm256_packs_epi16(_mm256_cmpeq_epi16(r0, _mm256_setzero_si256()),
+                               _mm256_cmpeq_epi16(r1, _mm256_setzero_si256())),
+            0xd8);
+        returns[b] = ~(uint32_t)_mm256_movemask_epi8(z);
+        nonzero += (unsigned)__builtin_popcount(returns[b]);
     }
 
     const __m256 vrate = _mm256_set1_ps(rate);
@@ -748,18 +757,13 @@ static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *byte
         _mm256_store_si256((__m256i *)(void *)(azimuth + 16),
                            _mm256_permute4x64_epi64(_mm256_packus_epi32(v[2], v[3]), 0xd8));
     }
-    /* 16 lane counts (<= 24 each) summed */
-    const __m256i s32 = _mm256_madd_epi16(zeros, _mm256_set1_epi16(1));
-    __m128i s = _mm_add_epi32(_mm256_castsi256_si128(s32), _mm256_extracti128_si256(s32, 1));
-    s = _mm_add_epi32(s, _mm_shuffle_epi32(s, 0x4e));
-    s = _mm_add_epi32(s, _mm_shuffle_epi32(s, 0xb1));
-    *zero_count = (unsigned)_mm_cvtsi128_si32(s);
+    *zero_count = BC_NSLOT - nonzero;
     *dual_return = dual;
     return BC_OK;
 }
 #define BC_DECODE(bytes, length, range, azimuth, intensity, zero, dual)                        \
     bc_decode_avx2(kernel, bytes, length, range, azimuth, intensity, &angles,                  \
-                   out->azimuth_cdeg != NULL, zero, dual)
+                   out->azimuth_cdeg != NULL, returns, zero, dual)
 
 /* The other arrays of a packed (not clean) packet, packed chunk by chunk in the same pass as
  * the points: intensity; laser id and block (computed: slot 8 chunk + k is laser
@@ -771,30 +775,49 @@ typedef struct bc_pack_arrays {
     uint16_t *dst16[3];
 } bc_pack_arrays;
 
-/* chunk = slots 8 chunk .. 8 chunk + 7; e: the lpack8 entry of its mask. Byte shuffles: lane
- * k <- lane e[k] (u8), bytes 2k, 2k+1 <- 2 e[k], 2 e[k] + 1 (u16). */
-static inline void bc_pack_chunk(const bc_pack_arrays *restrict pa, unsigned chunk, unsigned at,
-                                 __m128i e)
+/* The other arrays of a packed packet, after the points, one loop per array (in one loop with
+ * the points they spilled registers): chunk j = slots 8 j .. 8 j + 7 goes to pos[j]; e8[j], the
+ * lpack8 entry of its mask, drives byte shuffles: lane k <- lane e[k] (u8), bytes 2k, 2k+1 <-
+ * 2 e[k], 2 e[k] + 1 (u16). The stores overlap the next chunk's and run in chunk order. */
+static void bc_pack_rest(const bc_pack_arrays *pa, const uint64_t *restrict e8,
+                         const uint16_t *restrict pos)
 {
-    if (pa->dst_intensity)
-        _mm_storel_epi64((__m128i *)(void *)(pa->dst_intensity + at),
-                         _mm_shuffle_epi8(_mm_loadl_epi64((const __m128i *)(const void *)(
-                                              pa->intensity + 8 * chunk)),
-                                          e));
-    if (pa->dst_laser)
-        _mm_storel_epi64((__m128i *)(void *)(pa->dst_laser + at),
-                         _mm_add_epi8(e, _mm_set1_epi8((char)(8 * (chunk % 8)))));
-    if (pa->dst_block)
-        _mm_storel_epi64((__m128i *)(void *)(pa->dst_block + at),
-                         _mm_set1_epi8((char)(chunk / 4)));
-    const __m128i e2 = _mm_add_epi8(e, e);
-    const __m128i shuf16 = _mm_unpacklo_epi8(e2, _mm_add_epi8(e2, _mm_set1_epi8(1)));
-    for (unsigned a = 0; a < 3; a++)
-        if (pa->dst16[a])
-            _mm_storeu_si128((__m128i *)(void *)(pa->dst16[a] + at),
+#define BC_E8(j) _mm_loadl_epi64((const __m128i *)(const void *)(e8 + (j)))
+    if (pa->dst_intensity) {
+        const uint8_t *restrict src = pa->intensity;
+        uint8_t *restrict dst = pa->dst_intensity;
+        for (unsigned j = 0; j < BC_NCHUNK8; j++)
+            _mm_storel_epi64((__m128i *)(void *)(dst + pos[j]),
+                             _mm_shuffle_epi8(_mm_loadl_epi64((const __m128i *)(const void *)(
+                                                  src + 8 * j)),
+                                              BC_E8(j)));
+    }
+    if (pa->dst_laser) {
+        uint8_t *restrict dst = pa->dst_laser;
+        for (unsigned j = 0; j < BC_NCHUNK8; j++)
+            _mm_storel_epi64((__m128i *)(void *)(dst + pos[j]),
+                             _mm_add_epi8(BC_E8(j), _mm_set1_epi8((char)(8 * (j % 8)))));
+    }
+    if (pa->dst_block) {
+        uint8_t *restrict dst = pa->dst_block;
+        for (unsigned j = 0; j < BC_NCHUNK8; j++)
+            _mm_storel_epi64((__m128i *)(void *)(dst + pos[j]), _mm_set1_epi8((char)(j / 4)));
+    }
+    for (unsigned a = 0; a < 3; a++) {
+        if (!pa->dst16[a])
+            continue;
+        const uint16_t *restrict src = pa->src16[a];
+        uint16_t *restrict dst = pa->dst16[a];
+        for (unsigned j = 0; j < BC_NCHUNK8; j++) {
+            const __m128i e2 = _mm_add_epi8(BC_E8(j), BC_E8(j));
+            const __m128i shuf16 = _mm_unpacklo_epi8(e2, _mm_add_epi8(e2, _mm_set1_epi8(1)));
+            _mm_storeu_si128((__m128i *)(void *)(dst + pos[j]),
                              _mm_shuffle_epi8(_mm_loadu_si128((const __m128i *)(const void *)(
-                                                  pa->src16[a] + 8 * chunk)),
+                                                  src + 8 * j)),
                                               shuf16));
+        }
+    }
+#undef BC_E8
 }
 
 /* One pass over the six columns, each bank with the angles of its block. With keep8 (a packet
@@ -807,7 +830,7 @@ static inline void bc_pack_chunk(const bc_pack_arrays *restrict pa, unsigned chu
         const bc_kernel *restrict k, const uint16_t *restrict range_raw,                       \
         const bc_angles *restrict ang, float *restrict x, float *restrict y, float *restrict z, \
         const uint8_t *restrict keep8, const uint16_t *restrict pos,                           \
-        const bc_pack_arrays *restrict pa, const int packed, const int rotate)                 \
+        uint64_t *restrict e8, const int packed, const int rotate)                             \
     {                                                                                          \
         for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {                                    \
             const unsigned o = b * BC_PKT_LASERS_PER_BLOCK, l0 = o % BC_NLASER;                \
@@ -837,7 +860,7 @@ static inline void bc_pack_chunk(const bc_pack_arrays *restrict pa, unsigned chu
                     Y = _mm256_permutevar8x32_ps(Y, idx);                                      \
                     Z = _mm256_permutevar8x32_ps(Z, idx);                                      \
                     at = pos[chunk];                                                           \
-                    bc_pack_chunk(pa, chunk, at, e);                                           \
+                    _mm_storel_epi64((__m128i *)(void *)(e8 + chunk), e);                      \
                 }                                                                              \
                 _mm256_storeu_ps(x + at, X);                                                   \
                 _mm256_storeu_ps(y + at, Y);                                                   \
@@ -857,13 +880,12 @@ static inline void bc_pack_chunk(const bc_pack_arrays *restrict pa, unsigned chu
     static void bc_run_##model##_packed(                                                       \
         const bc_kernel *restrict k, const uint16_t *restrict range_raw,                       \
         const bc_angles *restrict ang, float *restrict x, float *restrict y, float *restrict z, \
-        const uint8_t *restrict keep8, const uint16_t *restrict pos,                           \
-        const bc_pack_arrays *restrict pa)                                                     \
+        const uint8_t *restrict keep8, const uint16_t *restrict pos, uint64_t *restrict e8)     \
     {                                                                                          \
         if (ang->rotate)                                                                       \
-            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep8, pos, pa, 1, 1);           \
+            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep8, pos, e8, 1, 1);           \
         else                                                                                   \
-            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep8, pos, pa, 1, 0);           \
+            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep8, pos, e8, 1, 0);           \
     }
 BC_DEFINE_RUN_AVX2(eq1)
 BC_DEFINE_RUN_AVX2(factory)
@@ -968,7 +990,6 @@ static size_t bc_compact(const bc_kernel *restrict kernel, const bc_slot_arrays 
 #endif
 
 #if BC_KIND_AVX2 || BC_KIND_NEON
-#define BC_NCHUNK8 (BC_NSLOT / 8)
 
 #if BC_KIND_AVX2
 /* The kept slots of a packet that is not clean: keep8[j], the keep mask of slots 8 j .. 8 j + 7;
@@ -1018,28 +1039,23 @@ static void bc_keep_from_emit(const bc_kernel *restrict kernel, const uint8_t *r
 }
 
 /* The emit rule of bc_emit_inline (range != 0, minus the last returns equal to the strongest)
- * on bit masks straight from the ranges (reading back a just-written byte array stalled on the
- * stores); returns the number of dual duplicates. */
-static unsigned bc_keep_from_range(const bc_kernel *restrict kernel,
-                                   const uint16_t *restrict range, int dual, bc_keep *restrict kp)
+ * on bit masks: returns[b] from the decoder's registers; the ranges are read again only for the
+ * dual duplicates. Returns the number of dual duplicates. */
+static unsigned bc_keep_from_returns(const bc_kernel *restrict kernel,
+                                     const uint16_t *restrict range, const uint32_t *returns,
+                                     int dual, bc_keep *restrict kp)
 {
     uint32_t em[BC_PKT_BLOCK_COUNT];
-    __m256i r[BC_PKT_BLOCK_COUNT][2];
-    const __m256i zero = _mm256_setzero_si256();
-    for (unsigned q = 0; q < BC_PKT_BLOCK_COUNT; q++) {
-        r[q][0] = _mm256_load_si256((const __m256i *)(const void *)(range + 32 * q));
-        r[q][1] = _mm256_load_si256((const __m256i *)(const void *)(range + 32 * q + 16));
-        const __m256i z = _mm256_permute4x64_epi64(
-            _mm256_packs_epi16(_mm256_cmpeq_epi16(r[q][0], zero), _mm256_cmpeq_epi16(r[q][1], zero)),
-            0xd8);
-        em[q] = ~(uint32_t)_mm256_movemask_epi8(z);
-    }
+    memcpy(em, returns, sizeof em);
     unsigned dup = 0;
     if (dual)
         for (unsigned q = 2; q < BC_PKT_BLOCK_COUNT; q += (q % 4u == 3u) ? 3u : 1u) {
+            const __m256i *r = (const __m256i *)(const void *)(range + 32 * q);
+            const __m256i *t = (const __m256i *)(const void *)(range + 32 * (q - 2));
             const __m256i same = _mm256_permute4x64_epi64(
-                _mm256_packs_epi16(_mm256_cmpeq_epi16(r[q][0], r[q - 2][0]),
-                                   _mm256_cmpeq_epi16(r[q][1], r[q - 2][1])),
+                _mm256_packs_epi16(_mm256_cmpeq_epi16(_mm256_load_si256(r), _mm256_load_si256(t)),
+                                   _mm256_cmpeq_epi16(_mm256_load_si256(r + 1),
+                                                      _mm256_load_si256(t + 1))),
                 0xd8);
             const uint32_t d = em[q] & (uint32_t)_mm256_movemask_epi8(same);
             dup += (unsigned)__builtin_popcount(d);
@@ -1057,24 +1073,18 @@ static unsigned bc_keep_from_range(const bc_kernel *restrict kernel,
 static void bc_correct_packed(const bc_kernel *restrict kernel, const uint16_t *restrict range,
                               const uint16_t *restrict azimuth, const bc_angles *ang,
                               const uint8_t *restrict intensity,
-                              const uint16_t *restrict time_offset, int dual,
-                              const bc_keep *restrict kp, bc_points *out)
+                              const uint16_t *restrict time_offset, const bc_keep *restrict kp,
+                              bc_points *out)
 {
-    _Alignas(64) uint16_t toff[BC_NSLOT];
-    if (time_offset == NULL && out->time_offset_100ns) {
-        for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++)
-            memcpy(toff + b * BC_PKT_LASERS_PER_BLOCK,
-                   bc_firing_t_100ns_table[dual ? b / 4u : b / 2u],
-                   sizeof bc_firing_t_100ns_table[0]);
-        time_offset = toff;
-    }
     const bc_pack_arrays pa = {
         intensity, out->intensity, out->laser_id, out->block,
         {time_offset, azimuth, range},
         {out->time_offset_100ns, out->azimuth_cdeg, out->range_raw},
     };
+    _Alignas(64) uint64_t e8[BC_NCHUNK8];
     (kernel->model_id == BC_MODEL_EQ1 ? bc_run_eq1_packed : bc_run_factory_packed)(
-        kernel, range, ang, out->x_m, out->y_m, out->z_m, kp->keep8, kp->pos, &pa);
+        kernel, range, ang, out->x_m, out->y_m, out->z_m, kp->keep8, kp->pos, e8);
+    bc_pack_rest(&pa, e8, kp->pos);
 }
 #endif /* AVX2 */
 
@@ -1258,18 +1268,9 @@ static void bc_correct_slots(const bc_kernel *restrict kernel, const uint16_t *r
                              const uint8_t *restrict emit, const bc_keep *keep, unsigned zero,
                              unsigned dup, bc_points *out, bc_correct_counters *counters)
 {
-    _Alignas(64) uint16_t toff_local[BC_NSLOT];
     const int clean = zero == 0 && dup == 0 && kernel->all_enabled;
-    /* avx2 packs the firing times of a packet that is not clean straight from the table */
-    if (time_offset == NULL && (clean || !BC_KIND_AVX2)) {
-        /* a clean packet gets the firing times straight into the output */
-        uint16_t *t = clean && out->time_offset_100ns ? out->time_offset_100ns : toff_local;
-        for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++)
-            memcpy(t + b * BC_PKT_LASERS_PER_BLOCK,
-                   bc_firing_t_100ns_table[dual ? b / 4u : b / 2u],
-                   sizeof bc_firing_t_100ns_table[0]);
-        time_offset = t;
-    }
+    if (time_offset == NULL) /* the firing-time table of the return mode, per slot */
+        time_offset = kernel->toff_slot[dual != 0];
     size_t n = BC_NSLOT;
     unsigned disabled = 0;
     if (clean) {
@@ -1293,7 +1294,7 @@ static void bc_correct_slots(const bc_kernel *restrict kernel, const uint16_t *r
             bc_keep_from_emit(kernel, emit, &from_emit);
             keep = &from_emit;
         }
-        bc_correct_packed(kernel, range, azimuth, angles, intensity, time_offset, dual, keep, out);
+        bc_correct_packed(kernel, range, azimuth, angles, intensity, time_offset, keep, out);
         n = keep->n;
         disabled = keep->disabled;
 #else
@@ -1342,8 +1343,9 @@ static bc_status bc_correct_packet_path(const bc_kernel *kernel, const uint8_t *
 #if BC_KIND_AVX2
     bc_angles angles;
     const bc_angles *ang = &angles;
-    const uint8_t *emit = NULL; /* the kept slots come as bit masks (bc_keep_from_range) */
+    const uint8_t *emit = NULL; /* the kept slots come as bit masks (bc_keep_from_returns) */
     const float *frac = NULL;   /* applied by the decoder's lookups (bc_lookup8) */
+    uint32_t returns[BC_PKT_BLOCK_COUNT]; /* bit masks of the slots with a range */
 #else
     const bc_angles *ang = NULL;
     _Alignas(64) uint8_t emit[BC_NSLOT];
@@ -1365,7 +1367,7 @@ static bc_status bc_correct_packet_path(const bc_kernel *kernel, const uint8_t *
     bc_keep keep;
     const bc_keep *kp = NULL;
     if (zero != 0 || dual || !kernel->all_enabled) {
-        dup = bc_keep_from_range(kernel, range, dual, &keep);
+        dup = bc_keep_from_returns(kernel, range, returns, dual, &keep);
         kp = &keep;
     }
 #else
