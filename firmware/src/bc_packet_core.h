@@ -82,21 +82,27 @@ static inline uint32_t bc_rotation_diff(uint16_t first, uint16_t last)
     return d >= BC_REV ? d - BC_REV : d;
 }
 
-/* The head of every decoder: validation, the block rotations, the return mode and the packet's
+/* What every decoder needs first: the block rotations, the return mode and the packet's
  * rotation rate [0.01 deg/s] (steps 1-3 of the epsilon rule). */
-static inline bc_status bc_decode_head(const uint8_t *bytes, size_t length,
-                                       uint16_t rot[BC_PKT_BLOCK_COUNT], int *dual, float *rate)
+typedef struct bc_packet_head {
+    uint16_t rot[BC_PKT_BLOCK_COUNT];
+    int dual;
+    float rate;
+} bc_packet_head;
+
+/* Validates and fills the head (the start of every decoder). */
+static inline bc_status bc_decode_head(const uint8_t *bytes, size_t length, bc_packet_head *h)
 {
     const bc_status st = bc_packet_validate_inline(bytes, length);
     if (st != BC_OK)
         return st;
     for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++)
-        rot[b] = bc_le_u16(bytes + b * BC_PKT_BLOCK_BYTES + 2);
-    *dual = rot[0] == rot[2];
-    const uint32_t diff = bc_rotation_diff(rot[0], rot[11]);
-    const float duration = *dual ? bc_firing_t_s[2][0] - bc_firing_t_s[0][0]
-                                 : bc_firing_t_s[5][0] - bc_firing_t_s[0][0];
-    *rate = (float)diff / duration;
+        h->rot[b] = bc_le_u16(bytes + b * BC_PKT_BLOCK_BYTES + 2);
+    h->dual = h->rot[0] == h->rot[2];
+    const uint32_t diff = bc_rotation_diff(h->rot[0], h->rot[11]);
+    const float duration = h->dual ? bc_firing_t_s[2][0] - bc_firing_t_s[0][0]
+                                   : bc_firing_t_s[5][0] - bc_firing_t_s[0][0];
+    h->rate = (float)diff / duration;
     return BC_OK;
 }
 
@@ -108,21 +114,19 @@ static inline bc_status bc_decode_core(const uint8_t *bytes, size_t length,
                                        uint16_t *block_rotation, unsigned *zero_count,
                                        int *dual_return)
 {
-    uint16_t rot[BC_PKT_BLOCK_COUNT];
-    int dual;
-    float rate;
-    const bc_status st = bc_decode_head(bytes, length, rot, &dual, &rate);
+    bc_packet_head h;
+    const bc_status st = bc_decode_head(bytes, length, &h);
     if (st != BC_OK)
         return st;
     if (block_rotation)
-        memcpy(block_rotation, rot, sizeof rot);
+        memcpy(block_rotation, h.rot, sizeof h.rot);
 
     /* Simple per-block loops over restrict pointers, so that clang and gcc vectorise them. */
     unsigned nonzero = 0;
     for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
-        const unsigned column = dual ? b / 4u : b / 2u;
+        const unsigned column = h.dual ? b / 4u : b / 2u;
         /* dual: blocks 4q+2, 4q+3 (last) use the rotation of 4q, 4q+1 (strongest) */
-        const uint16_t rb = dual ? rot[(b / 4u) * 4u + (b & 1u)] : rot[b];
+        const uint16_t rb = h.dual ? h.rot[(b / 4u) * 4u + (b & 1u)] : h.rot[b];
         const float *restrict dt = bc_firing_dt_s[column];
         const uint8_t *restrict p = bytes + b * BC_PKT_BLOCK_BYTES + 4;
         const unsigned base = b * BC_PKT_LASERS_PER_BLOCK;
@@ -134,13 +138,13 @@ static inline bc_status bc_decode_core(const uint8_t *bytes, size_t length,
             range[j] = (uint16_t)(p[3u * j] | (p[3u * j + 1u] << 8));
             intensity[j] = p[3u * j + 2u];
         }
-        if (!dual && (b & 1u) && rb == rot[b - 1]) { /* same column, rotation and firing times */
+        if (!h.dual && (b & 1u) && rb == h.rot[b - 1]) { /* same column, rotation and firing times */
             memcpy(azimuth, azimuth - BC_PKT_LASERS_PER_BLOCK,
                    sizeof(uint16_t) * BC_PKT_LASERS_PER_BLOCK);
             memcpy(frac, frac - BC_PKT_LASERS_PER_BLOCK, sizeof(float) * BC_PKT_LASERS_PER_BLOCK);
         } else {
             for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++)
-                azimuth[j] = bc_encoder_angle_frac(rb, rate, dt[j], &frac[j]);
+                azimuth[j] = bc_encoder_angle_frac(rb, h.rate, dt[j], &frac[j]);
         }
         unsigned nz = 0;
         for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j++)
@@ -148,7 +152,7 @@ static inline bc_status bc_decode_core(const uint8_t *bytes, size_t length,
         nonzero += nz;
     }
     *zero_count = BC_PKT_POINTS_PER_PACKET - nonzero;
-    *dual_return = dual;
+    *dual_return = h.dual;
     return BC_OK;
 }
 

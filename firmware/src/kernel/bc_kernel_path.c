@@ -639,12 +639,14 @@ static inline void bc_factory_8(const bc_kernel *restrict k, unsigned l, __m256 
                                         _mm256_load_ps(k->vert_m + l)));
 }
 
-/* bc_decode_core (bc_packet_core.h) for AVX2, the same results bit for bit, plus the grid
- * lookups: the 3-byte records of a block split into ranges and intensities by byte and dword
- * shuffles instead of the compiler's strided loads, the encoder angle rule 8 lanes at a time
- * (the same binary32 operations; truncation through int32 as in bc_encoder_angle), and each
- * block's (cos, sin) looked up from the angles still in registers (reading them back from the
- * just-stored azimuth array cost ~20 % of the rate: the loads waited for the stores). */
+/* bc_decode_core (bc_packet_core.h) for AVX2, the same results bit for bit, plus what the
+ * points need: the 3-byte records of a block split into ranges and intensities by byte and
+ * dword shuffles instead of the compiler's strided loads, the return masks from the registers,
+ * and either the angle-addition terms (bc_angles.rotate: interpolated mode at a sane spin) or the
+ * encoder angle rule 8 lanes at a time (the same binary32 operations; truncation through int32
+ * as in bc_encoder_angle) with each block's (cos, sin) looked up from the angles still in
+ * registers (reading them back from the just-stored azimuth array cost ~20 % of the rate: the
+ * loads waited for the stores). epsilon itself only when want_azimuth or for the lookups. */
 static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *bytes, size_t length,
                                 uint16_t *restrict range_raw, uint16_t *restrict azimuth_cdeg,
                                 uint8_t *restrict intensity_out, bc_angles *restrict ang,
@@ -652,12 +654,13 @@ static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *byte
                                 unsigned *zero_count, int *dual_return)
 {
     /* the rate first: its chain (integer, conversion, division) overlaps the record split */
-    uint16_t rot[BC_PKT_BLOCK_COUNT];
-    int dual;
-    float rate;
-    const bc_status st = bc_decode_head(bytes, length, rot, &dual, &rate);
+    bc_packet_head h;
+    const bc_status st = bc_decode_head(bytes, length, &h);
     if (st != BC_OK)
         return st;
+    const uint16_t *rot = h.rot;
+    const int dual = h.dual;
+    const float rate = h.rate;
 
     /* per 128-bit lane of 4 records (12 bytes): ranges to bytes 0-7, intensities to 8-11 */
     const __m256i split = _mm256_setr_epi8(0, 1, 3, 4, 6, 7, 9, 10, 2, 5, 8, 11, -1, -1, -1, -1,
@@ -1066,10 +1069,8 @@ static unsigned bc_keep_from_returns(const bc_kernel *restrict kernel,
 }
 
 
-
-/* The packet that is not clean: the points computed, left-packed and stored with every other
- * array in one pass (bc_run_*_packed, bc_pack_chunk). time_offset NULL: the firing-time table
- * of the single or dual return mode. */
+/* The packet that is not clean: the points computed, left-packed and stored (bc_run_*_packed),
+ * then every other array packed (bc_pack_rest); time_offset: the firing time of each slot. */
 static void bc_correct_packed(const bc_kernel *restrict kernel, const uint16_t *restrict range,
                               const uint16_t *restrict azimuth, const bc_angles *ang,
                               const uint8_t *restrict intensity,
