@@ -124,7 +124,9 @@ def test_noise_levels(small):
 
 def test_encoder_angles_follow_the_firmware_rule(small):
     scan = small.scans[3]
-    eps = packets.encoder_angle_cdeg(scan.rotation, np.zeros(len(scan.rotation), bool))
+    # the firing angle without the 0.01° rounding, ε + φ (sensor-packet.md)
+    eps_int, frac = packets.encoder_angle(scan.rotation, np.zeros(len(scan.rotation), bool))
+    eps = eps_int + frac.astype(np.float64)
     obs = small.observations
     mine = obs.encoder_rad[obs.scan == 3]
     np.testing.assert_array_equal(mine, eps[scan.range_raw > 0] * (np.pi / 18000.0))
@@ -133,10 +135,10 @@ def test_encoder_angles_follow_the_firmware_rule(small):
     step = np.diff(scan.rotation[:, 0::2].astype(int), axis=1) % 36000
     assert np.all((step >= 16) & (step <= 19))
     # ε interpolates the quantised block rotations to each firing instant (packets.firing_time_us):
-    # it is the head angle at that instant to within the roundings of the block rotation and of
-    # ε (0.5 each) and of the rate (±1 over 240 µs, times ≤ 45.66 µs) [0.01°]
+    # it is the head angle at that instant to within the rounding of the block rotation (0.5)
+    # and of the rate (±1 over 240 µs, times ≤ 45.66 µs) [0.01°]; ε alone adds its own 0.5
     diff = (eps - scan.head_angle_cdeg() + 18000.0) % 36000.0 - 18000.0
-    assert np.max(np.abs(diff)) <= 1.0 + 45.66 / 240.0 + 1e-3
+    assert np.max(np.abs(diff)) <= 0.5 + 45.66 / 240.0 + 1e-3
     assert np.sqrt(np.mean(diff ** 2)) < 0.5
 
 
@@ -152,7 +154,7 @@ def test_pcap_round_trip_reproduces_the_observations(written, small):
         labels = np.load(written / "labels" / f"{info.name}.npy")
         assert labels.dtype == np.int16 and len(labels) == len(decoded)
         parts.append((np.full(len(decoded), j), decoded.laser, decoded.range_raw,
-                      decoded.azimuth_cdeg, labels, decoded.intensity))
+                      decoded.encoder_cdeg, labels, decoded.intensity))
     scan, laser, raw, azimuth, plane, intensity = (np.concatenate(x) for x in zip(*parts))
     np.testing.assert_array_equal(scan, obs.scan)
     np.testing.assert_array_equal(laser, obs.laser)
@@ -250,7 +252,10 @@ def test_an_independent_decoder_reads_the_pcaps(written, small, tmp_path):
     clouds = [cloud for _, cloud in vd.read_pcap(str(written / info.pcap), config)]
     theirs = np.concatenate(clouds)[:, :3].astype(np.float64)
     obs = small.observations.subset(small.observations.scan == 5)
-    mine = model.factory_points(factory, obs.laser, obs.range_m, obs.encoder_rad)
+    # velodyne-decoder rounds the firing angle to 0.01°: the same points with the rounded mode
+    rounded = packets.decode_packets(pcap.read_udp_payloads(written / info.pcap).payloads,
+                                     azimuth="rounded")
+    mine = model.factory_points(factory, obs.laser, obs.range_m, rounded.encoder_rad)
     mine_ros = np.c_[mine[:, 1], -mine[:, 0], mine[:, 2]]      # velodyne-decoder's ROS frame
     assert len(theirs) == len(mine_ros)
     distance, _ = cKDTree(theirs).query(mine_ros)
