@@ -45,8 +45,11 @@ SIGNAL_FIELDS = {
     ("BEAMCAL_LOSS", "send_errors"): ("send_errors", 1.0),
     ("BEAMCAL_LATENCY", "latency_p50"): ("latency_p50_us", 1.0),
     ("BEAMCAL_LATENCY", "latency_p99"): ("latency_p99_us", 1.0),
+    ("BEAMCAL_LATENCY", "gps_status"): ("gps_status", 1.0),
+    ("BEAMCAL_LATENCY", "time_jumps"): ("time_jumps", 1.0),
 }
-INTEGER_FIELDS = {"table_id", "kernel_drops", "malformed_packets", "rotation_gaps", "send_errors"}
+INTEGER_FIELDS = {"table_id", "kernel_drops", "malformed_packets", "rotation_gaps", "send_errors", "time_jumps"}
+GPS_STATUS = ("unknown", "none", "pps", "nmea", "locked", "invalid")
 
 
 @functools.lru_cache(maxsize=None)
@@ -98,6 +101,9 @@ def _field_raw(field: str, value, divisor: float, signal) -> int:
         return state if 0 <= state < len(STATES) else STATES.index("error")
     if field == "reload_refused":
         return 1 if value else 0
+    if field == "gps_status":
+        code = GPS_STATUS.index(value) if isinstance(value, str) else int(value)
+        return code if 0 <= code < len(GPS_STATUS) else GPS_STATUS.index("invalid")
     if field in INTEGER_FIELDS:
         value = int(value)
         if value < 0:
@@ -199,6 +205,9 @@ def decode_frame(frame_id: int, data: bytes, timestamp: float = None,
         values["state"] = STATES[state] if state < len(STATES) else f"reserved({state}) = error"
     if "reload_refused" in values:
         values["reload_refused"] = bool(values["reload_refused"])
+    if "gps_status" in values:
+        code = int(values["gps_status"])
+        values["gps_status"] = GPS_STATUS[code] if code < len(GPS_STATUS) else f"reserved({code}) = invalid"
     frame.signals = values
     return frame
 
@@ -210,7 +219,7 @@ def to_status_fields(frame: DecodedFrame) -> dict:
         field, divisor = SIGNAL_FIELDS[(frame.name, name)]
         if field in INTEGER_FIELDS:
             value = int(value)
-        elif field not in ("state", "reload_refused"):
+        elif field not in ("state", "reload_refused", "gps_status"):
             value = float(value) * divisor
         out[field] = value
     return out

@@ -17,7 +17,8 @@ static const char USAGE[] =
     "usage: beamcal-can-dump [--state starting|running|degraded|error|N] [--reload-refused]\n"
     "         [--table-id N] [--uptime S] [--packet-rate HZ] [--points-rate PTS_PER_S] [--rpm R]\n"
     "         [--kernel-drops N] [--malformed N] [--gaps N] [--send-errors N]\n"
-    "         [--p50 US] [--p99 US] [--counter N] [--cycles K] [--iface NAME] [--time T]\n"
+    "         [--p50 US] [--p99 US] [--gps-status CODE] [--time-jumps N] [--counter N] [--cycles K]\n"
+    "         [--iface NAME] [--time T]\n"
     "         [--send IFACE]\n"
     "Prints the frames of K publish cycles (counter, counter+1, ...) in candump log format;\n"
     "with --send also sends them through SocketCAN on IFACE.\n";
@@ -88,7 +89,8 @@ static void print_frame(double t, const char *iface, const bc_can_frame *frame)
 int main(int argc, char **argv)
 {
     enum { O_STATE = 256, O_RELOAD, O_TABLE, O_UPTIME, O_PKT, O_PTS, O_RPM, O_KDROP, O_MAL,
-           O_GAPS, O_SERR, O_P50, O_P99, O_COUNTER, O_CYCLES, O_IFACE, O_TIME, O_SEND, O_HELP };
+           O_GAPS, O_SERR, O_P50, O_P99, O_COUNTER, O_CYCLES, O_IFACE, O_TIME, O_SEND, O_GPS, O_JUMPS,
+           O_HELP };
     static const struct option options[] = {
         {"state", required_argument, NULL, O_STATE}, {"reload-refused", no_argument, NULL, O_RELOAD},
         {"table-id", required_argument, NULL, O_TABLE}, {"uptime", required_argument, NULL, O_UPTIME},
@@ -99,6 +101,7 @@ int main(int argc, char **argv)
         {"p99", required_argument, NULL, O_P99}, {"counter", required_argument, NULL, O_COUNTER},
         {"cycles", required_argument, NULL, O_CYCLES}, {"iface", required_argument, NULL, O_IFACE},
         {"time", required_argument, NULL, O_TIME}, {"send", required_argument, NULL, O_SEND},
+        {"gps-status", required_argument, NULL, O_GPS}, {"time-jumps", required_argument, NULL, O_JUMPS},
         {"help", no_argument, NULL, O_HELP}, {NULL, 0, NULL, 0}};
 
     bc_can_status status;
@@ -130,6 +133,15 @@ int main(int argc, char **argv)
         case O_SERR: rc = parse_u64(name, optarg, &status.send_errors); break;
         case O_P50: rc = parse_double(name, optarg, &status.latency_p50_us); break;
         case O_P99: rc = parse_double(name, optarg, &status.latency_p99_us); break;
+        case O_GPS: {
+            uint64_t g = 0;
+            rc = parse_u64(name, optarg, &g);
+            if (rc == 0 && g > 255)
+                rc = fail("--gps-status", optarg, "expected 0..255 (codes 0..5, others sent as 5 = invalid)");
+            status.gps_status = (uint8_t)g;
+            break;
+        }
+        case O_JUMPS: rc = parse_u64(name, optarg, &status.time_jumps); break;
         case O_COUNTER: rc = parse_u64(name, optarg, &counter); break;
         case O_CYCLES:
             rc = parse_u64(name, optarg, &cycles);

@@ -131,6 +131,10 @@ bc_status bc_can_encode_status(const bc_can_status *status, bc_can_frame frames[
                BC_CAN_SCALED(BC_CAN_LATENCY_LATENCY_P50, status->latency_p50_us));
     BC_CAN_PUT(word, BC_CAN_LATENCY_LATENCY_P99,
                BC_CAN_SCALED(BC_CAN_LATENCY_LATENCY_P99, status->latency_p99_us));
+    BC_CAN_PUT(word, BC_CAN_LATENCY_GPS_STATUS,
+               status->gps_status <= BC_CAN_LATENCY_GPS_STATUS_VALUE_INVALID ? status->gps_status
+                                                                         : BC_CAN_LATENCY_GPS_STATUS_VALUE_INVALID);
+    BC_CAN_PUT(word, BC_CAN_LATENCY_TIME_JUMPS, BC_CAN_COUNT(BC_CAN_LATENCY_TIME_JUMPS, status->time_jumps));
     bc_can_finish(&frames[3], BC_CAN_LATENCY_ID, word, counter);
 
     *count = BC_CAN_FRAME_COUNT;

@@ -32,6 +32,7 @@ DUMP_OPTIONS = {
     "points_rate_per_s": "--points-rate", "rpm": "--rpm", "kernel_drops": "--kernel-drops",
     "malformed_packets": "--malformed", "rotation_gaps": "--gaps", "send_errors": "--send-errors",
     "latency_p50_us": "--p50", "latency_p99_us": "--p99", "counter": "--counter",
+    "gps_status": "--gps-status", "time_jumps": "--time-jumps",
 }
 
 
@@ -174,8 +175,8 @@ def test_generator_notices_a_changed_dbc(tmp_path):
     ("SG_ rpm : 38|14@1+ (0.1,0) [0|1638.3]", "SG_ rpm : 38|14@1+ (0.1,0) [0|1000]", "range"),
     ("SG_ rpm : 38|14@1+ (0.1,0)", "SG_ rpm : 38|14@1+ (0.1,5)", "offset"),
     ("SG_ points_rate : 20|18@1+", "SG_ points_rate : 19|18@1+", "overlap"),
-    ('[0|104857.5] "us" VEHICLE_LOGGER\n SG_ counter : 52|4@1+', '[0|104857.5] "us" VEHICLE_LOGGER\n SG_ counter : 44|4@1+',
-     "counter at bit 52"),
+    ('SG_ time_jumps : 43|9@1+ (1,0) [0|511] "" VEHICLE_LOGGER\n SG_ counter : 52|4@1+',
+     'SG_ time_jumps : 43|5@1+ (1,0) [0|31] "" VEHICLE_LOGGER\n SG_ counter : 48|4@1+', "counter at bit 52"),
     ("BO_ 1715 BEAMCAL_LATENCY: 8", "BO_ 1715 BEAMCAL_LATENCY: 7", "length 7|does not fit"),
 ])
 def test_generator_refuses_a_dbc_the_encoder_cannot_follow(tmp_path, old, new, complaint):

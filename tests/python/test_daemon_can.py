@@ -377,3 +377,33 @@ def test_socketcan_interface_when_available():
     assert frames and all(f.ok for f in frames)
     assert len(snaps) >= 5 and all(s["state"] == "starting" and s["table_id"] == table_id(table) for s in snaps)
     assert stats["can_send_errors"] == 0 and stats["can_frames_sent"] >= 4 * len(snaps)
+
+
+def test_gps_status_and_time_jumps_in_the_can_status(sockdir):
+    """BEAMCAL_LATENCY 1.1: the sensor's GPS status byte ('A' = locked) and the interval's time
+    jumps (one +5 s step of the sensor clock) reach the bus."""
+    rx = CanReceiver(os.path.join(sockdir, "can.sock"))
+    rx.start()
+    sink = Sink()
+    d = Daemon(TABLES / "identity.bcal", sink.addr, "--can", f"unix:{rx.path}", "--can-interval", "0.1")
+    try:
+        template = bytearray(packets("single_all_lasers")[0])
+        period_us = 1e6 / SENSOR_RATE_HZ
+        for k in range(64):
+            pkt = bytearray(_packet(bytes(template), k * STEP_CDEG, round(k * period_us) + (5_000_000 if k >= 32 else 0)))
+            pkt[1204:1206] = b"GA" if k % 16 == 6 else b"T\x1b"
+            d.send([bytes(pkt)])
+            time.sleep(0.0003)
+        end = time.monotonic() + 10
+        while time.monotonic() < end and not any(s.get("gps_status") == "locked" and s.get("time_jumps", 0) >= 1
+                                                 for s in rx.snaps()):
+            time.sleep(0.05)
+    finally:
+        rc, stats, err, _ = d.stop()
+        rx.close()
+        sink.close()
+    assert rc == 0, err
+    assert stats["gps_status"] == "locked" and stats["time_jumps"] == 1, stats
+    snaps = rx.snaps()
+    assert any(s.get("gps_status") == "locked" for s in snaps), snaps[-3:]
+    assert sum(s.get("time_jumps", 0) for s in snaps) == 1, [s.get("time_jumps") for s in snaps]

@@ -74,7 +74,8 @@ bc_can_state bcd_can_state(const bcd_can *can, const bcd_counters *c, uint64_t n
     return BC_CAN_STATE_RUNNING;
 }
 
-static void publish(bcd_can *can, bcd_counters *c, uint64_t now_ns, double uptime_s, uint32_t table_id)
+static void publish(bcd_can *can, bcd_counters *c, uint64_t now_ns, double uptime_s, uint32_t table_id,
+                    uint8_t gps_status)
 {
     const bcd_counters *p = &can->prev;
     double dt = (double)(now_ns - can->last_publish_ns) * 1e-9;
@@ -96,6 +97,8 @@ static void publish(bcd_can *can, bcd_counters *c, uint64_t now_ns, double uptim
     st.send_errors = c->forward_datagrams_dropped - p->forward_datagrams_dropped;
     st.latency_p50_us = bcd_latency_percentile(&can->lat, 0.50);
     st.latency_p99_us = bcd_latency_percentile(&can->lat, 0.99);
+    st.gps_status = gps_status;
+    st.time_jumps = c->time_jumps - p->time_jumps;
     st.counter = can->counter;
     can->counter = (uint8_t)((can->counter + 1u) & 0x0Fu);
     size_t failed = bc_can_publish(&can->tx, &st);
@@ -107,7 +110,7 @@ static void publish(bcd_can *can, bcd_counters *c, uint64_t now_ns, double uptim
 }
 
 void bcd_can_tick(bcd_can *can, bcd_counters *c, uint64_t now_ns, uint64_t interval_ns,
-                  double uptime_s, uint32_t table_id)
+                  double uptime_s, uint32_t table_id, uint8_t gps_status)
 {
     if (c->correct.packets != can->packets_seen) {
         can->packets_seen = c->correct.packets;
@@ -115,7 +118,7 @@ void bcd_can_tick(bcd_can *can, bcd_counters *c, uint64_t now_ns, uint64_t inter
         can->seen_input = 1;
     }
     if (now_ns - can->last_publish_ns >= interval_ns)
-        publish(can, c, now_ns, uptime_s, table_id);
+        publish(can, c, now_ns, uptime_s, table_id, gps_status);
 }
 
 void bcd_can_close(bcd_can *can)

@@ -31,7 +31,7 @@ int bcd_can_open(bcd_can *can, const char *spec, uint64_t now_ns, char *msg, siz
 /* Called from housekeeping: notes input and publishes a cycle when interval_ns has passed.
  * Frames not sent are added to c->can_send_errors; never blocks. */
 void bcd_can_tick(bcd_can *can, bcd_counters *c, uint64_t now_ns, uint64_t interval_ns,
-                  double uptime_s, uint32_t table_id);
+                  double uptime_s, uint32_t table_id, uint8_t gps_status);
 
 /* State of the interval from counter deltas (exposed for clarity of the rules). */
 bc_can_state bcd_can_state(const bcd_can *can, const bcd_counters *c, uint64_t now_ns);

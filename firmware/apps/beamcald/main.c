@@ -194,7 +194,7 @@ static int housekeeping(daemon_state *s)
     if (s->have_can) {
         s->c.points_out = s->enc.points_encoded;
         bcd_can_tick(&s->can, &s->c, t, (uint64_t)(s->opt.can_interval_s * 1e9), (double)(t - s->start_ns) * 1e-9,
-                     bc_kernel_table_id(bcd_tables_active(&s->tables)));
+                     bc_kernel_table_id(bcd_tables_active(&s->tables)), (uint8_t)s->gps.status);
     }
     bcd_events_tick(&s->events, &s->c, t, s->have_can ? s->opt.can_iface : NULL);
     /* the watchdog is fed here and only here: a stalled loop stops feeding it */

@@ -45,6 +45,8 @@ typedef struct bc_can_status {
     uint64_t send_errors;
     double latency_p50_us;
     double latency_p99_us;
+    uint8_t gps_status;         /* 1.1: 0 unknown, 1 none, 2 PPS, 3 NMEA, 4 locked, 5 invalid (as the point stream) */
+    uint64_t time_jumps;        /* 1.1: sensor time jumps since the previous cycle */
     uint8_t counter;            /* rolling counter of the cycle; only the low 4 bits are sent */
 } bc_can_status;
 

@@ -75,7 +75,7 @@
 #define BC_CAN_LOSS_SEND_ERRORS_SCALE 1.0
 #define BC_CAN_LOSS_SEND_ERRORS_RAW_MAX 8191u
 
-/* BEAMCAL_LATENCY: processing latency (kernel receive timestamp to forward send) over the last publish interval; 0 = no sample */
+/* BEAMCAL_LATENCY: processing latency (kernel receive timestamp to forward send) over the last publish interval, 0 = no sample; and the sensor's time: GPS status and time jumps (1.1) */
 #define BC_CAN_LATENCY_ID 0x6B3u
 #define BC_CAN_LATENCY_DLC 8u
 #define BC_CAN_LATENCY_LATENCY_P50_START 0u /* 20 bits x 0.1 [us] */
@@ -86,6 +86,20 @@
 #define BC_CAN_LATENCY_LATENCY_P99_BITS 20u
 #define BC_CAN_LATENCY_LATENCY_P99_SCALE 0.1
 #define BC_CAN_LATENCY_LATENCY_P99_RAW_MAX 1048575u
+#define BC_CAN_LATENCY_GPS_STATUS_START 40u /* 3 bits x 1 */
+#define BC_CAN_LATENCY_GPS_STATUS_BITS 3u
+#define BC_CAN_LATENCY_GPS_STATUS_SCALE 1.0
+#define BC_CAN_LATENCY_GPS_STATUS_RAW_MAX 7u
+#define BC_CAN_LATENCY_GPS_STATUS_VALUE_UNKNOWN 0u
+#define BC_CAN_LATENCY_GPS_STATUS_VALUE_NONE 1u
+#define BC_CAN_LATENCY_GPS_STATUS_VALUE_PPS 2u
+#define BC_CAN_LATENCY_GPS_STATUS_VALUE_NMEA 3u
+#define BC_CAN_LATENCY_GPS_STATUS_VALUE_LOCKED 4u
+#define BC_CAN_LATENCY_GPS_STATUS_VALUE_INVALID 5u
+#define BC_CAN_LATENCY_TIME_JUMPS_START 43u /* 9 bits x 1 */
+#define BC_CAN_LATENCY_TIME_JUMPS_BITS 9u
+#define BC_CAN_LATENCY_TIME_JUMPS_SCALE 1.0
+#define BC_CAN_LATENCY_TIME_JUMPS_RAW_MAX 511u
 
 /* BEAMCAL_MONITOR: calibration health monitor (firmware/monitor): overall and common-mode state, the laser with the largest CUSUM statistic; sent once per publish interval when the monitor runs */
 #define BC_CAN_MONITOR_ID 0x6B4u
