@@ -69,10 +69,11 @@ def test_load_job_counts_match_the_simulator(site):
     used = [p["id"] for p in truth["planes"] if p.get("used", True)]
     assert set(job.plane_ids.tolist()) <= set(used)
     assert set(np.unique(obs.scan).tolist()) == set(range(16))
-    # raw units: 2 mm range steps, 0.01° encoder steps
+    # raw units: 2 mm range steps; the firing angle ε + φ, not rounded to 0.01° (sensor-packet.md)
     assert np.allclose(np.round(obs.range_m / 0.002) * 0.002, obs.range_m)
     cdeg = obs.encoder_rad * 18000 / np.pi
-    assert np.allclose(np.round(cdeg), cdeg, atol=1e-6)
+    assert np.all(np.abs(cdeg - np.round(cdeg)) <= 0.5 + 2 ** -7)
+    assert not np.allclose(np.round(cdeg), cdeg, atol=1e-6)
     assert sum(load.labelled for load in job.loads) == len(obs)
 
 
