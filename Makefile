@@ -5,7 +5,7 @@ JOBS ?= 2
 CMAKE_COMMON := -G Ninja -Wno-dev
 DEMO_OUT ?= out/demo
 
-.PHONY: all setup build build-release build-python-ext build-sanitize build-gcc build-gcc-native test test-c test-cross test-python demo fuzz test-fuzz bench clean protocol
+.PHONY: all setup build build-release build-python-ext build-sanitize build-gcc build-gcc-native test test-c test-cross test-python test-package package demo fuzz test-fuzz bench clean protocol
 
 all: build
 
@@ -59,15 +59,26 @@ test-cross: setup
 
 # one BLAS thread: the adjustment's dense algebra is small, and threads only fight on 2 cores
 test-python: build-release build-python-ext build-sanitize build-gcc
-	OPENBLAS_NUM_THREADS=1 BEAMCAL_BUILD=$(CURDIR)/build $(PY) -m pytest -q tests/python
+	OPENBLAS_NUM_THREADS=1 BEAMCAL_BUILD=$(CURDIR)/build $(PY) -m pytest -q tests/python --ignore=tests/python/test_package.py
 	@echo "firmware against the float64 reference again with the portable gcc build (generic kernel paths):"
 	OPENBLAS_NUM_THREADS=1 BEAMCAL_BUILD=$(CURDIR)/build-gcc $(PY) -m pytest -q tests/python/test_firmware_vs_reference.py
 	@echo "daemon, replay and CAN tests again against the ASan+UBSan binaries:"
 	OPENBLAS_NUM_THREADS=1 BEAMCAL_BUILD=$(CURDIR)/build-sanitize $(PY) -m pytest -q \
 		tests/python/test_daemon.py tests/python/test_daemon_can.py tests/python/test_replay.py \
+		tests/python/test_config.py tests/python/test_systemd.py tests/python/test_gps_time.py \
 		tests/python/test_firmware_vs_reference.py
 
-test: test-c test-cross test-python test-fuzz
+# dist/beamcal_<version>_<arch>.deb from the portable release build (packaging/build-deb.sh)
+package: build-release
+	@packaging/build-deb.sh --build build --out dist
+
+# the package built twice (a second version for the upgrade), installed into a throwaway root,
+# --check-config and a replay as the package user, upgrade keeping an edited conffile, remove,
+# purge; systemd-analyze verify and lintian where installed (tests/python/test_package.py)
+test-package: build-release
+	OPENBLAS_NUM_THREADS=1 BEAMCAL_BUILD=$(CURDIR)/build $(PY) -m pytest -q tests/python/test_package.py
+
+test: test-c test-cross test-python test-fuzz test-package
 
 demo: build-release build-python-ext
 	@tools/demo.sh $(DEMO_OUT)
