@@ -41,7 +41,7 @@ from . import datum as datum_mod
 from . import jacobians as jac
 from .datum import AdjustmentError
 from .model import CalibrationTable, table_points
-from .observations import AdjustmentResult, Observations
+from .observations import AdjustmentResult, Observations, every_kth_per_group
 
 __all__ = ["AdjustmentOptions", "AdjustmentError", "adjust", "initial_planes_from_points", "misclosures",
            "incidence_angles", "site_points"]
@@ -85,6 +85,7 @@ class AdjustmentOptions:
     raise_on_nonconvergence: bool = True
     chunk_points: int = 262144
     coarse_points: int = 125000            # large jobs start on a subsample of this size (0 = off)
+    max_points_per_group: Optional[int] = None   # thin (plane, scan, laser) groups to about this many
     # the initial values are an adjusted solution of (nearly) this network, e.g. after a screening
     # removed a few groups: no coarse subsample, and the robust weights start from the initial
     # misclosures instead of 1 (unit weights would first pull the solution to the outliers)
@@ -539,8 +540,23 @@ def _select_points(obs, initial_table, poses, initial_planes, opt) -> _Selection
     if opt.incidence_weighting:
         knee = math.cos(math.radians(opt.incidence_knee_deg))
         rvf = np.maximum(1.0, knee / np.maximum(np.cos(np.nan_to_num(inc0)), 1e-3)) ** 2
+    used = labelled & ~rejected
+    if opt.max_points_per_group:
+        used &= _thin_groups(obs, used, opt.max_points_per_group)
     return _Selection(params=initial_table.parameters().copy(), poses=poses, planes=planes, labelled=labelled,
-                      rejected=rejected, used=labelled & ~rejected, range_var_factor=rvf, n_planes=n_planes)
+                      rejected=rejected, used=used, range_var_factor=rvf, n_planes=n_planes)
+
+
+def _thin_groups(obs, used, cap: int) -> np.ndarray:
+    """Every k-th return of each (plane, scan, laser) group with more than ``cap`` (k so that
+    about cap remain): a group's neighbouring returns share its model errors, so beyond a few
+    hundred they add weight, not information, and one large surface would dominate the rest."""
+    idx = np.flatnonzero(used)
+    S, L = len(obs.scans), int(obs.laser.max()) + 1 if len(obs) else 1
+    key = (obs.plane[idx].astype(np.int64) * S + obs.scan[idx]) * L + obs.laser[idx]
+    keep = np.zeros(len(obs), bool)
+    keep[idx[every_kth_per_group(key, cap)]] = True
+    return keep
 
 
 @dataclasses.dataclass
@@ -721,6 +737,7 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
         note(f"coarse iterations on {len(coarse.idx)} of the {n_points} points (every group kept) until "
              "the steps are below 1σ")
     last_n = None
+    coarse_updates = 0
     while it_round < opt.max_iterations:
         it += 1
         it_round += 1
@@ -744,9 +761,19 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
         _apply_step(solver, step, n_lasers, n_scans)
         if is_coarse:
             note(f"iteration {it} (coarse): max step {step_sigma:.3g}σ, variance factor {omega / r_now:.4f}")
-            if step_sigma < 1.0 or it >= 10:
+            # the robust weights settle on the subsample too, so the full points start from the
+            # outlier-free solution (the full steps are the expensive ones)
+            coarse_settled = True
+            if opt.robust == "huber" and (step_sigma < 1.0 or it >= 3) and coarse_updates < opt.robust_max_updates:
+                coarse_settled = _robust_weights(solver, step.e, opt) < 1e-2
+                coarse_updates += 1
+            if (step_sigma < 1.0 and coarse_settled) or it >= 15:
                 solver = full
                 solver.init_corrections()
+                it_round = 0
+                if opt.robust == "huber" and coarse_updates:
+                    _robust_weights(solver, solver.start_misclosures(), opt)
+                    robust_on, robust_updates = True, 1
             continue
         vf = omega / counts["r"]
         note(f"iteration {it}: max step {step_sigma:.3g}σ, variance factor {vf:.4f}")

@@ -77,3 +77,15 @@ class AdjustmentResult:
     datum_defects: list                # [str] null-space directions found numerically
     variance_components: Optional[dict] = None  # {"range_m": σ̂, "encoder_rad": σ̂} if estimated
     log: list = dataclasses.field(default_factory=list)  # per-iteration lines
+
+
+def every_kth_per_group(key: np.ndarray, cap: int) -> np.ndarray:
+    """Sorted positions into ``key`` that keep about ``cap`` elements of each group (equal keys):
+    every k-th of a group, k = ⌈size / cap⌉, in the original order; smaller groups whole."""
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    start = np.r_[0, np.flatnonzero(sorted_key[1:] != sorted_key[:-1]) + 1] if len(key) else np.zeros(0, np.int64)
+    size = np.diff(np.r_[start, len(key)])
+    rank = np.arange(len(key)) - np.repeat(start, size)
+    stride = np.repeat(np.maximum(1, -(-size // cap)), size)
+    return np.sort(order[rank % stride == 0])

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from typing import Callable, Optional
 
 import numpy as np
@@ -57,7 +58,6 @@ class ExtractionOptions:
     min_scan_points: int = 20            # points of a global plane in a scan for that scan to count
     min_scans: int = 2
     rounds: int = 2
-    registration_points: int = 2_500_000  # rounds before the last label ≤ about this many returns
     yaw_search_deg: float = 8.0          # coarse registration: heading searched within ± this …
     yaw_step_deg: float = 0.1            # … in these steps …
     yaw_kernel_deg: float = 0.7          # … by superposing wall normals with this Gaussian width
@@ -80,6 +80,7 @@ class ExtractionOptions:
     score_radius_m: float = 3.0          # hypotheses scored on the support within this of the seed
     score_radius_per_m: float = 0.15
     max_misses: int = 40                 # rounds without a new segment before giving up
+    workers: int = 0                     # processes for the per-scan segmentation (0: one per core)
 
 
 @dataclasses.dataclass
@@ -583,6 +584,26 @@ def _check_stations(manifest_like, scans):
             "{x_m, y_m, z_m}, within ≈ 0.5 m) — add them or pass --labels DIR")
 
 
+def _segment_one(args):
+    points, opt, seed = args
+    return segment_scan(points, options=opt, seed=seed)
+
+
+def _segment_scans(local, order, bounds, opt):
+    """segment_scan of every scan, in scan order; on opt.workers processes (each scan is
+    segmented with its own seed, so the result does not depend on how many)."""
+    jobs = ((local[order[bounds[j]:bounds[j + 1]]], opt, j) for j in range(len(bounds) - 1))
+    workers = min(opt.workers or len(os.sched_getaffinity(0)), len(bounds) - 1)
+    if workers <= 1 or len(local) < 1_000_000:     # starting the processes costs about a second
+        yield from map(_segment_one, jobs)
+        return
+    import concurrent.futures
+    import multiprocessing
+    # fork: spawn would re-run a caller's script without a __main__ guard (OpenBLAS is fork-safe)
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+        yield from pool.map(_segment_one, jobs)
+
+
 def extract_planes(observations: Observations, table: model.CalibrationTable, prior: np.ndarray,
                    options: Optional[ExtractionOptions] = None, manifest=None,
                    progress: Optional[Callable[[str], None]] = None) -> Extraction:
@@ -616,9 +637,8 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
     offset = 0
     order = np.argsort(scan_of, kind="stable")
     bounds = np.searchsorted(scan_of[order], np.arange(S + 1))
-    for j in range(S):
+    for j, segs in enumerate(_segment_scans(local, order, bounds, opt)):
         idx = order[bounds[j]:bounds[j + 1]]
-        segs = segment_scan(local[idx], options=opt, seed=j)
         G = len(segs.count)
         per_scan.append(G)
         if segs.local_normal is not None:
@@ -674,39 +694,25 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
     planes = np.zeros((0, 4))
     dropped_single = 0
     registration_rms = None
-    # the rounds that only feed the registration label every k-th return (their planes and poses
-    # are the same to well within the registration's own error); the last labels every return
-    k_reg = max(1, -(-N // opt.registration_points)) if opt.registration_points else 1
+    # (labelling a thinned subset in the rounds that only feed the registration was tried: the
+    # registration on it was worse, up to 0.36 m point-to-plane RMS on the yard, instead of 0.07)
     labelled = seg_global >= 0
     segment_info = (seg_normal, seg_d, seg_scan, _moments(local[labelled], seg_global[labelled], offset))
     for round_ in range(opt.rounds + 1):
         refined = round_ > 0
-        last = round_ == opt.rounds
-        pick = None if last or k_reg == 1 else np.arange(0, N, k_reg)
-        found = _label_round(local, local_normal, local_planar, seg_global, scan_of, sample, poses,
-                             segment_info, refined, opt, pick)
-        if pick is not None and len(found[1]) == 0:
-            pick, last = None, True
-            found = _label_round(local, local_normal, local_planar, seg_global, scan_of, sample, poses,
-                                 segment_info, refined, opt, pick)
-        labels, planes, dropped_single, dropped_small, candidates = found
+        labels, planes, dropped_single, dropped_small, candidates = _label_round(
+            local, local_normal, local_planar, seg_global, scan_of, sample, poses, segment_info, refined, opt)
         say(f"  round {round_ + 1}: {len(planes)} planes over ≥ {opt.min_scans} scans, "
             f"{dropped_single} seen by one scan only dropped, {int(np.count_nonzero(labels >= 0))} returns labelled"
-            + (f" (every {k_reg}th return, for the registration)" if pick is not None else "")
             + (f", point-to-plane RMS {registration_rms_text}" if refined else ""))
-        if last or len(planes) == 0:
+        if round_ == opt.rounds or len(planes) == 0:
             break
-        chosen = labels >= 0
-        provisional = observations.subset(chosen if pick is None else pick[chosen])
-        provisional.plane = labels[chosen]
+        provisional = observations.subset(labels >= 0)
+        provisional.plane = labels[labels >= 0]
         try:
             poses, registration_rms = manifest_io.register_scans(provisional, table, start_poses)
         except (np.linalg.LinAlgError, ValueError) as error:
             say(f"  registration on the extracted planes failed ({error}); keeping the prior poses")
-            if pick is not None:
-                labels, planes, dropped_single, dropped_small, candidates = _label_round(
-                    local, local_normal, local_planar, seg_global, scan_of, sample, poses,
-                    segment_info, refined, opt, None)
             break
         registration_rms_text = f"{np.nanmin(registration_rms):.3f} … {np.nanmax(registration_rms):.3f} m"
     counts_out.update({"planes": int(len(planes)), "dropped_single_scan": int(dropped_single),
@@ -746,19 +752,14 @@ def _site_moments(local_moments, seg_scan, poses):
     return cnt, rs1 + cnt[:, None] * t, s2_site
 
 
-def _label_round(local, local_normal, local_planar, seg_global, scan_of, sample, poses, segments, refined,
-                 opt, pick=None):
-    """One labelling of the returns local[pick] (every return if pick is None) with the poses:
-    segments clustered into global planes, planes refitted, labels filtered (_finish). A
-    decimated pick (every k-th return) lowers the per-scan point threshold by k; the segments'
-    moments are always those of all their returns."""
+def _label_round(local, local_normal, local_planar, seg_global, scan_of, sample, poses, segments, refined, opt):
+    """One labelling of every return with the poses: segments clustered into global planes,
+    planes refitted, labels filtered (_finish)."""
     seg_normal, seg_d, seg_scan, local_moments = segments
-    rows = np.arange(len(local)) if pick is None else pick
-    k = 1 if pick is None else max(1, int(round(len(local) / max(len(pick), 1))))
+    rows = np.arange(len(local))
     site = _to_site(local, scan_of, poses, rows)
     site_normal = _to_site(local_normal, scan_of, poses, rows, rotate_only=True)
-    seg = seg_global[rows]
-    scans = scan_of[rows]
+    seg = seg_global
     n_site, _ = _site_planes(seg_normal, seg_d, seg_scan, poses)
     pts_lab = seg >= 0
     moments = _site_moments(local_moments, seg_scan, poses)
@@ -769,8 +770,7 @@ def _label_round(local, local_normal, local_planar, seg_global, scan_of, sample,
     point_cluster = np.where(pts_lab, cluster[np.maximum(seg, 0)], -1)
     if refined:
         point_cluster = _split_off_plane(site, point_cluster, seg, cluster, opt)
-    round_opt = opt if k == 1 else dataclasses.replace(opt, min_scan_points=max(1, opt.min_scan_points // k))
-    return _finish(site, point_cluster, scans, len(poses), round_opt, poses[:, 3:], site_normal, local_planar[rows])
+    return _finish(site, point_cluster, scan_of, len(poses), opt, poses[:, 3:], site_normal, local_planar)
 
 
 def _split_off_plane(site, point_cluster, seg_global, cluster, opt):

@@ -77,6 +77,9 @@ def configure(parser) -> None:
                         help="a-priori σ of a range [m] (default 0.015)")
     parser.add_argument("--encoder-sigma", type=float, default=0.026, metavar="DEG",
                         help="a-priori σ of an encoder angle [deg] (default 0.026)")
+    parser.add_argument("--max-group-points", type=int, default=None, metavar="N",
+                        help="use about N returns of each laser on each plane in each scan (every k-th; "
+                             "default: all): large surfaces then weigh less against the rest")
     parser.add_argument("--max-iterations", type=int, default=None, metavar="N")
     parser.add_argument("--tolerance", type=float, default=None,
                         help="convergence tolerance (the adjustment's default if not given)")
@@ -131,6 +134,10 @@ def _options(args, progress):
                   raise_on_nonconvergence=False)  # a failed run still gets its report, never a table
     if args.max_iterations is not None:
         values["max_iterations"] = args.max_iterations
+    if args.max_group_points is not None:
+        if args.max_group_points < 20:
+            raise UserError(f"--max-group-points {args.max_group_points}: expected at least 20")
+        values["max_points_per_group"] = args.max_group_points
     if args.tolerance is not None:
         values["tolerance"] = args.tolerance
     return adjustment.AdjustmentOptions(**values)

@@ -1,0 +1,24 @@
+"""beamcal.observations helpers."""
+import numpy as np
+from hypothesis import given, strategies as st
+
+from beamcal.observations import every_kth_per_group
+
+
+def test_every_kth_per_group_thins_large_groups_only():
+    key = np.array([3, 3, 3, 3, 1, 1, 2, 3, 3, 1])
+    np.testing.assert_array_equal(every_kth_per_group(key, 2), [0, 3, 4, 6, 9])
+    np.testing.assert_array_equal(every_kth_per_group(key, 10), np.arange(10))
+    assert len(every_kth_per_group(np.zeros(0, np.int64), 5)) == 0
+
+
+@given(st.lists(st.integers(0, 6), max_size=300), st.integers(1, 40))
+def test_every_kth_per_group_keeps_about_cap_of_each(keys, cap):
+    key = np.asarray(keys, np.int64)
+    kept = every_kth_per_group(key, cap)
+    assert np.all(np.diff(kept) > 0)
+    for g in np.unique(key):
+        size = int(np.count_nonzero(key == g))
+        got = int(np.count_nonzero(key[kept] == g))
+        assert got == (size if size <= cap else -(-size // -(-size // cap)))
+        assert 1 <= got <= max(cap, 1)
