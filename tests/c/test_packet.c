@@ -158,7 +158,8 @@ static void test_encoder_fraction(void **state)
         const unsigned eps = bc_packet_encoder_angle_frac(rot, rate, dt, &frac);
         assert_int_equal(eps, bc_packet_encoder_angle(rot, rate, dt));
         assert_true(fabsf(frac) <= 0.5f + 0x1p-7f);
-        const double exact = (double)rot + (double)(rate * dt);
+        const float step = rate * dt; /* rounded to binary32 (FLT_EVAL_METHOD 1 on s390x) */
+        const double exact = (double)rot + (double)step;
         const double delta =
             fmod((double)eps + (double)frac - exact + 18000.0 + 36000.0 * 4, 36000.0) - 18000.0;
         if (delta != 0.0)

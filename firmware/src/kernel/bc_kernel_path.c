@@ -22,11 +22,18 @@
  *  - avx512: the 32 angles of a column from a 32-unit window of the grid, four plain loads and
  *    register permutes (bc_cos_sin_window), the six windows of a packet looked up before the
  *    six column loops so the chains overlap; otherwise 64-bit gathers;
- *  - avx2: no gathers (slow on AMD): the firing angles rise with the laser index, so 8
- *    consecutive lasers of a column span at most ~5 units at 600 rpm (~10 at 1200): a 16-entry
- *    window of the split cos and sin grids in two registers each, two permutes and a blend per
- *    8 angles (bc_window8_avx2); a group that does not fit (wrap at 36000, odd packets) takes
- *    scalar loads;
+ *  - avx2, the default interpolated angle at a sane spin (<= 4130 rpm): no per-slot lookups at
+ *    all: the angle of slot j of block b is rotation(b) + rate dt(j), so (cos, sin) by angle
+ *    addition from the grid entry of the block rotation and cos, sin of rate dt(j) (short
+ *    polynomials, once per packet): two products and two fused multiply-adds per 8 slots in
+ *    the point loop (bc_angles.rotate; factory d+c ~900 -> ~1060 Mpts/s on Zen 3);
+ *  - avx2 otherwise (rounded mode, faster spins, decoded packets): no gathers (slow on AMD):
+ *    the firing angles rise with the laser index, so 8 consecutive lasers of a column span at
+ *    most ~5 units at 600 rpm (~10 at 1200): an 8- or 16-entry window of the split cos and sin
+ *    grids, one or two permutes (and a blend) per 8 angles (bc_grid8); a group that does not
+ *    fit (wrap at 36000, odd packets) takes an 8-lane gather;
+ *  - every path: the grid entry of epsilon is refined to the unrounded angle epsilon + phi to
+ *    first order (bc_angle_refine), unless the kernel is set to the rounded mode;
  *  - neon: the same idea with 4 lasers and an 8-entry window, a two-register table lookup
  *    (vqtbl2q_u8) per 4 angles.
  *
@@ -456,9 +463,9 @@ static inline int bc_window8(const bc_kernel *restrict k, const uint16_t *restri
     const float32x4_t c0 = vreinterpretq_f32_u8(vqtbl2q_u8(tc, idx));
     const float32x4_t s0 = vreinterpretq_f32_u8(vqtbl2q_u8(ts, idx));
     /* bc_angle_refine: the same binary32 operations, not fused */
-    const float32x4_t d = vmulq_n_f32(vld1q_f32(frac), k->frac_scale);
-    vst1q_f32(ce, vsubq_f32(c0, vmulq_f32(d, s0)));
-    vst1q_f32(se, vaddq_f32(s0, vmulq_f32(d, c0)));
+    const float32x4_t dr = vmulq_n_f32(vld1q_f32(frac), k->frac_scale);
+    vst1q_f32(ce, vsubq_f32(c0, vmulq_f32(dr, s0)));
+    vst1q_f32(se, vaddq_f32(s0, vmulq_f32(dr, c0)));
     return 1;
 }
 
