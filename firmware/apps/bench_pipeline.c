@@ -40,8 +40,11 @@ typedef struct bench_config {
     double multiplier, seconds;
     size_t datagram_bytes;
     int find_max, daemon_gro, gen_gso, verbose, daemon_realtime, realtime;
+    int floor;                  /* this run: the floor stand-in (bench_floor.c) instead of beamcald */
+    int no_floor;               /* --no-floor: the daemon only */
     const char *daemon_hold_us;
     const char *daemon_path;
+    const char *self_path;      /* this binary, to run the floor stand-in */
 } bench_config;
 
 typedef struct run_result {
@@ -72,6 +75,7 @@ typedef struct shared {
     uint64_t lat[LAT_BUCKETS + 1];
     uint64_t lat_count, lat_max_ns;
     uint64_t dgrams, points, seq_gaps, reorder, table_errors, decode_errors, verified, mismatched;
+    int verify;                     /* 0 for the floor stand-in: its points are copied bytes */
 } shared;
 
 static uint64_t now_ns(clockid_t c)
@@ -267,7 +271,7 @@ static void sink_datagram(shared *sh, const uint8_t *d, size_t len, uint64_t rx_
         if (l > sh->lat_max_ns)
             sh->lat_max_ns = l;
     }
-    if (sh->dgrams % SAMPLE_EVERY != 1)
+    if (!sh->verify || sh->dgrams % SAMPLE_EVERY != 1)
         return;
     if (bc_stream_decode(d, len, &h, pts, 4096) != BC_OK) {
         sh->decode_errors++;
@@ -433,6 +437,7 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
     sh.rate = multiplier * BC_PKT_PACKETS_PER_SECOND;
     sh.seconds = cfg->seconds;
     sh.gso = cfg->gen_gso;
+    sh.verify = !cfg->floor;
     sh.capacity = (uint64_t)(sh.rate * cfg->seconds * 1.05) + 1000u;
     sh.sent_ns = calloc(sh.capacity, sizeof *sh.sent_ns);
     if (!sh.sent_ns)
@@ -479,6 +484,12 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
         args[ai++] = rt_arg;
     }
     args[ai] = NULL;
+    char floor_listen[16], floor_fwd[16], floor_table[16];
+    char *floor_args[] = {(char *)cfg->self_path, "pipeline", "--floor-forwarder", floor_listen, floor_fwd, dgram_arg,
+                          floor_table, NULL};
+    snprintf(floor_listen, sizeof floor_listen, "%d", sh.dport);
+    snprintf(floor_fwd, sizeof floor_fwd, "%u", ntohs(sa.sin_port));
+    snprintf(floor_table, sizeof floor_table, "%u", g_table_id);
     int pipefd[2];
     if (pipe(pipefd) != 0)
         return -1;
@@ -490,13 +501,16 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
             FILE *null = freopen("/dev/null", "w", stderr);
             (void)null;
         }
-        execv(cfg->daemon_path, args);
+        if (cfg->floor)
+            execv(cfg->self_path, floor_args);
+        else
+            execv(cfg->daemon_path, args);
         _exit(127);
     }
     close(pipefd[1]);
     usleep(300000);
     if (waitpid(pid, NULL, WNOHANG) != 0) {
-        fprintf(stderr, "beamcal-bench pipeline: %s did not start\n", cfg->daemon_path);
+        fprintf(stderr, "beamcal-bench pipeline: %s did not start\n", cfg->floor ? "the floor stand-in" : cfg->daemon_path);
         unlink(table_path);
         return -1;
     }
@@ -591,25 +605,33 @@ static int lossless(const run_result *r)
            r->input_pps >= 0.97 * r->target_pps;
 }
 
-static void print_human(const run_result *r, size_t dgram)
+static void print_human(const run_result *r, size_t dgram, int floor)
 {
-    printf("pipeline x%.0f: input %.0f pkt/s (target %.0f), %llu sent, daemon in %llu, kernel drops %llu, "
+    printf("%s x%.0f: input %.0f pkt/s (target %.0f), %llu sent, daemon in %llu, kernel drops %llu, "
            "queued at exit %llu, lost packets %lld, lost points %lld\n",
-           r->multiplier, r->input_pps, r->target_pps, (unsigned long long)r->sent,
+           floor ? "floor stand-in" : "pipeline", r->multiplier, r->input_pps, r->target_pps, (unsigned long long)r->sent,
            (unsigned long long)r->daemon_in, (unsigned long long)r->kernel_drops,
            (unsigned long long)r->dropped_at_exit, (long long)r->lost_packets, (long long)r->lost_points);
     printf("  output %.2f Mpts/s in %llu datagrams of <= %zu B, sequence gaps %llu, table-id errors %llu, "
            "verified %llu points, mismatched %llu\n",
            r->points_per_s / 1e6, (unsigned long long)r->received_dgrams, dgram, (unsigned long long)r->seq_gaps,
            (unsigned long long)r->table_errors, (unsigned long long)r->verified, (unsigned long long)r->mismatched);
-    printf("  daemon CPU %.1f %% of one core (single thread), daemon rx->send latency p50/p99/p99.9 %.0f/%.0f/%.0f us, "
+    printf("  %s CPU %.1f %% of one core (single thread), rx->send latency p50/p99/p99.9 %.0f/%.0f/%.0f us, "
            "end-to-end p50/p99/p99.9 %.0f/%.0f/%.0f us (max %.0f)  %s\n",
-           r->cpu_percent, r->d_p50, r->d_p99, r->d_p999, r->lat_p50, r->lat_p99, r->lat_p999, r->lat_max,
+           floor ? "floor" : "daemon", r->cpu_percent, r->d_p50, r->d_p99, r->d_p999, r->lat_p50, r->lat_p99, r->lat_p999, r->lat_max,
            lossless(r) ? "LOSSLESS" : "LOSS");
     fflush(stdout);
 }
 
-static void print_json(const run_result *r, const bench_config *cfg, int with_max, double max_lossless)
+typedef struct floor_summary {
+    int have;                   /* the floor was run */
+    const run_result *same;     /* the floor's run at the daemon's reported multiplier (NULL: none) */
+    int with_max;
+    double max_lossless;
+} floor_summary;
+
+static void print_json(const run_result *r, const bench_config *cfg, int with_max, double max_lossless,
+                       const floor_summary *fl)
 {
     printf("{\"mode\":\"pipeline\",\"multiplier\":%.1f,\"seconds\":%.1f,\"datagram_bytes\":%zu,"
            "\"target_rate_pps\":%.0f,\"input_rate_pps\":%.0f,\"packets_sent\":%llu,\"daemon_packets_in\":%llu,"
@@ -629,6 +651,19 @@ static void print_json(const run_result *r, const bench_config *cfg, int with_ma
            cfg->gen_gso ? "true" : "false", cfg->daemon_realtime, cfg->realtime);
     if (with_max)
         printf(",\"max_lossless_multiplier\":%.1f", max_lossless);
+    if (fl && fl->have) {
+        /* the floor stand-in in the same invocation: the network stack's cost for the same bytes */
+        if (fl->same) {
+            const run_result *f = fl->same;
+            printf(",\"floor_multiplier\":%.1f,\"floor_cpu_percent\":%.2f,\"floor_lossless\":%s,"
+                   "\"floor_latency_p99_us\":%.0f,\"floor_daemon_latency_p99_us\":%.0f,\"daemon_cpu_ratio_to_floor\":%.3f",
+                   f->multiplier, f->cpu_percent, lossless(f) ? "true" : "false", f->lat_p99, f->d_p99,
+                   f->cpu_percent > 0 ? r->cpu_percent / f->cpu_percent : 0.0);
+        }
+        if (fl->with_max)
+            printf(",\"floor_max_lossless_multiplier\":%.1f,\"max_multiplier_ratio_to_floor\":%.3f", fl->max_lossless,
+                   fl->max_lossless > 0 ? max_lossless / fl->max_lossless : 0.0);
+    }
     printf("}\n");
     fflush(stdout);
 }
@@ -637,23 +672,31 @@ static const char USAGE[] =
     "usage: beamcal-bench pipeline [--multiplier N] [--seconds S] [--datagram-bytes B] [--find-max]\n"
     "                              [--daemon PATH] [--daemon-gro] [--daemon-realtime PRIO]\n"
     "                              [--realtime PRIO (daemon, generator and sink SCHED_FIFO)]\n"
-    "                              [--daemon-hold-us N]\n"
+    "                              [--daemon-hold-us N] [--no-floor]\n"
     "                              [--no-generator-gso] [--verbose]\n"
     "Generator -> beamcald -> sink over 127.0.0.1 at N x 3472.17 packets/s for S seconds.\n"
-    "--find-max raises N (10, 20, 30, 50, 70, 100, ...) until loss and prints the largest lossless N.\n";
+    "--find-max raises N (10, 20, 30, 50, 70, 100, ...) until loss and prints the largest lossless N.\n"
+    "In the same invocation (unless --no-floor) the floor stand-in runs in the daemon's place with the\n"
+    "same load: the same receive batches and the same output bytes and GSO sends, no decoding or\n"
+    "correction (bench_floor.c); the JSON line adds floor_cpu_percent, daemon_cpu_ratio_to_floor and,\n"
+    "with --find-max, floor_max_lossless_multiplier and max_multiplier_ratio_to_floor.\n";
 
 int bc_bench_pipeline_main(int argc, char **argv)
 {
     bench_config cfg = {.multiplier = 1, .seconds = 5, .datagram_bytes = BC_STREAM_DEFAULT_DATAGRAM_BYTES,
                         .gen_gso = 1};
     static char daemon_default[4096];
-    enum { O_MULT = 256, O_SEC, O_DGRAM, O_FIND, O_DAEMON, O_GRO, O_NOGSO, O_VERBOSE, O_RT, O_ALLRT, O_HOLD, O_HELP };
+    if (argc > 1 && strcmp(argv[1], "--floor-forwarder") == 0)
+        return bc_bench_floor_main(argc - 1, argv + 1);
+    enum { O_MULT = 256, O_SEC, O_DGRAM, O_FIND, O_DAEMON, O_GRO, O_NOGSO, O_VERBOSE, O_RT, O_ALLRT, O_HOLD, O_NOFLOOR,
+           O_HELP };
     static const struct option longopts[] = {
         {"multiplier", required_argument, 0, O_MULT}, {"seconds", required_argument, 0, O_SEC},
         {"datagram-bytes", required_argument, 0, O_DGRAM}, {"find-max", no_argument, 0, O_FIND},
         {"daemon", required_argument, 0, O_DAEMON}, {"daemon-gro", no_argument, 0, O_GRO},
         {"no-generator-gso", no_argument, 0, O_NOGSO}, {"daemon-realtime", required_argument, 0, O_RT},
         {"realtime", required_argument, 0, O_ALLRT}, {"daemon-hold-us", required_argument, 0, O_HOLD}, {"verbose", no_argument, 0, O_VERBOSE},
+        {"no-floor", no_argument, 0, O_NOFLOOR},
         {"help", no_argument, 0, O_HELP}, {0, 0, 0, 0}};
     optind = 1;
     for (;;) {
@@ -670,6 +713,7 @@ int bc_bench_pipeline_main(int argc, char **argv)
         case O_NOGSO: cfg.gen_gso = 0; break;
         case O_VERBOSE: cfg.verbose = 1; break;
         case O_HOLD: cfg.daemon_hold_us = optarg; break;
+        case O_NOFLOOR: cfg.no_floor = 1; break;
         case O_ALLRT:
             cfg.realtime = atoi(optarg) < 3 ? 3 : (atoi(optarg) > 99 ? 99 : atoi(optarg));
             cfg.daemon_realtime = cfg.realtime;
@@ -711,28 +755,73 @@ int bc_bench_pipeline_main(int argc, char **argv)
     printf("beamcal-bench pipeline: generator -> %s -> sink on 127.0.0.1, %ld CPUs, table %08x, "
            "%zu-byte datagrams (%zu points)\n", cfg.daemon_path, sysconf(_SC_NPROCESSORS_ONLN), g_table_id,
            cfg.datagram_bytes, bc_stream_points_per_datagram(cfg.datagram_bytes));
-    run_result r, best;
+    static char self_path[4096];
+    ssize_t self_n = readlink("/proc/self/exe", self_path, sizeof self_path - 1);
+    if (self_n <= 0)
+        cfg.no_floor = 1;
+    else
+        self_path[self_n] = 0;
+    cfg.self_path = self_path;
+    bench_config fcfg = cfg;
+    fcfg.floor = 1;
+    run_result r, best, fr, fbest;
     memset(&best, 0, sizeof best);
+    memset(&fbest, 0, sizeof fbest);
+    floor_summary fl = {0, NULL, 0, 0};
     if (!cfg.find_max) {
         if (run_once(&cfg, cfg.multiplier, &r) != 0)
             return 1;
-        print_human(&r, cfg.datagram_bytes);
-        print_json(&r, &cfg, 0, 0);
+        print_human(&r, cfg.datagram_bytes, 0);
+        if (!cfg.no_floor && run_once(&fcfg, cfg.multiplier, &fr) == 0) {
+            print_human(&fr, cfg.datagram_bytes, 1);
+            fl.have = 1;
+            fl.same = &fr;
+        }
+        print_json(&r, &cfg, 0, 0, &fl);
         free(mem);
         return 0;
     }
+    /* daemon and floor alternate at each step (the same machine state for both), each until it loses */
     static const double steps[] = {10, 20, 30, 50, 70, 100, 130, 160, 200, 250, 300, 400, 500};
-    double max_ok = 0;
-    for (size_t i = 0; i < sizeof steps / sizeof steps[0]; i++) {
-        if (run_once(&cfg, steps[i], &r) != 0)
-            return 1;
-        print_human(&r, cfg.datagram_bytes);
-        if (!lossless(&r))
-            break;
-        max_ok = steps[i];
-        best = r;
+    static run_result floor_at[sizeof steps / sizeof steps[0]];
+    int floor_ran[sizeof steps / sizeof steps[0]] = {0};
+    double max_ok = 0, floor_max = 0;
+    int daemon_done = 0, floor_done = cfg.no_floor;
+    size_t best_i = 0;
+    for (size_t i = 0; i < sizeof steps / sizeof steps[0] && !(daemon_done && floor_done); i++) {
+        if (!daemon_done) {
+            if (run_once(&cfg, steps[i], &r) != 0)
+                return 1;
+            print_human(&r, cfg.datagram_bytes, 0);
+            if (lossless(&r)) {
+                max_ok = steps[i];
+                best = r;
+                best_i = i;
+            } else {
+                daemon_done = 1;
+            }
+        }
+        if (!floor_done) {
+            if (run_once(&fcfg, steps[i], &floor_at[i]) != 0)
+                return 1;
+            floor_ran[i] = 1;
+            print_human(&floor_at[i], cfg.datagram_bytes, 1);
+            if (lossless(&floor_at[i])) {
+                floor_max = steps[i];
+                fbest = floor_at[i];
+            } else {
+                floor_done = 1;
+            }
+        }
     }
-    print_json(max_ok > 0 ? &best : &r, &cfg, 1, max_ok);
+    if (!cfg.no_floor) {
+        fl.have = 1;
+        fl.with_max = 1;
+        fl.max_lossless = floor_max;
+        fl.same = max_ok > 0 && floor_ran[best_i] ? &floor_at[best_i] : NULL;
+    }
+    (void)fbest;
+    print_json(max_ok > 0 ? &best : &r, &cfg, 1, max_ok, &fl);
     free(mem);
     return 0;
 }
