@@ -496,3 +496,63 @@ def test_source_option_errors():
         p = subprocess.run([exe, "--table", table, "--forward", "127.0.0.1:9", *args], capture_output=True,
                            text=True, timeout=10)
         assert p.returncode == 2 and text in p.stderr, (args, p.stderr)
+
+
+def test_loss_burst_is_one_line_when_it_begins_and_one_when_it_ends():
+    """Event lines for the journal: malformed datagrams in one second give 'loss burst begins'
+    (with the counts), a clean second after it 'loss burst ended' (with the burst's totals)."""
+    sink = Sink()
+    d = Daemon(TABLES / "identity.bcal", sink.addr)
+    bad = (VECTORS / "malformed" / "short_1205.bin").read_bytes()
+    template = bytearray(packets("single_all_lasers")[0])
+    t0 = time.monotonic()
+
+    def clean():  # a still head whose clock runs with ours: no gap, no time jump
+        template[1200:1204] = int((time.monotonic() - t0) * 1e6).to_bytes(4, "little")
+        return bytes(template)
+    d.send([clean()])
+    d.send([bad] * 5)
+    end = time.monotonic() + 15
+    while time.monotonic() < end and "loss burst ended" not in d.stderr():
+        d.send([clean()])   # clean traffic keeps the loop turning
+        time.sleep(0.05)
+    sink.drain()
+    rc, stats, err, _ = d.stop()
+    sink.close()
+    assert rc == 0, err
+    assert err.count("loss burst begins") == 1 and err.count("loss burst ended") == 1, err
+    begins = next(line for line in err.splitlines() if "loss burst begins" in line)
+    ended = next(line for line in err.splitlines() if "loss burst ended" in line)
+    assert "5 malformed" in begins and "5 malformed" in ended and "0 kernel drops" in ended
+    assert stats["malformed_total"] == 5
+
+
+def test_two_sensors_on_one_multicast_group_split_by_source_address():
+    """Both sensors send to one multicast group; two daemons listen on it (joined on lo with
+    --multicast-if) with --source 127.0.0.2 and .3: each corrects only its own sensor's packets."""
+    group, port = "239.255.42.19", free_port()
+    sinks = {src: Sink() for src in ("127.0.0.2", "127.0.0.3")}
+    base = {"127.0.0.2": 1_000_000, "127.0.0.3": 2_000_000_000}
+    daemons = {src: Daemon(TABLES / "identity.bcal", sinks[src].addr, "--source", src, "--multicast-if", "lo",
+                           listen=f"{group}:{port}") for src in sinks}
+    try:
+        for src in sinks:
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind((src, 0))
+            s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(src))
+            for k, p in enumerate(_sensor_packets(base[src], 64)):
+                s.sendto(p, (group, port))
+                if k % 16 == 15:
+                    time.sleep(0.005)
+            s.close()
+        for sink in sinks.values():
+            sink.drain()
+    finally:
+        results = {src: d.stop() for src, d in daemons.items()}
+        for sink in sinks.values():
+            sink.close()
+    for src, (rc, stats, err, _) in results.items():
+        assert rc == 0, err
+        assert stats["packets_in"] == 64 and stats["source_mismatch"] == 0, (src, stats)
+        lo, hi = base[src], base[src] + 64 * 288
+        assert sinks[src].datagrams and all(lo <= dg.sensor_time_us < hi for dg in sinks[src].datagrams)

@@ -407,3 +407,25 @@ def test_gps_status_and_time_jumps_in_the_can_status(sockdir):
     snaps = rx.snaps()
     assert any(s.get("gps_status") == "locked" for s in snaps), snaps[-3:]
     assert sum(s.get("time_jumps", 0) for s in snaps) == 1, [s.get("time_jumps") for s in snaps]
+
+
+def test_can_channel_down_is_one_journal_line(sockdir):
+    """The receiver of the CAN frames goes away: frames fail (can_send_errors), and the daemon
+    says so once, not once per frame."""
+    rx = CanReceiver(os.path.join(sockdir, "can.sock"))
+    rx.start()
+    sink = Sink()
+    d = Daemon(TABLES / "identity.bcal", sink.addr, "--can", f"unix:{rx.path}", "--can-interval", "0.05")
+    try:
+        assert len(rx.wait_snapshots(2)) >= 2
+        rx.close()
+        end = time.monotonic() + 10
+        while time.monotonic() < end and " down: frames not sent" not in d.stderr():
+            time.sleep(0.05)
+        time.sleep(0.5)   # more failing cycles: still one line
+    finally:
+        rc, stats, err, _ = d.stop()
+        sink.close()
+    assert rc == 0, err
+    assert stats["can_send_errors"] > 4, stats
+    assert err.count(" down: frames not sent") == 1, err

@@ -23,20 +23,18 @@ static bcd_loss loss_of(const bcd_counters *c)
 static int any_increase(const bcd_loss *a, const bcd_loss *b)
 {
     return a->kernel_drops != b->kernel_drops || a->malformed != b->malformed ||
-           a->rotation_gaps != b->rotation_gaps || a->forward_dropped != b->forward_dropped ||
-           a->time_jumps != b->time_jumps;
+           a->rotation_gaps != b->rotation_gaps || a->forward_dropped != b->forward_dropped;
 }
 
 static void print_loss(const char *what, const bcd_loss *now, const bcd_loss *from, double seconds)
 {
     fprintf(stderr,
             "beamcald: %s (%.1f s): %llu kernel drops, %llu malformed, %llu rotation gaps, %llu forward "
-            "datagrams dropped, %llu sensor time jumps\n",
+            "datagrams dropped\n",
             what, seconds, (unsigned long long)(now->kernel_drops - from->kernel_drops),
             (unsigned long long)(now->malformed - from->malformed),
             (unsigned long long)(now->rotation_gaps - from->rotation_gaps),
-            (unsigned long long)(now->forward_dropped - from->forward_dropped),
-            (unsigned long long)(now->time_jumps - from->time_jumps));
+            (unsigned long long)(now->forward_dropped - from->forward_dropped));
 }
 
 void bcd_events_tick(bcd_events *e, const bcd_counters *c, uint64_t now, const char *can_iface)
@@ -65,6 +63,10 @@ void bcd_events_tick(bcd_events *e, const bcd_counters *c, uint64_t now, const c
     if (now - e->last_check_ns < BCD_EVENT_PERIOD_NS)
         return;
     bcd_loss l = loss_of(c);
+    if (l.time_jumps != e->last.time_jumps)  /* not a loss: its own line, at most one per second */
+        fprintf(stderr, "beamcald: sensor time jumped %llu times in the last %.1f s (%llu in total); "
+                "resolved again against the host clock\n", (unsigned long long)(l.time_jumps - e->last.time_jumps),
+                (double)(now - e->last_check_ns) * 1e-9, (unsigned long long)l.time_jumps);
     if (any_increase(&l, &e->last)) {
         if (!e->in_burst) {
             e->in_burst = 1;

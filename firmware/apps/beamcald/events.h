@@ -1,6 +1,7 @@
 /* beamcald event log lines (stderr, i.e. the journal under systemd): one line when a loss burst
  * begins and one when it ends (a clean second), one when the CAN status channel goes down and one
- * when it is up again. Checked once per second from housekeeping. */
+ * when it is up again, one per second with sensor time jumps. Checked once per second from
+ * housekeeping. */
 #ifndef BCD_EVENTS_H
 #define BCD_EVENTS_H
 

@@ -232,7 +232,8 @@ static void forward_position(daemon_state *s, int n)
 static int run_network(daemon_state *s)
 {
     const bcd_addr *source = s->opt.have_source ? &s->opt.source : NULL;
-    if (bcd_rx_open(&s->rx, &s->opt.listen, s->opt.batch, s->opt.gro, s->opt.rcvbuf_bytes, 0.1, source) != 0)
+    if (bcd_rx_open(&s->rx, &s->opt.listen, s->opt.batch, s->opt.gro, s->opt.rcvbuf_bytes, 0.1, source,
+                    s->opt.multicast_ifindex) != 0)
         return 1;
     fprintf(stderr, "beamcald: listening on %s%s%s (SO_RCVBUF %d bytes, batch %u%s)\n", s->opt.listen.text,
             source ? " from " : "", source ? source->text : "", s->rx.rcvbuf_bytes, s->rx.batch,
@@ -243,7 +244,8 @@ static int run_network(daemon_state *s)
             pos_source = *source;
             bcd_set_port(&pos_source, 0);  /* the sensor's address; position packets have their own port */
         }
-        if (bcd_rx_open(&s->rx_pos, &s->opt.position_listen, 32, 0, 1u << 20, 0.1, source ? &pos_source : NULL) != 0)
+        if (bcd_rx_open(&s->rx_pos, &s->opt.position_listen, 32, 0, 1u << 20, 0.1, source ? &pos_source : NULL,
+                        s->opt.multicast_ifindex) != 0)
             return 1;
         s->have_pos = 1;
         fprintf(stderr, "beamcald: position packets from %s forwarded to port %u\n",

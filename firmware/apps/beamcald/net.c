@@ -54,7 +54,7 @@ static int from_source(const struct sockaddr_storage *want, const struct sockadd
 }
 
 int bcd_rx_open(bcd_rx *rx, const bcd_addr *addr, unsigned batch, int gro, unsigned rcvbuf_bytes,
-                double timeout_s, const bcd_addr *source)
+                double timeout_s, const bcd_addr *source, unsigned multicast_ifindex)
 {
     memset(rx, 0, sizeof *rx);
     rx->fd = -1;
@@ -114,14 +114,14 @@ int bcd_rx_open(bcd_rx *rx, const bcd_addr *addr, unsigned batch, int gro, unsig
     if (sa->sa_family == AF_INET) {
         const struct sockaddr_in *a = (const struct sockaddr_in *)(const void *)sa;
         if (IN_MULTICAST(ntohl(a->sin_addr.s_addr))) {
-            struct ip_mreqn m = {.imr_multiaddr = a->sin_addr};
+            struct ip_mreqn m = {.imr_multiaddr = a->sin_addr, .imr_ifindex = (int)multicast_ifindex};
             if (setsockopt(fd, IPPROTO_IP, IP_ADD_MEMBERSHIP, &m, sizeof m) != 0)
                 fprintf(stderr, "beamcald: join %s: %s\n", addr->text, strerror(errno));
         }
     } else if (sa->sa_family == AF_INET6) {
         const struct sockaddr_in6 *a = (const struct sockaddr_in6 *)(const void *)sa;
         if (IN6_IS_ADDR_MULTICAST(&a->sin6_addr)) {
-            struct ipv6_mreq m = {.ipv6mr_multiaddr = a->sin6_addr};
+            struct ipv6_mreq m = {.ipv6mr_multiaddr = a->sin6_addr, .ipv6mr_interface = multicast_ifindex};
             if (setsockopt(fd, IPPROTO_IPV6, IPV6_JOIN_GROUP, &m, sizeof m) != 0)
                 fprintf(stderr, "beamcald: join %s: %s\n", addr->text, strerror(errno));
         }

@@ -40,8 +40,9 @@ typedef struct bcd_rx_msg {
 /* source: NULL, or only datagrams from it (its port 0: any port). The socket then joins a
  * SO_REUSEPORT group and is connected to the source, so that several daemons can bind one port and
  * the kernel hands each the datagrams of its own sensor (a connected socket wins the lookup). */
+/* multicast_ifindex: the interface a multicast listen address is joined on (0: the routing table). */
 int bcd_rx_open(bcd_rx *rx, const bcd_addr *addr, unsigned batch, int gro, unsigned rcvbuf_bytes,
-                double timeout_s, const bcd_addr *source);
+                double timeout_s, const bcd_addr *source, unsigned multicast_ifindex);
 void bcd_rx_close(bcd_rx *rx);
 /* Receive up to rx->batch datagrams; blocks until one arrives or the timeout (returns 0), or a
  * signal (returns 0). flags: MSG_WAITFORONE or MSG_DONTWAIT. Fills out[]; kernel drops into c;
