@@ -117,8 +117,10 @@
 
 #if defined(__GNUC__)
 #define BC_NOINLINE __attribute__((noinline))
+#define BC_ALWAYS_INLINE inline __attribute__((always_inline))
 #else
 #define BC_NOINLINE
+#define BC_ALWAYS_INLINE inline
 #endif
 
 /* The AVX-512 path keeps what it was measured with (firmware/README.md): clang may fuse the
@@ -836,7 +838,7 @@ static void bc_pack_rest(const bc_pack_arrays *pa, const uint64_t *restrict e8,
  * A store at pos <= 8 chunk covers at most [8 chunk, 8 chunk + 8) <= 384 <= capacity; the lanes
  * past the kept ones are overwritten by the next chunk or lie past count (bc_correct.h). */
 #define BC_DEFINE_RUN_AVX2(model)                                                              \
-    static inline void bc_run_##model##_impl(                                                  \
+    static BC_ALWAYS_INLINE void bc_run_##model##_impl(                                        \
         const bc_kernel *restrict k, const uint16_t *restrict range_raw,                       \
         const bc_angles *restrict ang, float *restrict x, float *restrict y, float *restrict z, \
         const uint8_t *restrict keep8, const uint16_t *restrict pos,                           \
