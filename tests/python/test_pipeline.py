@@ -108,6 +108,14 @@ def test_a_field_book_heading_20_degrees_off_is_refused(tmp_path):
     _refused(site / "manifest.yaml", tmp_path, "scan A_az090_tilt00", "azimuth", codes=(2,))
 
 
+def test_a_moving_scan_is_refused(tmp_path):
+    """A sensor that translates at 0.5 m/s during one scan of three revolutions: its planes move
+    between revolutions, the run names the scan and writes no table."""
+    site = _simulate(tmp_path / "site", "--revolutions", "3", "--moving-scan", "A_az090_tilt00:0.5,0")
+    _refused(site / "manifest.yaml", tmp_path, "scan A_az090_tilt00", "move between revolutions",
+             "the sensor moved during the scan")
+
+
 def test_a_site_with_two_planes_is_refused(tmp_path):
     site = _simulate(tmp_path / "site", "--site", "two_planes")
     _refused(site / "manifest.yaml", tmp_path, "three planes")
