@@ -57,7 +57,8 @@ static void fuzz_encode(const uint8_t *data, size_t size)
     static uint16_t toff[MAX_PTS];
     static float all_x[SLOTS * 90];
     static bc_stream_point out[4096];
-    size_t dgram = 48 + take(&data, &size, 2) % (1472 - 48 + 1);
+    const size_t min_dgram = BC_STREAM_HEADER_BYTES + BC_STREAM_POINT_BYTES;  /* 64 in 1.1 */
+    size_t dgram = min_dgram + take(&data, &size, 2) % (1472 - min_dgram + 1);
     bc_stream_encoder enc;
     check(bc_stream_encoder_init(&enc, arena, lengths, SLOTS, dgram, take(&data, &size, 4)) == BC_OK);
     size_t total = 0;
