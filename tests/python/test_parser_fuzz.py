@@ -52,7 +52,7 @@ def test_stream_decoder_refuses_or_parses(count, cut, flips):
         datagram = stream.decode_datagram(data)
     except stream.StreamError:
         return
-    assert len(datagram.points) <= (len(data) - stream.HEADER_BYTES) // stream.POINT_BYTES
+    assert len(datagram.points) <= (len(data) - stream.MIN_HEADER_BYTES) // stream.POINT_BYTES  # a 1.0 header is 32 B
 
 
 @FUZZ
