@@ -140,30 +140,73 @@ void process_packet(bc_monitor *m, const Packet &pkt) {
         const int col = std::min(kColumns - 1, int(p.block) / 2);
         grid[col][m->rank_of[p.laser]] = std::int16_t(i);
     }
+    // azimuth step between firing columns of this packet [rad] (0.173 deg at 600 rpm)
+    double col_rad = 0.1728 * kPi / 180.0;
+    {
+        int first = -1, last = -1;
+        for (std::uint32_t i = 0; i < pkt.count; ++i) {
+            if (pkt.points[i].block / 2 == 0 && first < 0) first = int(i);
+            if (pkt.points[i].block / 2 == kColumns - 1) last = int(i);
+        }
+        if (first >= 0 && last >= 0) {
+            const int d = (int(pkt.points[last].azimuth_cdeg) - int(pkt.points[first].azimuth_cdeg) + 36000) % 36000;
+            if (d > 0 && d < 3000) col_rad = d / double(kColumns - 1) * kCdegToRad;
+        }
+    }
     const double sigma = cfg.range_sigma_m;
     const int rmax = std::max(1, cfg.neighbour_ranks), cmax = std::max(0, cfg.neighbour_columns);
     Eigen::Vector3d pts[64];
     int who[64];
+    bool side[64];
     for (int col = 0; col < kColumns; ++col) {
         for (int rank = 0; rank < m->laser_count; ++rank) {
             const int ip = grid[col][rank];
             if (ip < 0) continue;
             const Point &p = pkt.points[ip];
-            const double rp = p.range_raw * BC_PKT_DISTANCE_UNIT_M;
             int n = 0, above = 0, below = 0;
+            // neighbours: the lasers next in elevation order, in the same and adjacent columns
+            // (simultaneous firings). The HDL-64E's lasers differ in beta by up to ~16 deg, so
+            // these beams point up to ~8 deg apart (docs/design.md: the model error this costs).
+            // align_azimuth instead takes each neighbour's column closest in azimuth to p's beam
+            // within the packet and skips lasers no column brings within 0.5 deg
             for (int dr = -rmax; dr <= rmax; ++dr) {
                 if (dr == 0 || rank + dr < 0 || rank + dr >= m->laser_count) continue;
+                const int lq = m->laser_at[rank + dr];
+                int c0 = col;
+                if (cfg.align_azimuth) {
+                    const double shift = (m->lasers[lq].beta - m->lasers[p.laser].beta) / col_rad;
+                    c0 = col + int(std::lround(shift));
+                    if (std::fabs(shift - std::lround(shift)) * col_rad > 0.5 * kPi / 180.0) continue;
+                }
                 for (int dc = -cmax; dc <= cmax; ++dc) {
-                    if (col + dc < 0 || col + dc >= kColumns || n >= 64) continue;
-                    const int iq = grid[col + dc][rank + dr];
+                    if (c0 + dc < 0 || c0 + dc >= kColumns || n >= 64) continue;
+                    const int iq = grid[c0 + dc][rank + dr];
                     if (iq < 0) continue;
                     const Point &q = pkt.points[iq];
-                    const double rq = q.range_raw * BC_PKT_DISTANCE_UNIT_M;
-                    if (std::fabs(rq - rp) > 0.08 * rp + 0.1) continue;   // same surface only
                     pts[n] = Eigen::Vector3d(q.x, q.y, q.z);
+                    side[n] = dr > 0;
                     who[n++] = iq;
-                    (dr > 0 ? above : below) += 1;
                 }
+            }
+            // one surface: the neighbours within 15 % (+ 0.2 m) of their median range. The gate
+            // must not look at p's own range, whose noise it would then select (a bias of
+            // millimetres measured on flat ground)
+            if (n < 5) continue;
+            {
+                double ranges[64];
+                for (int j = 0; j < n; ++j) ranges[j] = pkt.points[who[j]].range_raw * BC_PKT_DISTANCE_UNIT_M;
+                std::nth_element(ranges, ranges + n / 2, ranges + n);
+                const double med = ranges[n / 2];
+                int kept = 0;
+                for (int j = 0; j < n; ++j) {
+                    const double rq = pkt.points[who[j]].range_raw * BC_PKT_DISTANCE_UNIT_M;
+                    if (std::fabs(rq - med) > 0.15 * med + 0.2) continue;
+                    pts[kept] = pts[j];
+                    who[kept] = who[j];
+                    (side[j] ? above : below) += 1;
+                    ++kept;
+                }
+                n = kept;
             }
             if (n < 5 || above == 0 || below == 0) continue;
             Eigen::Vector3d c, values;
@@ -278,7 +321,7 @@ void close_window(bc_monitor *m) {
             Eigen::Matrix4d nb = n.block<kParams, kParams>(l * kParams, l * kParams);
             for (int p = 0; p < kParams; ++p) {
                 const double sig = m->office_sigma[l][p] / kUnit[p];
-                nb(p, p) += 1.0 / (1e4 * sig * sig);      // a prior of 100 office sigmas
+                nb(p, p) += 1.0 / (sig * sig);      // the office calibration as the prior
             }
             return nb;
         };
@@ -317,14 +360,20 @@ void close_window(bc_monitor *m) {
             Eigen::Vector4d est;
             Eigen::Matrix4d cov;
             const auto it = std::find(chosen.begin(), chosen.end(), l);
+            // the estimate regularised by the office prior, (N + P)^-1 b, and its spread under
+            // "no change", (N + P)^-1 N (N + P)^-1: directions the window does not see stay at the
+            // office values instead of amplifying small model errors
+            const Eigen::Matrix4d nl = n.block<kParams, kParams>(l * kParams, l * kParams);
             if (it != chosen.end()) {
                 const int a = int(it - chosen.begin());
                 est = joint.segment<kParams>(a * kParams);
-                cov = joint_cov.block<kParams, kParams>(a * kParams, a * kParams);
+                const Eigen::Matrix4d g = joint_cov.block<kParams, kParams>(a * kParams, a * kParams);
+                cov = g * nl * g;
             } else {
                 const Eigen::LDLT<Eigen::Matrix4d> solver(block_info(l));
                 est = solver.solve(Eigen::Vector4d(b.segment<kParams>(l * kParams)));
-                cov = solver.solve(Eigen::Matrix4d::Identity());
+                const Eigen::Matrix4d g = solver.solve(Eigen::Matrix4d::Identity());
+                cov = g * nl * g;
             }
             bool informative = false;
             for (int p = 0; p < kParams; ++p) {
@@ -485,6 +534,7 @@ void bc_monitor_default_config(bc_monitor_config *c) {
     c->queue_capacity = 64;
     c->neighbour_ranks = 2;
     c->neighbour_columns = 2;
+    c->align_azimuth = 0;
 }
 
 bc_status bc_monitor_create(const bc_table *table, const bc_monitor_config *config, const double *office_sigma,

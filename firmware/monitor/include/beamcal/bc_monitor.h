@@ -47,6 +47,7 @@ typedef struct bc_monitor_config {
     uint32_t queue_capacity;      /* packets (64) */
     int neighbour_ranks;          /* lasers above and below in elevation order (2) */
     int neighbour_columns;        /* firing columns either side (2) */
+    int align_azimuth;            /* 1: neighbours from the column closest to p's beam azimuth (0) */
 } bc_monitor_config;
 
 typedef struct bc_monitor_laser {
@@ -72,7 +73,7 @@ typedef struct bc_monitor_summary {
     double common_delta_rad, common_delta_sigma_rad;      /* EWMA estimate, true - office */
     double common_window_delta_rad, common_window_sigma_rad;
     double common_statistic;
-    double tilt_roll_rad, tilt_pitch_rad;                 /* ground plane in the sensor frame */
+    double tilt_roll_rad, tilt_pitch_rad;   /* ground slope along sensor x and y (atan of the fit) */
     double time_s;                /* data time of the last window end */
     uint64_t windows;
     uint64_t packets_pushed, packets_dropped, packets_processed;
