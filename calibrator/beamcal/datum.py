@@ -100,14 +100,14 @@ def build_datum(kind: str, observations, laser_params: np.ndarray, laser_active:
     if kind == "minimal":
         fixed[6 * ref + 3] = fixed[6 * ref + 5] = True
         datum = Datum(kind, "", fixed, info=info, notes=notes)
-        # a station's position is that of its level scans (tilted ones turn about a hinge below
-        # the origin); without level scans, the mean of all its scans
+        # a station's position is that of its level scans: tilted ones turn about a hinge below
+        # the origin, so their origins are not the surveyed point. A station whose level scans
+        # were all removed (screening) loses its baselines, with a note.
         stations, level = {}, {}
         for j, s in enumerate(observations.scans):
             stations.setdefault(s.station or s.name, []).append(j)
             if abs(s.tilt_deg) < 1e-9:
                 level.setdefault(s.station or s.name, []).append(j)
-        stations = {k: level.get(k, v) for k, v in stations.items()}
         for b in observations.baselines:
             for st in (b.station_a, b.station_b):
                 if st not in stations:
@@ -115,7 +115,12 @@ def build_datum(kind: str, observations, laser_params: np.ndarray, laser_active:
                                           f"(stations: {', '.join(sorted(stations))})")
             if not (b.distance_m > 0 and b.sigma_m > 0):
                 raise AdjustmentError(f"baseline {b.station_a}–{b.station_b}: distance and σ must be positive")
-            datum.baselines.append((np.array(stations[b.station_a]), np.array(stations[b.station_b]),
+            without = [st for st in (b.station_a, b.station_b) if st not in level]
+            if without:
+                notes.append(f"baseline {b.station_a}–{b.station_b} not used: station {without[0]} has no level "
+                             "scan (the tilted scans' origins are not the surveyed point)")
+                continue
+            datum.baselines.append((np.array(level[b.station_a]), np.array(level[b.station_b]),
                                     float(b.distance_m), float(b.sigma_m), f"{b.station_a}–{b.station_b}"))
         scale_txt = ""
         if datum.baselines:

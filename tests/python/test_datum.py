@@ -136,3 +136,16 @@ def test_paper_datum_correlations_on_the_small_site():
     assert (2, 5) in top[:2] and (3, 4) in top[:3]          # δ–V, β–H
     assert (0, 1) in top                                    # D–s
     assert mean[2, 5] > 0.7 and mean[3, 4] > 0.6
+
+
+def test_a_station_without_level_scans_loses_its_baselines(net):
+    """Tilted scans turn about a hinge below the origin, so their origins are not the surveyed
+    point: once a station's level scans are gone, its baselines are not used, and the datum says so."""
+    o = net.observations
+    scans = [dataclasses.replace(s, tilt_deg=30.0) if s.station == "st2" else s for s in o.scans]
+    built = datum_mod.build_datum("minimal", dataclasses.replace(o, scans=scans), net.factory_table.parameters(),
+                                  np.ones(net.factory_table.laser_count, bool))
+    assert built.baselines == [] and built.info["datum_scale"] == "mean_scale"
+    assert any("baseline st1–st2 not used: station st2 has no level scan" in n for n in built.notes)
+    kept = datum_mod.build_datum("minimal", o, net.factory_table.parameters(), np.ones(net.factory_table.laser_count, bool))
+    assert len(kept.baselines) == 1 and list(kept.baselines[0][1]) == [8, 9, 10, 11]
