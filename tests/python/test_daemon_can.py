@@ -428,4 +428,33 @@ def test_can_channel_down_is_one_journal_line(sockdir):
         sink.close()
     assert rc == 0, err
     assert stats["can_send_errors"] > 4, stats
-    assert err.count(" down: frames not sent") == 1, err
+    assert err.count(" down: frames not sent") == 1 and " up again" not in err, err
+
+
+def test_can_channel_down_then_up_again(sockdir):
+    """The receiver goes away and comes back at the same path: one 'down' line, one 'up again'
+    line, and complete cycles are received again."""
+    path = os.path.join(sockdir, "can.sock")
+    rx = CanReceiver(path)
+    rx.start()
+    sink = Sink()
+    d = Daemon(TABLES / "identity.bcal", sink.addr, "--can", f"unix:{path}", "--can-interval", "0.05")
+    try:
+        assert len(rx.wait_snapshots(2)) >= 2
+        rx.close()
+        end = time.monotonic() + 10
+        while time.monotonic() < end and " down: frames not sent" not in d.stderr():
+            time.sleep(0.05)
+        os.unlink(path)
+        rx = CanReceiver(path)
+        rx.start()
+        assert len(rx.wait_snapshots(3)) >= 3
+        end = time.monotonic() + 10
+        while time.monotonic() < end and " up again after" not in d.stderr():
+            time.sleep(0.05)
+    finally:
+        rc, stats, err, _ = d.stop()
+        rx.close()
+        sink.close()
+    assert rc == 0, err
+    assert err.count(" down: frames not sent") == 1 and err.count(" up again after") == 1, err

@@ -43,6 +43,7 @@ int bcd_can_open(bcd_can *can, const char *spec, uint64_t now_ns, char *msg, siz
     if (strncmp(spec, BCD_CAN_UNIX_PREFIX, n) == 0) {
         if (open_unix(&can->sock, spec + n, msg, cap) != 0)
             return -1;
+        snprintf(can->unix_path, sizeof can->unix_path, "%s", spec + n);
     } else if (bc_can_socketcan_open(&can->sock, spec, msg, cap) != BC_OK) {
         return -1;
     }
@@ -102,6 +103,14 @@ static void publish(bcd_can *can, bcd_counters *c, uint64_t now_ns, double uptim
     st.counter = can->counter;
     can->counter = (uint8_t)((can->counter + 1u) & 0x0Fu);
     size_t failed = bc_can_publish(&can->tx, &st);
+    if (failed == BC_CAN_FRAME_COUNT && can->unix_path[0]) {
+        /* the receiver went away (ECONNREFUSED): a connected datagram socket never reaches a new
+         * one at the same path, so connect again for the next cycle (SocketCAN recovers alone) */
+        char why[160];
+        bc_can_socketcan_close(&can->sock);
+        if (open_unix(&can->sock, can->unix_path, why, sizeof why) == 0)
+            can->tx = bc_can_socketcan_transport(&can->sock);
+    }
     c->can_send_errors += failed;
     c->can_frames_sent += BC_CAN_FRAME_COUNT - failed;
     bcd_latency_clear(&can->lat);

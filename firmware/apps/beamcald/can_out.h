@@ -22,6 +22,7 @@ typedef struct bcd_can {
     uint8_t counter;
     int seen_input;
     int reload_refused;
+    char unix_path[108];        /* the test transport's socket: reconnected after a cycle that failed */
 } bcd_can;
 
 /* spec: an interface name ("can0") or "unix:PATH" (a bound AF_UNIX datagram socket receiving each

@@ -54,8 +54,9 @@ void bcd_events_tick(bcd_events *e, const bcd_counters *c, uint64_t now, const c
                     (unsigned long long)c->can_send_errors);
         }
         e->can_errors_last = c->can_send_errors;
-    } else if (can_iface && e->can_down && c->can_frames_sent && now - e->can_down_since_ns >= BCD_EVENT_PERIOD_NS) {
-        /* a whole period without a failed frame, and frames went out */
+        e->can_sent_at_error = c->can_frames_sent;
+    } else if (can_iface && e->can_down && c->can_frames_sent > e->can_sent_at_error) {
+        /* frames went out after the last failure, and none failed since */
         e->can_down = 0;
         fprintf(stderr, "beamcald: CAN status on %s up again after %.1f s (can_send_errors %llu)\n", can_iface,
                 (double)(now - e->can_down_since_ns) * 1e-9, (unsigned long long)c->can_send_errors);

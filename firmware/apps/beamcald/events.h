@@ -24,6 +24,7 @@ typedef struct bcd_events {
     uint64_t can_errors_last;
     int can_down;
     uint64_t can_down_since_ns;
+    uint64_t can_sent_at_error;  /* can_frames_sent at the last failed frame */
 } bcd_events;
 
 void bcd_events_tick(bcd_events *e, const bcd_counters *c, uint64_t now_mono_ns, const char *can_iface);
