@@ -150,7 +150,9 @@ def test_las_and_laz(tmp_path, drive, reference, fmt):
     assert las.header.global_encoding.wkt
     assert len(las.points) == summary["points"]
     ints, text = reference
-    xyz_ref = np.array([t.split(",") for t in text], np.float64)
+    # the CSV prints the float32 coordinates to 1e-9 m: back to those float32 first, which the
+    # exporter rounds (else a value within 1e-9 of a half 0.1 mm step rounds the other way)
+    xyz_ref = np.array([t.split(",") for t in text], np.float64).astype(np.float32).astype(np.float64)
     # quantisation ≤ 0.5 mm (here 0.05 mm), point for point as a multiset of integers
     ref_int = np.rint(xyz_ref / las.header.scales).astype(np.int64)
     keys = np.stack([las.X, las.Y, las.Z, las.intensity, las.user_data], axis=1).astype(np.int64)
