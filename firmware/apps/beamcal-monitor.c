@@ -28,6 +28,9 @@ static void usage(FILE *f)
             "  --office-sigma d,b,D,s   office sigma of delta [deg], beta [deg], D [m], s [1]\n"
             "                      (default 0.0075,0.0125,0.005,0.0005: the table carries none)\n"
             "  --h-stale H, --h-suspect H   CUSUM thresholds (default 18, 12)\n"
+            "  --neighbour-ranks N, --neighbour-columns N   the local surface's lasers either side in\n"
+            "                      elevation order (14) and columns either side (2)\n"
+            "  --same-columns      neighbours from the same columns, not azimuth-aligned (the default aligns)\n"
             "  --port N            sensor data port (default %u)\n"
             "  --quiet             no table on stdout\n"
             "Exit 0 (whatever the health), 1 bad input, 2 usage.\n", BC_PKT_DATA_PORT);
@@ -140,6 +143,12 @@ int main(int argc, char **argv)
             cfg.office_sigma[1] = v[1] / RAD2DEG;
             cfg.office_sigma[2] = v[2];
             cfg.office_sigma[3] = v[3];
+        } else if (strcmp(a, "--neighbour-ranks") == 0 && has) {
+            cfg.neighbour_ranks = atoi(argv[++i]);
+        } else if (strcmp(a, "--neighbour-columns") == 0 && has) {
+            cfg.neighbour_columns = atoi(argv[++i]);
+        } else if (strcmp(a, "--same-columns") == 0) {
+            cfg.align_azimuth = 0;
         } else if (strcmp(a, "--quiet") == 0) {
             quiet = 1;
         } else if (a[0] != '-' && pcap_path == NULL) {

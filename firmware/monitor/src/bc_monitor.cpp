@@ -163,6 +163,27 @@ void process_packet(bc_monitor *m, const Packet &pkt) {
             const int ip = grid[col][rank];
             if (ip < 0) continue;
             const Point &p = pkt.points[ip];
+            // ground for the common mode: below the sensor, 3-40 m away, and locally level: the
+            // returns of the lasers next in elevation in the same and adjacent columns rise by
+            // less than 6 % of their horizontal distance from p (both sides)
+            const double rho_h = std::hypot(double(p.x), double(p.y));
+            if (p.z < -1.0 && rho_h > 3.0 && rho_h < 40.0 && m->ground.size() < 200000) {
+                int level_up = 0, level_down = 0, steep = 0;
+                for (int dr = -2; dr <= 2; ++dr) {
+                    if (dr == 0 || rank + dr < 0 || rank + dr >= m->laser_count) continue;
+                    for (int dc = -1; dc <= 1; ++dc) {
+                        if (col + dc < 0 || col + dc >= kColumns) continue;
+                        const int iq = grid[col + dc][rank + dr];
+                        if (iq < 0) continue;
+                        const Point &q = pkt.points[iq];
+                        const double dh = std::hypot(double(q.x) - p.x, double(q.y) - p.y);
+                        if (dh < 0.05) continue;
+                        if (std::fabs(double(q.z) - p.z) < 0.06 * dh) (dr > 0 ? level_up : level_down) += 1;
+                        else steep += 1;
+                    }
+                }
+                if (level_up > 0 && level_down > 0 && steep == 0) m->ground.emplace_back(p.x, p.y, rho_h, p.z);
+            }
             int n = 0, above = 0, below = 0;
             // neighbours: the lasers next in elevation order, in the same and adjacent columns
             // (simultaneous firings). The HDL-64E's lasers differ in beta by up to ~16 deg, so
@@ -267,12 +288,6 @@ void process_packet(bc_monitor *m, const Packet &pkt) {
             }
             m->window_obs[p.laser] += 1;
             m->observations += 1;
-            // ground: a near-horizontal local surface below the sensor, 3-40 m away
-            const double rho_h = std::hypot(double(p.x), double(p.y));
-            if (std::fabs(normal(2)) > 0.97 && p.z < -1.0 && rho_h > 3.0 && rho_h < 40.0 &&
-                m->ground.size() < 200000) {
-                m->ground.emplace_back(p.x, p.y, rho_h, p.z);
-            }
         }
     }
 }
@@ -360,20 +375,19 @@ void close_window(bc_monitor *m) {
             Eigen::Vector4d est;
             Eigen::Matrix4d cov;
             const auto it = std::find(chosen.begin(), chosen.end(), l);
-            // the estimate regularised by the office prior, (N + P)^-1 b, and its spread under
-            // "no change", (N + P)^-1 N (N + P)^-1: directions the window does not see stay at the
-            // office values instead of amplifying small model errors
+            // the estimate regularised by the office prior, (N + P)^-1 b, with its posterior
+            // covariance (N + P)^-1; a parameter enters the CUSUM only where the window's own
+            // information is at least 4x the prior's (shrinkage below 20 %): directions the window
+            // does not see stay at the office values instead of amplifying small model errors
             const Eigen::Matrix4d nl = n.block<kParams, kParams>(l * kParams, l * kParams);
             if (it != chosen.end()) {
                 const int a = int(it - chosen.begin());
                 est = joint.segment<kParams>(a * kParams);
-                const Eigen::Matrix4d g = joint_cov.block<kParams, kParams>(a * kParams, a * kParams);
-                cov = g * nl * g;
+                cov = joint_cov.block<kParams, kParams>(a * kParams, a * kParams);
             } else {
                 const Eigen::LDLT<Eigen::Matrix4d> solver(block_info(l));
                 est = solver.solve(Eigen::Vector4d(b.segment<kParams>(l * kParams)));
-                const Eigen::Matrix4d g = solver.solve(Eigen::Matrix4d::Identity());
-                cov = g * nl * g;
+                cov = solver.solve(Eigen::Matrix4d::Identity());
             }
             bool informative = false;
             for (int p = 0; p < kParams; ++p) {
@@ -382,7 +396,8 @@ void close_window(bc_monitor *m) {
                 res[l].window_estimate[p] = e;
                 res[l].window_sigma[p] = sd;
                 const double so = m->office_sigma[l][p];
-                if (m->window_obs[l] >= 20 && sd > 0 && sd < 3.0 * so) {
+                const double data_info = nl(p, p) * (so / kUnit[p]) * (so / kUnit[p]);   // N / P
+                if (m->window_obs[l] >= 20 && sd > 0 && data_info >= 4.0) {
                     informative = true;
                     cusum_step(e, sd, cfg.m0_sigma * so, cfg.m1_sigma * so, m->cusum[l].up[p], m->cusum[l].down[p]);
                     Ewma &w = m->ewma[l];
@@ -410,14 +425,16 @@ void close_window(bc_monitor *m) {
         Eigen::MatrixXd cov;
         double scale = cfg.range_sigma_m;
         bool ok = false;
-        for (int it = 0; it < 4; ++it) {        // Huber reweighting, scale from the MAD
+        for (int it = 0; it < 5; ++it) {        // robust reweighting, scale from the MAD
             if (!wls(a, y, w, x, cov)) break;
             ok = true;
             Eigen::VectorXd r = (y - a * x).cwiseAbs();
             std::vector<double> sorted(r.data(), r.data() + r.size());
             std::nth_element(sorted.begin(), sorted.begin() + sorted.size() / 2, sorted.end());
             scale = std::max(1.4826 * sorted[sorted.size() / 2], 1e-3);
-            for (std::size_t i = 0; i < ng; ++i) w(i) = r(i) <= 1.5 * scale ? 1.0 : 1.5 * scale / r(i);
+            // Huber first, then zero weight beyond 3 scales (what is not ground)
+            for (std::size_t i = 0; i < ng; ++i)
+                w(i) = it < 2 ? (r(i) <= 1.5 * scale ? 1.0 : 1.5 * scale / r(i)) : (r(i) <= 3.0 * scale ? 1.0 : 0.0);
         }
         if (ok) {
             // neighbouring ground returns share the road's own unevenness: an effective number
@@ -532,9 +549,9 @@ void bc_monitor_default_config(bc_monitor_config *c) {
     c->range_sigma_m = 0.015;
     c->ewma_tau_s = 20.0;
     c->queue_capacity = 64;
-    c->neighbour_ranks = 2;
+    c->neighbour_ranks = 14;
     c->neighbour_columns = 2;
-    c->align_azimuth = 0;
+    c->align_azimuth = 1;
 }
 
 bc_status bc_monitor_create(const bc_table *table, const bc_monitor_config *config, const double *office_sigma,

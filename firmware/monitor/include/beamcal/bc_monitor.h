@@ -45,9 +45,9 @@ typedef struct bc_monitor_config {
     double range_sigma_m;         /* range noise of one return (0.015 m) */
     double ewma_tau_s;            /* time constant of the reported estimates (20 s) */
     uint32_t queue_capacity;      /* packets (64) */
-    int neighbour_ranks;          /* lasers above and below in elevation order (2) */
+    int neighbour_ranks;          /* lasers above and below in elevation order searched (14) */
     int neighbour_columns;        /* firing columns either side (2) */
-    int align_azimuth;            /* 1: neighbours from the column closest to p's beam azimuth (0) */
+    int align_azimuth;            /* 1 (default): neighbours from the column closest to the beam azimuth */
 } bc_monitor_config;
 
 typedef struct bc_monitor_laser {
