@@ -374,7 +374,7 @@ typedef struct bc_angles {
 } bc_angles;
 
 /* The angle addition is used up to this rate [0.01 deg/s] (4130 rpm; the sensor spins at
- * 300-1200 rpm): then d = rate dt Delta <= 0.0167 rad over a column (46.2 us) and the
+ * 300-1200 rpm): then d = rate dt Delta <= 0.020 rad over a column (45.7 us) and the
  * polynomials cos d = 1 - d^2/2 + d^4/24, sin d = d - d^3/6 are within 3e-11. */
 #define BC_ROTATE_MAX_RATE 2.48e6f
 
