@@ -73,7 +73,14 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=62.0)
     p.add_argument("--build", type=pathlib.Path, default=ROOT / "build")
     p.add_argument("--cases", default="all", help="comma list of delta,beta,D,s,common_delta,clean,third")
+    p.add_argument("--from-log", type=pathlib.Path,
+                   help="only print the table of the trial lines (JSON, one per line) a run printed")
     args = p.parse_args(argv)
+    if args.from_log:
+        results = [json.loads(line) for line in args.from_log.read_text().splitlines() if line.startswith("{")]
+        plan = list(dict.fromkeys((r["case"], r["size"]) for r in results))
+        table(plan, results)
+        return 0
     wanted = set(args.cases.split(",")) if args.cases != "all" else None
     plan = []
     for case, size in CASES:
@@ -92,6 +99,11 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "study.json").write_text(json.dumps({"trials": results, "seconds": args.seconds,
                                                      "wall_s": time.time() - start}, indent=1))
+    table(plan, results)
+    return 0
+
+
+def table(plan, results) -> None:
     print(f"\n{'case':>14} {'size':>8} {'n':>3} {'right stale ≤60 s':>18} {'median delay':>12} "
           f"{'any wrong laser stale':>22}")
     for case, size in plan:
@@ -101,7 +113,6 @@ def main(argv=None) -> int:
         wrong = [r for r in rs if r["wrong_lasers"]]
         print(f"{case:>14} {size:>8.4g} {len(rs):>3} {len(ok):>8}/{len(rs):<9} "
               f"{(np.median(delays) if delays else float('nan')):>12.1f} {len(wrong):>12}/{len(rs)}")
-    return 0
 
 
 if __name__ == "__main__":
