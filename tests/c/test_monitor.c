@@ -198,9 +198,9 @@ static void planar_ground_stays_ok(void **state)
     (void)state;
     bc_monitor *m = NULL;
     assert_int_equal(bc_monitor_create(identity_table(), NULL, NULL, &m), BC_OK);
-    for (int i = 0; i < 3000; ++i) {
+    for (int i = 0; i < 700; ++i) {   /* 7 s of data time, 7 windows */
         bc_points pts = ground_packet((uint16_t)((i * 1000) % 36000));
-        assert_int_equal(bc_monitor_push(m, &pts, 0.002 * i), 1);
+        assert_int_equal(bc_monitor_push(m, &pts, 0.01 * i), 1);
         assert_int_equal(bc_monitor_process(m, 0), 1);
     }
     bc_monitor_flush(m);
