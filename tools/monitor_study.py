@@ -73,6 +73,8 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=62.0)
     p.add_argument("--build", type=pathlib.Path, default=ROOT / "build")
     p.add_argument("--cases", default="all", help="comma list of delta,beta,D,s,common_delta,clean,third")
+    p.add_argument("--scale", type=float, default=1.0,
+                   help="multiply every change size (1/3: the sizes that must not be stale)")
     p.add_argument("--from-log", type=pathlib.Path,
                    help="only print the table of the trial lines (JSON, one per line) a run printed")
     args = p.parse_args(argv)
@@ -84,6 +86,7 @@ def main(argv=None) -> int:
     wanted = set(args.cases.split(",")) if args.cases != "all" else None
     plan = []
     for case, size in CASES:
+        size *= args.scale
         if wanted is None or case in wanted:
             plan.append((case, size))
         if wanted is None or "third" in wanted:
