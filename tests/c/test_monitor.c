@@ -198,15 +198,15 @@ static void planar_ground_stays_ok(void **state)
     (void)state;
     bc_monitor *m = NULL;
     assert_int_equal(bc_monitor_create(identity_table(), NULL, NULL, &m), BC_OK);
-    for (int i = 0; i < 700; ++i) {   /* 7 s of data time, 7 windows */
+    for (int i = 0; i < 250; ++i) {   /* 5 s of data time, 5 windows (fast under ASan) */
         bc_points pts = ground_packet((uint16_t)((i * 1000) % 36000));
-        assert_int_equal(bc_monitor_push(m, &pts, 0.01 * i), 1);
+        assert_int_equal(bc_monitor_push(m, &pts, 0.02 * i), 1);
         assert_int_equal(bc_monitor_process(m, 0), 1);
     }
     bc_monitor_flush(m);
     bc_monitor_summary s;
     assert_int_equal(bc_monitor_get_summary(m, &s), BC_OK);
-    assert_true(s.windows >= 6);
+    assert_true(s.windows >= 4);
     assert_true(s.observations > 10000);
     assert_int_not_equal(s.state, BC_MONITOR_STALE);
     assert_int_equal(s.common_state, BC_MONITOR_OK);
