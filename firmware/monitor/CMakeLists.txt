@@ -25,3 +25,10 @@ target_include_directories(beamcal_monitor_shared PRIVATE ${CMAKE_CURRENT_SOURCE
 target_link_libraries(beamcal_monitor_shared PRIVATE beamcal Eigen3::Eigen Threads::Threads)
 set_target_properties(beamcal_monitor_shared PROPERTIES OUTPUT_NAME beamcal_monitor
                       LIBRARY_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR}/lib CXX_STANDARD 17)
+
+# Eigen at -O0 is one to two orders of magnitude slower (every coefficient access a call), so
+# the Debug (sanitizer) build compiles the monitor at -O1: ASan and UBSan instrument it the same
+if(CMAKE_BUILD_TYPE STREQUAL "Debug")
+  target_compile_options(beamcal_monitor PRIVATE -O1)
+  target_compile_options(beamcal_monitor_shared PRIVATE -O1)
+endif()
