@@ -766,8 +766,9 @@ def weak_geometry(obs, result, poses0) -> list:
     for j in np.flatnonzero((shift > MAX_POSE_SHIFT_M) | (turn > MAX_POSE_TURN_DEG)):
         out.append(f"scan {obs.scans[j].name} moved {shift[j]:.2f} m / {turn[j]:.2f}° from its plane registration: "
                    "its usable planes may not fix its pose")
-    short = [scan.name for j, scan in enumerate(obs.scans) if np.count_nonzero(
-        np.diff(obs.encoder_rad[obs.scan == j]) < -math.pi) < 2]
+    wraps = np.zeros(len(obs.scans), np.int64)
+    np.maximum.at(wraps, obs.scan, revolution_index(obs))
+    short = [scan.name for j, scan in enumerate(obs.scans) if wraps[j] < 2]
     if short:
         out.append(f"{len(short)} scan(s) hold less than two revolutions ({', '.join(short[:4])}"
                    f"{' …' if len(short) > 4 else ''}): a sensor that moved during them cannot be told "

@@ -701,7 +701,8 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
     for round_ in range(opt.rounds + 1):
         refined = round_ > 0
         labels, planes, dropped_single, dropped_small, candidates = _label_round(
-            local, local_normal, local_planar, seg_global, scan_of, sample, poses, segment_info, refined, opt)
+            local, local_normal, local_planar, seg_global, scan_of, (order, bounds), sample, poses, segment_info,
+            refined, opt)
         say(f"  round {round_ + 1}: {len(planes)} planes over ≥ {opt.min_scans} scans, "
             f"{dropped_single} seen by one scan only dropped, {int(np.count_nonzero(labels >= 0))} returns labelled"
             + (f", point-to-plane RMS {registration_rms_text}" if refined else ""))
@@ -725,18 +726,14 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
     return Extraction(labels=labels, candidates=candidates, planes=planes, poses=poses, counts=counts_out)
 
 
-def _to_site(local: np.ndarray, scan_of: np.ndarray, poses: np.ndarray, rows: np.ndarray, rotate_only=False):
-    """Site-frame coordinates (or directions, rotate_only) of local[rows] with each scan's pose."""
-    out = np.empty((len(rows), 3))
-    scan = scan_of[rows]
-    order = np.argsort(scan, kind="stable")
-    bounds = np.searchsorted(scan[order], np.arange(len(poses) + 1))
+def _to_site(local: np.ndarray, order: np.ndarray, bounds: np.ndarray, poses: np.ndarray, rotate_only=False):
+    """Site-frame coordinates (or directions, rotate_only) of every row of local with its scan's
+    pose; order/bounds: the rows sorted by scan and each scan's slice of them."""
+    out = np.empty_like(local)
     for j in range(len(poses)):
         mine = order[bounds[j]:bounds[j + 1]]
-        if len(mine) == 0:
-            continue
         rot = geometry.rotation_matrix(*poses[j, :3])
-        out[mine] = local[rows[mine]] @ rot.T + (0.0 if rotate_only else poses[j, 3:6])
+        out[mine] = local[mine] @ rot.T + (0.0 if rotate_only else poses[j, 3:6])
     return out
 
 
@@ -752,24 +749,23 @@ def _site_moments(local_moments, seg_scan, poses):
     return cnt, rs1 + cnt[:, None] * t, s2_site
 
 
-def _label_round(local, local_normal, local_planar, seg_global, scan_of, sample, poses, segments, refined, opt):
+def _label_round(local, local_normal, local_planar, seg_global, scan_of, scan_rows, sample, poses, segments,
+                 refined, opt):
     """One labelling of every return with the poses: segments clustered into global planes,
-    planes refitted, labels filtered (_finish)."""
+    planes refitted, labels filtered (_finish). scan_rows: (order, bounds) of the rows by scan."""
     seg_normal, seg_d, seg_scan, local_moments = segments
-    rows = np.arange(len(local))
-    site = _to_site(local, scan_of, poses, rows)
-    site_normal = _to_site(local_normal, scan_of, poses, rows, rotate_only=True)
-    seg = seg_global
+    site = _to_site(local, *scan_rows, poses)
+    site_normal = _to_site(local_normal, *scan_rows, poses, rotate_only=True)
     n_site, _ = _site_planes(seg_normal, seg_d, seg_scan, poses)
-    pts_lab = seg >= 0
+    pts_lab = seg_global >= 0
     moments = _site_moments(local_moments, seg_scan, poses)
-    pairs = _touching_pairs(_to_site(local, scan_of, poses, sample), seg_global[sample], opt.touch_m)
+    pairs = _touching_pairs(site[sample], seg_global[sample], opt.touch_m)
     angle = opt.refined_angle_deg if refined else opt.prior_angle_deg
     off = opt.refined_offset_m if refined else opt.prior_offset_m
     cluster = cluster_segments(n_site, moments, pairs, angle, off)
-    point_cluster = np.where(pts_lab, cluster[np.maximum(seg, 0)], -1)
+    point_cluster = np.where(pts_lab, cluster[np.maximum(seg_global, 0)], -1)
     if refined:
-        point_cluster = _split_off_plane(site, point_cluster, seg, cluster, opt)
+        point_cluster = _split_off_plane(site, point_cluster, seg_global, cluster, opt)
     return _finish(site, point_cluster, scan_of, len(poses), opt, poses[:, 3:], site_normal, local_planar)
 
 
