@@ -556,3 +556,41 @@ def test_two_sensors_on_one_multicast_group_split_by_source_address():
         assert stats["packets_in"] == 64 and stats["source_mismatch"] == 0, (src, stats)
         lo, hi = base[src], base[src] + 64 * 288
         assert sinks[src].datagrams and all(lo <= dg.sensor_time_us < hi for dg in sinks[src].datagrams)
+
+
+def _run_with_journal_stream(tmp_path, args, journal=True):
+    """beamcald with stdout and stderr on one file, as systemd connects both to the journal's socket;
+    $JOURNAL_STREAM names that file (journal=True) or another one (journal=False)."""
+    import os
+    log = tmp_path / "journal.txt"
+    other = tmp_path / "other.txt"
+    other.write_text("")
+    with open(log, "w") as out:
+        st = os.fstat(out.fileno()) if journal else os.stat(other)
+        env = dict(os.environ, JOURNAL_STREAM=f"{st.st_dev}:{st.st_ino}")
+        rc = subprocess.run([str(binary("beamcald")), *map(str, args)], stdout=out, stderr=out, env=env,
+                            timeout=30).returncode
+    return rc, log.read_text().splitlines()
+
+
+def test_journal_lines_carry_their_priority_prefix(tmp_path):
+    """Under systemd ($JOURNAL_STREAM is the stream): every line, events and stats JSON, starts with
+    the sd-daemon(3) prefix; errors <3>, warnings <4>, events <6>. Elsewhere no prefix at all."""
+    import re
+    sink = Sink()
+    run = ["--table", TABLES / "identity.bcal", "--forward", sink.addr, "--pcap",
+           VECTORS / "packets" / "single_all_lasers.pcap", "--max"]
+    rc, lines = _run_with_journal_stream(tmp_path, run)
+    sink.close()
+    assert rc == 0 and lines, lines
+    assert all(re.match(r"<[0-7]>\S", line) for line in lines), lines
+    assert any(line.startswith("<6>beamcald: table ") and " loaded: id " in line for line in lines), lines
+    final = [line for line in lines if '"type":"final"' in line]
+    assert final and final[0].startswith("<6>{") and json.loads(final[0][3:])["packets_in"] > 0
+    rc, lines = _run_with_journal_stream(tmp_path, ["--table", VECTORS / "tables" / "bad" / "bad_crc.bcal",
+                                                    "--listen", "127.0.0.1:0", "--forward", "127.0.0.1:9"])
+    assert rc == 1 and lines and all(line.startswith("<3>beamcald: ") for line in lines), lines
+    rc, lines = _run_with_journal_stream(tmp_path, ["--table", TABLES / "identity.bcal", "--forward", "nonsense"])
+    assert rc == 2 and lines and all(line.startswith("<3>") for line in lines), lines
+    rc, lines = _run_with_journal_stream(tmp_path, run, journal=False)
+    assert rc == 0 and lines and not any(line.startswith("<") for line in lines), lines

@@ -1,5 +1,6 @@
 /* beamcald event log lines. */
 #include "events.h"
+#include "notify.h"
 
 #include <stdio.h>
 #include <string.h>
@@ -26,9 +27,9 @@ static int any_increase(const bcd_loss *a, const bcd_loss *b)
            a->rotation_gaps != b->rotation_gaps || a->forward_dropped != b->forward_dropped;
 }
 
-static void print_loss(const char *what, const bcd_loss *now, const bcd_loss *from, double seconds)
+static void print_loss(int priority, const char *what, const bcd_loss *now, const bcd_loss *from, double seconds)
 {
-    fprintf(stderr,
+    bcd_log(priority,
             "beamcald: %s (%.1f s): %llu kernel drops, %llu malformed, %llu rotation gaps, %llu forward "
             "datagrams dropped\n",
             what, seconds, (unsigned long long)(now->kernel_drops - from->kernel_drops),
@@ -50,7 +51,7 @@ void bcd_events_tick(bcd_events *e, const bcd_counters *c, uint64_t now, const c
         if (!e->can_down) {
             e->can_down = 1;
             e->can_down_since_ns = now;
-            fprintf(stderr, "beamcald: CAN status on %s down: frames not sent (can_send_errors %llu)\n", can_iface,
+            bcd_log(LOG_WARNING, "beamcald: CAN status on %s down: frames not sent (can_send_errors %llu)\n", can_iface,
                     (unsigned long long)c->can_send_errors);
         }
         e->can_errors_last = c->can_send_errors;
@@ -58,14 +59,14 @@ void bcd_events_tick(bcd_events *e, const bcd_counters *c, uint64_t now, const c
     } else if (can_iface && e->can_down && c->can_frames_sent > e->can_sent_at_error) {
         /* frames went out after the last failure, and none failed since */
         e->can_down = 0;
-        fprintf(stderr, "beamcald: CAN status on %s up again after %.1f s (can_send_errors %llu)\n", can_iface,
+        bcd_log(LOG_NOTICE, "beamcald: CAN status on %s up again after %.1f s (can_send_errors %llu)\n", can_iface,
                 (double)(now - e->can_down_since_ns) * 1e-9, (unsigned long long)c->can_send_errors);
     }
     if (now - e->last_check_ns < BCD_EVENT_PERIOD_NS)
         return;
     bcd_loss l = loss_of(c);
     if (l.time_jumps != e->last.time_jumps)  /* not a loss: its own line, at most one per second */
-        fprintf(stderr, "beamcald: sensor time jumped %llu times in the last %.1f s (%llu in total); "
+        bcd_log(LOG_WARNING, "beamcald: sensor time jumped %llu times in the last %.1f s (%llu in total); "
                 "resolved again against the host clock\n", (unsigned long long)(l.time_jumps - e->last.time_jumps),
                 (double)(now - e->last_check_ns) * 1e-9, (unsigned long long)l.time_jumps);
     if (any_increase(&l, &e->last)) {
@@ -74,11 +75,11 @@ void bcd_events_tick(bcd_events *e, const bcd_counters *c, uint64_t now, const c
             e->bursts++;
             e->burst_start_ns = e->last_check_ns;
             e->burst_start = e->last;
-            print_loss("loss burst begins", &l, &e->last, (double)(now - e->last_check_ns) * 1e-9);
+            print_loss(LOG_WARNING, "loss burst begins", &l, &e->last, (double)(now - e->last_check_ns) * 1e-9);
         }
     } else if (e->in_burst) {
         e->in_burst = 0;
-        print_loss("loss burst ended, in total", &l, &e->burst_start, (double)(e->last_check_ns - e->burst_start_ns) * 1e-9);
+        print_loss(LOG_NOTICE, "loss burst ended, in total", &l, &e->burst_start, (double)(e->last_check_ns - e->burst_start_ns) * 1e-9);
     }
     e->last = l;
     e->last_check_ns = now;

@@ -141,6 +141,7 @@ static void print_stats(daemon_state *s, const char *kind)
     s->c.points_out = s->enc.points_encoded;
     bcd_latency_merge(&s->lat_total, &s->lat_interval);
     double interval = (double)(t - s->last_stats_ns) * 1e-9;
+    fputs(bcd_log_prefix(stdout, LOG_INFO), stdout);  /* "<6>" when stdout is the journal */
     bcd_stats_print(stdout, kind, (double)(t - s->start_ns) * 1e-9, interval, &s->c, &s->c_prev,
                     &s->lat_interval, &s->lat_total, bc_kernel_table_id(bcd_tables_active(&s->tables)),
                     s->opt.table_path, bc_kernel_path(bcd_tables_active(&s->tables)), &s->gps);
@@ -235,7 +236,7 @@ static int run_network(daemon_state *s)
     if (bcd_rx_open(&s->rx, &s->opt.listen, s->opt.batch, s->opt.gro, s->opt.rcvbuf_bytes, 0.1, source,
                     s->opt.multicast_ifindex) != 0)
         return 1;
-    fprintf(stderr, "beamcald: listening on %s%s%s (SO_RCVBUF %d bytes, batch %u%s)\n", s->opt.listen.text,
+    bcd_log(LOG_INFO, "beamcald: listening on %s%s%s (SO_RCVBUF %d bytes, batch %u%s)\n", s->opt.listen.text,
             source ? " from " : "", source ? source->text : "", s->rx.rcvbuf_bytes, s->rx.batch,
             s->opt.gro ? ", GRO" : "");
     if (s->opt.forward_position) {
@@ -248,7 +249,7 @@ static int run_network(daemon_state *s)
                         s->opt.multicast_ifindex) != 0)
             return 1;
         s->have_pos = 1;
-        fprintf(stderr, "beamcald: position packets from %s forwarded to port %u\n",
+        bcd_log(LOG_INFO, "beamcald: position packets from %s forwarded to port %u\n",
                 s->opt.position_listen.text, s->opt.position_port);
     }
     notify_status(s, "READY=1\n");  /* socket bound, table loaded */
@@ -311,7 +312,7 @@ static int run_pcap(daemon_state *s)
     char err[BC_PCAP_ERRBUF_SIZE] = "";
     bc_pcap_reader *r = bc_pcap_open(s->opt.pcap_in, err);
     if (!r) {
-        fprintf(stderr, "beamcald: --pcap %s: %s\n", s->opt.pcap_in, err);
+        bcd_log(LOG_ERR, "beamcald: --pcap %s: %s\n", s->opt.pcap_in, err);
         return 1;
     }
     if (!s->opt.forward_position)
@@ -334,7 +335,7 @@ static int run_pcap(daemon_state *s)
         if (got == 0)
             break;
         if (got < 0) {
-            fprintf(stderr, "beamcald: --pcap %s: %s\n", s->opt.pcap_in, bc_pcap_error(r));
+            bcd_log(LOG_ERR, "beamcald: --pcap %s: %s\n", s->opt.pcap_in, bc_pcap_error(r));
             rc = 1;
             break;
         }
@@ -400,19 +401,19 @@ int main(int argc, char **argv)
     const int trc = bcd_tables_init(&s->tables, s->opt.table_path, s->opt.kernel_path);
     if (trc != 0) {
         if (trc == -1)
-            fprintf(stderr, "beamcald: out of memory\n");
+            bcd_log(LOG_ERR, "beamcald: out of memory\n");
         return 1;
     }
     s->tables.origin = s->opt.table_origin;
     if (bcd_tables_load(&s->tables, s->opt.check_config ? "check" : "start") != 0) {
-        fprintf(stderr, "beamcald: %s\n", s->opt.check_config ? "configuration refused: the table is not valid"
+        bcd_log(LOG_ERR, "beamcald: %s\n", s->opt.check_config ? "configuration refused: the table is not valid"
                                                                 : "refusing to start without a valid table");
         bcd_tables_free(&s->tables);
         return 1;
     }
     if (s->opt.check_config) {
-        printf("beamcald: configuration OK%s%s: table %s (id %08x), %s %s%s%s, %zu forward destination(s)%s%s\n",
-               s->opt.config_path ? " in " : "", s->opt.config_path ? s->opt.config_path : "", s->opt.table_path,
+        printf("%sbeamcald: configuration OK%s%s: table %s (id %08x), %s %s%s%s, %zu forward destination(s)%s%s\n",
+               bcd_log_prefix(stdout, LOG_INFO), s->opt.config_path ? " in " : "", s->opt.config_path ? s->opt.config_path : "", s->opt.table_path,
                bc_kernel_table_id(bcd_tables_active(&s->tables)), s->opt.pcap_in ? "pcap" : "listen",
                s->opt.pcap_in ? s->opt.pcap_in : s->opt.listen.text, s->opt.have_source ? " from " : "",
                s->opt.have_source ? s->opt.source.text : "", s->opt.forward_count,
@@ -421,7 +422,7 @@ int main(int argc, char **argv)
         return 0;
     }
     bcd_notify_init(&s->notify);
-    fprintf(stderr, "beamcald %s: starting%s%s\n", BC_VERSION_STRING, s->opt.config_path ? " with --config " : "",
+    bcd_log(LOG_INFO, "beamcald %s: starting%s%s\n", BC_VERSION_STRING, s->opt.config_path ? " with --config " : "",
             s->opt.config_path ? s->opt.config_path : "");
     size_t max_points = bc_stream_points_per_datagram(s->opt.datagram_bytes);
     size_t slots = (s->opt.batch * BC_PKT_POINTS_PER_PACKET) / max_points + 8;
@@ -431,7 +432,7 @@ int main(int argc, char **argv)
     uint32_t *lengths = calloc(slots, sizeof *lengths);
     if (!arena || !lengths || alloc_points(&s->pts) != 0 ||
         bc_stream_encoder_init(&s->enc, arena, lengths, slots, s->opt.datagram_bytes, 0) != BC_OK) {
-        fprintf(stderr, "beamcald: out of memory\n");
+        bcd_log(LOG_ERR, "beamcald: out of memory\n");
         return 1;
     }
     memset(arena, 0, slots * s->opt.datagram_bytes);
@@ -450,14 +451,14 @@ int main(int argc, char **argv)
     if (s->opt.can_iface) {
         char why[256] = "";
         if (bcd_can_open(&s->can, s->opt.can_iface, now_ns(CLOCK_MONOTONIC), why, sizeof why) != 0) {
-            fprintf(stderr, "beamcald: --can %s: %s\n", s->opt.can_iface, why);
+            bcd_log(LOG_ERR, "beamcald: --can %s: %s\n", s->opt.can_iface, why);
             return 1;
         }
         s->have_can = 1;
-        fprintf(stderr, "beamcald: CAN status on %s every %g s\n", s->opt.can_iface, s->opt.can_interval_s);
+        bcd_log(LOG_INFO, "beamcald: CAN status on %s every %g s\n", s->opt.can_iface, s->opt.can_interval_s);
     }
     for (size_t i = 0; i < s->opt.forward_count; i++)
-        fprintf(stderr, "beamcald: forwarding to %s (%zu-byte datagrams, %zu points%s)\n", s->opt.forward[i].text,
+        bcd_log(LOG_INFO, "beamcald: forwarding to %s (%zu-byte datagrams, %zu points%s)\n", s->opt.forward[i].text,
                 s->opt.datagram_bytes, max_points, s->tx.max_segments > 1 ? ", UDP GSO" : "");
 
     struct sigaction sa;
@@ -472,9 +473,9 @@ int main(int argc, char **argv)
     if (s->opt.realtime) {
         struct sched_param sp = {.sched_priority = (int)s->opt.realtime};
         if (sched_setscheduler(0, SCHED_FIFO, &sp) != 0)
-            fprintf(stderr, "beamcald: --realtime %u: %s (normal scheduling)\n", s->opt.realtime, strerror(errno));
+            bcd_log(LOG_WARNING, "beamcald: --realtime %u: %s (normal scheduling)\n", s->opt.realtime, strerror(errno));
         if (mlockall(MCL_CURRENT | MCL_FUTURE) != 0)
-            fprintf(stderr, "beamcald: mlockall: %s\n", strerror(errno));
+            bcd_log(LOG_WARNING, "beamcald: mlockall: %s\n", strerror(errno));
     }
     s->start_ns = s->last_stats_ns = s->last_watch_ns = now_ns(CLOCK_MONOTONIC);
     s->can.last_publish_ns = s->start_ns;
@@ -486,7 +487,7 @@ int main(int argc, char **argv)
     bcd_notify_send(&s->notify, "STOPPING=1");
     bcd_notify_close(&s->notify);
     if (g_stop)
-        fprintf(stderr, "beamcald: %s, exiting\n", g_stop == SIGINT ? "SIGINT" : "SIGTERM");
+        bcd_log(LOG_INFO, "beamcald: %s, exiting\n", g_stop == SIGINT ? "SIGINT" : "SIGTERM");
     bcd_tx_close(&s->tx);
     bcd_tx_close(&s->tx_pos);
     if (s->have_can)

@@ -1,6 +1,7 @@
 /* beamcald network I/O. */
 #define _GNU_SOURCE
 #include "net.h"
+#include "notify.h"
 
 #include <errno.h>
 #include <netinet/in.h>
@@ -67,7 +68,7 @@ int bcd_rx_open(bcd_rx *rx, const bcd_addr *addr, unsigned batch, int gro, unsig
     const struct sockaddr *sa = (const struct sockaddr *)&addr->ss;
     int fd = socket(sa->sa_family, SOCK_DGRAM | SOCK_CLOEXEC, IPPROTO_UDP);
     if (fd < 0) {
-        fprintf(stderr, "beamcald: socket: %s\n", strerror(errno));
+        bcd_log(LOG_ERR, "beamcald: socket: %s\n", strerror(errno));
         return -1;
     }
     rx->fd = fd;
@@ -84,14 +85,14 @@ int bcd_rx_open(bcd_rx *rx, const bcd_addr *addr, unsigned batch, int gro, unsig
     socklen_t source_len = 0;
     if (source) {
         if (source_for_socket(source, sa->sa_family, &rx->source, &source_len) != 0) {
-            fprintf(stderr, "beamcald: --source %s cannot reach a socket listening on %s\n", source->text,
+            bcd_log(LOG_ERR, "beamcald: --source %s cannot reach a socket listening on %s\n", source->text,
                     addr->text);
             return -1;
         }
         rx->have_source = 1;
         /* every daemon of the group filters by its own source; same uid required by the kernel */
         if (setsockopt(fd, SOL_SOCKET, SO_REUSEPORT, &one, sizeof one) != 0)
-            fprintf(stderr, "beamcald: SO_REUSEPORT: %s\n", strerror(errno));
+            bcd_log(LOG_WARNING, "beamcald: SO_REUSEPORT: %s\n", strerror(errno));
     }
     if (sa->sa_family == AF_INET6) {
         int zero = 0;  /* [::] also receives IPv4 */
@@ -103,11 +104,11 @@ int bcd_rx_open(bcd_rx *rx, const bcd_addr *addr, unsigned batch, int gro, unsig
     socklen_t len = sizeof rx->rcvbuf_bytes;
     getsockopt(fd, SOL_SOCKET, SO_RCVBUF, &rx->rcvbuf_bytes, &len);
     if (setsockopt(fd, SOL_SOCKET, SO_TIMESTAMPNS, &one, sizeof one) != 0)
-        fprintf(stderr, "beamcald: SO_TIMESTAMPNS: %s (latency uses user time)\n", strerror(errno));
+        bcd_log(LOG_WARNING, "beamcald: SO_TIMESTAMPNS: %s (latency uses user time)\n", strerror(errno));
     if (setsockopt(fd, SOL_SOCKET, SO_RXQ_OVFL, &one, sizeof one) != 0)
-        fprintf(stderr, "beamcald: SO_RXQ_OVFL: %s (kernel drops not counted)\n", strerror(errno));
+        bcd_log(LOG_WARNING, "beamcald: SO_RXQ_OVFL: %s (kernel drops not counted)\n", strerror(errno));
     if (gro && setsockopt(fd, SOL_UDP, UDP_GRO, &one, sizeof one) != 0)
-        fprintf(stderr, "beamcald: UDP_GRO: %s (single receives)\n", strerror(errno));
+        bcd_log(LOG_WARNING, "beamcald: UDP_GRO: %s (single receives)\n", strerror(errno));
     struct timeval tv = {(time_t)timeout_s, (suseconds_t)((timeout_s - (double)(time_t)timeout_s) * 1e6)};
     setsockopt(fd, SOL_SOCKET, SO_RCVTIMEO, &tv, sizeof tv);
     /* multicast group as listen address: join it on any interface */
@@ -116,22 +117,22 @@ int bcd_rx_open(bcd_rx *rx, const bcd_addr *addr, unsigned batch, int gro, unsig
         if (IN_MULTICAST(ntohl(a->sin_addr.s_addr))) {
             struct ip_mreqn m = {.imr_multiaddr = a->sin_addr, .imr_ifindex = (int)multicast_ifindex};
             if (setsockopt(fd, IPPROTO_IP, IP_ADD_MEMBERSHIP, &m, sizeof m) != 0)
-                fprintf(stderr, "beamcald: join %s: %s\n", addr->text, strerror(errno));
+                bcd_log(LOG_WARNING, "beamcald: join %s: %s\n", addr->text, strerror(errno));
         }
     } else if (sa->sa_family == AF_INET6) {
         const struct sockaddr_in6 *a = (const struct sockaddr_in6 *)(const void *)sa;
         if (IN6_IS_ADDR_MULTICAST(&a->sin6_addr)) {
             struct ipv6_mreq m = {.ipv6mr_multiaddr = a->sin6_addr, .ipv6mr_interface = multicast_ifindex};
             if (setsockopt(fd, IPPROTO_IPV6, IPV6_JOIN_GROUP, &m, sizeof m) != 0)
-                fprintf(stderr, "beamcald: join %s: %s\n", addr->text, strerror(errno));
+                bcd_log(LOG_WARNING, "beamcald: join %s: %s\n", addr->text, strerror(errno));
         }
     }
     if (bind(fd, sa, addr->len) != 0) {
-        fprintf(stderr, "beamcald: bind %s: %s\n", addr->text, strerror(errno));
+        bcd_log(LOG_ERR, "beamcald: bind %s: %s\n", addr->text, strerror(errno));
         return -1;
     }
     if (rx->have_source && connect(fd, (const struct sockaddr *)&rx->source, source_len) != 0) {
-        fprintf(stderr, "beamcald: --source %s: connect: %s\n", source->text, strerror(errno));
+        bcd_log(LOG_ERR, "beamcald: --source %s: connect: %s\n", source->text, strerror(errno));
         return -1;
     }
     for (unsigned i = 0; i < rx->batch; i++) {
@@ -231,7 +232,7 @@ int bcd_tx_open(bcd_tx *tx, const bcd_addr *dests, size_t count, unsigned port_o
         d->family = sa->sa_family;
         d->fd = socket(sa->sa_family, SOCK_DGRAM | SOCK_CLOEXEC, IPPROTO_UDP);
         if (d->fd < 0) {
-            fprintf(stderr, "beamcald: socket for %s: %s\n", d->addr.text, strerror(errno));
+            bcd_log(LOG_ERR, "beamcald: socket for %s: %s\n", d->addr.text, strerror(errno));
             return -1;
         }
         tx->count = i + 1;
@@ -245,15 +246,15 @@ int bcd_tx_open(bcd_tx *tx, const bcd_addr *dests, size_t count, unsigned port_o
             setsockopt(d->fd, IPPROTO_IP, IP_MULTICAST_LOOP, &one, sizeof one);
             struct ip_mreqn m = {.imr_ifindex = ifindex};
             if (ifindex && setsockopt(d->fd, IPPROTO_IP, IP_MULTICAST_IF, &m, sizeof m) != 0)
-                fprintf(stderr, "beamcald: IP_MULTICAST_IF for %s: %s\n", d->addr.text, strerror(errno));
+                bcd_log(LOG_WARNING, "beamcald: IP_MULTICAST_IF for %s: %s\n", d->addr.text, strerror(errno));
         } else {
             setsockopt(d->fd, IPPROTO_IPV6, IPV6_MULTICAST_HOPS, &ttl, sizeof ttl);
             setsockopt(d->fd, IPPROTO_IPV6, IPV6_MULTICAST_LOOP, &one, sizeof one);
             if (ifindex && setsockopt(d->fd, IPPROTO_IPV6, IPV6_MULTICAST_IF, &ifindex, sizeof ifindex) != 0)
-                fprintf(stderr, "beamcald: IPV6_MULTICAST_IF for %s: %s\n", d->addr.text, strerror(errno));
+                bcd_log(LOG_WARNING, "beamcald: IPV6_MULTICAST_IF for %s: %s\n", d->addr.text, strerror(errno));
         }
         if (connect(d->fd, sa, d->addr.len) != 0) {
-            fprintf(stderr, "beamcald: connect %s: %s\n", d->addr.text, strerror(errno));
+            bcd_log(LOG_ERR, "beamcald: connect %s: %s\n", d->addr.text, strerror(errno));
             return -1;
         }
         d->gso = gso;
@@ -354,7 +355,7 @@ void bcd_tx_send_stream(bcd_tx *tx, const bc_stream_encoder *enc, bcd_counters *
         send_messages(d, tx, nmsg, c);
         if (d->gso && c->forward_send_errors != errors_before && (c->last_errno == EIO || c->last_errno == EINVAL)) {
             /* the route cannot segment: one datagram per send from now on (this batch is counted) */
-            fprintf(stderr, "beamcald: UDP GSO to %s failed (%s); sending datagrams singly\n",
+            bcd_log(LOG_WARNING, "beamcald: UDP GSO to %s failed (%s); sending datagrams singly\n",
                     d->addr.text, strerror((int)c->last_errno));
             d->gso = 0;
         }

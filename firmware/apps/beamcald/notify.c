@@ -3,10 +3,12 @@
 #include "notify.h"
 
 #include <errno.h>
+#include <stdarg.h>
 #include <stddef.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 int bcd_notify_init(bcd_notify *n)
@@ -18,7 +20,7 @@ int bcd_notify_init(bcd_notify *n)
         return 0;
     size_t len = strlen(path);
     if ((path[0] != '/' && path[0] != '@') || len >= sizeof n->addr.sun_path) {
-        fprintf(stderr, "beamcald: NOTIFY_SOCKET '%s': not an absolute path or @abstract name of at most "
+        bcd_log(LOG_WARNING, "beamcald: NOTIFY_SOCKET '%s': not an absolute path or @abstract name of at most "
                 "%zu bytes; no service notifications\n", path, sizeof n->addr.sun_path - 1);
         return -1;
     }
@@ -29,7 +31,7 @@ int bcd_notify_init(bcd_notify *n)
     n->addr_len = (socklen_t)(offsetof(struct sockaddr_un, sun_path) + len + (path[0] == '/' ? 1 : 0));
     n->fd = socket(AF_UNIX, SOCK_DGRAM | SOCK_CLOEXEC | SOCK_NONBLOCK, 0);
     if (n->fd < 0) {
-        fprintf(stderr, "beamcald: NOTIFY_SOCKET: socket: %s; no service notifications\n", strerror(errno));
+        bcd_log(LOG_WARNING, "beamcald: NOTIFY_SOCKET: socket: %s; no service notifications\n", strerror(errno));
         return -1;
     }
     const char *usec = getenv("WATCHDOG_USEC"), *pid = getenv("WATCHDOG_PID");
@@ -43,7 +45,7 @@ int bcd_notify_init(bcd_notify *n)
             for_us = !*pe && p == (unsigned long long)getpid();
         }
         if (*e || v == 0)
-            fprintf(stderr, "beamcald: WATCHDOG_USEC '%s' is not a positive integer; no watchdog pings\n", usec);
+            bcd_log(LOG_WARNING, "beamcald: WATCHDOG_USEC '%s' is not a positive integer; no watchdog pings\n", usec);
         else if (for_us)
             n->watchdog_ns = v * 1000u;
     }
@@ -75,4 +77,72 @@ void bcd_notify_close(bcd_notify *n)
     if (n->fd >= 0)
         close(n->fd);
     n->fd = -1;
+}
+
+/* 1 if fd is the stream $JOURNAL_STREAM names (decimal "st_dev:st_ino", systemd.exec(5)). */
+static int is_journal(int fd)
+{
+    const char *js = getenv("JOURNAL_STREAM");
+    if (!js || !*js)
+        return 0;
+    char *e;
+    unsigned long long dev = strtoull(js, &e, 10);
+    if (*e != ':')
+        return 0;
+    unsigned long long ino = strtoull(e + 1, &e, 10);
+    struct stat st;
+    if (*e || fstat(fd, &st) != 0)
+        return 0;
+    return (unsigned long long)st.st_dev == dev && (unsigned long long)st.st_ino == ino;
+}
+
+static const char *const LEVEL_PREFIX[8] = {"<0>", "<1>", "<2>", "<3>", "<4>", "<5>", "<6>", "<7>"};
+
+/* -1 unknown, 0 no, 1 yes; for fd 1 and 2. The environment and the streams do not change. */
+static int g_journal[3] = {-1, -1, -1};
+
+static int journal_fd(int fd)
+{
+    if (fd < 1 || fd > 2)
+        return 0;
+    if (g_journal[fd] < 0)
+        g_journal[fd] = is_journal(fd);
+    return g_journal[fd];
+}
+
+const char *bcd_log_prefix(FILE *f, int priority)
+{
+    int fd = f == stdout ? 1 : f == stderr ? 2 : -1;
+    if (fd < 0 || !journal_fd(fd))
+        return "";
+    return LEVEL_PREFIX[priority & 7];
+}
+
+void bcd_log(int priority, const char *format, ...)
+{
+    char msg[2048], out[4096];
+    va_list ap;
+    va_start(ap, format);
+    int n = vsnprintf(msg, sizeof msg, format, ap);
+    va_end(ap);
+    if (n < 0)
+        return;
+    const char *prefix = bcd_log_prefix(stderr, priority);
+    size_t plen = strlen(prefix), len = 0;
+    /* the prefix at the start of every line; a missing final newline is added */
+    for (const char *line = msg; *line && len < sizeof out - 1;) {
+        const char *nl = strchr(line, '\n');
+        size_t ll = nl ? (size_t)(nl - line) : strlen(line);
+        if (len + plen + ll + 1 >= sizeof out)
+            ll = sizeof out - 2 - len - plen;
+        memcpy(out + len, prefix, plen);
+        memcpy(out + len + plen, line, ll);
+        len += plen + ll;
+        out[len++] = '\n';
+        line = nl ? nl + 1 : line + ll;
+        if (len + plen + 2 >= sizeof out)
+            break;
+    }
+    fflush(stderr);
+    fwrite(out, 1, len, stderr);
 }

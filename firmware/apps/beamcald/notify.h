@@ -6,7 +6,9 @@
 #define BCD_NOTIFY_H
 
 #include <stdint.h>
+#include <stdio.h>
 #include <sys/socket.h>
+#include <syslog.h>   /* LOG_ERR, LOG_WARNING, LOG_NOTICE, LOG_INFO: the sd-daemon(3) levels */
 #include <sys/un.h>
 
 typedef struct bcd_notify {
@@ -27,5 +29,16 @@ int bcd_notify_send(bcd_notify *n, const char *message);
 /* From the main loop: WATCHDOG=1 when half the watchdog interval has passed since the last. */
 void bcd_notify_watchdog(bcd_notify *n, uint64_t now_mono_ns);
 void bcd_notify_close(bcd_notify *n);
+
+/* Log lines. Every line the daemon writes (stderr events, stdout stats) starts with the
+ * sd-daemon(3) priority prefix "<N>" when its stream is the journal's: systemd names that stream
+ * in $JOURNAL_STREAM ("DEVICE:INODE" of the socket it connected to stdout/stderr), so under
+ * beamcald@.service journalctl shows errors and warnings with their priority (-p warning) and on a
+ * terminal or pipe the lines stay as they were. A message with several lines gets the prefix on
+ * each. One write per message. */
+void bcd_log(int priority, const char *format, ...) __attribute__((format(printf, 2, 3)));
+/* "<N>" when f is stdout or stderr and connected to the journal, else "" (for lines written with
+ * stdio directly, such as the stats JSON). */
+const char *bcd_log_prefix(FILE *f, int priority);
 
 #endif

@@ -1,6 +1,7 @@
 /* beamcald command line parsing. */
 #define _GNU_SOURCE
 #include "options.h"
+#include "notify.h"
 
 #include <arpa/inet.h>
 #include <errno.h>
@@ -334,23 +335,23 @@ static int load_config(const char *path, bcd_options *opt, parse_state *ps)
 {
     FILE *f = fopen(path, "rb");
     if (!f) {
-        fprintf(stderr, "beamcald: --config %s: cannot open: %s\n", path, strerror(errno));
+        bcd_log(LOG_ERR, "beamcald: --config %s: cannot open: %s\n", path, strerror(errno));
         return 2;
     }
     size_t n = fread(config_text, 1, sizeof config_text, f);
     int err = ferror(f) ? errno : 0;
     fclose(f);
     if (err) {
-        fprintf(stderr, "beamcald: --config %s: cannot read: %s\n", path, strerror(err));
+        bcd_log(LOG_ERR, "beamcald: --config %s: cannot read: %s\n", path, strerror(err));
         return 2;
     }
     if (n > BCD_CONFIG_MAX_BYTES) {
-        fprintf(stderr, "beamcald: --config %s: larger than %u bytes, refused\n", path, BCD_CONFIG_MAX_BYTES);
+        bcd_log(LOG_ERR, "beamcald: --config %s: larger than %u bytes, refused\n", path, BCD_CONFIG_MAX_BYTES);
         return 2;
     }
     config_text[n] = 0;
     if (memchr(config_text, 0, n)) {
-        fprintf(stderr, "beamcald: --config %s: contains a NUL byte (not a text file)\n", path);
+        bcd_log(LOG_ERR, "beamcald: --config %s: contains a NUL byte (not a text file)\n", path);
         return 2;
     }
     opt->config_path = path;
@@ -366,7 +367,7 @@ static int load_config(const char *path, bcd_options *opt, parse_state *ps)
             continue;
         char *eq = strchr(t, '=');
         if (!eq) {
-            fprintf(stderr, "beamcald: %s:%u: expected 'key = value', got '%s'\n", path, line_no, t);
+            bcd_log(LOG_ERR, "beamcald: %s:%u: expected 'key = value', got '%s'\n", path, line_no, t);
             return 2;
         }
         *eq = 0;
@@ -381,27 +382,27 @@ static int load_config(const char *path, bcd_options *opt, parse_state *ps)
             if (strcmp(c->name, key) == 0)
                 o = c;
         if (!o) {
-            fprintf(stderr, "beamcald: %s:%u: unknown key '%s' (the keys are the long option names; "
+            bcd_log(LOG_ERR, "beamcald: %s:%u: unknown key '%s' (the keys are the long option names; "
                     "see beamcald --help)\n", path, line_no, key);
             return 2;
         }
         if (o->val == O_CONFIG || o->val == O_CHECK_CONFIG || o->val == O_VERSION || o->val == O_HELP) {
-            fprintf(stderr, "beamcald: %s:%u: key '%s' is a command-line option only\n", path, line_no, key);
+            bcd_log(LOG_ERR, "beamcald: %s:%u: key '%s' is a command-line option only\n", path, line_no, key);
             return 2;
         }
         if (!*value) {
-            fprintf(stderr, "beamcald: %s:%u: key '%s' has no value\n", path, line_no, key);
+            bcd_log(LOG_ERR, "beamcald: %s:%u: key '%s' has no value\n", path, line_no, key);
             return 2;
         }
         int enabled = 1;
         char why[160] = "";
         if (o->has_arg == no_argument && parse_bool(value, &enabled) != 0) {
-            fprintf(stderr, "beamcald: %s:%u: key '%s': bad value '%s': expected true or false\n", path,
+            bcd_log(LOG_ERR, "beamcald: %s:%u: key '%s': bad value '%s': expected true or false\n", path,
                     line_no, key, value);
             return 2;
         }
         if (apply_option(opt, ps, o->val, value, enabled, why, sizeof why) != 0) {
-            fprintf(stderr, "beamcald: %s:%u: key '%s': bad value '%s': %s\n", path, line_no, key, value, why);
+            bcd_log(LOG_ERR, "beamcald: %s:%u: key '%s': bad value '%s': %s\n", path, line_no, key, value, why);
             return 2;
         }
         if (o->val == O_TABLE) {
@@ -440,7 +441,7 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
         }
         if (c == O_CONFIG) {
             if (config) {
-                fprintf(stderr, "beamcald: --config given twice\n");
+                bcd_log(LOG_ERR, "beamcald: --config given twice\n");
                 return 2;
             }
             config = optarg;
@@ -467,7 +468,7 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
             continue;
         }
         if (c == '?' || c == ':') {
-            fprintf(stderr, "beamcald: unknown or incomplete option '%s'\n%s", argv[optind - 1], USAGE);
+            bcd_log(LOG_ERR, "beamcald: unknown or incomplete option '%s'\n%s", argv[optind - 1], USAGE);
             return 2;
         }
         if (c == O_FORWARD && !ps.forward_from_command_line) {
@@ -482,45 +483,45 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
             for (const struct option *o = longopts; o->name; o++)
                 if (o->val == c)
                     name = o->name;
-            fprintf(stderr, "beamcald: --%s %s: %s\n", name, optarg ? optarg : "", why);
+            bcd_log(LOG_ERR, "beamcald: --%s %s: %s\n", name, optarg ? optarg : "", why);
             return 2;
         }
     }
     if (ps.version)
         return print_version(opt->kernel_path) == 0 ? 1 : 3;
     if (optind < argc) {
-        fprintf(stderr, "beamcald: unexpected argument '%s'\n", argv[optind]);
+        bcd_log(LOG_ERR, "beamcald: unexpected argument '%s'\n", argv[optind]);
         return 2;
     }
     const char *in = config ? " (command line or --config file)" : "";
     if (!opt->table_path) {
-        fprintf(stderr, "beamcald: --table PATH is required%s\n", config ? " (key 'table' in the --config file)" : "");
+        bcd_log(LOG_ERR, "beamcald: --table PATH is required%s\n", config ? " (key 'table' in the --config file)" : "");
         return 2;
     }
     if (opt->forward_count == 0 && !opt->pcap_out) {
-        fprintf(stderr, "beamcald: at least one --forward ADDR:PORT (or --out-pcap) is required%s\n", in);
+        bcd_log(LOG_ERR, "beamcald: at least one --forward ADDR:PORT (or --out-pcap) is required%s\n", in);
         return 2;
     }
     if (ps.have_speed && ps.have_max) {
-        fprintf(stderr, "beamcald: --speed and --max exclude each other%s\n", in);
+        bcd_log(LOG_ERR, "beamcald: --speed and --max exclude each other%s\n", in);
         return 2;
     }
     if ((ps.have_speed || ps.have_max) && !opt->pcap_in) {
-        fprintf(stderr, "beamcald: --speed/--max only apply to --pcap input%s\n", in);
+        bcd_log(LOG_ERR, "beamcald: --speed/--max only apply to --pcap input%s\n", in);
         return 2;
     }
     if (ps.have_can_interval && !opt->can_iface) {
-        fprintf(stderr, "beamcald: --can-interval only applies with --can IFACE%s\n", in);
+        bcd_log(LOG_ERR, "beamcald: --can-interval only applies with --can IFACE%s\n", in);
         return 2;
     }
     if (opt->have_source && opt->source.ss.ss_family != opt->listen.ss.ss_family &&
         opt->listen.ss.ss_family == AF_INET) {
-        fprintf(stderr, "beamcald: --source %s is IPv6 but --listen %s is IPv4%s\n", opt->source.text,
+        bcd_log(LOG_ERR, "beamcald: --source %s is IPv6 but --listen %s is IPv4%s\n", opt->source.text,
                 opt->listen.text, in);
         return 2;
     }
     if (opt->have_source && opt->pcap_in) {
-        fprintf(stderr, "beamcald: --source applies to network input, not --pcap%s\n", in);
+        bcd_log(LOG_ERR, "beamcald: --source applies to network input, not --pcap%s\n", in);
         return 2;
     }
     if (ps.have_max)

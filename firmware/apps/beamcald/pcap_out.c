@@ -1,6 +1,7 @@
 /* --out-pcap writer. */
 #define _GNU_SOURCE
 #include "pcap_out.h"
+#include "notify.h"
 
 #include <errno.h>
 #include <netinet/in.h>
@@ -54,7 +55,7 @@ bcd_pcap_out *bcd_pcap_out_open(const char *path, const bcd_addr *dst)
     }
     o->dumper = pcap_dump_open(o->dead, path);
     if (!o->dumper) {
-        fprintf(stderr, "beamcald: --out-pcap %s: %s\n", path, pcap_geterr(o->dead));
+        bcd_log(LOG_ERR, "beamcald: --out-pcap %s: %s\n", path, pcap_geterr(o->dead));
         pcap_close(o->dead);
         free(o);
         return NULL;
@@ -114,7 +115,7 @@ int bcd_pcap_out_close(bcd_pcap_out *o, bcd_counters *c)
     const int failed = pcap_dump_flush(o->dumper) != 0 || ferror(pcap_dump_file(o->dumper));
     if (failed) {
         /* datagrams still in the stdio buffer are lost: at least one, maybe all counted written */
-        fprintf(stderr, "beamcald: --out-pcap: write failed (%s); the output pcap is incomplete\n",
+        bcd_log(LOG_ERR, "beamcald: --out-pcap: write failed (%s); the output pcap is incomplete\n",
                 strerror(errno));
         if (c->pcap_write_errors == 0)
             c->pcap_write_errors = 1;

@@ -1,6 +1,7 @@
 /* Table loading and hot reload. */
 #define _GNU_SOURCE
 #include "reload.h"
+#include "notify.h"
 
 #include <errno.h>
 #include <fcntl.h>
@@ -31,7 +32,7 @@ int bcd_tables_init(bcd_tables *t, const char *path, bc_kernel_path_id kernel_pa
         st = BC_ERR_KERNEL_PATH_UNSUPPORTED;
     if (st != BC_OK) {
         const char *env = getenv("BEAMCAL_KERNEL_PATH");
-        fprintf(stderr, "beamcald: kernel path %s: %s (this CPU runs up to %s)\n",
+        bcd_log(LOG_ERR, "beamcald: kernel path %s: %s (this CPU runs up to %s)\n",
                 kernel_path == BC_KERNEL_PATH_COUNT && env ? env : bc_kernel_path_name(kernel_path),
                 bc_strerror(st), bc_kernel_path_name(bc_kernel_path_best()));
         return -2;
@@ -76,7 +77,7 @@ int bcd_tables_load(bcd_tables *t, const char *why)
 {
     int fd = open(t->path, O_RDONLY | O_CLOEXEC);
     if (fd < 0) {
-        fprintf(stderr, "beamcald: %s%stable %s (%s): cannot open: %s%s\n", ORIGIN(t), t->path, why, strerror(errno),
+        bcd_log(LOG_ERR, "beamcald: %s%stable %s (%s): cannot open: %s%s\n", ORIGIN(t), t->path, why, strerror(errno),
                 t->active >= 0 ? "; keeping the current table" : "");
         return -1;
     }
@@ -103,7 +104,7 @@ int bcd_tables_load(bcd_tables *t, const char *why)
     }
     close(fd);
     if (err) {
-        fprintf(stderr, "beamcald: %s%stable %s (%s): cannot read: %s%s\n", ORIGIN(t), t->path, why, strerror(err),
+        bcd_log(LOG_ERR, "beamcald: %s%stable %s (%s): cannot read: %s%s\n", ORIGIN(t), t->path, why, strerror(err),
                 t->active >= 0 ? "; keeping the current table" : "");
         return -1;
     }
@@ -114,14 +115,14 @@ int bcd_tables_load(bcd_tables *t, const char *why)
     bc_status st_init = st_parse == BC_OK ? bc_kernel_init_path(t->memory[spare], bc_kernel_size(), &parsed, t->kernel_path, &k) : st_parse;
     if (st_init != BC_OK) {
         char where[96];
-        fprintf(stderr, "beamcald: %s%stable %s (%s) refused: %s%s%s\n", ORIGIN(t), t->path, why, bc_strerror(st_init),
+        bcd_log(LOG_ERR, "beamcald: %s%stable %s (%s) refused: %s%s%s\n", ORIGIN(t), t->path, why, bc_strerror(st_init),
                 bc_table_diagnostic_text(st_parse != BC_OK ? &diag : NULL, where, sizeof where),
                 t->active >= 0 ? "; keeping the current table" : "");
         return -1;
     }
     t->kernel[spare] = k;
     t->active = spare;
-    fprintf(stderr, "beamcald: table %s (%s) loaded: id %08x, %u lasers, model %s, kernel path %s\n",
+    bcd_log(LOG_INFO, "beamcald: table %s (%s) loaded: id %08x, %u lasers, model %s, kernel path %s\n",
             t->path, why, bc_kernel_table_id(k), parsed.laser_count, bc_model_name(parsed.model_id),
             bc_kernel_path(k));
     return 0;
