@@ -41,6 +41,7 @@ typedef struct {
 #define BC_PCAP_ERRBUF_SIZE ...
 #define BC_PKT_PACKET_BYTES ...
 #define BC_PKT_POINTS_PER_PACKET ...
+typedef enum { BC_AZIMUTH_INTERPOLATED, BC_AZIMUTH_ROUNDED, ... } bc_azimuth_mode;
 
 const char *bc_strerror(bc_status status);
 size_t bc_kernel_size(void);
@@ -50,6 +51,9 @@ const char *bc_table_diagnostic_text(const bc_table_diagnostic *diagnostic, char
                                      size_t capacity);
 const char *bc_model_name(uint8_t model_id);
 uint32_t bc_kernel_table_id(const bc_kernel *kernel);
+void bc_kernel_set_azimuth_mode(bc_kernel *kernel, bc_azimuth_mode mode);
+bc_azimuth_mode bc_kernel_azimuth_mode(const bc_kernel *kernel);
+const char *bc_kernel_path(const bc_kernel *kernel);
 
 bc_pcap_reader *bc_pcap_open(const char *path, char *errbuf);
 void bc_pcap_set_port_filter(bc_pcap_reader *reader, uint16_t dst_port);
@@ -69,7 +73,7 @@ void bcf_kernel_free(void *memory);
 size_t bcf_correct_many(const bc_kernel *kernel, const uint8_t *data, size_t stride,
                         const uint32_t *lengths, size_t count, bcf_columns *out,
                         bc_correct_counters *counters, uint8_t *status, uint32_t *gps_us,
-                        uint16_t *points);
+                        uint16_t *points, uint8_t *dual);
 int bcf_pcap_read(bc_pcap_reader *reader, uint8_t *data, size_t stride, size_t max_count,
                   uint32_t *lengths, uint64_t *timestamp_ns, size_t *count);
 void bcf_expand(const uint16_t *points, size_t count, const double *packet_time_s,
@@ -108,19 +112,23 @@ static void bcf_kernel_free(void *memory) { free(memory); }
 
 /* Correct `count` datagrams stored `stride` bytes apart (lengths[i] their true lengths; a
  * length above stride is refused by the kernel's length check before any read). Columns must
- * hold count * 384 points. Returns the points written; status[i], gps_us[i] and points[i] (how many
- * of the points are datagram i's, in order) per datagram. */
+ * hold count * 384 points; x_m, y_m, z_m are required, any other column may be NULL (not
+ * computed). Returns the points written; status[i], gps_us[i], points[i] (how many of the
+ * points are datagram i's, in order) and dual[i] (dual return mode) per datagram. */
 static size_t bcf_correct_many(const bc_kernel *kernel, const uint8_t *data, size_t stride,
                                const uint32_t *lengths, size_t count, bcf_columns *out,
                                bc_correct_counters *counters, uint8_t *status, uint32_t *gps_us,
-                               uint16_t *points)
+                               uint16_t *points, uint8_t *dual)
 {
     size_t n = 0;
     for (size_t i = 0; i < count; i++) {
         const uint8_t *bytes = data + i * stride;
-        bc_points pts = {out->x_m + n, out->y_m + n, out->z_m + n, out->intensity + n,
-                         out->laser + n, out->time_offset_100ns + n, out->azimuth_cdeg + n,
-                         out->range_raw + n, out->block + n, BC_PKT_POINTS_PER_PACKET, 0};
+        /* the optional outputs stay NULL (not asked for: the kernel skips them) */
+#define BCF_AT(column) ((column) != NULL ? (column) + n : NULL)
+        bc_points pts = {out->x_m + n, out->y_m + n, out->z_m + n, BCF_AT(out->intensity),
+                         BCF_AT(out->laser), BCF_AT(out->time_offset_100ns), BCF_AT(out->azimuth_cdeg),
+                         BCF_AT(out->range_raw), BCF_AT(out->block), BC_PKT_POINTS_PER_PACKET, 0};
+#undef BCF_AT
         size_t length = lengths[i];
         if (length > stride)
             length = stride + 1u;  /* still the wrong length; never read past the slot */
@@ -128,10 +136,13 @@ static size_t bcf_correct_many(const bc_kernel *kernel, const uint8_t *data, siz
         status[i] = (uint8_t)st;
         gps_us[i] = 0;
         points[i] = 0;
+        dual[i] = 0;
         if (st == BC_OK) {
             gps_us[i] = (uint32_t)bytes[1200] | (uint32_t)bytes[1201] << 8 |
                         (uint32_t)bytes[1202] << 16 | (uint32_t)bytes[1203] << 24;
             points[i] = (uint16_t)pts.count;
+            /* dual return mode: block 2 repeats block 0's rotation (sensor-packet.md) */
+            dual[i] = bytes[2] == bytes[202] && bytes[3] == bytes[203];
             n += pts.count;
         }
     }

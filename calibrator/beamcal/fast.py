@@ -1,11 +1,19 @@
 """The firmware's float32 correction kernel from Python (cffi, API mode), chunked.
 
     from beamcal.fast import Corrector
-    corrector = Corrector("calibrated.bcal")          # or a CalibrationTable
+    corrector = Corrector("calibrated.bcal")          # or a CalibrationTable; azimuth="rounded"
     stream = corrector.stream("drive.pcap")           # or packet bytes, or an iterable of payloads
     for chunk in stream:                              # bounded memory: chunk_packets at a time
         chunk.x_m, chunk.ring, chunk.time_s ...       # column arrays; chunk.array: structured
     stream.stats                                      # packets, points, drops by reason
+
+``stream(..., columns=("x_m", "y_m", "z_m", "intensity"))`` computes only those columns (x, y, z
+always; the kernel skips the others): what a consumer does not read costs nothing.
+
+Azimuth: the firing angle of the points is ε + φ without rounding (default, "interpolated"), or
+rounded to 0.01° as velodyne-decoder 3.1 does (``azimuth="rounded"``: the firmware's
+BC_AZIMUTH_ROUNDED, ``beamcal-correct --azimuth rounded``, ``packets.decode_packets(azimuth=
+"rounded")``); the azimuth_cdeg column is ε in both modes.
 
 The extension ``_beamcal_fast`` is built by ``make build-python-ext`` (tools/build_fast.py) from
 the CMake-built libbeamcal.a into BUILD/python/ (BUILD: $BEAMCAL_BUILD, default build/).
@@ -32,6 +40,7 @@ from typing import Iterator, Optional
 import numpy as np
 
 from . import protocol_constants as pc
+from .packets import AZIMUTH_INTERPOLATED, AZIMUTH_MODES, AZIMUTH_ROUNDED
 
 PACKET_BYTES = pc.SENSOR_PACKET["packet_bytes"]
 POINTS_PER_PACKET = pc.SENSOR_PACKET["points_per_packet"]
@@ -213,6 +222,8 @@ class PointChunk:
     def __getattr__(self, name):
         columns = self.__dict__.get("columns")
         if columns is not None and name in POINT_DTYPE.names:
+            if name not in columns:
+                raise AttributeError(f"column {name!r} was not computed (stream(columns=...))")
             return columns[name]
         raise AttributeError(name)
 
@@ -224,10 +235,19 @@ class PointChunk:
         return np.stack([self.x_m, self.y_m, self.z_m], axis=1)
 
     @property
+    def names(self) -> tuple:
+        """The columns this chunk has, in POINT_DTYPE order."""
+        return tuple(n for n in POINT_DTYPE.names if n in self.columns)
+
+    @property
     def array(self) -> np.ndarray:
-        """The points as one structured array of POINT_DTYPE (a copy)."""
-        out = np.empty(len(self), POINT_DTYPE)
-        for name in POINT_DTYPE.names:
+        """The points as one structured array of POINT_DTYPE (a copy; only the computed
+        columns when the stream chose some)."""
+        names = self.names
+        dtype = POINT_DTYPE if len(names) == len(POINT_DTYPE.names) else \
+            np.dtype([(n, POINT_DTYPE[n]) for n in names])
+        out = np.empty(len(self), dtype)
+        for name in names:
             out[name] = self.columns[name]
         return out
 
@@ -247,7 +267,7 @@ class PointChunk:
         if not chunks:
             return PointChunk({n: np.empty(0, POINT_DTYPE[n]) for n in POINT_DTYPE.names},
                               np.empty(0, PACKET_DTYPE))
-        columns = {n: np.concatenate([c.columns[n] for c in chunks]) for n in POINT_DTYPE.names}
+        columns = {n: np.concatenate([c.columns[n] for c in chunks]) for n in chunks[0].names}
         packets = np.concatenate([c.packets for c in chunks])
         base = chunks[0].packet_base
         if len(packets) and np.any(packets["index"] != base + np.arange(len(packets), dtype=np.uint64)):
@@ -282,6 +302,27 @@ _KERNEL_COLUMNS = (("x_m", np.float32), ("y_m", np.float32), ("z_m", np.float32)
                    ("time_offset_100ns", np.uint16), ("azimuth_cdeg", np.uint16),
                    ("range_raw", np.uint16))
 _DERIVED_COLUMNS = (("time_s", np.float64), ("packet", np.uint64), ("ring", np.uint8))
+_REQUIRED_COLUMNS = ("x_m", "y_m", "z_m")
+# a derived column needs this kernel column
+_DERIVED_FROM = {"time_s": "time_offset_100ns", "ring": "laser", "packet": None}
+_PER_PACKET_DTYPE = np.dtype([("status", "u1"), ("dual", "u1"), ("points", "<u2"),
+                              ("gps_us", "<u4")])
+
+
+def _column_set(columns) -> tuple:
+    """(kernel columns to compute, derived columns to offer) of a ``columns=`` choice."""
+    if columns is None:
+        return tuple(n for n, _ in _KERNEL_COLUMNS), tuple(n for n, _ in _DERIVED_COLUMNS)
+    if isinstance(columns, str):
+        columns = (columns,)
+    columns = tuple(columns)
+    unknown = [c for c in columns if c not in POINT_DTYPE.names]
+    if unknown:
+        raise ValueError(f"unknown column(s) {', '.join(map(repr, unknown))}; the columns are "
+                         + ", ".join(POINT_DTYPE.names))
+    derived = tuple(n for n, _ in _DERIVED_COLUMNS if n in columns)
+    wanted = set(columns) | set(_REQUIRED_COLUMNS) | {_DERIVED_FROM[d] for d in derived if _DERIVED_FROM[d]}
+    return tuple(n for n, _ in _KERNEL_COLUMNS if n in wanted), derived
 
 
 class _BufferPool:
@@ -293,15 +334,28 @@ class _BufferPool:
         self.sets = []          # [(raw uint8 array, {name: view}, bcf_columns pointers)]
         self.lock = threading.Lock()
 
-    def get(self, capacity: int) -> dict:
+    def get(self, capacity: int, kernel_columns: tuple) -> tuple:
+        """({name: array of capacity}, bcf_columns * with NULL for the columns not computed)."""
         with self.lock:
-            return self._get(capacity)
+            columns, pointers = self._get(capacity)
+        if len(kernel_columns) == len(_KERNEL_COLUMNS):
+            return columns, pointers["all"]
+        key = kernel_columns
+        if key not in pointers:
+            ffi = extension().ffi
+            subset = ffi.new("bcf_columns *")
+            for name in kernel_columns:
+                setattr(subset, name, getattr(pointers["all"], name))
+            pointers[key] = subset
+        return columns, pointers[key]
 
     def _get(self, capacity: int) -> tuple:
         for raw, columns, pointers in self.sets:
             # free when only the pool refers to it: the list's tuple, `raw` here, getrefcount's
             # argument and the pool's own views (a chunk's views would add more)
             if sys.getrefcount(raw) == 3 + len(columns) and len(columns["x_m"]) >= capacity:
+                if len(columns["x_m"]) == capacity:
+                    return dict(columns), pointers
                 return {k: v[:capacity] for k, v in columns.items()}, pointers
         offsets, total = {}, 0
         for name, dtype in _KERNEL_COLUMNS + _DERIVED_COLUMNS:
@@ -311,10 +365,11 @@ class _BufferPool:
         columns = {name: raw[offsets[name]:offsets[name] + capacity * np.dtype(dtype).itemsize].view(dtype)
                    for name, dtype in _KERNEL_COLUMNS + _DERIVED_COLUMNS}
         ffi = extension().ffi
-        pointers = ffi.new("bcf_columns *")
+        every = ffi.new("bcf_columns *")
         for name, _ in _KERNEL_COLUMNS:
             array = columns[name]
-            setattr(pointers, name, ffi.cast(ffi.typeof(getattr(pointers, name)), array.ctypes.data))
+            setattr(every, name, ffi.cast(ffi.typeof(getattr(every, name)), array.ctypes.data))
+        pointers = {"all": every}
         entry = (raw, columns, pointers)
         if len(self.sets) < self.keep:
             self.sets.append(entry)
@@ -325,9 +380,12 @@ class _BufferPool:
 
 
 class Corrector:
-    """The firmware kernel initialised from one calibration table."""
+    """The firmware kernel initialised from one calibration table; ``azimuth``: "interpolated"
+    (default) or "rounded" (see the module docstring)."""
 
-    def __init__(self, table):
+    def __init__(self, table, azimuth: str = AZIMUTH_INTERPOLATED):
+        if azimuth not in AZIMUTH_MODES:
+            raise ValueError(f"azimuth must be one of {', '.join(AZIMUTH_MODES)}, not {azimuth!r}")
         self._buffers = _BufferPool()
         ext = extension()
         self._ffi, self._lib = ext.ffi, ext.lib
@@ -350,6 +408,11 @@ class Corrector:
             raise FastError(f"{name}: kernel init failed: {_text(ffi, lib.bc_strerror(st[0]))}")
         self._memory = ffi.gc(memory, lib.bcf_kernel_free)
         self._kernel = kernel[0]
+        lib.bc_kernel_set_azimuth_mode(self._kernel, lib.BC_AZIMUTH_ROUNDED if azimuth == AZIMUTH_ROUNDED
+                                       else lib.BC_AZIMUTH_INTERPOLATED)
+        self.azimuth = AZIMUTH_ROUNDED if lib.bc_kernel_azimuth_mode(self._kernel) == \
+            lib.BC_AZIMUTH_ROUNDED else AZIMUTH_INTERPOLATED
+        self.kernel_path = _text(ffi, lib.bc_kernel_path(self._kernel))
         self.table_id = int(lib.bc_kernel_table_id(self._kernel))
         self.laser_count = int(self._table.laser_count)
         self.model = _text(ffi, lib.bc_model_name(self._table.model_id))
@@ -371,75 +434,90 @@ class Corrector:
 
     # --- one batch -----------------------------------------------------------------------
     def _correct(self, data: np.ndarray, lengths: np.ndarray, stats: CorrectionStats,
-                 first_index: int) -> tuple:
-        """Correct the datagrams in data (count, stride) uint8; returns (columns, status, gps)."""
+                 kernel_columns: tuple) -> tuple:
+        """Correct the datagrams in data (count, stride) uint8; returns (columns, per-packet)."""
         ffi, lib = self._ffi, self._lib
         count = data.shape[0]
-        cols, out = self._buffers.get(count * POINTS_PER_PACKET)
+        cols, out = self._buffers.get(count * POINTS_PER_PACKET, kernel_columns)
         counters = ffi.new("bc_correct_counters *")
-        status = np.empty(count, np.uint8)
-        gps = np.empty(count, np.uint32)
-        per_packet = np.empty(count, np.uint16)
-        data = np.ascontiguousarray(data)
-        lengths = np.ascontiguousarray(lengths, dtype=np.uint32)
+        per = np.empty(count, _PER_PACKET_DTYPE)
+        status, dual = np.empty(count, np.uint8), np.empty(count, np.uint8)
+        points, gps = np.empty(count, np.uint16), np.empty(count, np.uint32)
+        if not data.flags.c_contiguous:
+            data = np.ascontiguousarray(data)
+        if lengths.dtype != np.uint32 or not lengths.flags.c_contiguous:
+            lengths = np.ascontiguousarray(lengths, dtype=np.uint32)
         n = lib.bcf_correct_many(self._kernel, ffi.cast("const uint8_t *", data.ctypes.data),
                                  data.shape[1], ffi.cast("const uint32_t *", lengths.ctypes.data),
                                  count, out, counters,
                                  ffi.cast("uint8_t *", status.ctypes.data),
                                  ffi.cast("uint32_t *", gps.ctypes.data),
-                                 ffi.cast("uint16_t *", per_packet.ctypes.data))
+                                 ffi.cast("uint16_t *", points.ctypes.data),
+                                 ffi.cast("uint8_t *", dual.ctypes.data))
+        per["status"], per["dual"], per["points"], per["gps_us"] = status, dual, points, gps
+        accepted = int(counters.packets)
         stats.datagrams += count
-        stats.packets += int(counters.packets)
+        stats.packets += accepted
         stats.points += int(counters.points)
         stats.no_return += int(counters.no_return)
         stats.disabled_laser += int(counters.disabled_laser)
         stats.dual_duplicate += int(counters.dual_duplicate)
-        for code, value in enumerate(ffi.unpack(counters.malformed, self._status_count)):
-            if value:
-                reason = self._reasons[code]
-                stats.malformed[reason] = stats.malformed.get(reason, 0) + int(value)
-        return {k: v[:n] for k, v in cols.items()}, status, gps, per_packet
+        if accepted != count:
+            for code, value in enumerate(ffi.unpack(counters.malformed, self._status_count)):
+                if value:
+                    reason = self._reasons[code]
+                    stats.malformed[reason] = stats.malformed.get(reason, 0) + int(value)
+        columns = {name: cols[name][:n] for name in kernel_columns}
+        derived = {name: cols[name][:n] for name, _ in _DERIVED_COLUMNS}
+        return columns, derived, status, dual, points, gps, accepted
 
-    def _chunk(self, data, lengths, capture_s, stats, first_index, unwrap) -> PointChunk:
-        cols, status, gps, per_packet = self._correct(data, lengths, stats, first_index)
+    def _chunk(self, data, lengths, capture_s, stats, first_index, unwrap,
+               columns=(tuple(n for n, _ in _KERNEL_COLUMNS), tuple(n for n, _ in _DERIVED_COLUMNS))
+               ) -> PointChunk:
+        kernel_columns, derived_columns = columns
+        cols, buffers, status, dual, per_packet, gps, accepted = \
+            self._correct(data, lengths, stats, kernel_columns)
         count = len(status)
         packets = np.empty(count, PACKET_DTYPE)
-        packets["index"] = first_index + np.arange(count, dtype=np.uint64)
+        packets["index"] = np.arange(first_index, first_index + count, dtype=np.uint64)
         packets["gps_us"] = gps
-        packets["capture_s"] = capture_s
+        packets["capture_s"] = np.nan if capture_s is None else capture_s
         packets["status"] = status
-        ok = status == 0
-        # dual return mode: rotation[0] == rotation[2] (sensor-packet.md)
-        packets["dual"] = ok & np.all(data[:, 2:4] == data[:, 202:204], axis=1)
+        packets["dual"] = dual
+        if accepted == count:
+            ok = slice(None)
+        else:
+            ok = status == 0
         times = np.full(count, np.nan)
-        if np.any(ok):
+        if accepted:
             if capture_s is not None and np.all(np.isfinite(np.asarray(capture_s)[ok])):
                 times[ok] = resolve_gps_time_s(gps[ok], np.asarray(capture_s)[ok])
             else:
                 times[ok] = unwrap(gps[ok])
+            good = times[ok]
+            first, last = float(good.min()), float(good.max())
+            stats.first_time_s = first if stats.first_time_s is None else min(stats.first_time_s, first)
+            stats.last_time_s = last if stats.last_time_s is None else max(stats.last_time_s, last)
         packets["time_s"] = times
-        buffers = {name: cols.pop(name) for name, _ in _DERIVED_COLUMNS}
         ffi, lib = self._ffi, self._lib
-        ring_table = ffi.from_buffer("uint8_t[]", self.ring_of_laser)
 
         def expand(name):
             out = buffers[name]
             pointer = {k: ffi.NULL for k, _ in _DERIVED_COLUMNS}
             pointer[name] = ffi.from_buffer(out)
+            offsets = cols.get("time_offset_100ns")
+            lasers = cols.get("laser")
             lib.bcf_expand(ffi.from_buffer("uint16_t[]", per_packet), count,
                            ffi.from_buffer("double[]", times), first_index,
-                           ffi.from_buffer("uint16_t[]", cols["time_offset_100ns"]),
-                           ffi.from_buffer("uint8_t[]", cols["laser"]), ring_table,
+                           ffi.NULL if offsets is None else ffi.from_buffer("uint16_t[]", offsets),
+                           ffi.NULL if lasers is None else ffi.from_buffer("uint8_t[]", lasers),
+                           ffi.from_buffer("uint8_t[]", self.ring_of_laser),
                            ffi.cast("double *", pointer["time_s"]),
                            ffi.cast("uint64_t *", pointer["packet"]),
                            ffi.cast("uint8_t *", pointer["ring"]))
             return out
 
-        derive = {name: (lambda name=name: expand(name)) for name, _ in _DERIVED_COLUMNS}
-        if np.any(ok):
-            first, last = float(np.nanmin(times[ok])), float(np.nanmax(times[ok]))
-            stats.first_time_s = first if stats.first_time_s is None else min(stats.first_time_s, first)
-            stats.last_time_s = last if stats.last_time_s is None else max(stats.last_time_s, last)
+        derive = {name: (lambda name=name: expand(name)) for name in derived_columns}
         return PointChunk(_Columns(cols, derive), packets, first_index)
 
     # --- public API ----------------------------------------------------------------------
@@ -453,22 +531,24 @@ class Corrector:
 
     def stream(self, source, chunk_packets: int = DEFAULT_CHUNK_PACKETS, capture_s=None,
                port: int = DATA_PORT, reference_unix_s: float = 0.0,
-               require_data: bool = True) -> "PointStream":
+               require_data: bool = True, columns=None) -> "PointStream":
         """Chunks of points of a pcap / pcapng path, packet bytes, a (N, 1206) uint8 array or an
         iterable of payloads (bytes, or (capture_s, bytes) pairs). See the module docstring for
-        time; ``require_data``: raise NoSensorData at the end if no packet was valid."""
+        time; ``require_data``: raise NoSensorData at the end if no packet was valid;
+        ``columns``: the point columns to compute (default all of POINT_DTYPE)."""
         if chunk_packets < 1:
             raise ValueError(f"chunk_packets must be ≥ 1, not {chunk_packets}")
         return PointStream(self, source, int(chunk_packets), capture_s, int(port),
-                           reference_unix_s, require_data)
+                           reference_unix_s, require_data, _column_set(columns))
 
 
 class PointStream:
     """An iterator of PointChunk over one source; ``stats`` fills as it runs."""
 
     def __init__(self, corrector: Corrector, source, chunk_packets, capture_s, port,
-                 reference_unix_s, require_data):
+                 reference_unix_s, require_data, columns=None):
         self.corrector = corrector
+        self.columns = columns or _column_set(None)
         self.source = source
         self.chunk_packets = chunk_packets
         self.capture_s = capture_s
@@ -485,7 +565,8 @@ class PointStream:
             chunks = self._payload_chunks(self.source)
         index = 0
         for data, lengths, capture in chunks:
-            yield self.corrector._chunk(data, lengths, capture, self.stats, index, self._unwrap)
+            yield self.corrector._chunk(data, lengths, capture, self.stats, index, self._unwrap,
+                                        self.columns)
             index += data.shape[0]
         if self.require_data and self.stats.packets == 0:
             if self.stats.datagrams == 0:

@@ -29,12 +29,12 @@ def ints_of(chunk):
                      chunk.range_raw, chunk.intensity], axis=1).astype(np.int64)
 
 
-def beamcal_correct(table, capture) -> str:
+def beamcal_correct(table, capture, *options) -> str:
     binary = beamcal_build() / "bin" / "beamcal-correct"
     if not binary.is_file():
         pytest.fail(f"{binary} not found: run `make build` first")
-    result = subprocess.run([str(binary), "--table", str(table), str(capture), "--csv", "-"],
-                            capture_output=True, text=True, timeout=120)
+    result = subprocess.run([str(binary), "--table", str(table), str(capture), "--csv", "-",
+                             *options], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     return result.stdout
 
@@ -49,9 +49,9 @@ def csv_text(chunk) -> str:
     return out.getvalue()
 
 
-def assert_same_as_c(chunk, table, capture):
+def assert_same_as_c(chunk, table, capture, *options):
     """Exactly beamcal-correct's output: the same rows, text for text."""
-    expected = beamcal_correct(table, capture)
+    expected = beamcal_correct(table, capture, *options)
     assert csv_text(chunk) == expected
 
 
@@ -82,6 +82,49 @@ def test_golden_vectors_against_reference_and_beamcal_correct(manifest):
             assert stats.points + stats.no_return + stats.dual_duplicate + stats.disabled_laser \
                 == 384 * stats.packets
     print(f"binding vs float64 reference, golden vectors: max |Δ| {worst * 1e3:.5f} mm")
+
+
+def test_rounded_azimuth_mode_as_beamcal_correct_and_the_reference(manifest, simulated):
+    """azimuth="rounded" is the firmware's BC_AZIMUTH_ROUNDED (beamcal-correct --azimuth rounded)
+    and the reference decoded with packets.decode_packets(azimuth="rounded")."""
+    differs = 0
+    cases = [(VECTORS / c["table"], VECTORS / c["packets"]) for c in manifest["cases"]]
+    cases.append((simulated / "factory.bcal", sorted((simulated / "scans").glob("*.pcap"))[0]))
+    for table, capture in cases:
+        corrector = fast.Corrector(table, azimuth="rounded")
+        assert corrector.azimuth == "rounded"
+        rounded = corrector.correct_pcap(capture)
+        assert_same_as_c(rounded, table, capture, "--azimuth", "rounded")
+        d = packets.decode_packets(pcap.read_udp_payloads(capture).payloads, azimuth="rounded")
+        keep, xyz_ref = decoded_points(corrector.table, d)
+        if len(rounded):
+            assert np.max(np.abs(rounded.xyz_m - xyz_ref)) <= TOLERANCE_M, capture.name
+        default = fast.Corrector(table).correct_pcap(capture)
+        assert np.array_equal(ints_of(default), ints_of(rounded))   # azimuth_cdeg is ε in both
+        differs += not np.array_equal(default.xyz_m, rounded.xyz_m)
+    assert differs >= 1
+    assert fast.Corrector(cases[0][0]).azimuth == "interpolated"
+    with pytest.raises(ValueError, match="azimuth must be one of"):
+        fast.Corrector(cases[0][0], azimuth="nearest")
+
+
+def test_only_the_chosen_columns_are_computed(simulated):
+    table = simulated / "factory.bcal"
+    capture = sorted((simulated / "scans").glob("*.pcap"))[0]
+    corrector = fast.Corrector(table)
+    whole = corrector.correct_pcap(capture)
+    few = fast.PointChunk.concatenate(corrector.stream(capture, chunk_packets=100,
+                                                       columns=("intensity", "ring", "time_s")))
+    # x, y, z always; ring and time_s bring the laser and firing offset they are made of
+    assert few.names == ("x_m", "y_m", "z_m", "intensity", "laser", "ring", "time_offset_100ns",
+                         "time_s")
+    for name in few.names:
+        assert np.array_equal(getattr(few, name), getattr(whole, name)), name
+    with pytest.raises(AttributeError, match="'range_raw' was not computed"):
+        few.range_raw
+    assert few.array.dtype.names == few.names
+    with pytest.raises(ValueError, match="unknown column"):
+        corrector.stream(capture, columns=("x",))
 
 
 def test_simulated_scan_chunking_and_sources(simulated):
