@@ -125,3 +125,51 @@ def test_the_daemon_runs_from_the_file_alone(tmp_path):
     final = [line for line in p.stdout.splitlines() if '"type":"final"' in line]
     assert final and '"packets_in":0' not in final[-1]
     assert f"starting with --config {conf}" in p.stderr
+
+
+@pytest.mark.parametrize("line,key,text", [
+    ("source = 0.0.0.0", "source", "the unspecified address"),
+    ("source = 239.1.2.3", "source", "a multicast group"),
+    ("source = [::]", "source", "the unspecified address"),
+    ("can = can/0", "can", "not an interface name"),
+    ("can = averyveryverylongcanname", "can", "not an interface name"),
+    ("can = unix:relative/path", "can", "absolute PATH"),
+])
+def test_source_and_can_syntax_is_checked_at_start_naming_file_line_and_key(tmp_path, line, key, text):
+    conf = _write(tmp_path / "bad.conf", f"table = {TABLES / 'identity.bcal'}", "forward = 127.0.0.1:9", line)
+    for extra in ([], ["--check-config"]):
+        p = _run("--config", conf, *extra)
+        assert p.returncode == 2, p.stderr
+        assert f"{conf}:3: key '{key}'" in p.stderr and text in p.stderr, p.stderr
+
+
+@pytest.mark.parametrize("line,key,text", [
+    ("listen = 192.0.2.99:2368", "listen", "not an address of this host"),   # TEST-NET-1: never local
+    ("can = beamcalnone9", "can", "CAN interface 'beamcalnone9'"),
+    ("pcap = /nonexistent/drive.pcap", "pcap", "No such file"),
+    ("out-pcap = /nonexistent/out.pcap", "out-pcap", "directory /nonexistent"),
+])
+def test_check_config_checks_this_host_naming_file_line_and_key(tmp_path, line, key, text):
+    conf = _write(tmp_path / "host.conf", f"table = {TABLES / 'identity.bcal'}", "forward = 127.0.0.1:9", line)
+    p = _run("--config", conf, "--check-config")
+    assert p.returncode == 2, p.stderr
+    assert f"{conf}:3: key '{key}'" in p.stderr and text in p.stderr, p.stderr
+    assert "configuration OK" not in p.stdout
+    if key == "pcap":
+        return  # a capture is the input: no listen address to check
+    p = _run("--config", conf, "--listen", "192.0.2.99:2368", "--check-config")  # the command line is named as such
+    assert p.returncode == 2 and "--listen: cannot bind 192.0.2.99:2368" in p.stderr, p.stderr
+
+
+def test_check_config_only_notes_a_port_in_use(tmp_path):
+    """The running instance of the same configuration holds the port: checking a new table must pass."""
+    import socket
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as held:
+        held.bind(("127.0.0.1", 0))
+        port = held.getsockname()[1]
+        conf = _write(tmp_path / "busy.conf", f"table = {TABLES / 'identity.bcal'}", "forward = 127.0.0.1:9",
+                      f"listen = 127.0.0.1:{port}")
+        p = _run("--config", conf, "--check-config")
+    assert p.returncode == 0, p.stderr
+    assert f"{conf}:3: key 'listen': port of 127.0.0.1:{port} in use now" in p.stderr
+    assert "configuration OK" in p.stdout

@@ -335,8 +335,8 @@ def test_can_option_errors(sockdir):
     assert "--can nosuchif0" in p.stderr and "does not exist" in p.stderr
     p = run("--can", f"unix:{sockdir}/nobody.sock")
     assert p.returncode == 1 and "nobody.sock" in p.stderr and "receiver must bind" in p.stderr
-    p = run("--can", "unix:/" + "x" * 120)
-    assert p.returncode == 1 and "longer than" in p.stderr
+    p = run("--can", "unix:/" + "x" * 120)  # refused while parsing: a config file's line is named
+    assert p.returncode == 2 and "absolute PATH of at most 107 bytes" in p.stderr
     for extra, text in ((("--can-interval", "1"), "only applies with --can"),
                         (("--can", "can0", "--can-interval", "0"), "0.01..3600"),
                         (("--can", "can0", "--can-interval", "5000"), "0.01..3600"),

@@ -11,6 +11,9 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/socket.h>
+#include <sys/un.h>
+#include <unistd.h>
 
 #include "beamcal/bc_protocol.h"
 #include "beamcal/bc_version.h"
@@ -39,7 +42,10 @@ static const char USAGE[] =
     "                        command line override the file (--forward replaces its list).\n"
     "                        An unknown key or bad value is refused naming file, line and key\n"
     "  --check-config        validate the options and load the table, print the result, exit\n"
-    "                        (0 valid, 1 table refused, 2 bad option or file)\n"
+    "                        (0 valid, 1 table refused, 2 bad option or file); also checks\n"
+    "                        that the listen address is this host's and its port bindable, the\n"
+    "                        CAN interface exists, --pcap is readable, --out-pcap's directory\n"
+    "                        writable (a port in use is only noted)\n"
     "  --table PATH          calibration table (.bcal); refused at start if invalid\n"
     "  --listen ADDR:PORT    receive address (default 0.0.0.0:2368)\n"
     "  --source ADDR[:PORT]  only datagrams sent from ADDR (and PORT if given): two sensors\n"
@@ -148,6 +154,52 @@ static const struct option longopts[] = {
     {0, 0, 0, 0},
 };
 
+/* NULL, or why a --source address cannot be a sensor's. */
+static const char *source_problem(const bcd_addr *a)
+{
+    if (a->ss.ss_family == AF_INET) {
+        uint32_t v = ntohl(((const struct sockaddr_in *)(const void *)&a->ss)->sin_addr.s_addr);
+        if (v == INADDR_ANY)
+            return "the unspecified address 0.0.0.0";
+        if (v == INADDR_BROADCAST)
+            return "the broadcast address";
+        if (IN_MULTICAST(v))
+            return "a multicast group (listen on the group instead)";
+        return NULL;
+    }
+    const struct in6_addr *v6 = &((const struct sockaddr_in6 *)(const void *)&a->ss)->sin6_addr;
+    if (IN6_IS_ADDR_UNSPECIFIED(v6))
+        return "the unspecified address ::";
+    if (IN6_IS_ADDR_MULTICAST(v6))
+        return "a multicast group (listen on the group instead)";
+    return NULL;
+}
+
+/* 0 if spec is a SocketCAN interface name (1..15 bytes, no '/', ':' or white space, not . or ..)
+ * or unix:PATH with an absolute PATH that fits a Unix socket address; else -1 with why. */
+static int can_name_problem(const char *spec, char *why, size_t cap)
+{
+    if (strncmp(spec, "unix:", 5) == 0) {
+        const char *path = spec + 5;
+        if (path[0] != '/' || strlen(path) >= sizeof(((struct sockaddr_un *)0)->sun_path)) {
+            snprintf(why, cap, "unix:PATH needs an absolute PATH of at most %zu bytes",
+                     sizeof(((struct sockaddr_un *)0)->sun_path) - 1);
+            return -1;
+        }
+        return 0;
+    }
+    size_t n = strlen(spec);
+    int bad = n == 0 || n >= IF_NAMESIZE || strcmp(spec, ".") == 0 || strcmp(spec, "..") == 0;
+    for (const char *c = spec; *c && !bad; c++)
+        bad = *c == '/' || *c == ':' || *c <= ' ' || *c == 0x7f;
+    if (bad) {
+        snprintf(why, cap, "not an interface name (1..%d characters, no '/', ':' or spaces, e.g. can0) "
+                 "nor unix:PATH", IF_NAMESIZE - 1);
+        return -1;
+    }
+    return 0;
+}
+
 /* What the consistency checks need to know about where options came from. */
 typedef struct parse_state {
     int have_pos_listen, have_speed, have_max, have_can_interval, version;
@@ -169,6 +221,11 @@ static int apply_option(bcd_options *opt, parse_state *ps, int id, const char *a
         return -1;
     case O_SOURCE:
         if (bcd_parse_addr(arg, 0, &opt->source) == 0) {
+            const char *bad = source_problem(&opt->source);
+            if (bad) {
+                snprintf(why, cap, "%s: a sensor sends from its own unicast address", bad);
+                return -1;
+            }
             opt->have_source = 1;
             return 0;
         }
@@ -273,10 +330,8 @@ static int apply_option(bcd_options *opt, parse_state *ps, int id, const char *a
         opt->hold_us = (unsigned)v;
         return 0;
     case O_CAN:
-        if (!*arg || strcmp(arg, "unix:") == 0) {
-            snprintf(why, cap, "needs an interface name (e.g. can0) or unix:PATH");
+        if (can_name_problem(arg, why, cap))
             return -1;
-        }
         opt->can_iface = arg;
         return 0;
     case O_CAN_INTERVAL:
@@ -303,6 +358,22 @@ static int apply_option(bcd_options *opt, parse_state *ps, int id, const char *a
 #define BCD_CONFIG_MAX_BYTES (64u * 1024u)
 static char config_text[BCD_CONFIG_MAX_BYTES + 1];   /* values point into it: no allocation */
 static char table_origin[BCD_CONFIG_PATH_MAX + 32];
+static const char *origin_file;                      /* the --config file, for the messages */
+static unsigned origin_line[O_HELP + 1];             /* line of the key in it; 0: not from the file */
+
+/* Where an option's value came from, for messages: "FILE:LINE: key 'listen'" or "--listen". */
+static const char *origin_of(int id, char *buf, size_t cap)
+{
+    const char *name = "?";
+    for (const struct option *o = longopts; o->name; o++)
+        if (o->val == id)
+            name = o->name;
+    if (origin_line[id] && origin_file)
+        snprintf(buf, cap, "%s:%u: key '%s'", origin_file, origin_line[id], name);
+    else
+        snprintf(buf, cap, "--%s", name);
+    return buf;
+}
 
 static char *trim(char *s)
 {
@@ -355,6 +426,7 @@ static int load_config(const char *path, bcd_options *opt, parse_state *ps)
         return 2;
     }
     opt->config_path = path;
+    origin_file = path;
     unsigned line_no = 0;
     for (char *line = config_text; line && *line;) {
         char *next = strchr(line, '\n');
@@ -405,12 +477,87 @@ static int load_config(const char *path, bcd_options *opt, parse_state *ps)
             bcd_log(LOG_ERR, "beamcald: %s:%u: key '%s': bad value '%s': %s\n", path, line_no, key, value, why);
             return 2;
         }
+        origin_line[o->val] = line_no;
         if (o->val == O_TABLE) {
             snprintf(table_origin, sizeof table_origin, "%s:%u: key 'table'", path, line_no);
             opt->table_origin = table_origin;
         }
     }
     return 0;
+}
+
+/* --check-config: what only this host can tell. The listen address must be one of this host's
+ * (or a multicast group) and its port bindable (in use is only noted: the running instance of the
+ * same configuration holds it); a SocketCAN interface must exist; the pcap input must be readable
+ * and the out-pcap directory writable. Each problem names where the value came from. 0 or 2. */
+static int check_environment(const bcd_options *opt)
+{
+    char where[BCD_CONFIG_PATH_MAX + 64];
+    int rc = 0;
+    if (!opt->pcap_in) {
+        const bcd_addr *a = &opt->listen;
+        const struct sockaddr *sa = (const struct sockaddr *)&a->ss;
+        int multicast = (sa->sa_family == AF_INET &&
+                         IN_MULTICAST(ntohl(((const struct sockaddr_in *)(const void *)sa)->sin_addr.s_addr))) ||
+                        (sa->sa_family == AF_INET6 &&
+                         IN6_IS_ADDR_MULTICAST(&((const struct sockaddr_in6 *)(const void *)sa)->sin6_addr));
+        for (int pass = 0; pass < 2 && !multicast; pass++) {
+            /* pass 0: the address alone (port 0), pass 1: the port too */
+            bcd_addr probe = *a;
+            if (pass == 0)
+                bcd_set_port(&probe, 0);
+            else if (bcd_port(a) == 0)
+                break;
+            int fd = socket(sa->sa_family, SOCK_DGRAM | SOCK_CLOEXEC, IPPROTO_UDP);
+            if (fd < 0)
+                break;
+            int one = 1;
+            if (opt->have_source)
+                setsockopt(fd, SOL_SOCKET, SO_REUSEPORT, &one, sizeof one);
+            int err = bind(fd, (const struct sockaddr *)&probe.ss, probe.len) == 0 ? 0 : errno;
+            close(fd);
+            if (!err)
+                continue;
+            origin_of(O_LISTEN, where, sizeof where);
+            if (pass == 1 && err == EADDRINUSE) {
+                bcd_log(LOG_WARNING, "beamcald: %s: port of %s in use now (by this configuration's running "
+                        "daemon? a second one without its own --source will not start)\n", where, a->text);
+                break;
+            }
+            bcd_log(LOG_ERR, "beamcald: %s: cannot bind %s%s: %s%s\n", where, a->text, pass ? "" : " (the address)",
+                    strerror(err), err == EADDRNOTAVAIL ? " (not an address of this host)"
+                                   : err == EACCES ? " (a port below 1024 needs CAP_NET_BIND_SERVICE)" : "");
+            rc = 2;
+            break;
+        }
+    }
+    if (opt->can_iface && strncmp(opt->can_iface, "unix:", 5) != 0 && if_nametoindex(opt->can_iface) == 0) {
+        bcd_log(LOG_ERR, "beamcald: %s: CAN interface '%s': %s (ip link show type can)\n",
+                origin_of(O_CAN, where, sizeof where), opt->can_iface, strerror(errno));
+        rc = 2;
+    }
+    if (opt->pcap_in && access(opt->pcap_in, R_OK) != 0) {
+        bcd_log(LOG_ERR, "beamcald: %s: %s: %s\n", origin_of(O_PCAP, where, sizeof where), opt->pcap_in,
+                strerror(errno));
+        rc = 2;
+    }
+    if (opt->pcap_out) {
+        char dir[BCD_CONFIG_PATH_MAX];
+        snprintf(dir, sizeof dir, "%s", opt->pcap_out);
+        char *slash = strrchr(dir, '/');
+        if (!slash)
+            snprintf(dir, sizeof dir, ".");
+        else if (slash == dir)
+            dir[1] = 0;
+        else
+            *slash = 0;
+        if (access(dir, W_OK | X_OK) != 0) {
+            bcd_log(LOG_ERR, "beamcald: %s: %s: directory %s: %s\n", origin_of(O_OUT_PCAP, where, sizeof where),
+                    opt->pcap_out, dir, strerror(errno));
+            rc = 2;
+        }
+    }
+    return rc;
 }
 
 int bcd_parse_options(int argc, char **argv, bcd_options *opt)
@@ -477,6 +624,8 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
         }
         if (c == O_TABLE)
             opt->table_origin = NULL;
+        if (c >= 0 && c <= O_HELP)
+            origin_line[c] = 0;  /* from the command line now */
         char why[160] = "";
         if (apply_option(opt, &ps, c, optarg, 1, why, sizeof why) != 0) {
             const char *name = "?";
@@ -524,6 +673,8 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
         bcd_log(LOG_ERR, "beamcald: --source applies to network input, not --pcap%s\n", in);
         return 2;
     }
+    if (opt->check_config && check_environment(opt) != 0)
+        return 2;
     if (ps.have_max)
         opt->speed = 0.0;
     if (!ps.have_pos_listen) {
