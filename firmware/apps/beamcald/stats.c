@@ -155,6 +155,8 @@ void bcd_stats_print(FILE *out, const char *kind, double uptime_s, double interv
     json_string(out, table_path);
     fprintf(out, ",\"kernel_path\":");
     json_string(out, kernel_path);
+    fprintf(out, ",\"receive_wakeups\":%llu,\"receive_gro\":%s", (unsigned long long)c->receive_wakeups,
+            c->receive_gro ? "true" : "false");
     fprintf(out, ",\"can_frames_sent\":%llu,\"can_send_errors\":%llu", (unsigned long long)c->can_frames_sent,
             (unsigned long long)c->can_send_errors);
     /* sensor time: GPS status from the status bytes, the resolved time of the last packet and

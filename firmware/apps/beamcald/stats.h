@@ -41,6 +41,8 @@ typedef struct bcd_counters {
     uint64_t rotation_cdeg;         /* rotation progress, for rpm */
     uint64_t sensor_time_us;        /* GPS time progress over the same packets, for rpm */
     uint64_t last_errno;
+    uint64_t receive_wakeups;       /* data-port receive calls that returned datagrams */
+    uint64_t receive_gro;           /* 1: UDP_GRO on the data socket; 0: off or refused (logged) */
 } bcd_counters;
 
 typedef struct bcd_rotation {
