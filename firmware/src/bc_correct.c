@@ -191,6 +191,11 @@ bc_status bc_kernel_init_path(void *memory, size_t size, const bc_table *table,
         for (unsigned b = 0; b < 8; b++)
             if (m & (1u << b))
                 k->lpack8[m][n++] = (uint8_t)b;
+        for (unsigned i = 0; i < 8; i++) {
+            k->lpack32[m][i] = k->lpack8[m][i];
+            k->lpack16[m][2 * i] = (uint8_t)(2 * k->lpack8[m][i]);
+            k->lpack16[m][2 * i + 1] = (uint8_t)(2 * k->lpack8[m][i] + 1);
+        }
     }
     /* two-point region R < 25.04 m with R = raw * 0.002 in float64, as the reference does it */
     int32_t near_raw = 0;

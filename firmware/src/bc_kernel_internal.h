@@ -72,6 +72,11 @@ struct bc_kernel {
     int all_enabled;
     uint32_t table_id;
     uint8_t model_id;
+    /* the left-pack table widened for the AVX2 compaction: lpack32[m][k] = lpack8[m][k] (the
+     * vpermps index, loaded without a widening shuffle), lpack16[m][2k + b] = 2 lpack8[m][k] + b
+     * (the byte shuffle of 8 uint16 lanes) */
+    _Alignas(64) uint32_t lpack32[256][8];
+    _Alignas(64) uint8_t lpack16[256][16];
 };
 
 /* The per-path entry points (kernel/bc_kernel_path.c with BC_PATH_SUFFIX). */

@@ -79,7 +79,8 @@
 #include "bc_kernel_internal.h"
 #include "bc_packet_core.h"
 
-#define BC_NCHUNK8 (BC_NSLOT / 8) /* 8-slot chunks of the left-pack compaction */
+#define BC_NCHUNK8 (BC_NSLOT / 8)
+/* 8-slot chunks of the left-pack compaction */
 
 #define BC_PATH_IS_GENERIC 1
 #define BC_PATH_IS_AVX2 2
@@ -777,9 +778,18 @@ static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *byte
     bc_decode_avx2(kernel, bytes, length, range, azimuth, intensity, &angles,                  \
                    out->azimuth_cdeg != NULL, returns, zero, dual)
 
-/* The other arrays of a packed (not clean) packet, packed chunk by chunk in the same pass as
- * the points: intensity; laser id and block (computed: slot 8 chunk + k is laser
- * 8 (chunk % 8) + k of block chunk / 4); firing time, epsilon, range. A NULL dst is skipped. */
+/* The other arrays of a packed (not clean) packet after its points, one loop per array, chunk
+ * j = slots 8 j .. 8 j + 7 to pos[j] with m = keep8[j]. Each array takes at most one byte
+ * shuffle per chunk, the shuffles being what limits this on Zen 3 (two pipes, shared with the
+ * decoder's and the permutes; a version packing intensity, laser and time as one 32-bit lane
+ * with one vpermd and then splitting them took 8 shuffles per chunk and was no faster than
+ * the loops it replaced):
+ *  - intensity: lane k <- lane lpack8[m][k] (pshufb);
+ *  - laser id: lpack8[m][k] + 8 (j % 8), eight bytes added in a general register, no shuffle;
+ *  - block: j / 4 in every byte, a 64-bit store;
+ *  - firing time, epsilon, range: bytes 2k, 2k+1 <- lpack16[m] (pshufb), the time from the
+ *    per-slot table of the return mode or from the caller's array.
+ * The stores overlap the next chunk's and run in chunk order. A NULL dst is skipped. */
 typedef struct bc_pack_arrays {
     const uint8_t *intensity;
     uint8_t *dst_intensity, *dst_laser, *dst_block;
@@ -787,49 +797,61 @@ typedef struct bc_pack_arrays {
     uint16_t *dst16[3];
 } bc_pack_arrays;
 
-/* The other arrays of a packed packet, after the points, one loop per array (in one loop with
- * the points they spilled registers): chunk j = slots 8 j .. 8 j + 7 goes to pos[j]; e8[j], the
- * lpack8 entry of its mask, drives byte shuffles: lane k <- lane e[k] (u8), bytes 2k, 2k+1 <-
- * 2 e[k], 2 e[k] + 1 (u16). The stores overlap the next chunk's and run in chunk order. */
-static void bc_pack_rest(const bc_pack_arrays *pa, const uint64_t *restrict e8,
-                         const uint16_t *restrict pos)
+/* for chunk j = 4 b + q (slots 8 j .. 8 j + 7): its mask m and output position at */
+#define BC_FOR_CHUNKS(keep32, body)                                                            \
+    do {                                                                                       \
+        unsigned at_next = 0;                                                                  \
+        for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++)                                      \
+            for (unsigned q = 0; q < 4; q++) {                                                 \
+                const unsigned j = 4 * b + q, m = ((keep32)[b] >> (8 * q)) & 0xffu;            \
+                const unsigned at = at_next;                                                   \
+                at_next += (unsigned)__builtin_popcount(m);                                    \
+                body                                                                           \
+            }                                                                                  \
+    } while (0)
+
+static void bc_pack_rest(const bc_kernel *restrict k, const bc_pack_arrays *pa,
+                         const uint32_t *restrict keep32)
 {
-#define BC_E8(j) _mm_loadl_epi64((const __m128i *)(const void *)(e8 + (j)))
     if (pa->dst_intensity) {
-        const uint8_t *restrict src = pa->intensity;
-        uint8_t *restrict dst = pa->dst_intensity;
-        for (unsigned j = 0; j < BC_NCHUNK8; j++)
-            _mm_storel_epi64((__m128i *)(void *)(dst + pos[j]),
-                             _mm_shuffle_epi8(_mm_loadl_epi64((const __m128i *)(const void *)(
-                                                  src + 8 * j)),
-                                              BC_E8(j)));
+        const uint8_t *src = pa->intensity;
+        uint8_t *dst = pa->dst_intensity;
+        BC_FOR_CHUNKS(keep32, {
+            _mm_storel_epi64(
+                (__m128i *)(void *)(dst + at),
+                _mm_shuffle_epi8(_mm_loadl_epi64((const __m128i *)(const void *)(src + 8 * j)),
+                                 _mm_loadl_epi64((const __m128i *)(const void *)k->lpack8[m])));
+        });
     }
     if (pa->dst_laser) {
-        uint8_t *restrict dst = pa->dst_laser;
-        for (unsigned j = 0; j < BC_NCHUNK8; j++)
-            _mm_storel_epi64((__m128i *)(void *)(dst + pos[j]),
-                             _mm_add_epi8(BC_E8(j), _mm_set1_epi8((char)(8 * (j % 8)))));
+        uint8_t *dst = pa->dst_laser;
+        BC_FOR_CHUNKS(keep32, {
+            uint64_t e;
+            memcpy(&e, k->lpack8[m], sizeof e);
+            e += 0x0808080808080808u * (j % 8u);
+            memcpy(dst + at, &e, sizeof e);
+        });
     }
     if (pa->dst_block) {
-        uint8_t *restrict dst = pa->dst_block;
-        for (unsigned j = 0; j < BC_NCHUNK8; j++)
-            _mm_storel_epi64((__m128i *)(void *)(dst + pos[j]), _mm_set1_epi8((char)(j / 4)));
+        uint8_t *dst = pa->dst_block;
+        BC_FOR_CHUNKS(keep32, {
+            (void)m;
+            const uint64_t e = 0x0101010101010101u * (j / 4u);
+            memcpy(dst + at, &e, sizeof e);
+        });
     }
     for (unsigned a = 0; a < 3; a++) {
         if (!pa->dst16[a])
             continue;
-        const uint16_t *restrict src = pa->src16[a];
-        uint16_t *restrict dst = pa->dst16[a];
-        for (unsigned j = 0; j < BC_NCHUNK8; j++) {
-            const __m128i e2 = _mm_add_epi8(BC_E8(j), BC_E8(j));
-            const __m128i shuf16 = _mm_unpacklo_epi8(e2, _mm_add_epi8(e2, _mm_set1_epi8(1)));
-            _mm_storeu_si128((__m128i *)(void *)(dst + pos[j]),
-                             _mm_shuffle_epi8(_mm_loadu_si128((const __m128i *)(const void *)(
-                                                  src + 8 * j)),
-                                              shuf16));
-        }
+        const uint16_t *src = pa->src16[a];
+        uint16_t *dst = pa->dst16[a];
+        BC_FOR_CHUNKS(keep32, {
+            _mm_storeu_si128(
+                (__m128i *)(void *)(dst + at),
+                _mm_shuffle_epi8(_mm_loadu_si128((const __m128i *)(const void *)(src + 8 * j)),
+                                 _mm_load_si128((const __m128i *)(const void *)k->lpack16[m])));
+        });
     }
-#undef BC_E8
 }
 
 /* One pass over the six columns, each bank with the angles of its block. With keep8 (a packet
@@ -841,10 +863,11 @@ static void bc_pack_rest(const bc_pack_arrays *pa, const uint64_t *restrict e8,
     static BC_ALWAYS_INLINE void bc_run_##model##_impl(                                        \
         const bc_kernel *restrict k, const uint16_t *restrict range_raw,                       \
         const bc_angles *restrict ang, float *restrict x, float *restrict y, float *restrict z, \
-        const uint8_t *restrict keep8, const uint16_t *restrict pos,                           \
-        uint64_t *restrict e8, const int packed, const int rotate)                             \
+        const uint32_t *restrict keep32, const int packed, const int rotate)                   \
     {                                                                                          \
+        unsigned n = 0; /* points stored so far */                                             \
         for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {                                    \
+            const uint32_t kb = packed ? keep32[b] : 0;                                        \
             const unsigned o = b * BC_PKT_LASERS_PER_BLOCK, l0 = o % BC_NLASER;                \
             const float *c = ang->c[rotate ? 0 : ang->src[b]];                                 \
             const float *s = ang->s[rotate ? 0 : ang->src[b]];                                 \
@@ -862,17 +885,16 @@ static void bc_pack_rest(const bc_pack_arrays *pa, const uint64_t *restrict e8,
                     S = _mm256_load_ps(s + j);                                                 \
                 }                                                                              \
                 bc_##model##_8(k, l0 + j, C, S, range_raw + o + j, &X, &Y, &Z);                \
-                const unsigned chunk = (o + j) / 8;                                            \
                 unsigned at = o + j;                                                           \
                 if (packed) {                                                                  \
-                    const __m128i e = _mm_loadl_epi64(                                         \
-                        (const __m128i *)(const void *)k->lpack8[keep8[chunk]]);               \
-                    const __m256i idx = _mm256_cvtepu8_epi32(e);                               \
+                    const unsigned m = (kb >> j) & 0xffu;                                      \
+                    const __m256i idx = _mm256_load_si256(                                     \
+                        (const __m256i *)(const void *)k->lpack32[m]);                         \
                     X = _mm256_permutevar8x32_ps(X, idx);                                      \
                     Y = _mm256_permutevar8x32_ps(Y, idx);                                      \
                     Z = _mm256_permutevar8x32_ps(Z, idx);                                      \
-                    at = pos[chunk];                                                           \
-                    _mm_storel_epi64((__m128i *)(void *)(e8 + chunk), e);                      \
+                    at = n;                                                                    \
+                    n += (unsigned)__builtin_popcount(m);                                      \
                 }                                                                              \
                 _mm256_storeu_ps(x + at, X);                                                   \
                 _mm256_storeu_ps(y + at, Y);                                                   \
@@ -885,19 +907,19 @@ static void bc_pack_rest(const bc_pack_arrays *pa, const uint64_t *restrict e8,
                                float *restrict y, float *restrict z)                           \
     {                                                                                          \
         if (ang->rotate)                                                                       \
-            bc_run_##model##_impl(k, range_raw, ang, x, y, z, NULL, NULL, NULL, 0, 1);         \
+            bc_run_##model##_impl(k, range_raw, ang, x, y, z, NULL, 0, 1);         \
         else                                                                                   \
-            bc_run_##model##_impl(k, range_raw, ang, x, y, z, NULL, NULL, NULL, 0, 0);         \
+            bc_run_##model##_impl(k, range_raw, ang, x, y, z, NULL, 0, 0);         \
     }                                                                                          \
     static void bc_run_##model##_packed(                                                       \
         const bc_kernel *restrict k, const uint16_t *restrict range_raw,                       \
         const bc_angles *restrict ang, float *restrict x, float *restrict y, float *restrict z, \
-        const uint8_t *restrict keep8, const uint16_t *restrict pos, uint64_t *restrict e8)     \
+        const uint32_t *restrict keep32)                                                       \
     {                                                                                          \
         if (ang->rotate)                                                                       \
-            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep8, pos, e8, 1, 1);           \
+            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep32, 1, 1);           \
         else                                                                                   \
-            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep8, pos, e8, 1, 0);           \
+            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep32, 1, 0);           \
     }
 BC_DEFINE_RUN_AVX2(eq1)
 BC_DEFINE_RUN_AVX2(factory)
@@ -1004,36 +1026,34 @@ static size_t bc_compact(const bc_kernel *restrict kernel, const bc_slot_arrays 
 #if BC_KIND_AVX2 || BC_KIND_NEON
 
 #if BC_KIND_AVX2
-/* The kept slots of a packet that is not clean: keep8[j], the keep mask of slots 8 j .. 8 j + 7;
- * pos[j], the output position of slot 8 j; n kept; returns of disabled lasers. */
+/* The kept slots of a packet that is not clean: keep32[b], bit j set if slot 32 b + j is kept
+ * (so chunk 4 b + q, slots 8 (4 b + q) .. + 7, has the mask byte q); the output positions are
+ * the running popcounts, counted again by each loop that stores (scalar work, free next to the
+ * shuffles and multiply-adds; an array of positions and masks cost a loop here and the loads
+ * there); n kept; returns of disabled lasers. */
 typedef struct bc_keep {
-    _Alignas(64) uint8_t keep8[BC_NCHUNK8];
-    _Alignas(64) uint16_t pos[BC_NCHUNK8];
+    uint32_t keep32[BC_PKT_BLOCK_COUNT];
     size_t n;
     unsigned disabled;
 } bc_keep;
 
-/* em[b]: bit j set if slot 32 b + j is a return (emit) */
-static void bc_keep_finish(const bc_kernel *restrict kernel, const uint32_t *restrict em,
-                           bc_keep *restrict kp)
+/* em[b]: bit j set if slot 32 b + j is a return (emit), minus the bits of dup (NULL: none) */
+static void bc_keep_finish(const bc_kernel *restrict kernel, const uint32_t *em,
+                           const uint32_t *dup, bc_keep *restrict kp)
 {
     /* bit 0 of each byte into the sign bit (the bytes are 0/1 in practice; bit 0 is the rule) */
     const __m256i *en = (const __m256i *)(const void *)kernel->enabled;
     const uint32_t en0 = (uint32_t)_mm256_movemask_epi8(_mm256_slli_epi16(_mm256_loadu_si256(en), 7));
     const uint32_t en1 =
         (uint32_t)_mm256_movemask_epi8(_mm256_slli_epi16(_mm256_loadu_si256(en + 1), 7));
-    size_t n = 0;
-    unsigned dis = 0;
-    for (unsigned q = 0; q < BC_NSLOT / 32; q++) {
+    unsigned n = 0, dis = 0;
+    for (unsigned q = 0; q < BC_PKT_BLOCK_COUNT; q++) {
         const uint32_t enm = (q & 1u) ? en1 : en0;
-        const uint32_t keep = em[q] & enm;
-        dis += (unsigned)__builtin_popcount(em[q] & ~enm);
-        for (unsigned b = 0; b < 4; b++) {
-            const uint8_t m = (uint8_t)(keep >> (8 * b));
-            kp->keep8[4 * q + b] = m;
-            kp->pos[4 * q + b] = (uint16_t)n;
-            n += (size_t)__builtin_popcount(m);
-        }
+        const uint32_t e = dup ? em[q] & ~dup[q] : em[q];
+        const uint32_t keep = e & enm;
+        kp->keep32[q] = keep;
+        n += (unsigned)__builtin_popcount(keep);
+        dis += (unsigned)__builtin_popcount(e & ~enm);
     }
     kp->n = n;
     kp->disabled = dis;
@@ -1047,18 +1067,18 @@ static void bc_keep_from_emit(const bc_kernel *restrict kernel, const uint8_t *r
     for (unsigned q = 0; q < BC_PKT_BLOCK_COUNT; q++)
         em[q] = (uint32_t)_mm256_movemask_epi8(_mm256_slli_epi16(
             _mm256_loadu_si256((const __m256i *)(const void *)(emit + 32 * q)), 7));
-    bc_keep_finish(kernel, em, kp);
+    bc_keep_finish(kernel, em, NULL, kp);
 }
 
 /* The emit rule of bc_emit_inline (range != 0, minus the last returns equal to the strongest)
- * on bit masks: returns[b] from the decoder's registers; the ranges are read again only for the
+ * on bit masks: returns[b] from the decoder's registers (read as stored, 32 bits each: a wider
+ * copy of them waited for the stores, no forwarding); the ranges are read again only for the
  * dual duplicates. Returns the number of dual duplicates. */
 static unsigned bc_keep_from_returns(const bc_kernel *restrict kernel,
                                      const uint16_t *restrict range, const uint32_t *returns,
                                      int dual, bc_keep *restrict kp)
 {
-    uint32_t em[BC_PKT_BLOCK_COUNT];
-    memcpy(em, returns, sizeof em);
+    uint32_t dupm[BC_PKT_BLOCK_COUNT] = {0};
     unsigned dup = 0;
     if (dual)
         for (unsigned q = 2; q < BC_PKT_BLOCK_COUNT; q += (q % 4u == 3u) ? 3u : 1u) {
@@ -1069,14 +1089,13 @@ static unsigned bc_keep_from_returns(const bc_kernel *restrict kernel,
                                    _mm256_cmpeq_epi16(_mm256_load_si256(r + 1),
                                                       _mm256_load_si256(t + 1))),
                 0xd8);
-            const uint32_t d = em[q] & (uint32_t)_mm256_movemask_epi8(same);
+            const uint32_t d = returns[q] & (uint32_t)_mm256_movemask_epi8(same);
             dup += (unsigned)__builtin_popcount(d);
-            em[q] &= ~d;
+            dupm[q] = d;
         }
-    bc_keep_finish(kernel, em, kp);
+    bc_keep_finish(kernel, returns, dual ? dupm : NULL, kp);
     return dup;
 }
-
 
 /* The packet that is not clean: the points computed, left-packed and stored (bc_run_*_packed),
  * then every other array packed (bc_pack_rest); time_offset: the firing time of each slot. */
@@ -1091,10 +1110,9 @@ static void bc_correct_packed(const bc_kernel *restrict kernel, const uint16_t *
         {time_offset, azimuth, range},
         {out->time_offset_100ns, out->azimuth_cdeg, out->range_raw},
     };
-    _Alignas(64) uint64_t e8[BC_NCHUNK8];
     (kernel->model_id == BC_MODEL_EQ1 ? bc_run_eq1_packed : bc_run_factory_packed)(
-        kernel, range, ang, out->x_m, out->y_m, out->z_m, kp->keep8, kp->pos, e8);
-    bc_pack_rest(&pa, e8, kp->pos);
+        kernel, range, ang, out->x_m, out->y_m, out->z_m, kp->keep32);
+    bc_pack_rest(kernel, &pa, kp->keep32);
 }
 #endif /* AVX2 */
 
