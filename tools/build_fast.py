@@ -70,18 +70,27 @@ typedef struct {
 
 void *bcf_kernel_new(const bc_table *table, bc_kernel **kernel, bc_status *status);
 void bcf_kernel_free(void *memory);
-size_t bcf_correct_many(const bc_kernel *kernel, const uint8_t *data, size_t stride,
-                        const uint32_t *lengths, size_t count, bcf_columns *out,
-                        bc_correct_counters *counters, uint8_t *status, uint32_t *gps_us,
-                        uint16_t *points, uint8_t *dual);
 int bcf_pcap_read(bc_pcap_reader *reader, uint8_t *data, size_t stride, size_t max_count,
                   uint32_t *lengths, uint64_t *timestamp_ns, size_t *count);
-void bcf_expand(const uint16_t *points, size_t count, const double *packet_time_s,
-                uint64_t first_index, const uint16_t *time_offset_100ns, const uint8_t *laser,
-                const uint8_t *ring_of_laser, double *time_s, uint64_t *packet, uint8_t *ring);
+typedef struct {
+    uint64_t index; uint32_t gps_us; double capture_s; double time_s;
+    uint8_t status, dual; uint16_t points;
+} bcf_packet;
+typedef struct {
+    double reference_s, base_s, last_gps_s, first_s, last_s;
+    int started, have_time;
+} bcf_time_state;
+size_t bcf_correct_chunk(const bc_kernel *kernel, const uint8_t *data, size_t stride,
+                         const uint32_t *lengths, size_t count, uint64_t first_index,
+                         bcf_columns *out, bc_correct_counters *counters, bcf_packet *packets,
+                         bcf_time_state *time);
+void bcf_expand(const bcf_packet *packets, size_t count, const uint16_t *time_offset_100ns,
+                const uint8_t *laser, const uint8_t *ring_of_laser, double *time_s,
+                uint64_t *packet, uint8_t *ring);
 """
 
 SOURCE = r"""
+#include <math.h>
 #include <stdlib.h>
 #include <string.h>
 #include "beamcal/bc_correct.h"
@@ -110,64 +119,121 @@ static void *bcf_kernel_new(const bc_table *table, bc_kernel **kernel, bc_status
 
 static void bcf_kernel_free(void *memory) { free(memory); }
 
+/* One row of fast.PACKET_DTYPE (a numpy dtype with align=True: the same layout). */
+typedef struct {
+    uint64_t index;
+    uint32_t gps_us;
+    double capture_s;   /* set by the caller: NaN when unknown */
+    double time_s;      /* absolute time of the packet's GPS stamp, NaN if refused */
+    uint8_t status, dual;
+    uint16_t points;
+} bcf_packet;
+
+/* Time of the stream: GPS µs past the hour resolved against the capture time when known (the
+ * value ≡ gps mod 1 h nearest it), else hour rollovers counted along the stream from
+ * reference_s (0: seconds since the first hour). fast.resolve_gps_time_s and
+ * fast._HourUnwrapper are the same in numpy. */
+typedef struct {
+    double reference_s, base_s, last_gps_s, first_s, last_s;
+    int started, have_time;
+} bcf_time_state;
+
+#define BCF_HOUR_S 3600.0
+
+static double bcf_resolve(double gps_s, double capture_s)
+{
+    return nearbyint((capture_s - gps_s) / BCF_HOUR_S) * BCF_HOUR_S + gps_s;
+}
+
+static double bcf_packet_time(bcf_time_state *t, uint32_t gps_us, double capture_s)
+{
+    const double gps_s = (double)gps_us * 1e-6;
+    if (isfinite(capture_s))
+        return bcf_resolve(gps_s, capture_s);
+    if (!t->started) {
+        t->base_s = t->reference_s != 0.0 ? bcf_resolve(gps_s, t->reference_s) - gps_s : 0.0;
+        t->last_gps_s = gps_s;
+        t->started = 1;
+    }
+    if (gps_s - t->last_gps_s < -BCF_HOUR_S / 2)
+        t->base_s += BCF_HOUR_S;
+    t->last_gps_s = gps_s;
+    return t->base_s + gps_s;
+}
+
 /* Correct `count` datagrams stored `stride` bytes apart (lengths[i] their true lengths; a
  * length above stride is refused by the kernel's length check before any read). Columns must
  * hold count * 384 points; x_m, y_m, z_m are required, any other column may be NULL (not
- * computed). Returns the points written; status[i], gps_us[i], points[i] (how many of the
- * points are datagram i's, in order) and dual[i] (dual return mode) per datagram. */
-static size_t bcf_correct_many(const bc_kernel *kernel, const uint8_t *data, size_t stride,
-                               const uint32_t *lengths, size_t count, bcf_columns *out,
-                               bc_correct_counters *counters, uint8_t *status, uint32_t *gps_us,
-                               uint16_t *points, uint8_t *dual)
+ * computed). Returns the points written. packets[i] (capture_s preset by the caller) gets
+ * index, status, gps_us, points (how many of the points are datagram i's, in order), dual
+ * (dual return mode) and time_s; `time` keeps the hour count and the first / last time across
+ * calls. One pass: the per-chunk cost from Python is one call. */
+static size_t bcf_correct_chunk(const bc_kernel *kernel, const uint8_t *data, size_t stride,
+                                const uint32_t *lengths, size_t count, uint64_t first_index,
+                                bcf_columns *out, bc_correct_counters *counters,
+                                bcf_packet *packets, bcf_time_state *time)
 {
     size_t n = 0;
     for (size_t i = 0; i < count; i++) {
         const uint8_t *bytes = data + i * stride;
-        /* the optional outputs stay NULL (not asked for: the kernel skips them) */
+        bcf_packet *p = &packets[i];
 #define BCF_AT(column) ((column) != NULL ? (column) + n : NULL)
         bc_points pts = {out->x_m + n, out->y_m + n, out->z_m + n, BCF_AT(out->intensity),
-                         BCF_AT(out->laser), BCF_AT(out->time_offset_100ns), BCF_AT(out->azimuth_cdeg),
-                         BCF_AT(out->range_raw), BCF_AT(out->block), BC_PKT_POINTS_PER_PACKET, 0};
+                         BCF_AT(out->laser), BCF_AT(out->time_offset_100ns),
+                         BCF_AT(out->azimuth_cdeg), BCF_AT(out->range_raw), BCF_AT(out->block),
+                         BC_PKT_POINTS_PER_PACKET, 0};
 #undef BCF_AT
         size_t length = lengths[i];
         if (length > stride)
             length = stride + 1u;  /* still the wrong length; never read past the slot */
         const bc_status st = bc_correct_packet(kernel, bytes, length, &pts, counters);
-        status[i] = (uint8_t)st;
-        gps_us[i] = 0;
-        points[i] = 0;
-        dual[i] = 0;
+        p->index = first_index + i;
+        p->status = (uint8_t)st;
+        p->gps_us = 0;
+        p->points = 0;
+        p->dual = 0;
+        p->time_s = NAN;
         if (st == BC_OK) {
-            gps_us[i] = (uint32_t)bytes[1200] | (uint32_t)bytes[1201] << 8 |
+            p->gps_us = (uint32_t)bytes[1200] | (uint32_t)bytes[1201] << 8 |
                         (uint32_t)bytes[1202] << 16 | (uint32_t)bytes[1203] << 24;
-            points[i] = (uint16_t)pts.count;
+            p->points = (uint16_t)pts.count;
             /* dual return mode: block 2 repeats block 0's rotation (sensor-packet.md) */
-            dual[i] = bytes[2] == bytes[202] && bytes[3] == bytes[203];
+            p->dual = bytes[2] == bytes[202] && bytes[3] == bytes[203];
+            p->time_s = bcf_packet_time(time, p->gps_us, p->capture_s);
+            if (!time->have_time || p->time_s < time->first_s)
+                time->first_s = p->time_s;
+            if (!time->have_time || p->time_s > time->last_s)
+                time->last_s = p->time_s;
+            time->have_time = 1;
             n += pts.count;
         }
     }
     return n;
 }
 
-/* Per-point columns from per-packet values: absolute time (packet time + firing offset), stream
- * packet index and ring (lookup of the laser). Any output may be NULL. */
-static void bcf_expand(const uint16_t *points, size_t count, const double *packet_time_s,
-                       uint64_t first_index, const uint16_t *time_offset_100ns,
-                       const uint8_t *laser, const uint8_t *ring_of_laser, double *time_s,
-                       uint64_t *packet, uint8_t *ring)
+/* Per-point columns from the packet table: absolute time (packet time + firing offset; needs
+ * time_offset_100ns), stream packet index and ring (lookup of the laser; needs laser). Any
+ * output may be NULL. */
+static void bcf_expand(const bcf_packet *packets, size_t count,
+                       const uint16_t *time_offset_100ns, const uint8_t *laser,
+                       const uint8_t *ring_of_laser, double *time_s, uint64_t *packet,
+                       uint8_t *ring)
 {
     size_t n = 0;
     for (size_t i = 0; i < count; i++) {
-        const double t = packet_time_s[i];
-        for (size_t k = n; k < n + points[i]; k++) {
-            if (time_s)
+        const size_t end = n + packets[i].points;
+        if (time_s) {
+            const double t = packets[i].time_s;
+            for (size_t k = n; k < end; k++)
                 time_s[k] = t + (double)time_offset_100ns[k] * 1e-7;
-            if (packet)
-                packet[k] = first_index + i;
-            if (ring)
-                ring[k] = ring_of_laser[laser[k]];
         }
-        n += points[i];
+        if (packet)
+            for (size_t k = n; k < end; k++)
+                packet[k] = packets[i].index;
+        if (ring)
+            for (size_t k = n; k < end; k++)
+                ring[k] = ring_of_laser[laser[k]];
+        n = end;
     }
 }
 
@@ -230,7 +296,7 @@ def main(argv=None) -> int:
     ffi.set_source(MODULE, SOURCE, include_dirs=[str(ROOT / "firmware" / "include")],
                    extra_link_args=["-Wl,--start-group", *map(str, libs), "-Wl,--end-group",
                                     "-lpcap", "-lm"],
-                   extra_compile_args=["-O3", "-std=c11", "-march=native"])
+                   extra_compile_args=["-O3", "-std=c11", "-march=native", "-ffp-contract=off"])
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="build_fast.") as tmp:
         built = pathlib.Path(ffi.compile(tmpdir=tmp, verbose=False))

@@ -53,8 +53,11 @@ POINT_DTYPE = np.dtype([
     ("intensity", "u1"), ("laser", "u1"), ("ring", "u1"), ("block", "u1"),
     ("azimuth_cdeg", "<u2"), ("range_raw", "<u2"), ("time_offset_100ns", "<u2"),
     ("packet", "<u8"), ("time_s", "<f8")])
+# one row per datagram, filled by the extension in the same pass as the points (the C struct
+# bcf_packet: hence align=True); points: how many of the chunk's points are this datagram's
 PACKET_DTYPE = np.dtype([("index", "<u8"), ("gps_us", "<u4"), ("capture_s", "<f8"),
-                         ("time_s", "<f8"), ("status", "u1"), ("dual", "u1")])
+                         ("time_s", "<f8"), ("status", "u1"), ("dual", "u1"),
+                         ("points", "<u2")], align=True)
 
 _ROOT = pathlib.Path(__file__).resolve().parents[2]
 _EXTENSION = None
@@ -89,6 +92,10 @@ def extension():
             spec = importlib.util.spec_from_file_location("_beamcal_fast", candidate, loader=loader)
             module = importlib.util.module_from_spec(spec)
             loader.exec_module(module)
+            if module.ffi.sizeof("bcf_packet") != PACKET_DTYPE.itemsize or \
+                    module.ffi.offsetof("bcf_packet", "points") != PACKET_DTYPE.fields["points"][1]:
+                raise ImportError(f"{candidate}: bcf_packet does not match PACKET_DTYPE: rebuild "
+                                  "it (make build-python-ext)")
             _EXTENSION = module
             return module
     raise ImportError("beamcal.fast: the extension _beamcal_fast is not built (looked in "
@@ -305,8 +312,6 @@ _DERIVED_COLUMNS = (("time_s", np.float64), ("packet", np.uint64), ("ring", np.u
 _REQUIRED_COLUMNS = ("x_m", "y_m", "z_m")
 # a derived column needs this kernel column
 _DERIVED_FROM = {"time_s": "time_offset_100ns", "ring": "laser", "packet": None}
-_PER_PACKET_DTYPE = np.dtype([("status", "u1"), ("dual", "u1"), ("points", "<u2"),
-                              ("gps_us", "<u4")])
 
 
 def _column_set(columns) -> tuple:
@@ -357,8 +362,12 @@ class _BufferPool:
                 if len(columns["x_m"]) == capacity:
                     return dict(columns), pointers
                 return {k: v[:capacity] for k, v in columns.items()}, pointers
+        # columns 64-byte aligned and staggered by 5 cache lines: columns whose starts were equal
+        # modulo 4096 (a capacity of k * 1024 points) made every store of a point hit the same
+        # L1 set in all nine streams (more ways than the cache has), halving the kernel's rate
         offsets, total = {}, 0
-        for name, dtype in _KERNEL_COLUMNS + _DERIVED_COLUMNS:
+        for k, (name, dtype) in enumerate(_KERNEL_COLUMNS + _DERIVED_COLUMNS):
+            total += (-total) % 4096 + 320 * k
             offsets[name] = total
             total += (capacity * np.dtype(dtype).itemsize + 63) // 64 * 64
         raw = np.empty(total, np.uint8)
@@ -433,28 +442,26 @@ class Corrector:
             self._reasons[code] = text.split(":", 1)[0] if ":" in text else text.replace(" ", "_")
 
     # --- one batch -----------------------------------------------------------------------
-    def _correct(self, data: np.ndarray, lengths: np.ndarray, stats: CorrectionStats,
-                 kernel_columns: tuple) -> tuple:
-        """Correct the datagrams in data (count, stride) uint8; returns (columns, per-packet)."""
+    def _chunk(self, data, lengths, capture_s, stats, first_index, time_state,
+               columns=(tuple(n for n, _ in _KERNEL_COLUMNS), tuple(n for n, _ in _DERIVED_COLUMNS))
+               ) -> PointChunk:
+        """Correct the datagrams in data (count, stride) uint8 (lengths: their true lengths,
+        capture_s: their capture times or None) into one PointChunk; one call into C."""
         ffi, lib = self._ffi, self._lib
+        kernel_columns, derived_columns = columns
         count = data.shape[0]
         cols, out = self._buffers.get(count * POINTS_PER_PACKET, kernel_columns)
-        counters = ffi.new("bc_correct_counters *")
-        per = np.empty(count, _PER_PACKET_DTYPE)
-        status, dual = np.empty(count, np.uint8), np.empty(count, np.uint8)
-        points, gps = np.empty(count, np.uint16), np.empty(count, np.uint32)
+        packets = np.empty(count, PACKET_DTYPE)
+        packets["capture_s"] = np.nan if capture_s is None else capture_s
         if not data.flags.c_contiguous:
             data = np.ascontiguousarray(data)
         if lengths.dtype != np.uint32 or not lengths.flags.c_contiguous:
             lengths = np.ascontiguousarray(lengths, dtype=np.uint32)
-        n = lib.bcf_correct_many(self._kernel, ffi.cast("const uint8_t *", data.ctypes.data),
-                                 data.shape[1], ffi.cast("const uint32_t *", lengths.ctypes.data),
-                                 count, out, counters,
-                                 ffi.cast("uint8_t *", status.ctypes.data),
-                                 ffi.cast("uint32_t *", gps.ctypes.data),
-                                 ffi.cast("uint16_t *", points.ctypes.data),
-                                 ffi.cast("uint8_t *", dual.ctypes.data))
-        per["status"], per["dual"], per["points"], per["gps_us"] = status, dual, points, gps
+        counters = ffi.new("bc_correct_counters *")
+        n = lib.bcf_correct_chunk(self._kernel, ffi.from_buffer("uint8_t[]", data), data.shape[1],
+                                  ffi.from_buffer("uint32_t[]", lengths), count, first_index,
+                                  out, counters, ffi.from_buffer("bcf_packet[]", packets),
+                                  time_state)
         accepted = int(counters.packets)
         stats.datagrams += count
         stats.packets += accepted
@@ -467,58 +474,29 @@ class Corrector:
                 if value:
                     reason = self._reasons[code]
                     stats.malformed[reason] = stats.malformed.get(reason, 0) + int(value)
+        if time_state.have_time:
+            stats.first_time_s, stats.last_time_s = time_state.first_s, time_state.last_s
         columns = {name: cols[name][:n] for name in kernel_columns}
-        derived = {name: cols[name][:n] for name, _ in _DERIVED_COLUMNS}
-        return columns, derived, status, dual, points, gps, accepted
-
-    def _chunk(self, data, lengths, capture_s, stats, first_index, unwrap,
-               columns=(tuple(n for n, _ in _KERNEL_COLUMNS), tuple(n for n, _ in _DERIVED_COLUMNS))
-               ) -> PointChunk:
-        kernel_columns, derived_columns = columns
-        cols, buffers, status, dual, per_packet, gps, accepted = \
-            self._correct(data, lengths, stats, kernel_columns)
-        count = len(status)
-        packets = np.empty(count, PACKET_DTYPE)
-        packets["index"] = np.arange(first_index, first_index + count, dtype=np.uint64)
-        packets["gps_us"] = gps
-        packets["capture_s"] = np.nan if capture_s is None else capture_s
-        packets["status"] = status
-        packets["dual"] = dual
-        if accepted == count:
-            ok = slice(None)
-        else:
-            ok = status == 0
-        times = np.full(count, np.nan)
-        if accepted:
-            if capture_s is not None and np.all(np.isfinite(np.asarray(capture_s)[ok])):
-                times[ok] = resolve_gps_time_s(gps[ok], np.asarray(capture_s)[ok])
-            else:
-                times[ok] = unwrap(gps[ok])
-            good = times[ok]
-            first, last = float(good.min()), float(good.max())
-            stats.first_time_s = first if stats.first_time_s is None else min(stats.first_time_s, first)
-            stats.last_time_s = last if stats.last_time_s is None else max(stats.last_time_s, last)
-        packets["time_s"] = times
-        ffi, lib = self._ffi, self._lib
+        if not derived_columns:
+            return PointChunk(_Columns(columns), packets, first_index)
 
         def expand(name):
-            out = buffers[name]
+            result = cols[name][:n]
             pointer = {k: ffi.NULL for k, _ in _DERIVED_COLUMNS}
-            pointer[name] = ffi.from_buffer(out)
-            offsets = cols.get("time_offset_100ns")
-            lasers = cols.get("laser")
-            lib.bcf_expand(ffi.from_buffer("uint16_t[]", per_packet), count,
-                           ffi.from_buffer("double[]", times), first_index,
+            pointer[name] = ffi.from_buffer(result)
+            offsets = columns.get("time_offset_100ns")
+            lasers = columns.get("laser")
+            lib.bcf_expand(ffi.from_buffer("bcf_packet[]", packets), count,
                            ffi.NULL if offsets is None else ffi.from_buffer("uint16_t[]", offsets),
                            ffi.NULL if lasers is None else ffi.from_buffer("uint8_t[]", lasers),
                            ffi.from_buffer("uint8_t[]", self.ring_of_laser),
                            ffi.cast("double *", pointer["time_s"]),
                            ffi.cast("uint64_t *", pointer["packet"]),
                            ffi.cast("uint8_t *", pointer["ring"]))
-            return out
+            return result
 
         derive = {name: (lambda name=name: expand(name)) for name in derived_columns}
-        return PointChunk(_Columns(cols, derive), packets, first_index)
+        return PointChunk(_Columns(columns, derive), packets, first_index)
 
     # --- public API ----------------------------------------------------------------------
     def correct_packets(self, payloads, capture_s=None) -> PointChunk:
@@ -555,7 +533,7 @@ class PointStream:
         self.port = port
         self.require_data = require_data
         self.stats = CorrectionStats(table_id=corrector.table_id)
-        self._unwrap = _HourUnwrapper(reference_unix_s)
+        self.reference_unix_s = float(reference_unix_s)
         self.name = str(source) if isinstance(source, (str, os.PathLike)) else "payloads"
 
     def __iter__(self) -> Iterator[PointChunk]:
@@ -564,8 +542,10 @@ class PointStream:
         else:
             chunks = self._payload_chunks(self.source)
         index = 0
+        # the hour count of GPS stamps without capture times, kept across chunks (in C)
+        time_state = self.corrector._ffi.new("bcf_time_state *", {"reference_s": self.reference_unix_s})
         for data, lengths, capture in chunks:
-            yield self.corrector._chunk(data, lengths, capture, self.stats, index, self._unwrap,
+            yield self.corrector._chunk(data, lengths, capture, self.stats, index, time_state,
                                         self.columns)
             index += data.shape[0]
         if self.require_data and self.stats.packets == 0:

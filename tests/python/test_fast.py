@@ -187,6 +187,28 @@ def test_hour_rollover_with_and_without_capture_times():
     assert np.allclose(np.diff(t1), [800e-6, 700e-6, 800e-6])
 
 
+def test_hour_rollover_in_the_extension_as_in_numpy():
+    """The extension resolves packet times itself (bcf_correct_chunk): with capture times as
+    resolve_gps_time_s, without them as _HourUnwrapper, across chunks and the top of the hour."""
+    from downstream_data import synthetic_payloads
+    payloads = synthetic_payloads(revolutions=1.5, gps_start_us=3_599_950_000, seed=3)
+    corrector = fast.Corrector(VECTORS / "tables" / "factory_sztaki.bcal")
+    gps = payloads[:, 1200:1204].copy().view("<u4")[:, 0]
+    assert gps[0] > gps[-1]                                   # the stamps wrap inside
+    for reference in (0.0, 1_700_000_000.0):
+        stream = corrector.stream(payloads, chunk_packets=16, reference_unix_s=reference)
+        times = np.concatenate([c.packets["time_s"] for c in stream])
+        unwrap = fast._HourUnwrapper(reference)
+        expected = np.concatenate([unwrap(gps[i:i + 16]) for i in range(0, len(gps), 16)])
+        assert np.allclose(times, expected, rtol=0, atol=1e-6) and np.all(np.diff(times) > 0)
+        assert stream.stats.first_time_s == times[0] and stream.stats.last_time_s == times[-1]
+    capture = 1_699_999_200 + 3599.95 + 288e-6 * np.arange(len(payloads)) + 0.3
+    chunk = corrector.correct_packets(payloads, capture_s=capture)
+    assert np.array_equal(chunk.packets["time_s"], fast.resolve_gps_time_s(gps, capture))
+    assert np.array_equal(chunk.packets["points"][chunk.packets["status"] == 0] > 0,
+                          np.ones(len(payloads), bool))
+
+
 def test_bad_inputs_are_named(tmp_path, manifest):
     good_table = VECTORS / "tables" / "identity.bcal"
     for entry in manifest["bad_tables"]:
