@@ -854,6 +854,26 @@ static void bc_pack_rest(const bc_kernel *restrict k, const bc_pack_arrays *pa,
     }
 }
 
+/* Intensity, laser id and firing time of chunk j (mask m) to position at, inside the point
+ * loop (bc_run_*_packed when the caller asks for all three) */
+static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
+                                               const bc_pack_arrays *restrict pa, unsigned j,
+                                               unsigned m, unsigned at)
+{
+    _mm_storel_epi64(
+        (__m128i *)(void *)(pa->dst_intensity + at),
+        _mm_shuffle_epi8(_mm_loadl_epi64((const __m128i *)(const void *)(pa->intensity + 8 * j)),
+                         _mm_loadl_epi64((const __m128i *)(const void *)k->lpack8[m])));
+    uint64_t e;
+    memcpy(&e, k->lpack8[m], sizeof e);
+    e += 0x0808080808080808u * (j % 8u);
+    memcpy(pa->dst_laser + at, &e, sizeof e);
+    _mm_storeu_si128(
+        (__m128i *)(void *)(pa->dst16[0] + at),
+        _mm_shuffle_epi8(_mm_loadu_si128((const __m128i *)(const void *)(pa->src16[0] + 8 * j)),
+                         _mm_load_si128((const __m128i *)(const void *)k->lpack16[m])));
+}
+
 /* One pass over the six columns, each bank with the angles of its block. With keep8 (a packet
  * that is not clean) each 8-slot chunk is left-packed in registers (bc_kernel.lpack8, one
  * vpermps per coordinate) and stored at its output position pos[chunk]: no scratch arrays.
@@ -863,7 +883,8 @@ static void bc_pack_rest(const bc_kernel *restrict k, const bc_pack_arrays *pa,
     static BC_ALWAYS_INLINE void bc_run_##model##_impl(                                        \
         const bc_kernel *restrict k, const uint16_t *restrict range_raw,                       \
         const bc_angles *restrict ang, float *restrict x, float *restrict y, float *restrict z, \
-        const uint32_t *restrict keep32, const int packed, const int rotate)                   \
+        const uint32_t *restrict keep32, const bc_pack_arrays *restrict pa, const int packed,  \
+        const int rotate, const int rest)                                                      \
     {                                                                                          \
         unsigned n = 0; /* points stored so far */                                             \
         for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {                                    \
@@ -895,6 +916,8 @@ static void bc_pack_rest(const bc_kernel *restrict k, const bc_pack_arrays *pa,
                     Z = _mm256_permutevar8x32_ps(Z, idx);                                      \
                     at = n;                                                                    \
                     n += (unsigned)__builtin_popcount(m);                                      \
+                    if (rest)                                                                  \
+                        bc_pack_chunk_ilt(k, pa, (o + j) / 8, m, at);                          \
                 }                                                                              \
                 _mm256_storeu_ps(x + at, X);                                                   \
                 _mm256_storeu_ps(y + at, Y);                                                   \
@@ -907,19 +930,23 @@ static void bc_pack_rest(const bc_kernel *restrict k, const bc_pack_arrays *pa,
                                float *restrict y, float *restrict z)                           \
     {                                                                                          \
         if (ang->rotate)                                                                       \
-            bc_run_##model##_impl(k, range_raw, ang, x, y, z, NULL, 0, 1);         \
+            bc_run_##model##_impl(k, range_raw, ang, x, y, z, NULL, NULL, 0, 1, 0);      \
         else                                                                                   \
-            bc_run_##model##_impl(k, range_raw, ang, x, y, z, NULL, 0, 0);         \
+            bc_run_##model##_impl(k, range_raw, ang, x, y, z, NULL, NULL, 0, 0, 0);      \
     }                                                                                          \
     static void bc_run_##model##_packed(                                                       \
         const bc_kernel *restrict k, const uint16_t *restrict range_raw,                       \
         const bc_angles *restrict ang, float *restrict x, float *restrict y, float *restrict z, \
-        const uint32_t *restrict keep32)                                                       \
+        const uint32_t *restrict keep32, const bc_pack_arrays *restrict pa)                    \
     {                                                                                          \
-        if (ang->rotate)                                                                       \
-            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep32, 1, 1);           \
+        if (ang->rotate && pa)                                                                 \
+            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep32, pa, 1, 1, 1);            \
+        else if (ang->rotate)                                                                  \
+            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep32, pa, 1, 1, 0);            \
+        else if (pa)                                                                           \
+            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep32, pa, 1, 0, 1);            \
         else                                                                                   \
-            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep32, 1, 0);           \
+            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep32, pa, 1, 0, 0);            \
     }
 BC_DEFINE_RUN_AVX2(eq1)
 BC_DEFINE_RUN_AVX2(factory)
@@ -1110,9 +1137,16 @@ static void bc_correct_packed(const bc_kernel *restrict kernel, const uint16_t *
         {time_offset, azimuth, range},
         {out->time_offset_100ns, out->azimuth_cdeg, out->range_raw},
     };
+    /* intensity, laser id and time in the point loop when all three are asked for */
+    const int in_loop = out->intensity && out->laser_id && out->time_offset_100ns;
+    const bc_pack_arrays rest = {
+        intensity, in_loop ? NULL : out->intensity, in_loop ? NULL : out->laser_id, out->block,
+        {time_offset, azimuth, range},
+        {in_loop ? NULL : out->time_offset_100ns, out->azimuth_cdeg, out->range_raw},
+    };
     (kernel->model_id == BC_MODEL_EQ1 ? bc_run_eq1_packed : bc_run_factory_packed)(
-        kernel, range, ang, out->x_m, out->y_m, out->z_m, kp->keep32);
-    bc_pack_rest(kernel, &pa, kp->keep32);
+        kernel, range, ang, out->x_m, out->y_m, out->z_m, kp->keep32, in_loop ? &pa : NULL);
+    bc_pack_rest(kernel, &rest, kp->keep32);
 }
 #endif /* AVX2 */
 
