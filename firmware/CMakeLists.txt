@@ -110,7 +110,7 @@ add_executable(beamcal-correct ${BEAMCAL_APPS}/beamcal-correct.c)
 target_link_libraries(beamcal-correct PRIVATE beamcal)
 
 file(GLOB BEAMCAL_BENCH_SOURCES CONFIGURE_DEPENDS ${BEAMCAL_APPS}/bench_*.c)
-add_executable(beamcal-bench ${BEAMCAL_BENCH_SOURCES} ${BEAMCAL_APPS}/cpu_model.c)
+add_executable(beamcal-bench ${BEAMCAL_BENCH_SOURCES} ${BEAMCAL_APPS}/cpu_model.c ${BEAMCAL_APPS}/udp_addr.c)
 target_include_directories(beamcal-bench PRIVATE ${BEAMCAL_APPS})
 string(STRIP "${CMAKE_C_FLAGS} ${CMAKE_C_FLAGS_${BEAMCAL_BUILD_TYPE_UPPER}} -ffp-contract=off${BEAMCAL_ARCH_FLAG}" BEAMCAL_FLAGS_STRING)
 target_compile_definitions(beamcal-bench PRIVATE

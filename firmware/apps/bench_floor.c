@@ -1,7 +1,8 @@
 /* beamcal-bench pipeline's floor stand-in: the minimal forwarder the daemon is judged against.
- * It does what beamcald does with the network and nothing else: the same socket set-up (32 MiB
- * receive buffer, kernel timestamps, SO_RXQ_OVFL, 100 ms timeout), recvmmsg batches of 64 with
- * MSG_WAITFORONE, and for every sensor packet the same output bytes: 384 points × 16 B packed into
+ * It does what beamcald does with the network and nothing else: the same socket set-up (udp_addr.c's
+ * bcd_udp_rx_options, as beamcald's: 32 MiB receive buffer, kernel timestamps, SO_RXQ_OVFL, 100 ms
+ * timeout, UDP_GRO when the daemon has it), recvmmsg batches of 64 with MSG_WAITFORONE, the daemon's
+ * scheduling (SCHED_FIFO with --realtime), and for every sensor packet the same output bytes: 384 points × 16 B packed into
  * datagrams of --datagram-bytes with a valid stream header (sequence, table id, the packet's GPS
  * time, per-point time offsets, as the sink needs them), sent at the end of each batch with the
  * same UDP GSO grouping (≤ 64 segments, ≤ 65000 B per send) in one sendmmsg. No decoding, no
@@ -11,6 +12,7 @@
 #include <arpa/inet.h>
 #include <errno.h>
 #include <netinet/in.h>
+#include <sched.h>
 #include <signal.h>
 #include <stdint.h>
 #include <stdio.h>
@@ -24,6 +26,7 @@
 #include "beamcal/bc_protocol.h"
 #include "beamcal/bc_stream.h"
 #include "bench.h"
+#include "udp_addr.h"
 #include "udp_offload.h"
 
 #define FLOOR_BATCH 64u
@@ -98,36 +101,13 @@ static uint64_t floor_send(int fd, floor_out *o, size_t max_seg, uint64_t *error
 {
     static struct mmsghdr msgs[FLOOR_SLOTS];
     static struct iovec iov[FLOOR_SLOTS];
-    static uint8_t control[FLOOR_SLOTS][CMSG_SPACE(sizeof(uint16_t))];
-    size_t nmsg = 0, i = 0;
+    static uint8_t control[FLOOR_SLOTS][BCD_GSO_CONTROL_BYTES];
+    static uint32_t dgrams_of[FLOOR_SLOTS];
+    size_t nmsg = bcd_udp_gso_messages(o->arena, o->datagram_bytes, o->lengths, o->done, max_seg, msgs, iov,
+                                       control, dgrams_of, FLOOR_SLOTS);
     uint64_t dgrams = 0;
-    while (i < o->done) {
-        size_t j = i, bytes = 0;
-        while (j < o->done && j - i < max_seg) {
-            bytes += o->lengths[j++];
-            if (o->lengths[j - 1] != o->datagram_bytes)
-                break;
-        }
-        struct msghdr *h = &msgs[nmsg].msg_hdr;
-        memset(h, 0, sizeof *h);
-        iov[nmsg].iov_base = o->arena + i * o->datagram_bytes;
-        iov[nmsg].iov_len = bytes;
-        h->msg_iov = &iov[nmsg];
-        h->msg_iovlen = 1;
-        if (j - i > 1) {
-            h->msg_control = control[nmsg];
-            h->msg_controllen = CMSG_SPACE(sizeof(uint16_t));
-            struct cmsghdr *cm = CMSG_FIRSTHDR(h);
-            cm->cmsg_level = SOL_UDP;
-            cm->cmsg_type = UDP_SEGMENT;
-            cm->cmsg_len = CMSG_LEN(sizeof(uint16_t));
-            uint16_t seg = (uint16_t)o->datagram_bytes;
-            memcpy(CMSG_DATA(cm), &seg, sizeof seg);
-        }
-        dgrams += j - i;
-        nmsg++;
-        i = j;
-    }
+    for (size_t m = 0; m < nmsg; m++)
+        dgrams += dgrams_of[m];
     size_t next = 0;
     for (int guard = 0; next < nmsg && guard < 1000; guard++) {
         int n = sendmmsg(fd, msgs + next, (unsigned)(nmsg - next), 0);
@@ -142,10 +122,17 @@ static uint64_t floor_send(int fd, floor_out *o, size_t max_seg, uint64_t *error
 
 int bc_bench_floor_main(int argc, char **argv)
 {
-    /* pipeline --floor-forwarder LISTEN_PORT FORWARD_PORT DATAGRAM_BYTES TABLE_ID */
-    if (argc != 5) {
-        fprintf(stderr, "beamcal-bench pipeline --floor-forwarder: internal use (LISTEN_PORT FORWARD_PORT BYTES TABLE_ID)\n");
+    /* pipeline --floor-forwarder LISTEN_PORT FORWARD_PORT DATAGRAM_BYTES TABLE_ID GRO REALTIME_PRIO */
+    if (argc != 7) {
+        fprintf(stderr, "beamcal-bench pipeline --floor-forwarder: internal use (LISTEN_PORT FORWARD_PORT BYTES "
+                "TABLE_ID GRO PRIO)\n");
         return 2;
+    }
+    const int gro = atoi(argv[5]), prio = atoi(argv[6]);
+    if (prio > 0) {  /* as beamcald --realtime */
+        struct sched_param sp = {.sched_priority = prio};
+        if (sched_setscheduler(0, SCHED_FIFO, &sp) != 0)
+            fprintf(stderr, "floor forwarder: SCHED_FIFO %d: %s\n", prio, strerror(errno));
     }
     signal(SIGTERM, floor_on_signal);
     signal(SIGINT, floor_on_signal);
@@ -156,7 +143,7 @@ int bc_bench_floor_main(int argc, char **argv)
     o.max_points = bc_stream_points_per_datagram(o.datagram_bytes);
     o.table_id = (uint32_t)strtoul(argv[4], NULL, 10);
     o.arena = calloc(FLOOR_SLOTS, o.datagram_bytes);
-    static uint8_t bufs[FLOOR_BATCH][2048], control[FLOOR_BATCH][128];
+    static uint8_t bufs[FLOOR_BATCH][65536], control[FLOOR_BATCH][128];
     static struct mmsghdr msgs[FLOOR_BATCH];
     static struct iovec iov[FLOOR_BATCH];
     static uint64_t lat[FLOOR_LAT_BUCKETS + 1];
@@ -164,15 +151,10 @@ int bc_bench_floor_main(int argc, char **argv)
     if (!o.arena || !o.max_points)
         return 1;
     int rx = socket(AF_INET, SOCK_DGRAM | SOCK_CLOEXEC, 0), tx = socket(AF_INET, SOCK_DGRAM | SOCK_CLOEXEC, 0);
-    int one = 1, rcvbuf = 32 << 20, sndbuf = 4 << 20;
-    if (setsockopt(rx, SOL_SOCKET, SO_RCVBUFFORCE, &rcvbuf, sizeof rcvbuf) != 0)
-        setsockopt(rx, SOL_SOCKET, SO_RCVBUF, &rcvbuf, sizeof rcvbuf);
-    setsockopt(rx, SOL_SOCKET, SO_TIMESTAMPNS, &one, sizeof one);
-    setsockopt(rx, SOL_SOCKET, SO_RXQ_OVFL, &one, sizeof one);
-    struct timeval tv = {0, 100000};
-    setsockopt(rx, SOL_SOCKET, SO_RCVTIMEO, &tv, sizeof tv);
-    if (setsockopt(tx, SOL_SOCKET, SO_SNDBUFFORCE, &sndbuf, sizeof sndbuf) != 0)
-        setsockopt(tx, SOL_SOCKET, SO_SNDBUF, &sndbuf, sizeof sndbuf);
+    bcd_rx_setup setup;
+    bcd_udp_rx_options(rx, 32u << 20, 0.1, gro, &setup);
+    bcd_udp_tx_options(tx, 4 << 20);
+    const size_t buf_bytes = setup.gro ? sizeof bufs[0] : 2048u;
     struct sockaddr_in a = {.sin_family = AF_INET, .sin_addr.s_addr = htonl(INADDR_LOOPBACK)};
     a.sin_port = htons((uint16_t)atoi(argv[1]));
     if (bind(rx, (struct sockaddr *)&a, sizeof a) != 0) {
@@ -189,12 +171,12 @@ int bc_bench_floor_main(int argc, char **argv)
         max_seg = 64;
     if (max_seg < 1)
         max_seg = 1;
-    uint64_t packets = 0, drops = 0, errors = 0, dgrams = 0, lat_n = 0;
+    uint64_t packets = 0, drops = 0, errors = 0, dgrams = 0, lat_n = 0, wakeups = 0;
     uint32_t last_ovfl = 0;
     while (!g_floor_stop) {
         for (unsigned i = 0; i < FLOOR_BATCH; i++) {
             iov[i].iov_base = bufs[i];
-            iov[i].iov_len = sizeof bufs[i];
+            iov[i].iov_len = buf_bytes;
             memset(&msgs[i].msg_hdr, 0, sizeof msgs[i].msg_hdr);
             msgs[i].msg_hdr.msg_iov = &iov[i];
             msgs[i].msg_hdr.msg_iovlen = 1;
@@ -204,36 +186,35 @@ int bc_bench_floor_main(int argc, char **argv)
         int n = recvmmsg(rx, msgs, FLOOR_BATCH, MSG_WAITFORONE, NULL);
         if (n <= 0)
             continue;
+        wakeups++;
+        uint64_t pkts_in_msg[FLOOR_BATCH] = {0};
         for (int i = 0; i < n; i++) {
-            uint64_t t = 0;
-            struct msghdr *h = &msgs[i].msg_hdr;
-            for (struct cmsghdr *cm = CMSG_FIRSTHDR(h); cm; cm = CMSG_NXTHDR(h, cm)) {
-                if (cm->cmsg_level == SOL_SOCKET && cm->cmsg_type == SCM_TIMESTAMPNS) {
-                    struct timespec ts;
-                    memcpy(&ts, CMSG_DATA(cm), sizeof ts);
-                    t = (uint64_t)ts.tv_sec * 1000000000u + (uint64_t)ts.tv_nsec;
-                } else if (cm->cmsg_level == SOL_SOCKET && cm->cmsg_type == SO_RXQ_OVFL) {
-                    uint32_t v;
-                    memcpy(&v, CMSG_DATA(cm), sizeof v);
-                    drops += (uint32_t)(v - last_ovfl);
-                    last_ovfl = v;
-                }
+            bcd_rx_meta meta;
+            bcd_udp_rx_meta(&msgs[i].msg_hdr, &meta);
+            if (meta.have_ovfl) {
+                drops += (uint32_t)(meta.ovfl - last_ovfl);
+                last_ovfl = meta.ovfl;
             }
-            pending[i] = t ? t : realtime_ns();
-            if (msgs[i].msg_len != BC_PKT_PACKET_BYTES)
-                continue;
-            if (FLOOR_SLOTS - o.done < 8)
-                dgrams += floor_send(tx, &o, max_seg, &errors);
-            floor_add(&o, bufs[i], msgs[i].msg_len, pending[i]);
-            packets++;
+            pending[i] = meta.rx_ns ? meta.rx_ns : realtime_ns();
+            size_t len = msgs[i].msg_len, seg = meta.segment && meta.segment < len ? meta.segment : len;
+            for (size_t off = 0; off < len; off += seg) {
+                size_t l = len - off < seg ? len - off : seg;
+                if (l != BC_PKT_PACKET_BYTES)
+                    continue;
+                if (FLOOR_SLOTS - o.done < 8)
+                    dgrams += floor_send(tx, &o, max_seg, &errors);
+                floor_add(&o, bufs[i] + off, l, pending[i]);
+                packets++;
+                pkts_in_msg[i]++;
+            }
         }
         floor_close(&o);
         dgrams += floor_send(tx, &o, max_seg, &errors);
         uint64_t now = realtime_ns();
-        for (int i = 0; i < n; i++) {
+        for (int i = 0; i < n; i++) {  /* per packet, as the daemon counts */
             uint64_t us = now > pending[i] ? (now - pending[i]) / 1000u : 0;
-            lat[us < FLOOR_LAT_BUCKETS ? us : FLOOR_LAT_BUCKETS]++;
-            lat_n++;
+            lat[us < FLOOR_LAT_BUCKETS ? us : FLOOR_LAT_BUCKETS] += pkts_in_msg[i];
+            lat_n += pkts_in_msg[i];
         }
     }
     double pct[3] = {0.5, 0.99, 0.999}, val[3] = {0, 0, 0};
@@ -248,10 +229,12 @@ int bc_bench_floor_main(int argc, char **argv)
         }
     }
     printf("{\"type\":\"final\",\"packets_in\":%llu,\"points_in\":%llu,\"kernel_drops\":%llu,\"dropped_at_exit\":0,"
-           "\"malformed_total\":0,\"datagrams_sent\":%llu,\"forward_send_errors\":%llu,"
+           "\"malformed_total\":0,\"datagrams_sent\":%llu,\"forward_send_errors\":%llu,\"receive_wakeups\":%llu,"
+           "\"receive_gro\":%s,"
            "\"latency_total_us\":{\"p50\":%.0f,\"p99\":%.0f,\"p999\":%.0f}}\n",
            (unsigned long long)packets, (unsigned long long)(packets * BC_PKT_POINTS_PER_PACKET),
-           (unsigned long long)drops, (unsigned long long)dgrams, (unsigned long long)errors, val[0], val[1], val[2]);
+           (unsigned long long)drops, (unsigned long long)dgrams, (unsigned long long)errors,
+           (unsigned long long)wakeups, setup.gro ? "true" : "false", val[0], val[1], val[2]);
     free(o.arena);
     close(rx);
     close(tx);

@@ -43,6 +43,7 @@ typedef struct bench_config {
     int floor;                  /* this run: the floor stand-in (bench_floor.c) instead of beamcald */
     int no_floor;               /* --no-floor: the daemon only */
     const char *daemon_hold_us;
+    const char *daemon_max_wait_us;
     const char *daemon_path;
     const char *self_path;      /* this binary, to run the floor stand-in */
 } bench_config;
@@ -53,6 +54,8 @@ typedef struct run_result {
     uint64_t seq_gaps, seq_reorder, table_errors, decode_errors, verified, mismatched;
     int64_t lost_packets, lost_points;
     double lat_p50, lat_p99, lat_p999, lat_max, d_p50, d_p99, d_p999;
+    double wakeups_per_packet;  /* receive calls that returned data / packets in */
+    double load_1m;             /* /proc/loadavg at the end of the run */
     int daemon_ok;
 } run_result;
 
@@ -428,6 +431,19 @@ static double json_nested(const char *json, const char *object, const char *key)
     return p ? json_number(p, key) : -1;
 }
 
+/* The 1-minute load average (as uptime prints it): the figures of a loaded machine say so. */
+static double load_average(void)
+{
+    double l = -1;
+    FILE *f = fopen("/proc/loadavg", "r");
+    if (f) {
+        if (fscanf(f, "%lf", &l) != 1)
+            l = -1;
+        fclose(f);
+    }
+    return l;
+}
+
 static int run_once(const bench_config *cfg, double multiplier, run_result *r)
 {
     static shared sh;
@@ -472,8 +488,12 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
                       fwd_arg, "--datagram-bytes", dgram_arg, "--max-seconds", "3600", NULL};
     int ai = 11;
     char rt_arg[16];
-    if (cfg->daemon_gro)
-        args[ai++] = "--gro";
+    if (!cfg->daemon_gro)
+        args[ai++] = "--no-gro";
+    if (cfg->daemon_max_wait_us) {
+        args[ai++] = "--max-wait-us";
+        args[ai++] = (char *)cfg->daemon_max_wait_us;
+    }
     if (cfg->daemon_hold_us) {
         args[ai++] = "--hold-us";
         args[ai++] = (char *)cfg->daemon_hold_us;
@@ -484,9 +504,11 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
         args[ai++] = rt_arg;
     }
     args[ai] = NULL;
-    char floor_listen[16], floor_fwd[16], floor_table[16];
+    char floor_listen[16], floor_fwd[16], floor_table[16], floor_prio[16];
+    /* the floor gets the daemon's receive coalescing and scheduling */
     char *floor_args[] = {(char *)cfg->self_path, "pipeline", "--floor-forwarder", floor_listen, floor_fwd, dgram_arg,
-                          floor_table, NULL};
+                          floor_table, cfg->daemon_gro ? "1" : "0", floor_prio, NULL};
+    snprintf(floor_prio, sizeof floor_prio, "%d", cfg->daemon_realtime);
     snprintf(floor_listen, sizeof floor_listen, "%d", sh.dport);
     snprintf(floor_fwd, sizeof floor_fwd, "%u", ntohs(sa.sin_port));
     snprintf(floor_table, sizeof floor_table, "%u", g_table_id);
@@ -587,7 +609,10 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
         r->d_p50 = json_nested(fin, "latency_total_us", "p50");
         r->d_p99 = json_nested(fin, "latency_total_us", "p99");
         r->d_p999 = json_nested(fin, "latency_total_us", "p999");
+        double wakeups = json_number(fin, "receive_wakeups");
+        r->wakeups_per_packet = wakeups >= 0 && r->daemon_in ? wakeups / (double)r->daemon_in : -1;
     }
+    r->load_1m = load_average();
     r->lost_packets = (int64_t)r->sent - (int64_t)r->daemon_in;
     r->lost_points = (int64_t)(r->sent * BC_PKT_POINTS_PER_PACKET) - (int64_t)r->received_points;
     r->lat_p50 = lat_percentile(&sh, 0.5);
@@ -616,6 +641,8 @@ static void print_human(const run_result *r, size_t dgram, int floor)
            "verified %llu points, mismatched %llu\n",
            r->points_per_s / 1e6, (unsigned long long)r->received_dgrams, dgram, (unsigned long long)r->seq_gaps,
            (unsigned long long)r->table_errors, (unsigned long long)r->verified, (unsigned long long)r->mismatched);
+    printf("  %s receive: %.2f wake-ups per packet; load average %.2f at the end of the run\n",
+           floor ? "floor" : "daemon", r->wakeups_per_packet, r->load_1m);
     printf("  %s CPU %.1f %% of one core (single thread), rx->send latency p50/p99/p99.9 %.0f/%.0f/%.0f us, "
            "end-to-end p50/p99/p99.9 %.0f/%.0f/%.0f us (max %.0f)  %s\n",
            floor ? "floor" : "daemon", r->cpu_percent, r->d_p50, r->d_p99, r->d_p999, r->lat_p50, r->lat_p99, r->lat_p999, r->lat_max,
@@ -640,7 +667,8 @@ static void print_json(const run_result *r, const bench_config *cfg, int with_ma
            "\"output_points_per_s\":%.0f,\"daemon_cpu_percent\":%.2f,"
            "\"daemon_latency_p50_us\":%.0f,\"daemon_latency_p99_us\":%.0f,\"daemon_latency_p999_us\":%.0f,"
            "\"latency_p50_us\":%.0f,\"latency_p99_us\":%.0f,\"latency_p999_us\":%.0f,\"lossless\":%s,"
-           "\"daemon_gro\":%s,\"generator_gso\":%s,\"daemon_realtime\":%d,\"bench_realtime\":%d",
+           "\"daemon_gro\":%s,\"generator_gso\":%s,\"daemon_realtime\":%d,\"bench_realtime\":%d,"
+           "\"daemon_max_wait_us\":%s,\"daemon_wakeups_per_packet\":%.3f,\"load_average_1m\":%.2f",
            r->multiplier, cfg->seconds, cfg->datagram_bytes, r->target_pps, r->input_pps,
            (unsigned long long)r->sent, (unsigned long long)r->daemon_in, (long long)r->lost_packets,
            (long long)r->lost_points, (unsigned long long)r->kernel_drops, (unsigned long long)r->dropped_at_exit,
@@ -648,7 +676,8 @@ static void print_json(const run_result *r, const bench_config *cfg, int with_ma
            (unsigned long long)r->seq_gaps, (unsigned long long)r->table_errors, (unsigned long long)r->verified,
            (unsigned long long)r->mismatched, r->points_per_s, r->cpu_percent, r->d_p50, r->d_p99, r->d_p999,
            r->lat_p50, r->lat_p99, r->lat_p999, lossless(r) ? "true" : "false", cfg->daemon_gro ? "true" : "false",
-           cfg->gen_gso ? "true" : "false", cfg->daemon_realtime, cfg->realtime);
+           cfg->gen_gso ? "true" : "false", cfg->daemon_realtime, cfg->realtime,
+           cfg->daemon_max_wait_us ? cfg->daemon_max_wait_us : "0", r->wakeups_per_packet, r->load_1m);
     if (with_max)
         printf(",\"max_lossless_multiplier\":%.1f", max_lossless);
     if (fl && fl->have) {
@@ -656,9 +685,12 @@ static void print_json(const run_result *r, const bench_config *cfg, int with_ma
         if (fl->same) {
             const run_result *f = fl->same;
             printf(",\"floor_multiplier\":%.1f,\"floor_cpu_percent\":%.2f,\"floor_lossless\":%s,"
-                   "\"floor_latency_p99_us\":%.0f,\"floor_daemon_latency_p99_us\":%.0f,\"daemon_cpu_ratio_to_floor\":%.3f",
-                   f->multiplier, f->cpu_percent, lossless(f) ? "true" : "false", f->lat_p99, f->d_p99,
-                   f->cpu_percent > 0 ? r->cpu_percent / f->cpu_percent : 0.0);
+                   "\"floor_latency_p50_us\":%.0f,\"floor_latency_p99_us\":%.0f,\"floor_daemon_latency_p99_us\":%.0f,"
+                   "\"floor_wakeups_per_packet\":%.3f,\"floor_load_average_1m\":%.2f,\"daemon_cpu_ratio_to_floor\":%.3f,"
+                   "\"latency_p99_ratio_to_floor\":%.3f",
+                   f->multiplier, f->cpu_percent, lossless(f) ? "true" : "false", f->lat_p50, f->lat_p99, f->d_p99,
+                   f->wakeups_per_packet, f->load_1m, f->cpu_percent > 0 ? r->cpu_percent / f->cpu_percent : 0.0,
+                   f->lat_p99 > 0 ? r->lat_p99 / f->lat_p99 : 0.0);
         }
         if (fl->with_max)
             printf(",\"floor_max_lossless_multiplier\":%.1f,\"max_multiplier_ratio_to_floor\":%.3f", fl->max_lossless,
@@ -670,33 +702,35 @@ static void print_json(const run_result *r, const bench_config *cfg, int with_ma
 
 static const char USAGE[] =
     "usage: beamcal-bench pipeline [--multiplier N] [--seconds S] [--datagram-bytes B] [--find-max]\n"
-    "                              [--daemon PATH] [--daemon-gro] [--daemon-realtime PRIO]\n"
-    "                              [--realtime PRIO (daemon, generator and sink SCHED_FIFO)]\n"
-    "                              [--daemon-hold-us N] [--no-floor]\n"
+    "                              [--daemon PATH] [--daemon-no-gro] [--daemon-realtime PRIO]\n"
+    "                              [--realtime PRIO (daemon, floor, generator and sink SCHED_FIFO)]\n"
+    "                              [--daemon-hold-us N] [--daemon-max-wait-us N] [--no-floor]\n"
     "                              [--no-generator-gso] [--verbose]\n"
     "Generator -> beamcald -> sink over 127.0.0.1 at N x 3472.17 packets/s for S seconds.\n"
     "--find-max raises N (10, 20, 30, 50, 70, 100, ...) until loss and prints the largest lossless N.\n"
     "In the same invocation (unless --no-floor) the floor stand-in runs in the daemon's place with the\n"
-    "same load: the same receive batches and the same output bytes and GSO sends, no decoding or\n"
+    "same load: the same socket options (UDP_GRO unless --daemon-no-gro), receive batches, scheduling\n"
+    "(--daemon-realtime), output bytes and GSO sends, no decoding or\n"
     "correction (bench_floor.c); the JSON line adds floor_cpu_percent, daemon_cpu_ratio_to_floor and,\n"
     "with --find-max, floor_max_lossless_multiplier and max_multiplier_ratio_to_floor.\n";
 
 int bc_bench_pipeline_main(int argc, char **argv)
 {
     bench_config cfg = {.multiplier = 1, .seconds = 5, .datagram_bytes = BC_STREAM_DEFAULT_DATAGRAM_BYTES,
-                        .gen_gso = 1};
+                        .gen_gso = 1, .daemon_gro = 1};
     static char daemon_default[4096];
     if (argc > 1 && strcmp(argv[1], "--floor-forwarder") == 0)
         return bc_bench_floor_main(argc - 1, argv + 1);
     enum { O_MULT = 256, O_SEC, O_DGRAM, O_FIND, O_DAEMON, O_GRO, O_NOGSO, O_VERBOSE, O_RT, O_ALLRT, O_HOLD, O_NOFLOOR,
-           O_HELP };
+           O_NOGRO, O_MAXWAIT, O_HELP };
     static const struct option longopts[] = {
         {"multiplier", required_argument, 0, O_MULT}, {"seconds", required_argument, 0, O_SEC},
         {"datagram-bytes", required_argument, 0, O_DGRAM}, {"find-max", no_argument, 0, O_FIND},
         {"daemon", required_argument, 0, O_DAEMON}, {"daemon-gro", no_argument, 0, O_GRO},
         {"no-generator-gso", no_argument, 0, O_NOGSO}, {"daemon-realtime", required_argument, 0, O_RT},
         {"realtime", required_argument, 0, O_ALLRT}, {"daemon-hold-us", required_argument, 0, O_HOLD}, {"verbose", no_argument, 0, O_VERBOSE},
-        {"no-floor", no_argument, 0, O_NOFLOOR},
+        {"no-floor", no_argument, 0, O_NOFLOOR}, {"daemon-no-gro", no_argument, 0, O_NOGRO},
+        {"daemon-max-wait-us", required_argument, 0, O_MAXWAIT},
         {"help", no_argument, 0, O_HELP}, {0, 0, 0, 0}};
     optind = 1;
     for (;;) {
@@ -714,6 +748,8 @@ int bc_bench_pipeline_main(int argc, char **argv)
         case O_VERBOSE: cfg.verbose = 1; break;
         case O_HOLD: cfg.daemon_hold_us = optarg; break;
         case O_NOFLOOR: cfg.no_floor = 1; break;
+        case O_NOGRO: cfg.daemon_gro = 0; break;
+        case O_MAXWAIT: cfg.daemon_max_wait_us = optarg; break;
         case O_ALLRT:
             cfg.realtime = atoi(optarg) < 3 ? 3 : (atoi(optarg) > 99 ? 99 : atoi(optarg));
             cfg.daemon_realtime = cfg.realtime;

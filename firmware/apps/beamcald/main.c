@@ -236,9 +236,10 @@ static int run_network(daemon_state *s)
     if (bcd_rx_open(&s->rx, &s->opt.listen, s->opt.batch, s->opt.gro, s->opt.rcvbuf_bytes, 0.1, source,
                     s->opt.multicast_ifindex) != 0)
         return 1;
+    s->c.receive_gro = (uint64_t)s->rx.gro;
     bcd_log(LOG_INFO, "beamcald: listening on %s%s%s (SO_RCVBUF %d bytes, batch %u%s)\n", s->opt.listen.text,
             source ? " from " : "", source ? source->text : "", s->rx.rcvbuf_bytes, s->rx.batch,
-            s->opt.gro ? ", GRO" : "");
+            s->rx.gro ? ", GRO" : ", no GRO");
     if (s->opt.forward_position) {
         bcd_addr pos_source;
         if (source) {
@@ -257,7 +258,7 @@ static int run_network(daemon_state *s)
         if (housekeeping(s))
             break;
         if (!s->have_pos) {
-            int n = bcd_rx_recv(&s->rx, MSG_WAITFORONE, s->msgs, &s->c);
+            int n = bcd_rx_recv_batch(&s->rx, s->opt.max_wait_us, s->msgs, &s->c);
             if (n > 0)
                 handle_batch(s, n);
             if (s->opt.hold_us && n > 0 && (unsigned)n < s->rx.batch) {

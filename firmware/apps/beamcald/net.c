@@ -98,19 +98,24 @@ int bcd_rx_open(bcd_rx *rx, const bcd_addr *addr, unsigned batch, int gro, unsig
         int zero = 0;  /* [::] also receives IPv4 */
         setsockopt(fd, IPPROTO_IPV6, IPV6_V6ONLY, &zero, sizeof zero);
     }
-    int want = (int)rcvbuf_bytes;
-    if (setsockopt(fd, SOL_SOCKET, SO_RCVBUFFORCE, &want, sizeof want) != 0)
-        setsockopt(fd, SOL_SOCKET, SO_RCVBUF, &want, sizeof want);
-    socklen_t len = sizeof rx->rcvbuf_bytes;
-    getsockopt(fd, SOL_SOCKET, SO_RCVBUF, &rx->rcvbuf_bytes, &len);
-    if (setsockopt(fd, SOL_SOCKET, SO_TIMESTAMPNS, &one, sizeof one) != 0)
-        bcd_log(LOG_WARNING, "beamcald: SO_TIMESTAMPNS: %s (latency uses user time)\n", strerror(errno));
-    if (setsockopt(fd, SOL_SOCKET, SO_RXQ_OVFL, &one, sizeof one) != 0)
-        bcd_log(LOG_WARNING, "beamcald: SO_RXQ_OVFL: %s (kernel drops not counted)\n", strerror(errno));
-    if (gro && setsockopt(fd, SOL_UDP, UDP_GRO, &one, sizeof one) != 0)
-        bcd_log(LOG_WARNING, "beamcald: UDP_GRO: %s (single receives)\n", strerror(errno));
-    struct timeval tv = {(time_t)timeout_s, (suseconds_t)((timeout_s - (double)(time_t)timeout_s) * 1e6)};
-    setsockopt(fd, SOL_SOCKET, SO_RCVTIMEO, &tv, sizeof tv);
+    bcd_rx_setup setup;
+    bcd_udp_rx_options(fd, rcvbuf_bytes, timeout_s, gro, &setup);
+    rx->rcvbuf_bytes = setup.rcvbuf_bytes;
+    rx->gro = setup.gro;
+    if (setup.timestamp_errno)
+        bcd_log(LOG_WARNING, "beamcald: SO_TIMESTAMPNS: %s (latency uses user time)\n", strerror(setup.timestamp_errno));
+    if (setup.ovfl_errno)
+        bcd_log(LOG_WARNING, "beamcald: SO_RXQ_OVFL: %s (kernel drops not counted)\n", strerror(setup.ovfl_errno));
+    if (gro && !setup.gro)  /* kernels before 5.0: one datagram per message, counted as receive_gro false */
+        bcd_log(LOG_WARNING, "beamcald: UDP_GRO on %s: %s; single receives\n", addr->text, strerror(setup.gro_errno));
+    if (!rx->gro && rx->buffer_bytes > 2048u) {
+        free(rx->buffers);  /* no coalesced messages: datagram-sized buffers */
+        rx->buffer_bytes = 2048u;
+        rx->buffers = aligned_alloc(64, rx->buffer_bytes * rx->batch);
+        if (!rx->buffers)
+            return -1;
+        memset(rx->buffers, 0, rx->buffer_bytes * rx->batch);
+    }
     /* multicast group as listen address: join it on any interface */
     if (sa->sa_family == AF_INET) {
         const struct sockaddr_in *a = (const struct sockaddr_in *)(const void *)sa;
@@ -151,9 +156,12 @@ void bcd_rx_close(bcd_rx *rx)
     rx->buffers = NULL;
 }
 
-int bcd_rx_recv(bcd_rx *rx, int flags, bcd_rx_msg *out, bcd_counters *c)
+/* One recvmmsg into slots [first, batch): the kept messages go to out[]; returns how many, and in
+ * *used the slots the received messages (kept or not) occupy. */
+static int recv_slots(bcd_rx *rx, unsigned first, int flags, bcd_rx_msg *out, bcd_counters *c, unsigned *used)
 {
-    for (unsigned i = 0; i < rx->batch; i++) {
+    *used = first;
+    for (unsigned i = first; i < rx->batch; i++) {
         struct msghdr *h = &rx->msgs[i].msg_hdr;
         memset(h, 0, sizeof *h);
         h->msg_iov = &rx->iov[i];
@@ -165,11 +173,13 @@ int bcd_rx_recv(bcd_rx *rx, int flags, bcd_rx_msg *out, bcd_counters *c)
             h->msg_namelen = sizeof rx->names[i];
         }
     }
-    int n = recvmmsg(rx->fd, rx->msgs, rx->batch, flags, NULL);
+    int n = recvmmsg(rx->fd, rx->msgs + first, rx->batch - first, flags, NULL);
     if (n <= 0)
         return 0;
+    *used = first + (unsigned)n;
+    c->receive_wakeups += !(flags & MSG_DONTWAIT) || first == 0;
     int kept = 0;
-    for (int i = 0; i < n; i++) {
+    for (unsigned i = first; i < first + (unsigned)n; i++) {
         struct msghdr *h = &rx->msgs[i].msg_hdr;
         /* queued between bind and connect, or a multicast copy: not this daemon's sensor */
         int foreign = rx->have_source && !from_source(&rx->source, &rx->names[i]);
@@ -178,39 +188,67 @@ int bcd_rx_recv(bcd_rx *rx, int flags, bcd_rx_msg *out, bcd_counters *c)
         m->length = rx->msgs[i].msg_len;
         if (h->msg_flags & MSG_TRUNC)
             m->length = rx->buffer_bytes;  /* longer than any valid datagram: counted bad_length */
-        m->rx_ns = 0;
-        m->segment = 0;
-        for (struct cmsghdr *cm = CMSG_FIRSTHDR(h); cm; cm = CMSG_NXTHDR(h, cm)) {
-            if (cm->cmsg_level == SOL_SOCKET && cm->cmsg_type == SCM_TIMESTAMPNS) {
-                struct timespec ts;
-                memcpy(&ts, CMSG_DATA(cm), sizeof ts);
-                m->rx_ns = (uint64_t)ts.tv_sec * 1000000000u + (uint64_t)ts.tv_nsec;
-            } else if (cm->cmsg_level == SOL_SOCKET && cm->cmsg_type == SO_RXQ_OVFL) {
-                uint32_t v;
-                memcpy(&v, CMSG_DATA(cm), sizeof v);
-                if (rx->have_ovfl)
-                    c->kernel_drops += (uint32_t)(v - rx->last_ovfl);
-                else
-                    c->kernel_drops += v;
-                rx->last_ovfl = v;
-                rx->have_ovfl = 1;
-            } else if (cm->cmsg_level == SOL_UDP && cm->cmsg_type == UDP_GRO) {
-                int s;
-                memcpy(&s, CMSG_DATA(cm), sizeof s);
-                m->segment = s > 0 ? (size_t)s : 0;
-            }
+        bcd_rx_meta meta;
+        bcd_udp_rx_meta(h, &meta);
+        if (meta.have_ovfl) {
+            /* cumulative per socket; still counted for a foreign datagram */
+            c->kernel_drops += rx->have_ovfl ? (uint32_t)(meta.ovfl - rx->last_ovfl) : meta.ovfl;
+            rx->last_ovfl = meta.ovfl;
+            rx->have_ovfl = 1;
         }
+        m->segment = meta.segment;
+        m->rx_ns = meta.rx_ns;
         if (m->rx_ns == 0) {
             struct timespec ts;
             clock_gettime(CLOCK_REALTIME, &ts);
             m->rx_ns = (uint64_t)ts.tv_sec * 1000000000u + (uint64_t)ts.tv_nsec;
         }
         if (foreign)
-            c->source_mismatch++;  /* after the cmsg loop: its SO_RXQ_OVFL still counts */
+            c->source_mismatch++;
         else
             kept++;
     }
     return kept;
+}
+
+int bcd_rx_recv(bcd_rx *rx, int flags, bcd_rx_msg *out, bcd_counters *c)
+{
+    unsigned used;
+    return recv_slots(rx, 0, flags, out, c, &used);
+}
+
+/* Datagrams in a received message (a GRO message holds several). */
+static size_t datagrams_of(const bcd_rx_msg *m)
+{
+    return m->segment && m->length > m->segment ? (m->length + m->segment - 1) / m->segment : 1;
+}
+
+int bcd_rx_recv_batch(bcd_rx *rx, unsigned max_wait_us, bcd_rx_msg *out, bcd_counters *c)
+{
+    unsigned used;
+    int n = recv_slots(rx, 0, MSG_WAITFORONE, out, c, &used);
+    if (n <= 0)
+        return n;
+    /* smoothed arrival interval from the kernel receive times (1/8 per batch) */
+    size_t dgrams = 0;
+    for (int i = 0; i < n; i++)
+        dgrams += datagrams_of(&out[i]);
+    const uint64_t first = out[0].rx_ns, last = out[n - 1].rx_ns;
+    if (rx->last_rx_ns && last > rx->last_rx_ns) {
+        const uint64_t interval = (last - rx->last_rx_ns) / dgrams;
+        rx->interval_ns = rx->interval_ns ? rx->interval_ns - rx->interval_ns / 8 + interval / 8 : interval;
+    }
+    rx->last_rx_ns = last;
+    const uint64_t wait_ns = (uint64_t)max_wait_us * 1000u;
+    /* wait only where another datagram is due well within the wait: at 1x (one packet per 288 us)
+     * never, so the latency stays the wake-up's; at higher rates one wake-up takes several */
+    if (!wait_ns || used >= rx->batch || rx->interval_ns == 0 || 2 * rx->interval_ns > wait_ns)
+        return n;
+    struct timespec ts = {(time_t)((first + wait_ns) / 1000000000u), (long)((first + wait_ns) % 1000000000u)};
+    clock_nanosleep(CLOCK_REALTIME, TIMER_ABSTIME, &ts, NULL);  /* EINTR: the batch goes as it is */
+    rx->waits++;
+    int more = recv_slots(rx, used, MSG_DONTWAIT, out + n, c, &used);
+    return n + more;
 }
 
 int bcd_tx_open(bcd_tx *tx, const bcd_addr *dests, size_t count, unsigned port_override, int gso,
@@ -236,9 +274,7 @@ int bcd_tx_open(bcd_tx *tx, const bcd_addr *dests, size_t count, unsigned port_o
             return -1;
         }
         tx->count = i + 1;
-        int sndbuf = 4 << 20;
-        if (setsockopt(d->fd, SOL_SOCKET, SO_SNDBUFFORCE, &sndbuf, sizeof sndbuf) != 0)
-            setsockopt(d->fd, SOL_SOCKET, SO_SNDBUF, &sndbuf, sizeof sndbuf);
+        bcd_udp_tx_options(d->fd, 4 << 20);
         int ttl = (int)multicast_ttl, one = 1;
         int ifindex = (int)multicast_ifindex;
         if (sa->sa_family == AF_INET) {
@@ -270,41 +306,14 @@ void bcd_tx_close(bcd_tx *tx)
     tx->count = 0;
 }
 
-/* Build messages for slots [0, enc->done): GSO groups of full datagrams (last may be short). */
+/* Messages for slots [0, enc->done): GSO groups of full datagrams (the last may be short). */
 static size_t build_messages(bcd_tx *tx, const bc_stream_encoder *enc, int gso)
 {
-    size_t nmsg = 0, i = 0;
-    size_t max_seg = gso ? tx->max_segments : 1;
-    while (i < enc->done && nmsg < BCD_MAX_BATCH) {
-        size_t j = i, bytes = 0, points = 0;
-        while (j < enc->done && j - i < max_seg) {
-            bytes += enc->lengths[j];
-            points += (enc->lengths[j] - BC_STREAM_HEADER_BYTES) / BC_STREAM_POINT_BYTES;
-            j++;
-            if (enc->lengths[j - 1] != enc->datagram_bytes)
-                break;  /* a short datagram ends a GSO group */
-        }
-        struct msghdr *h = &tx->msgs[nmsg].msg_hdr;
-        memset(h, 0, sizeof *h);
-        tx->iov[nmsg].iov_base = bc_stream_datagram(enc, i);
-        tx->iov[nmsg].iov_len = bytes;
-        h->msg_iov = &tx->iov[nmsg];
-        h->msg_iovlen = 1;
-        if (j - i > 1) {
-            h->msg_control = tx->control[nmsg];
-            h->msg_controllen = CMSG_SPACE(sizeof(uint16_t));
-            struct cmsghdr *cm = CMSG_FIRSTHDR(h);
-            cm->cmsg_level = SOL_UDP;
-            cm->cmsg_type = UDP_SEGMENT;
-            cm->cmsg_len = CMSG_LEN(sizeof(uint16_t));
-            uint16_t seg = (uint16_t)enc->datagram_bytes;
-            memcpy(CMSG_DATA(cm), &seg, sizeof seg);
-        }
-        tx->points[nmsg] = (uint32_t)points;
-        tx->dgrams[nmsg] = (uint32_t)(j - i);
-        nmsg++;
-        i = j;
-    }
+    size_t nmsg = bcd_udp_gso_messages(enc->arena, enc->datagram_bytes, enc->lengths, enc->done,
+                                       gso ? tx->max_segments : 1, tx->msgs, tx->iov, tx->control, tx->dgrams,
+                                       BCD_MAX_BATCH);
+    for (size_t m = 0; m < nmsg; m++)
+        tx->points[m] = (uint32_t)((tx->iov[m].iov_len - tx->dgrams[m] * BC_STREAM_HEADER_BYTES) / BC_STREAM_POINT_BYTES);
     return nmsg;
 }
 

@@ -24,6 +24,9 @@ typedef struct bcd_rx {
     uint32_t last_ovfl;          /* SO_RXQ_OVFL is cumulative per socket */
     int have_ovfl;
     int rcvbuf_bytes;            /* effective, as reported by getsockopt */
+    int gro;                     /* UDP_GRO took effect (asked for and the kernel has it) */
+    uint64_t last_rx_ns, interval_ns;  /* kernel time of the last datagram, smoothed arrival interval */
+    uint64_t waits;              /* bounded waits taken by bcd_rx_recv_batch */
     int have_source;             /* --source: connected to it; anything else is counted, dropped */
     struct sockaddr_storage source;  /* in the socket's family (IPv4 as v4-mapped on [::]) */
     struct sockaddr_storage names[BCD_MAX_BATCH];
@@ -48,6 +51,11 @@ void bcd_rx_close(bcd_rx *rx);
  * signal (returns 0). flags: MSG_WAITFORONE or MSG_DONTWAIT. Fills out[]; kernel drops into c;
  * with a source filter, datagrams from elsewhere are counted in c->source_mismatch and left out. */
 int bcd_rx_recv(bcd_rx *rx, int flags, bcd_rx_msg *out, bcd_counters *c);
+/* The main loop's receive: block for the first datagram, take what is queued (MSG_WAITFORONE); then,
+ * if max_wait_us and the smoothed arrival interval is at most half of it, sleep until max_wait_us
+ * after the first datagram's kernel time and take what arrived meanwhile (MSG_DONTWAIT), so that a
+ * wake-up serves several datagrams without delaying any by more than max_wait_us. */
+int bcd_rx_recv_batch(bcd_rx *rx, unsigned max_wait_us, bcd_rx_msg *out, bcd_counters *c);
 
 typedef struct bcd_tx_dest {
     int fd;
@@ -63,7 +71,7 @@ typedef struct bcd_tx {
     size_t max_segments;         /* datagrams per GSO send */
     struct mmsghdr msgs[BCD_MAX_BATCH];
     struct iovec iov[BCD_MAX_BATCH];
-    uint8_t control[BCD_MAX_BATCH][CMSG_SPACE(sizeof(uint16_t))];
+    uint8_t control[BCD_MAX_BATCH][BCD_GSO_CONTROL_BYTES];
     uint32_t points[BCD_MAX_BATCH];   /* points in each message */
     uint32_t dgrams[BCD_MAX_BATCH];   /* datagrams in each message */
 } bcd_tx;

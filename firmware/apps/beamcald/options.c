@@ -25,8 +25,8 @@ static const char USAGE[] =
     "                [--listen ADDR:PORT] [--source ADDR[:PORT]] [--datagram-bytes B] [--stats-interval S]\n"
     "                [--pcap IN.pcap [--speed N | --max]] [--out-pcap OUT.pcap]\n"
     "                [--forward-position] [--position-listen ADDR:PORT] [--position-port P]\n"
-    "                [--watch-table] [--gro] [--no-gso] [--batch N] [--multicast-ttl N] [--multicast-if IF]\n"
-    "                [--rcvbuf BYTES] [--realtime PRIO] [--hold-us N] [--max-seconds S]\n"
+    "                [--watch-table] [--no-gro] [--no-gso] [--batch N] [--multicast-ttl N] [--multicast-if IF]\n"
+    "                [--rcvbuf BYTES] [--realtime PRIO] [--max-wait-us N] [--hold-us N] [--max-seconds S]\n"
     "                [--can IFACE [--can-interval S]] [--kernel-path P] [--version] [--help]\n"
     "\n"
     "Receives HDL-64E S2 data packets (UDP, default 0.0.0.0:2368; IPv6 as [::]:2368), corrects\n"
@@ -65,11 +65,17 @@ static const char USAGE[] =
     "  --multicast-if IF     interface of multicast forwards and of the group join when --listen\n"
     "                        is a multicast group (e.g. eth1; default: the routing table)\n"
     "  --watch-table         also reload when the table file changes (checked every second)\n"
-    "  --gro                 UDP_GRO on the receive socket (coalesced receives)\n"
+    "  --gro, --no-gro       UDP_GRO on the receive socket: the kernel hands over datagrams of\n"
+    "                        one flow that arrive together as one message (default on; a kernel\n"
+    "                        without it, before 5.0, is logged and receives singly)\n"
     "  --no-gso              one send per datagram (sendmmsg) instead of UDP_SEGMENT\n"
     "  --batch N             datagrams per recvmmsg, 1..256 (default 64)\n"
     "  --rcvbuf BYTES        receive buffer (SO_RCVBUFFORCE as root, default 32 MiB)\n"
     "  --realtime PRIO       SCHED_FIFO priority 1..99 and locked memory (needs CAP_SYS_NICE)\n"
+    "  --max-wait-us N       after a wake-up, wait until N us (0..1000) after its first datagram\n"
+    "                        for more, but only while datagrams arrive at least twice as often\n"
+    "                        as that (never at 1x: 288 us apart): fewer wake-ups at high rates,\n"
+    "                        no datagram delayed by more than N us (default 0: off)\n"
     "  --hold-us N           after a partial batch wait N us (0..100000) before receiving again:\n"
     "                        fewer wake-ups (CPU) for up to N us more latency (default 0)\n"
     "  --max-seconds S       stop after S seconds (default: run until a signal)\n"
@@ -118,7 +124,7 @@ static int parse_double(const char *s, double lo, double hi, double *out)
 enum { O_TABLE = 256, O_LISTEN, O_FORWARD, O_DGRAM, O_STATS, O_PCAP, O_SPEED, O_MAX, O_OUT_PCAP,
        O_FWD_POS, O_POS_LISTEN, O_POS_PORT, O_WATCH, O_GRO, O_NO_GSO, O_BATCH, O_TTL, O_RCVBUF,
        O_MAX_SECONDS, O_REALTIME, O_HOLD, O_MCIF, O_CAN, O_CAN_INTERVAL, O_KERNEL_PATH, O_SOURCE,
-       O_CONFIG, O_CHECK_CONFIG, O_VERSION, O_HELP };
+       O_NO_GRO, O_MAX_WAIT, O_CONFIG, O_CHECK_CONFIG, O_VERSION, O_HELP };
 
 static const struct option longopts[] = {
     {"table", required_argument, 0, O_TABLE},
@@ -136,6 +142,8 @@ static const struct option longopts[] = {
     {"position-port", required_argument, 0, O_POS_PORT},
     {"watch-table", no_argument, 0, O_WATCH},
     {"gro", no_argument, 0, O_GRO},
+    {"no-gro", no_argument, 0, O_NO_GRO},
+    {"max-wait-us", required_argument, 0, O_MAX_WAIT},
     {"no-gso", no_argument, 0, O_NO_GSO},
     {"batch", required_argument, 0, O_BATCH},
     {"multicast-ttl", required_argument, 0, O_TTL},
@@ -282,6 +290,14 @@ static int apply_option(bcd_options *opt, parse_state *ps, int id, const char *a
         return 0;
     case O_WATCH: opt->watch_table = enabled; return 0;
     case O_GRO: opt->gro = enabled; return 0;
+    case O_NO_GRO: opt->gro = !enabled; return 0;
+    case O_MAX_WAIT:
+        if (parse_double(arg, 0, 1000, &v)) {
+            snprintf(why, cap, "must be 0..1000");
+            return -1;
+        }
+        opt->max_wait_us = (unsigned)v;
+        return 0;
     case O_NO_GSO: opt->gso = !enabled; return 0;
     case O_BATCH:
         if (parse_double(arg, 1, 256, &v)) {
@@ -566,6 +582,7 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
     opt->datagram_bytes = BC_STREAM_DEFAULT_DATAGRAM_BYTES;
     opt->speed = 1.0;
     opt->gso = 1;
+    opt->gro = 1;
     opt->batch = 64;
     opt->multicast_ttl = 1;
     opt->rcvbuf_bytes = 32u << 20;  /* ~14000 sensor packets: 4 s at 1x, 40 ms at 100x */

@@ -25,7 +25,8 @@ typedef struct bcd_options {
     bcd_addr position_listen;    /* default: listen address, port 8308 */
     unsigned position_port;      /* destination port of forwarded position packets (8308) */
     int watch_table;             /* reload also when the file's mtime/size/inode change */
-    int gro;                     /* UDP_GRO on the receive socket */
+    int gro;                     /* UDP_GRO on the receive socket (default on; --no-gro) */
+    unsigned max_wait_us;        /* bounded wait for more datagrams after a batch (0: none) */
     int gso;                     /* UDP_SEGMENT on sends (default on) */
     unsigned batch;              /* recvmmsg batch (datagrams) */
     unsigned multicast_ttl;
