@@ -141,9 +141,13 @@ static void summarize(series *s, double *median, double *best, double *mean)
 }
 
 /* decode + correct into dc, correct-only on decoded packets into corr (skipped when NULL), for
- * `seconds` each; rate = points / thread CPU time of one pass over the working set */
-static int run_model(const bc_table *table, const uint8_t *packets, size_t count,
-                     double seconds, series *dc, series *corr)
+ * `seconds` each; rate = points / thread CPU time of one pass over the working set. With alt
+ * (another packet set of the same count), each decode + correct pass is followed by one over
+ * alt into alt_dc, and ratio gets alt's rate over the pass before it: the two sets measured
+ * under the same load (the empty-return set against the clean one on a shared machine). */
+static int run_model_alt(const bc_table *table, const uint8_t *packets, size_t count,
+                         double seconds, series *dc, series *corr, const uint8_t *alt,
+                         series *alt_dc, series *ratio)
 {
     void *mem = aligned_alloc(64, (bc_kernel_size() + 63u) & ~(size_t)63u);
     bc_decoded_packet *dec = malloc(count * sizeof *dec);
@@ -167,35 +171,54 @@ static int run_model(const bc_table *table, const uint8_t *packets, size_t count
         if (s == NULL)
             continue;
         const double t0 = now_s();
-        while (now_s() - t0 < seconds && s->n < sizeof s->rates / sizeof s->rates[0]) {
-            memset(&cnt, 0, sizeof cnt);
-            const double c0 = cpu_s();
-            unsigned failed = 0; /* every synthetic packet is valid: a failure is a bug */
-            for (size_t i = 0; i < count; i++) {
-                const bc_status st =
-                    mode == 0 ? bc_correct_packet(k, packets + i * BC_PKT_PACKET_BYTES,
-                                                  BC_PKT_PACKET_BYTES, &out, &cnt)
-                              : bc_correct_decoded(k, &dec[i], &out, &cnt);
-                failed += st != BC_OK;
-                acc += (double)x[i % NPTS];
+        const size_t cap = sizeof s->rates / sizeof s->rates[0];
+        /* with alt: as long again, so that each set gets `seconds` */
+        const double duration = mode == 0 && alt ? 2 * seconds : seconds;
+        while (now_s() - t0 < duration && s->n < cap && (!alt || alt_dc->n < cap)) {
+            const int with_alt = mode == 0 && alt != NULL;
+            double rate = 0;
+            for (int set = 0; set <= with_alt; set++) {
+                series *into = set ? alt_dc : s;
+                const uint8_t *pk = set ? alt : packets;
+                memset(&cnt, 0, sizeof cnt);
+                const double c0 = cpu_s();
+                unsigned failed = 0; /* every synthetic packet is valid: a failure is a bug */
+                for (size_t i = 0; i < count; i++) {
+                    const bc_status st =
+                        mode == 0 ? bc_correct_packet(k, pk + i * BC_PKT_PACKET_BYTES,
+                                                      BC_PKT_PACKET_BYTES, &out, &cnt)
+                                  : bc_correct_decoded(k, &dec[i], &out, &cnt);
+                    failed += st != BC_OK;
+                    acc += (double)x[i % NPTS];
+                }
+                if (failed) {
+                    fprintf(stderr, "beamcal-bench kernel: %u packets refused\n", failed);
+                    free(mem);
+                    free(dec);
+                    return -1;
+                }
+                const double dt = cpu_s() - c0;
+                const double r = dt > 0 ? (double)cnt.points / dt / 1e6 : 0;
+                if (dt > 0)
+                    into->rates[into->n++] = r;
+                into->points += cnt.points;
+                into->cpu_s += dt;
+                if (set && rate > 0 && r > 0 && ratio->n < cap)
+                    ratio->rates[ratio->n++] = r / rate;
+                rate = r;
             }
-            if (failed) {
-                fprintf(stderr, "beamcal-bench kernel: %u packets refused\n", failed);
-                free(mem);
-                free(dec);
-                return -1;
-            }
-            const double dt = cpu_s() - c0;
-            if (dt > 0)
-                s->rates[s->n++] = (double)cnt.points / dt / 1e6;
-            s->points += cnt.points;
-            s->cpu_s += dt;
         }
     }
     sink = acc;
     free(mem);
     free(dec);
     return 0;
+}
+
+static int run_model(const bc_table *table, const uint8_t *packets, size_t count,
+                     double seconds, series *dc, series *corr)
+{
+    return run_model_alt(table, packets, count, seconds, dc, corr, NULL, NULL, NULL);
 }
 
 static int write_yaml(const char *path, const bc_table *t)
@@ -349,15 +372,15 @@ int bc_bench_kernel_main(int argc, char **argv)
         return 1;
     make_packets(gapped, count, gap_permille);
     /* factory decode+correct is measured in two halves around velodyne-decoder (below), so
-     * that the ratio compares runs under the same load on a shared machine */
-    static series f_dc, f_corr, e_dc, e_corr, g_dc;
-    if (run_model(&factory, packets, count, run_vd ? seconds / 2 : seconds, &f_dc, &f_corr) ||
-        run_model(&eq1, packets, count, seconds, &e_dc, &e_corr) ||
-        run_model(&factory, gapped, count, seconds, &g_dc, NULL)) {
+     * that the ratio compares runs under the same load on a shared machine; the set with empty
+     * returns pass by pass interleaved with it (in both halves) */
+    static series f_dc, f_corr, e_dc, e_corr, g_dc, g_ratio;
+    if (run_model_alt(&factory, packets, count, run_vd ? seconds / 2 : seconds, &f_dc, &f_corr,
+                      gapped, &g_dc, &g_ratio) ||
+        run_model(&eq1, packets, count, seconds, &e_dc, &e_corr)) {
         fprintf(stderr, "beamcal-bench kernel: setup failed\n");
         return 1;
     }
-    free(gapped);
 
     /* velodyne-decoder on the same packets with the same (factory) table, between the two
      * halves of the factory measurement */
@@ -393,10 +416,12 @@ int bc_bench_kernel_main(int argc, char **argv)
     } else {
         snprintf(reason, sizeof reason, "--no-velodyne-decoder");
     }
-    if (run_vd && run_model(&factory, packets, count, seconds / 2, &f_dc, NULL)) {
+    if (run_vd && run_model_alt(&factory, packets, count, seconds / 2, &f_dc, NULL, gapped,
+                                &g_dc, &g_ratio)) {
         fprintf(stderr, "beamcal-bench kernel: setup failed\n");
         return 1;
     }
+    free(gapped);
     result rf, re, rg;
     memset(&rg, 0, sizeof rg);
     summarize(&f_dc, &rf.decode_correct_mpts, &rf.decode_correct_best, &rf.decode_correct_mean);
@@ -404,6 +429,9 @@ int bc_bench_kernel_main(int argc, char **argv)
     summarize(&e_dc, &re.decode_correct_mpts, &re.decode_correct_best, &re.decode_correct_mean);
     summarize(&e_corr, &re.correct_mpts, &re.correct_best, &re.correct_mean);
     summarize(&g_dc, &rg.decode_correct_mpts, &rg.decode_correct_best, &rg.decode_correct_mean);
+    double gap_ratio, gap_ratio_best, gap_ratio_unused;
+    g_ratio.cpu_s = 0;
+    summarize(&g_ratio, &gap_ratio, &gap_ratio_best, &gap_ratio_unused);
     const double sensor = BC_PKT_POINTS_PER_SECOND;
     printf("beamcal-bench kernel: %zu packets (%zu points, %u/1000 no-return), %.1f s each, 1 core\n",
            count, count * NPTS, zero_permille, seconds);
@@ -420,8 +448,9 @@ int bc_bench_kernel_main(int argc, char **argv)
            re.decode_correct_mpts * 1e6 / sensor, re.correct_mpts, re.correct_best);
 
     printf("  factory_two_point  decode+correct %7.1f with %u/1000 no-return slots = %5.0f x sensor"
-           "   (compaction of the surviving points)\n",
-           rg.decode_correct_mpts, gap_permille, rg.decode_correct_mpts * 1e6 / sensor);
+           "   (compaction of the surviving points; passes interleaved with the clean set:"
+           " median ratio %.3f)\n",
+           rg.decode_correct_mpts, gap_permille, rg.decode_correct_mpts * 1e6 / sensor, gap_ratio);
     const double headline = rf.decode_correct_mpts;
     if (vd > 0)
         printf("  velodyne-decoder   %8.1f Mpts/s on the same packets and table -> beamcal factory "
@@ -445,8 +474,9 @@ int bc_bench_kernel_main(int argc, char **argv)
     else
         printf("\"velodyne_decoder_mpts_per_s\": null, \"x_velodyne_decoder\": null, "
                "\"velodyne_decoder_error\": \"%s\", ", reason);
-    printf("\"gap_permille\": %u, \"gap_mpts_per_s\": %.1f, \"gap_x_sensor_rate\": %.1f, ",
-           gap_permille, rg.decode_correct_mpts, rg.decode_correct_mpts * 1e6 / sensor);
+    printf("\"gap_permille\": %u, \"gap_mpts_per_s\": %.1f, \"gap_x_sensor_rate\": %.1f, "
+           "\"gap_over_clean\": %.3f, ",
+           gap_permille, rg.decode_correct_mpts, rg.decode_correct_mpts * 1e6 / sensor, gap_ratio);
     printf("\"packets\": %zu, \"zero_permille\": %u, \"seconds\": %g, \"threads\": 1, "
            "\"compiler\": \"%s\", \"flags\": \"%s\"}\n",
            count, zero_permille, seconds, BEAMCAL_C_COMPILER, BEAMCAL_C_FLAGS);
