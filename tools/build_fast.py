@@ -72,6 +72,7 @@ void *bcf_kernel_new(const bc_table *table, bc_kernel **kernel, bc_status *statu
 void bcf_kernel_free(void *memory);
 int bcf_pcap_read(bc_pcap_reader *reader, uint8_t *data, size_t stride, size_t max_count,
                   uint32_t *lengths, uint64_t *timestamp_ns, size_t *count);
+int64_t bcf_pcap_skip(bc_pcap_reader *reader, uint64_t count);
 typedef struct {
     uint64_t index; uint32_t gps_us; double capture_s; double time_s;
     uint8_t status, dual; uint16_t points;
@@ -235,6 +236,22 @@ static void bcf_expand(const bcf_packet *packets, size_t count,
                 ring[k] = ring_of_laser[laser[k]];
         n = end;
     }
+}
+
+/* Read past `count` datagrams (to start at a piece of a capture). Returns how many were
+ * skipped (fewer at the end of the file), or -1 on a read error. */
+static int64_t bcf_pcap_skip(bc_pcap_reader *reader, uint64_t count)
+{
+    uint64_t n = 0;
+    while (n < count) {
+        const int rc = bc_pcap_next(reader, NULL, NULL, NULL, NULL);
+        if (rc < 0)
+            return -1;
+        if (rc == 0)
+            break;
+        n++;
+    }
+    return (int64_t)n;
 }
 
 /* Up to max_count datagrams into slots of `stride` bytes (longer ones are cut, their true

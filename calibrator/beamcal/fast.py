@@ -458,6 +458,7 @@ class Corrector:
         if lengths.dtype != np.uint32 or not lengths.flags.c_contiguous:
             lengths = np.ascontiguousarray(lengths, dtype=np.uint32)
         counters = ffi.new("bc_correct_counters *")
+        time_state.have_time = 0           # first / last of this call; the hour count carries on
         n = lib.bcf_correct_chunk(self._kernel, ffi.from_buffer("uint8_t[]", data), data.shape[1],
                                   ffi.from_buffer("uint32_t[]", lengths), count, first_index,
                                   out, counters, ffi.from_buffer("bcf_packet[]", packets),
@@ -475,7 +476,9 @@ class Corrector:
                     reason = self._reasons[code]
                     stats.malformed[reason] = stats.malformed.get(reason, 0) + int(value)
         if time_state.have_time:
-            stats.first_time_s, stats.last_time_s = time_state.first_s, time_state.last_s
+            first, last = float(time_state.first_s), float(time_state.last_s)
+            stats.first_time_s = first if stats.first_time_s is None else min(stats.first_time_s, first)
+            stats.last_time_s = last if stats.last_time_s is None else max(stats.last_time_s, last)
         columns = {name: cols[name][:n] for name in kernel_columns}
         if not derived_columns:
             return PointChunk(_Columns(columns), packets, first_index)
@@ -509,15 +512,27 @@ class Corrector:
 
     def stream(self, source, chunk_packets: int = DEFAULT_CHUNK_PACKETS, capture_s=None,
                port: int = DATA_PORT, reference_unix_s: float = 0.0,
-               require_data: bool = True, columns=None) -> "PointStream":
+               require_data: bool = True, columns=None, skip_datagrams: int = 0,
+               count_range: Optional[tuple] = None) -> "PointStream":
         """Chunks of points of a pcap / pcapng path, packet bytes, a (N, 1206) uint8 array or an
         iterable of payloads (bytes, or (capture_s, bytes) pairs). See the module docstring for
         time; ``require_data``: raise NoSensorData at the end if no packet was valid;
-        ``columns``: the point columns to compute (default all of POINT_DTYPE)."""
+        ``columns``: the point columns to compute (default all of POINT_DTYPE).
+
+        A piece of a capture (pcap sources): ``skip_datagrams`` sensor datagrams are read past
+        without correcting them (the points' packet indices stay those of the whole capture);
+        with ``count_range=(a, b)`` only datagrams a <= index < b are counted in ``stats``, the
+        others in ``outside_stats`` (so the pieces of a capture add up to the whole)."""
         if chunk_packets < 1:
             raise ValueError(f"chunk_packets must be ≥ 1, not {chunk_packets}")
-        return PointStream(self, source, int(chunk_packets), capture_s, int(port),
-                           reference_unix_s, require_data, _column_set(columns))
+        if skip_datagrams and isinstance(source, (bytes, bytearray, memoryview)) or \
+                skip_datagrams < 0:
+            raise ValueError("skip_datagrams: only for pcap sources, and ≥ 0")
+        stream = PointStream(self, source, int(chunk_packets), capture_s, int(port),
+                             reference_unix_s, require_data, _column_set(columns))
+        stream.skip_datagrams = int(skip_datagrams)
+        stream.count_range = tuple(count_range) if count_range is not None else None
+        return stream
 
 
 class PointStream:
@@ -533,6 +548,9 @@ class PointStream:
         self.port = port
         self.require_data = require_data
         self.stats = CorrectionStats(table_id=corrector.table_id)
+        self.outside_stats = CorrectionStats(table_id=corrector.table_id)
+        self.skip_datagrams = 0
+        self.count_range = None
         self.reference_unix_s = float(reference_unix_s)
         self.name = str(source) if isinstance(source, (str, os.PathLike)) else "payloads"
 
@@ -541,19 +559,32 @@ class PointStream:
             chunks = self._pcap_chunks(os.fspath(self.source))
         else:
             chunks = self._payload_chunks(self.source)
-        index = 0
+        index = self.skip_datagrams
         # the hour count of GPS stamps without capture times, kept across chunks (in C)
         time_state = self.corrector._ffi.new("bcf_time_state *", {"reference_s": self.reference_unix_s})
         for data, lengths, capture in chunks:
-            yield self.corrector._chunk(data, lengths, capture, self.stats, index, time_state,
-                                        self.columns)
+            for lo, hi, stats in self._pieces(index, data.shape[0]):
+                yield self.corrector._chunk(data[lo:hi], lengths[lo:hi],
+                                            None if capture is None else capture[lo:hi], stats,
+                                            index + lo, time_state, self.columns)
             index += data.shape[0]
-        if self.require_data and self.stats.packets == 0:
+        if self.require_data and self.stats.packets + self.outside_stats.packets == 0:
             if self.stats.datagrams == 0:
                 raise NoSensorData(f"{self.name}: no UDP datagrams to port {self.port}: "
                                    "not an HDL-64E S2 data capture?")
             raise NoSensorData(f"{self.name}: none of the {self.stats.datagrams} sensor datagrams is "
                                "a valid HDL-64E S2 data packet (another sensor model?)")
+
+    def _pieces(self, index: int, count: int):
+        """(lo, hi, stats) of a batch of datagrams index … index + count: cut at count_range."""
+        if self.count_range is None:
+            yield 0, count, self.stats
+            return
+        a, b = self.count_range
+        cuts = sorted({0, count, *(min(max(x - index, 0), count) for x in (a, b))})
+        for lo, hi in zip(cuts, cuts[1:]):
+            inside = a <= index + lo < b
+            yield lo, hi, self.stats if inside else self.outside_stats
 
     def _pcap_chunks(self, path: str):
         ffi, lib = self.corrector._ffi, self.corrector._lib
@@ -566,6 +597,10 @@ class PointStream:
             raise FastError(message if path in message else f"{path}: {message}")
         try:
             lib.bc_pcap_set_port_filter(reader, self.port)
+            if self.skip_datagrams:
+                skipped = lib.bcf_pcap_skip(reader, self.skip_datagrams)
+                if skipped < 0:
+                    raise FastError(f"{path}: {_text(ffi, lib.bc_pcap_error(reader))}")
             stride = PACKET_BYTES
             count = ffi.new("size_t *")
             # reused: a chunk keeps nothing of the raw datagrams

@@ -143,3 +143,49 @@ def test_existing_scheduler(tmp_path, drives, capsys):
     err = capsys.readouterr().err
     assert f"at {cluster.scheduler_address}" in err and "1 exported" in err
     assert (tmp_path / "out" / "a.mcap").is_file() and (tmp_path / "out" / "a.json").is_file()
+
+
+def test_a_large_capture_in_pieces_equals_the_whole_export(tmp_path):
+    """split_bytes below the capture size: one task per piece, joined by a merge task; the file
+    is the one-task export, point for point (scan numbers too), and the counts add up."""
+    import laspy
+    import numpy as np
+    import pyarrow.parquet as pq
+    from beamcal.exports import export_capture
+    from beamcal.exports.batch import plan_pieces, run_piece
+    capture = tmp_path / "long.pcap"
+    synthetic_drive(capture, revolutions=5.3, seed=21)
+    split = capture.stat().st_size // 3 + 1
+    assert len(plan_pieces(capture, split)) == 3
+    for fmt in ("las", "laz", "parquet"):
+        whole = export_capture(capture, TABLE, fmt, tmp_path / f"whole.{fmt}")
+        out = tmp_path / f"out_{fmt}"
+        report = run_batch([capture], TABLE, fmt, out, workers=2, processes=False,
+                           split_bytes=split)
+        result = by_name(report)["long.pcap"]
+        assert result["status"] == "ok" and result["pieces"] == 3, result
+        for name in ("packets", "points", "datagrams", "scans", "complete_scans", "frames"):
+            assert result[name] == whole[name], name
+        assert result["drops"] == whole["drops"]
+        assert result["time_span"] == whole["time_span"]
+        assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []   # pieces removed
+        if fmt == "parquet":
+            a, b = pq.read_table(tmp_path / "whole.parquet"), pq.read_table(out / "long.parquet")
+            assert a.equals(b)
+        else:
+            a, b = laspy.read(tmp_path / f"whole.{fmt}"), laspy.read(out / f"long.{fmt}")
+            assert a.header.point_count == b.header.point_count == whole["points"]
+            assert np.array_equal(a.header.mins, b.header.mins)
+            assert np.array_equal(a.points.array, b.points.array)
+        again = by_name(run_batch([capture], TABLE, fmt, out, workers=1, processes=False,
+                                  split_bytes=split))
+        assert again["long.pcap"]["status"] == "skipped"
+    # a finished piece is not redone (a killed batch resumes with the pieces still missing)
+    options = ExportOptions().key()
+    key = {"k": 1}
+    piece_dir = tmp_path / "pieces"
+    first = run_piece(str(capture), TABLE.read_bytes(), "las", str(piece_dir), options, key, 1,
+                      500, 1500)
+    assert first["status"] == "ok" and first["packets"] == 1000
+    assert run_piece(str(capture), TABLE.read_bytes(), "las", str(piece_dir), options, key, 1,
+                     500, 1500) == first

@@ -4,7 +4,8 @@
         [--scheduler ADDR]
 
 Writes OUTDIR/<pcap stem>.<ext> (rosbag2: a <stem>.rosbag2 directory) and OUTDIR/<pcap stem>.json
-(packets, points, drops, time span, table id), atomically, one Dask task per file. A local
+(packets, points, drops, time span, table id), atomically, one Dask task per file (a las / laz /
+parquet capture above --split-mb: one task per piece, then one that joins them). A local
 cluster by default (one worker process per core, or --workers N); --scheduler ADDR uses an
 existing cluster (its workers must import beamcal). Files already done with the same table and
 options are skipped (--force redoes them); a failing file is reported and the others go on.
@@ -34,6 +35,10 @@ def configure(parser) -> None:
     parser.add_argument("--threads", action="store_true",
                         help="local cluster of threads in this process instead of worker processes")
     parser.add_argument("--force", action="store_true", help="redo files already done")
+    parser.add_argument("--split-mb", type=float, default=1024, metavar="MB",
+                        help="las / laz / parquet: a capture larger than this is exported as "
+                             "pieces of about MB each, one task per piece, then joined "
+                             "(default 1024; 0: one task per file)")
     add_export_options(parser)
 
 
@@ -42,12 +47,15 @@ def run(args) -> int:
     options = options_from(args)
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers must be ≥ 1, not {args.workers}")
+    if args.split_mb < 0:
+        raise UserError(f"--split-mb must be ≥ 0, not {args.split_mb}")
     if args.workers is not None and args.scheduler:
         raise UserError("--workers is for the local cluster; with --scheduler the cluster has its own")
     try:
         report = run_batch(args.inputs, args.table, args.format, args.out, options,
                            workers=args.workers, scheduler=args.scheduler,
-                           processes=not args.threads, force=args.force)
+                           processes=not args.threads, force=args.force,
+                           split_bytes=int(args.split_mb * 1e6) if args.split_mb > 0 else None)
     except (BatchError, OSError) as error:
         raise UserError(str(error)) from None
     print(report.table(), file=sys.stderr)

@@ -145,10 +145,22 @@ def _iso(t: Optional[float]) -> Optional[str]:
     return datetime.datetime.fromtimestamp(t, datetime.timezone.utc).isoformat(timespec="microseconds")
 
 
+def preroll_datagrams(options: "ExportOptions") -> int:
+    """Datagrams a piece of a capture reads before its own: longer than a scan-ending time gap
+    at the sensor's 288 µs per packet, so the scan boundaries found there are the whole file's."""
+    return int(options.max_gap_s / 288e-6) + 64
+
+
 def export_capture(capture, table, fmt: str, out, options: Optional[ExportOptions] = None,
-                   progress: bool = False, progress_stream=None) -> dict:
+                   progress: bool = False, progress_stream=None, piece: Optional[tuple] = None) -> dict:
     """Correct a pcap / pcapng with a table (.bcal path, CalibrationTable or Corrector) and
-    write it as ``fmt`` to ``out``. Returns the summary (a JSON-able dict)."""
+    write it as ``fmt`` to ``out``. Returns the summary (a JSON-able dict).
+
+    ``piece=(a, b)``: only the scans whose first point is in a datagram a <= index < b (b None:
+    to the end), for a capture exported in pieces (beamcal.exports.batch): the reading starts
+    preroll_datagrams before a and goes on past b until the last such scan is complete; the
+    counts are those of the datagrams a … b alone, so the pieces add up to the whole capture.
+    Scan numbers start at 0 in each piece (the merge renumbers them)."""
     options = options or ExportOptions()
     cls = writer_class(fmt)
     capture = pathlib.Path(capture)
@@ -160,24 +172,66 @@ def export_capture(capture, table, fmt: str, out, options: Optional[ExportOption
     except OSError:
         raise FastError(f"{capture}: no such file") from None
     meter = Progress(f"export {capture.name} → {fmt}", total, progress_stream, progress)
-    stream = corrector.stream(capture, chunk_packets=options.chunk_packets, port=options.port)
+    if piece is None:
+        stream = corrector.stream(capture, chunk_packets=options.chunk_packets, port=options.port)
+        first, stop = 0, None
+    else:
+        first, stop = int(piece[0]), None if piece[1] is None else int(piece[1])
+        stream = corrector.stream(capture, chunk_packets=options.chunk_packets, port=options.port,
+                                  skip_datagrams=max(0, first - preroll_datagrams(options)),
+                                  count_range=(first, stop if stop is not None else 1 << 63),
+                                  require_data=first == 0)
     assembler = ScanAssembler(options.cut_cdeg, options.max_gap_s, corrector.laser_count)
     meta = {"source": capture.name, "table_id": f"{corrector.table_id:08x}",
             "table_label": corrector.label, "model": corrector.model}
-    scans = complete = 0
+    scans = complete = written_points = 0
+    local_index = 0
+
+    def owned(scan) -> Optional[bool]:
+        """True: the piece's scan; False: an earlier piece's; None: a later piece's (stop)."""
+        if piece is None:
+            return True
+        if len(scan) == 0:
+            return False
+        start = int(scan.columns["packet"].min())
+        if start < first:
+            return False
+        return None if stop is not None and start >= stop else True
+
     with atomic_output(out) as target:
         writer = cls(target, options, meta)
         try:
+            finished = False
             for chunk in stream:
                 for scan in assembler.push(chunk):
-                    writer.write_scan(scan)
-                    scans += 1
-                    complete += scan.complete
+                    mine = owned(scan)
+                    if mine is None:
+                        finished = True
+                        break
+                    if mine:
+                        if piece is not None:
+                            scan.index = local_index
+                            local_index += 1
+                        writer.write_scan(scan)
+                        scans += 1
+                        complete += scan.complete
+                        written_points += len(scan)
                 meter.update(stream.stats.datagrams, scans, stream.stats.points)
-            for scan in assembler.flush():
-                writer.write_scan(scan)
-                scans += 1
-                complete += scan.complete
+                if finished:
+                    break
+            if not finished:
+                for scan in assembler.flush():
+                    mine = owned(scan)
+                    if mine is None:
+                        break
+                    if mine:
+                        if piece is not None:
+                            scan.index = local_index
+                            local_index += 1
+                        writer.write_scan(scan)
+                        scans += 1
+                        complete += scan.complete
+                        written_points += len(scan)
             writer.close()
         except BaseException:
             writer.abort()
@@ -201,6 +255,7 @@ def export_capture(capture, table, fmt: str, out, options: Optional[ExportOption
                       "duration_s": (stats.last_time_s - stats.first_time_s)
                       if stats.first_time_s is not None else None},
         "warnings": list(stats.warnings),
+        "written_points": written_points,
         "options": options.key(), "output_bytes": size, "elapsed_s": round(elapsed, 3),
         "points_per_s": round(stats.points / elapsed) if elapsed > 0 else None,
     }

@@ -1,4 +1,5 @@
-"""Correct and export many drives on Dask distributed: one task per capture file.
+"""Correct and export many drives on Dask distributed: one task per capture file, or per piece
+of a large one.
 
     from beamcal.exports.batch import run_batch
     report = run_batch(["drives/"], "calibrated.bcal", "laz", "out/", workers=2)
@@ -12,6 +13,16 @@ A failing file (corrupt capture, no sensor data) is reported and the batch goes 
 worker's task is retried by Dask on another worker. The table travels to the workers as bytes,
 so ``scheduler=ADDR`` works with any cluster whose workers can import beamcal (and its built
 extension).
+
+A capture larger than ``split_bytes`` (default 1 GiB) in a format whose pieces join exactly (las,
+laz, parquet: SPLIT_FORMATS) is exported as pieces of consecutive datagrams, one task each
+(export_capture(piece=...): each revolution belongs to the piece its first point is in, so
+nothing is cut or doubled), into ``OUT/.<stem>.pieces-<key digest>/``, each piece with its own
+JSON; a merge task then joins them into ``OUT/<stem>.<ext>`` (LAS records copied, the scan
+numbers renumbered; LAZ compressed there; Parquet row groups copied) and writes the JSON, whose
+counts are the pieces' sums (checked: the points written equal the points counted). A re-run
+redoes only the pieces that were not finished. rosbag2, mcap and pcd captures stay one task
+(their files carry capture-wide state: the per-capture time origin of PCD, the bag's index).
 """
 from __future__ import annotations
 
@@ -26,9 +37,15 @@ import time
 import traceback
 from typing import Optional, Sequence
 
+import numpy as np
+
 from . import EXTENSIONS, ExportOptions
 
 CAPTURE_SUFFIXES = (".pcap", ".pcapng", ".cap")
+SPLIT_FORMATS = ("las", "laz", "parquet")
+DEFAULT_SPLIT_BYTES = 1 << 30
+# a piece's own file before the merge: LAS for las and laz (compressed once, by the merge)
+PIECE_SUFFIX = {"las": ".las", "laz": ".las", "parquet": ".parquet"}
 _CALIBRATOR_DIR = pathlib.Path(__file__).resolve().parents[2]
 
 
@@ -120,6 +137,179 @@ def run_one(capture: str, table_bytes: bytes, fmt: str, out_dir: str, options: d
     return result
 
 
+def key_digest(key: dict) -> str:
+    return hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]
+
+
+def plan_pieces(capture: pathlib.Path, split_bytes: int) -> list:
+    """[(a, b)] datagram ranges of a capture's pieces (b None: to the end), from its size: the
+    sensor's datagrams are PCAP_RECORD_BYTES each in the file (an estimate for mixed traffic:
+    the ranges still cover every datagram, some pieces just get more)."""
+    from . import PCAP_RECORD_BYTES
+    size = capture.stat().st_size
+    count = -(-size // split_bytes)
+    if count <= 1:
+        return [(0, None)]
+    per = -(-max(size - 24, 1) // PCAP_RECORD_BYTES // count)
+    return [(k * per, (k + 1) * per if k < count - 1 else None) for k in range(count)]
+
+
+def pieces_dir(out_dir: pathlib.Path, capture: pathlib.Path, key: dict) -> pathlib.Path:
+    return out_dir / f".{capture.stem}.pieces-{key_digest(key)}"
+
+
+def run_piece(capture: str, table_bytes: bytes, fmt: str, piece_dir: str, options: dict,
+              key: dict, number: int, first: int, stop: Optional[int]) -> dict:
+    """The task for one piece: its own file and JSON in piece_dir (skipped if already there)."""
+    if str(_CALIBRATOR_DIR) not in sys.path:
+        sys.path.insert(0, str(_CALIBRATOR_DIR))
+    from . import ExportError, export_capture
+    from ..fast import Corrector, FastError
+    capture, piece_dir = pathlib.Path(capture), pathlib.Path(piece_dir)
+    name = f"piece-{number:04d}"
+    target, summary_path = piece_dir / (name + PIECE_SUFFIX[fmt]), piece_dir / f"{name}.json"
+    piece_key = dict(key, piece=[first, stop])
+    try:
+        recorded = json.loads(summary_path.read_text())
+        if recorded.get("key") == piece_key and recorded.get("status") == "ok" and target.exists():
+            return recorded
+    except (OSError, ValueError):
+        pass
+    piece_dir.mkdir(parents=True, exist_ok=True)
+    for entry in piece_dir.glob(f".{name}*"):            # staging of a killed worker
+        if ".partial-" in entry.name or ".tmp-" in entry.name:
+            shutil.rmtree(entry, ignore_errors=True) if entry.is_dir() else entry.unlink(missing_ok=True)
+    result = {"source": str(capture), "status": "failed", "piece": number, "worker_pid": os.getpid()}
+    try:
+        summary = export_capture(capture, Corrector(table_bytes), "las" if fmt == "laz" else fmt,
+                                 target, ExportOptions(**options), piece=(first, stop))
+        summary.update(status="ok", key=piece_key, piece=number, worker_pid=os.getpid())
+        _write_json_atomically(summary_path, summary)
+        return summary
+    except (FastError, ExportError, OSError) as error:
+        result["error"] = str(error)
+    except Exception as error:  # noqa: BLE001 - reported per file, the batch goes on
+        result["error"] = f"{type(error).__name__}: {error}"
+        result["traceback"] = traceback.format_exc(limit=5)
+    return result
+
+
+def _merge_las(parts: list, target: pathlib.Path, compress: bool) -> None:
+    import copy
+    import laspy
+    with laspy.open(parts[0]) as reader:
+        header = copy.deepcopy(reader.header)
+    backend = laspy.LazBackend.Lazrs if compress else None
+    scans = 0
+    with laspy.open(target, mode="w", header=header, do_compress=compress,
+                    laz_backend=backend) as writer:
+        for part in parts:
+            with laspy.open(part) as reader:
+                top = -1
+                for points in reader.chunk_iterator(1 << 20):
+                    source = np.asarray(points.point_source_id)
+                    if len(source):
+                        top = max(top, int(source.max()))
+                    points.point_source_id = ((source.astype(np.int64) + scans) & 0xFFFF).astype(np.uint16)
+                    writer.write_points(points)
+                # the piece's scans are numbered 0 … n-1 (n ≤ 65536 per piece: 109 min at 10 Hz)
+                scans += top + 1 if top >= 0 else 0
+
+
+def _merge_parquet(parts: list, target: pathlib.Path) -> None:
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+    writer, scans = None, 0
+    try:
+        for part in parts:
+            handle = pq.ParquetFile(part)
+            if writer is None:
+                writer = pq.ParquetWriter(str(target), handle.schema_arrow, compression="zstd",
+                                          compression_level=1, use_dictionary=False)
+            top = -1
+            for group in range(handle.num_row_groups):
+                table = handle.read_row_group(group)
+                scan = table.column("scan")
+                if len(scan):
+                    top = max(top, pc.max(scan).as_py())
+                shifted = pc.add(scan, pa.scalar(scans, pa.uint32()))
+                table = table.set_column(table.schema.get_field_index("scan"), "scan", shifted)
+                writer.write_table(table)
+            scans += top + 1
+    finally:
+        if writer is not None:
+            writer.close()
+
+
+def merge_pieces(capture: str, fmt: str, out_dir: str, piece_dir: str, key: dict,
+                 *pieces: dict) -> dict:
+    """The task that joins a capture's pieces into OUT/<stem>.<ext> and writes its JSON."""
+    if str(_CALIBRATOR_DIR) not in sys.path:
+        sys.path.insert(0, str(_CALIBRATOR_DIR))
+    from . import atomic_output
+    capture, out_dir, piece_dir = pathlib.Path(capture), pathlib.Path(out_dir), pathlib.Path(piece_dir)
+    started = time.monotonic()
+    failed = [p for p in pieces if p.get("status") != "ok"]
+    if failed:
+        return {"source": str(capture), "status": "failed", "elapsed_s": None,
+                "error": f"piece {failed[0].get('piece')}: {failed[0].get('error')}"}
+    try:
+        pieces = sorted(pieces, key=lambda p: p["piece"])
+        counted = sum(p["points"] for p in pieces)
+        written = sum(p["written_points"] for p in pieces)
+        if counted != written:
+            raise ValueError(f"the pieces wrote {written} points but counted {counted}")
+        if sum(p["packets"] for p in pieces) == 0:
+            raise ValueError(f"{capture}: no valid HDL-64E S2 data packet in the capture")
+        parts = [piece_dir / (f"piece-{p['piece']:04d}" + PIECE_SUFFIX[fmt]) for p in pieces]
+        out = out_dir / output_name(capture, fmt)
+        with atomic_output(out) as target:
+            if fmt in ("las", "laz"):
+                _merge_las(parts, target, compress=fmt == "laz")
+            else:
+                _merge_parquet(parts, target)
+        summary = _merged_summary(pieces, capture, out, fmt)
+        summary.update(status="ok", key=key, worker_pid=os.getpid(),
+                       output=output_name(capture, fmt), pieces=len(pieces),
+                       elapsed_s=round(sum(p["elapsed_s"] for p in pieces)
+                                       + time.monotonic() - started, 3),
+                       merge_s=round(time.monotonic() - started, 3))
+        _write_json_atomically(out_dir / f"{capture.stem}.json", summary)
+        shutil.rmtree(piece_dir, ignore_errors=True)
+        return summary
+    except Exception as error:  # noqa: BLE001 - reported per file, the batch goes on
+        return {"source": str(capture), "status": "failed", "elapsed_s": None,
+                "error": f"merging the pieces: {type(error).__name__}: {error}"}
+
+
+def _merged_summary(pieces: list, capture: pathlib.Path, out: pathlib.Path, fmt: str) -> dict:
+    from . import _iso, _size
+    last = pieces[-1]
+    summary = {k: last[k] for k in ("table_id", "table_label", "model", "options")}
+    # the last piece's reader went through every frame of the file
+    summary.update(source=str(capture), output=str(out), format=fmt, frames=last["frames"])
+    for name in ("datagrams", "packets", "points", "scans", "complete_scans", "gaps"):
+        summary[name] = sum(p[name] for p in pieces)
+    drops = {k: sum(p["drops"][k] for p in pieces) for k in ("no_return", "disabled_laser",
+                                                            "dual_duplicate")}
+    malformed = {}
+    for p in pieces:
+        for reason, n in p["drops"]["malformed_packets"].items():
+            malformed[reason] = malformed.get(reason, 0) + n
+    drops.update(malformed_packets=malformed, frames_skipped=last["drops"]["frames_skipped"])
+    summary["drops"] = drops
+    firsts = [p["time_span"]["first_s"] for p in pieces if p["time_span"]["first_s"] is not None]
+    lasts = [p["time_span"]["last_s"] for p in pieces if p["time_span"]["last_s"] is not None]
+    first, end = (min(firsts), max(lasts)) if firsts else (None, None)
+    summary["time_span"] = {"first_s": first, "last_s": end, "first_utc": _iso(first),
+                            "last_utc": _iso(end),
+                            "duration_s": end - first if first is not None else None}
+    summary["warnings"] = [w for p in pieces for w in p["warnings"]]
+    summary["output_bytes"] = _size(out)
+    return summary
+
+
 @dataclasses.dataclass
 class BatchReport:
     results: list            # one dict per capture: status ok / skipped / failed
@@ -168,7 +358,8 @@ def _clean_stale_staging(out_dir: pathlib.Path, names: set) -> None:
 
 def run_batch(inputs: Sequence, table, fmt: str, out_dir, options: Optional[ExportOptions] = None,
               workers: Optional[int] = None, scheduler: Optional[str] = None,
-              processes: bool = True, progress_stream=None, force: bool = False) -> BatchReport:
+              processes: bool = True, progress_stream=None, force: bool = False,
+              split_bytes: Optional[int] = DEFAULT_SPLIT_BYTES) -> BatchReport:
     """Export every capture of ``inputs``; see the module docstring."""
     from ..fast import Corrector, FastError
     if fmt not in EXTENSIONS:
@@ -198,7 +389,7 @@ def run_batch(inputs: Sequence, table, fmt: str, out_dir, options: Optional[Expo
     n_workers = 0
     if todo:
         n_workers = _run_on_dask(todo, table_bytes, fmt, out_dir, options, workers, scheduler,
-                                 processes, results, stream, len(captures), force)
+                                 processes, results, stream, len(captures), force, split_bytes)
     report = BatchReport(results=[results[c] for c in captures], wall_s=time.monotonic() - started,
                          workers=n_workers)
     _write_json_atomically(out_dir / "_batch.json", {
@@ -210,7 +401,7 @@ def run_batch(inputs: Sequence, table, fmt: str, out_dir, options: Optional[Expo
 
 
 def _run_on_dask(todo, table_bytes, fmt, out_dir, options, workers, scheduler, processes,
-                 results, stream, total, force=False) -> int:
+                 results, stream, total, force=False, split_bytes=None) -> int:
     import logging
     from dask.distributed import Client, LocalCluster, as_completed
     for name in ("distributed", "tornado", "asyncio"):       # the scheduler's INFO chatter
@@ -234,10 +425,29 @@ def _run_on_dask(todo, table_bytes, fmt, out_dir, options, workers, scheduler, p
                      f"{' at ' + scheduler if scheduler else ''}\n")
         futures = {}
         for capture, key in todo:
-            digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]
-            future = client.submit(run_one, str(capture), table_bytes, fmt, str(out_dir),
-                                   options.key(), key, not force,
-                                   key=f"beamcal-export-{capture.stem}-{digest}", pure=False)
+            digest = key_digest(key)
+            plan = [(0, None)]
+            if split_bytes and fmt in SPLIT_FORMATS:
+                plan = plan_pieces(capture, split_bytes)
+            for old in out_dir.glob(f".{capture.stem}.pieces-*"):   # pieces of other options
+                if old.name != f".{capture.stem}.pieces-{digest}":
+                    shutil.rmtree(old, ignore_errors=True)
+            if len(plan) == 1:
+                future = client.submit(run_one, str(capture), table_bytes, fmt, str(out_dir),
+                                       options.key(), key, not force,
+                                       key=f"beamcal-export-{capture.stem}-{digest}", pure=False)
+            else:
+                where = pieces_dir(out_dir, capture, key)
+                if force:
+                    shutil.rmtree(where, ignore_errors=True)
+                parts = [client.submit(run_piece, str(capture), table_bytes, fmt, str(where),
+                                       options.key(), key, k, a, b,
+                                       key=f"beamcal-piece-{capture.stem}-{digest}-{k}", pure=False)
+                         for k, (a, b) in enumerate(plan)]
+                future = client.submit(merge_pieces, str(capture), fmt, str(out_dir), str(where),
+                                       key, *parts, key=f"beamcal-merge-{capture.stem}-{digest}",
+                                       pure=False)
+                stream.write(f"batch: {capture.name}: {len(plan)} pieces\n")
             futures[future] = capture
         done = total - len(todo)
         for future in as_completed(futures):
