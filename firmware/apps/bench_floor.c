@@ -174,15 +174,7 @@ int bc_bench_floor_main(int argc, char **argv)
     uint64_t packets = 0, drops = 0, errors = 0, dgrams = 0, lat_n = 0, wakeups = 0;
     uint32_t last_ovfl = 0;
     while (!g_floor_stop) {
-        for (unsigned i = 0; i < FLOOR_BATCH; i++) {
-            iov[i].iov_base = bufs[i];
-            iov[i].iov_len = buf_bytes;
-            memset(&msgs[i].msg_hdr, 0, sizeof msgs[i].msg_hdr);
-            msgs[i].msg_hdr.msg_iov = &iov[i];
-            msgs[i].msg_hdr.msg_iovlen = 1;
-            msgs[i].msg_hdr.msg_control = control[i];
-            msgs[i].msg_hdr.msg_controllen = sizeof control[i];
-        }
+        bcd_udp_rx_prepare(msgs, iov, 0, FLOOR_BATCH, &bufs[0][0], buf_bytes, &control[0][0], sizeof control[0], NULL);
         int n = recvmmsg(rx, msgs, FLOOR_BATCH, MSG_WAITFORONE, NULL);
         if (n <= 0)
             continue;
@@ -203,7 +195,7 @@ int bc_bench_floor_main(int argc, char **argv)
                     continue;
                 if (FLOOR_SLOTS - o.done < 8)
                     dgrams += floor_send(tx, &o, max_seg, &errors);
-                floor_add(&o, bufs[i] + off, l, pending[i]);
+                floor_add(&o, (const uint8_t *)iov[i].iov_base + off, l, pending[i]);
                 packets++;
                 pkts_in_msg[i]++;
             }

@@ -24,6 +24,7 @@
 #include "beamcal/bc_stream.h"
 #include "beamcal/bc_table.h"
 #include "bench.h"
+#include "udp_addr.h"
 #include "udp_offload.h"
 
 
@@ -311,15 +312,7 @@ static void *sink(void *arg)
     int have_seq = 0;
     uint64_t quiet_since = 0;
     for (uint64_t guard = 0; guard < 1000000000u; guard++) {
-        for (unsigned i = 0; i < SINK_BATCH; i++) {
-            iov[i].iov_base = bufs[i];
-            iov[i].iov_len = SINK_BUF;
-            memset(&msgs[i].msg_hdr, 0, sizeof msgs[i].msg_hdr);
-            msgs[i].msg_hdr.msg_iov = &iov[i];
-            msgs[i].msg_hdr.msg_iovlen = 1;
-            msgs[i].msg_hdr.msg_control = control[i];
-            msgs[i].msg_hdr.msg_controllen = sizeof control[i];
-        }
+        bcd_udp_rx_prepare(msgs, iov, 0, SINK_BATCH, &bufs[0][0], SINK_BUF, &control[0][0], sizeof control[0], NULL);
         int n = recvmmsg(sh->sink_fd, msgs, SINK_BATCH, MSG_WAITFORONE, NULL);
         if (n <= 0) {
             if (atomic_load(&sh->sink_stop)) {

@@ -128,6 +128,25 @@ void bcd_udp_tx_options(int fd, int sndbuf_bytes)
         setsockopt(fd, SOL_SOCKET, SO_SNDBUF, &sndbuf_bytes, sizeof sndbuf_bytes);
 }
 
+void bcd_udp_rx_prepare(struct mmsghdr *msgs, struct iovec *iov, size_t first, size_t n, uint8_t *base,
+                        size_t buffer_bytes, uint8_t *control, size_t control_bytes, struct sockaddr_storage *names)
+{
+    for (size_t i = first; i < n; i++) {
+        iov[i].iov_base = base + i * buffer_bytes;
+        iov[i].iov_len = buffer_bytes;
+        struct msghdr *h = &msgs[i].msg_hdr;
+        memset(h, 0, sizeof *h);
+        h->msg_iov = &iov[i];
+        h->msg_iovlen = 1;
+        h->msg_control = control + i * control_bytes;
+        h->msg_controllen = control_bytes;
+        if (names) {
+            h->msg_name = &names[i];
+            h->msg_namelen = sizeof names[i];
+        }
+    }
+}
+
 void bcd_udp_rx_meta(struct msghdr *h, bcd_rx_meta *out)
 {
     memset(out, 0, sizeof *out);

@@ -33,6 +33,12 @@ void bcd_udp_rx_options(int fd, unsigned rcvbuf_bytes, double timeout_s, int gro
 /* Send buffer: SO_SNDBUFFORCE, else SO_SNDBUF. */
 void bcd_udp_tx_options(int fd, int sndbuf_bytes);
 
+/* Ready msgs[first, n) for recvmmsg: message i receives into iov[i] (base + i * buffer_bytes), its
+ * control messages into control + i * control_bytes, and the sender's address into names[i] (if
+ * names is not NULL). */
+void bcd_udp_rx_prepare(struct mmsghdr *msgs, struct iovec *iov, size_t first, size_t n, uint8_t *base,
+                        size_t buffer_bytes, uint8_t *control, size_t control_bytes, struct sockaddr_storage *names);
+
 /* What the kernel said about one received message. */
 typedef struct bcd_rx_meta {
     uint64_t rx_ns;              /* SCM_TIMESTAMPNS; 0 if absent */

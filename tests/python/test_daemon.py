@@ -419,6 +419,14 @@ def _sensor_packets(gps_base_us, n=120):
     return out
 
 
+def _stop_all(daemons, sinks):
+    """Stop every daemon and close every sink; source -> (rc, final stats, stderr, lines)."""
+    results = {src: d.stop() for src, d in daemons.items()}
+    for sink in sinks.values():
+        sink.close()
+    return results
+
+
 def test_two_sensors_on_one_port_split_by_source_address():
     """Two daemons bind the same port, --source 127.0.0.2 and --source 127.0.0.3; two senders on
     those addresses (and a third, 127.0.0.4, that neither daemon wants) send to the port. Each daemon
@@ -451,9 +459,7 @@ def test_two_sensors_on_one_port_split_by_source_address():
         for sink in sinks.values():
             sink.drain()
     finally:
-        results = {src: d.stop() for src, d in daemons.items()}
-        for sink in sinks.values():
-            sink.close()
+        results = _stop_all(daemons, sinks)
     per_packet = len(expected_rows("single_all_lasers__identity")[0])
     for src, (rc, stats, err, _) in results.items():
         assert rc == 0, err
@@ -548,9 +554,7 @@ def test_two_sensors_on_one_multicast_group_split_by_source_address():
         for sink in sinks.values():
             sink.drain()
     finally:
-        results = {src: d.stop() for src, d in daemons.items()}
-        for sink in sinks.values():
-            sink.close()
+        results = _stop_all(daemons, sinks)
     for src, (rc, stats, err, _) in results.items():
         assert rc == 0, err
         assert stats["packets_in"] == 64 and stats["source_mismatch"] == 0, (src, stats)
@@ -594,3 +598,18 @@ def test_journal_lines_carry_their_priority_prefix(tmp_path):
     assert rc == 2 and lines and all(line.startswith("<3>") for line in lines), lines
     rc, lines = _run_with_journal_stream(tmp_path, run, journal=False)
     assert rc == 0 and lines and not any(line.startswith("<") for line in lines), lines
+
+
+def test_pipeline_bench_runs_the_floor_in_the_same_invocation():
+    """beamcal-bench pipeline (a smoke run, no figures asserted: they depend on the machine's load):
+    the daemon and the floor stand-in both run, the sampled points are right, the JSON line has the
+    keys the issue-10 acceptance reads."""
+    p = subprocess.run([str(binary("beamcal-bench")), "pipeline", "--multiplier", "1", "--seconds", "0.5"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    assert r["verified_points"] > 0 and r["mismatched_points"] == 0 and r["table_id_errors"] == 0, r
+    assert r["daemon_gro"] is True and r["daemon_wakeups_per_packet"] > 0 and r["floor_wakeups_per_packet"] > 0, r
+    for key in ("floor_cpu_percent", "daemon_cpu_ratio_to_floor", "floor_latency_p99_us", "latency_p99_us",
+                "latency_p99_ratio_to_floor", "load_average_1m"):
+        assert key in r, key

@@ -409,19 +409,29 @@ def test_gps_status_and_time_jumps_in_the_can_status(sockdir):
     assert sum(s.get("time_jumps", 0) for s in snaps) == 1, [s.get("time_jumps") for s in snaps]
 
 
-def test_can_channel_down_is_one_journal_line(sockdir):
-    """The receiver of the CAN frames goes away: frames fail (can_send_errors), and the daemon
-    says so once, not once per frame."""
-    rx = CanReceiver(os.path.join(sockdir, "can.sock"))
+def _can_daemon_then_receiver_gone(path):
+    """A daemon publishing to a receiver at path every 50 ms; after two cycles the receiver closes
+    and the daemon's 'down' line has been written. Returns (receiver, sink, daemon)."""
+    rx = CanReceiver(path)
     rx.start()
     sink = Sink()
-    d = Daemon(TABLES / "identity.bcal", sink.addr, "--can", f"unix:{rx.path}", "--can-interval", "0.05")
+    d = Daemon(TABLES / "identity.bcal", sink.addr, "--can", f"unix:{path}", "--can-interval", "0.05")
     try:
         assert len(rx.wait_snapshots(2)) >= 2
         rx.close()
-        end = time.monotonic() + 10
-        while time.monotonic() < end and " down: frames not sent" not in d.stderr():
-            time.sleep(0.05)
+        d.wait_for(" down: frames not sent", 10.0)
+    except BaseException:
+        d.stop()
+        sink.close()
+        raise
+    return rx, sink, d
+
+
+def test_can_channel_down_is_one_journal_line(sockdir):
+    """The receiver of the CAN frames goes away: frames fail (can_send_errors), and the daemon
+    says so once, not once per frame."""
+    rx, sink, d = _can_daemon_then_receiver_gone(os.path.join(sockdir, "can.sock"))
+    try:
         time.sleep(0.5)   # more failing cycles: still one line
     finally:
         rc, stats, err, _ = d.stop()
@@ -435,23 +445,13 @@ def test_can_channel_down_then_up_again(sockdir):
     """The receiver goes away and comes back at the same path: one 'down' line, one 'up again'
     line, and complete cycles are received again."""
     path = os.path.join(sockdir, "can.sock")
-    rx = CanReceiver(path)
-    rx.start()
-    sink = Sink()
-    d = Daemon(TABLES / "identity.bcal", sink.addr, "--can", f"unix:{path}", "--can-interval", "0.05")
+    rx, sink, d = _can_daemon_then_receiver_gone(path)
     try:
-        assert len(rx.wait_snapshots(2)) >= 2
-        rx.close()
-        end = time.monotonic() + 10
-        while time.monotonic() < end and " down: frames not sent" not in d.stderr():
-            time.sleep(0.05)
         os.unlink(path)
         rx = CanReceiver(path)
         rx.start()
         assert len(rx.wait_snapshots(3)) >= 3
-        end = time.monotonic() + 10
-        while time.monotonic() < end and " up again after" not in d.stderr():
-            time.sleep(0.05)
+        d.wait_for(" up again after", 10.0)
     finally:
         rc, stats, err, _ = d.stop()
         rx.close()

@@ -140,10 +140,6 @@ int bcd_rx_open(bcd_rx *rx, const bcd_addr *addr, unsigned batch, int gro, unsig
         bcd_log(LOG_ERR, "beamcald: --source %s: connect: %s\n", source->text, strerror(errno));
         return -1;
     }
-    for (unsigned i = 0; i < rx->batch; i++) {
-        rx->iov[i].iov_base = rx->buffers + i * rx->buffer_bytes;
-        rx->iov[i].iov_len = rx->buffer_bytes;
-    }
     return 0;
 }
 
@@ -161,18 +157,8 @@ void bcd_rx_close(bcd_rx *rx)
 static int recv_slots(bcd_rx *rx, unsigned first, int flags, bcd_rx_msg *out, bcd_counters *c, unsigned *used)
 {
     *used = first;
-    for (unsigned i = first; i < rx->batch; i++) {
-        struct msghdr *h = &rx->msgs[i].msg_hdr;
-        memset(h, 0, sizeof *h);
-        h->msg_iov = &rx->iov[i];
-        h->msg_iovlen = 1;
-        h->msg_control = rx->control[i];
-        h->msg_controllen = BCD_CONTROL_BYTES;
-        if (rx->have_source) {
-            h->msg_name = &rx->names[i];
-            h->msg_namelen = sizeof rx->names[i];
-        }
-    }
+    bcd_udp_rx_prepare(rx->msgs, rx->iov, first, rx->batch, rx->buffers, rx->buffer_bytes, &rx->control[0][0],
+                       BCD_CONTROL_BYTES, rx->have_source ? rx->names : NULL);
     int n = recvmmsg(rx->fd, rx->msgs + first, rx->batch - first, flags, NULL);
     if (n <= 0)
         return 0;

@@ -121,6 +121,29 @@ static int parse_double(const char *s, double lo, double hi, double *out)
     return 0;
 }
 
+/* A number option in [lo, hi]: 0, or -1 with "must be ..." (range_text) in why. */
+static int parse_range(const char *arg, double lo, double hi, const char *range_text, double *out, char *why,
+                       size_t cap)
+{
+    if (parse_double(arg, lo, hi, out) == 0)
+        return 0;
+    snprintf(why, cap, "%s", range_text);
+    return -1;
+}
+
+/* An integer option in [lo, hi]: 0, or -1 with "must be ..." (range_text) in why. */
+static int parse_unsigned(const char *arg, double lo, double hi, const char *range_text, unsigned *out, char *why,
+                          size_t cap)
+{
+    double v;
+    if (parse_double(arg, lo, hi, &v) != 0 || v != (double)(unsigned)v) {
+        snprintf(why, cap, "%s", range_text);
+        return -1;
+    }
+    *out = (unsigned)v;
+    return 0;
+}
+
 enum { O_TABLE = 256, O_LISTEN, O_FORWARD, O_DGRAM, O_STATS, O_PCAP, O_SPEED, O_MAX, O_OUT_PCAP,
        O_FWD_POS, O_POS_LISTEN, O_POS_PORT, O_WATCH, O_GRO, O_NO_GSO, O_BATCH, O_TTL, O_RCVBUF,
        O_MAX_SECONDS, O_REALTIME, O_HOLD, O_MCIF, O_CAN, O_CAN_INTERVAL, O_KERNEL_PATH, O_SOURCE,
@@ -258,19 +281,11 @@ static int apply_option(bcd_options *opt, parse_state *ps, int id, const char *a
         }
         opt->datagram_bytes = (size_t)v;
         return 0;
-    case O_STATS:
-        if (parse_double(arg, 0.0, 86400.0, &opt->stats_interval_s) == 0)
-            return 0;
-        snprintf(why, cap, "must be 0..86400 seconds");
-        return -1;
+    case O_STATS: return parse_range(arg, 0.0, 86400.0, "must be 0..86400 seconds", &opt->stats_interval_s, why, cap);
     case O_PCAP: opt->pcap_in = arg; return 0;
     case O_SPEED:
-        if (parse_double(arg, 1e-3, 1e6, &opt->speed)) {
-            snprintf(why, cap, "must be 0.001..1e6");
-            return -1;
-        }
         ps->have_speed = 1;
-        return 0;
+        return parse_range(arg, 1e-3, 1e6, "must be 0.001..1e6", &opt->speed, why, cap);
     case O_MAX: ps->have_max = enabled; return 0;
     case O_OUT_PCAP: opt->pcap_out = arg; return 0;
     case O_FWD_POS: opt->forward_position = enabled; return 0;
@@ -281,82 +296,32 @@ static int apply_option(bcd_options *opt, parse_state *ps, int id, const char *a
         }
         ps->have_pos_listen = 1;
         return 0;
-    case O_POS_PORT:
-        if (parse_double(arg, 1, 65535, &v)) {
-            snprintf(why, cap, "must be 1..65535");
-            return -1;
-        }
-        opt->position_port = (unsigned)v;
-        return 0;
+    case O_POS_PORT: return parse_unsigned(arg, 1, 65535, "must be 1..65535", &opt->position_port, why, cap);
     case O_WATCH: opt->watch_table = enabled; return 0;
     case O_GRO: opt->gro = enabled; return 0;
     case O_NO_GRO: opt->gro = !enabled; return 0;
-    case O_MAX_WAIT:
-        if (parse_double(arg, 0, 1000, &v)) {
-            snprintf(why, cap, "must be 0..1000");
-            return -1;
-        }
-        opt->max_wait_us = (unsigned)v;
-        return 0;
+    case O_MAX_WAIT: return parse_unsigned(arg, 0, 1000, "must be 0..1000", &opt->max_wait_us, why, cap);
     case O_NO_GSO: opt->gso = !enabled; return 0;
-    case O_BATCH:
-        if (parse_double(arg, 1, 256, &v)) {
-            snprintf(why, cap, "must be 1..256");
-            return -1;
-        }
-        opt->batch = (unsigned)v;
-        return 0;
-    case O_TTL:
-        if (parse_double(arg, 0, 255, &v)) {
-            snprintf(why, cap, "must be 0..255");
-            return -1;
-        }
-        opt->multicast_ttl = (unsigned)v;
-        return 0;
-    case O_RCVBUF:
-        if (parse_double(arg, 4096, 1 << 30, &v)) {
-            snprintf(why, cap, "must be 4096..2^30");
-            return -1;
-        }
-        opt->rcvbuf_bytes = (unsigned)v;
-        return 0;
-    case O_MAX_SECONDS:
-        if (parse_double(arg, 0, 1e9, &opt->max_seconds) == 0)
-            return 0;
-        snprintf(why, cap, "must be >= 0");
-        return -1;
-    case O_REALTIME:
-        if (parse_double(arg, 1, 99, &v)) {
-            snprintf(why, cap, "must be 1..99");
-            return -1;
-        }
-        opt->realtime = (unsigned)v;
-        return 0;
+    case O_BATCH: return parse_unsigned(arg, 1, 256, "must be 1..256", &opt->batch, why, cap);
+    case O_TTL: return parse_unsigned(arg, 0, 255, "must be 0..255", &opt->multicast_ttl, why, cap);
+    case O_RCVBUF: return parse_unsigned(arg, 4096, 1 << 30, "must be 4096..2^30", &opt->rcvbuf_bytes, why, cap);
+    case O_MAX_SECONDS: return parse_range(arg, 0, 1e9, "must be >= 0", &opt->max_seconds, why, cap);
+    case O_REALTIME: return parse_unsigned(arg, 1, 99, "must be 1..99", &opt->realtime, why, cap);
     case O_MCIF:
         opt->multicast_ifindex = if_nametoindex(arg);
         if (opt->multicast_ifindex)
             return 0;
         snprintf(why, cap, "no such interface");
         return -1;
-    case O_HOLD:
-        if (parse_double(arg, 0, 100000, &v)) {
-            snprintf(why, cap, "must be 0..100000");
-            return -1;
-        }
-        opt->hold_us = (unsigned)v;
-        return 0;
+    case O_HOLD: return parse_unsigned(arg, 0, 100000, "must be 0..100000", &opt->hold_us, why, cap);
     case O_CAN:
         if (can_name_problem(arg, why, cap))
             return -1;
         opt->can_iface = arg;
         return 0;
     case O_CAN_INTERVAL:
-        if (parse_double(arg, 0.01, 3600.0, &opt->can_interval_s)) {
-            snprintf(why, cap, "must be 0.01..3600 seconds");
-            return -1;
-        }
         ps->have_can_interval = 1;
-        return 0;
+        return parse_range(arg, 0.01, 3600.0, "must be 0.01..3600 seconds", &opt->can_interval_s, why, cap);
     case O_KERNEL_PATH:
         opt->kernel_path = bc_kernel_path_from_name(arg);
         if (opt->kernel_path != BC_KERNEL_PATH_COUNT)
