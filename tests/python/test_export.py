@@ -244,3 +244,51 @@ def test_pcd_organized_and_progress(tmp_path, drive, capsys):
     empty = np.isnan(cloud["x"])
     assert empty.any() and np.array_equal(empty, np.isnan(cloud["time"]))
     assert np.array_equal(cloud["ring"][:64, 0], np.arange(63, -1, -1))
+
+
+PDAL_MISSING = ("PDAL is not installed: Debian 12 (bookworm), this machine's release, has no pdal "
+                "or python3-pdal package, and PyPI's pdal is a source package that needs the "
+                "PDAL C++ library installed")
+
+
+def read_with_pdal(path):
+    """(X, Y, Z integers at 0.1 mm, intensity, user data, GpsTime, return number, point source
+    id) as PDAL reads them: the Python binding if it imports, else the pdal command."""
+    import shutil
+    dims = ["X", "Y", "Z", "Intensity", "UserData", "GpsTime", "ReturnNumber", "PointSourceId"]
+    try:
+        import pdal
+    except ImportError:
+        pdal = None
+    if pdal is not None:
+        pipeline = pdal.Reader.las(filename=str(path)).pipeline()
+        pipeline.execute()
+        array = pipeline.arrays[0]
+        columns = [np.asarray(array[d], np.float64) for d in dims]
+    elif shutil.which("pdal"):
+        text = path.with_suffix(".pdal.csv")
+        subprocess.run(["pdal", "translate", str(path), str(text),
+                        "--writers.text.order=" + ",".join(dims),
+                        "--writers.text.keep_unspecified=false",
+                        "--writers.text.precision=6"], check=True, timeout=120)
+        table = np.loadtxt(text, delimiter=",", skiprows=1, ndmin=2)
+        columns = [table[:, i] for i in range(len(dims))]
+    else:
+        pytest.skip(PDAL_MISSING)
+    columns[:3] = [np.rint(c / 1e-4).astype(np.int64) for c in columns[:3]]
+    return columns
+
+
+@pytest.mark.parametrize("fmt", ["las", "laz"])
+def test_pdal_reads_the_las_and_laz_back(tmp_path, drive, fmt):
+    """PDAL (where it installs) reads the same points as laspy, in file order."""
+    import laspy
+    out, summary = export(tmp_path, drive, fmt)
+    x, y, z, intensity, user_data, gps_time, number, source = read_with_pdal(out)
+    las = laspy.read(out)
+    assert len(x) == len(las.points) == summary["points"]
+    for got, want in ((x, las.X), (y, las.Y), (z, las.Z), (intensity, las.intensity),
+                      (user_data, las.user_data), (number, las.return_number),
+                      (source, las.point_source_id)):
+        assert np.array_equal(got, np.asarray(want, np.int64))
+    assert np.allclose(gps_time, np.asarray(las.gps_time), rtol=0, atol=2e-6)
