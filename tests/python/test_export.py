@@ -292,3 +292,18 @@ def test_pdal_reads_the_las_and_laz_back(tmp_path, drive, fmt):
                       (source, las.point_source_id)):
         assert np.array_equal(got, np.asarray(want, np.int64))
     assert np.allclose(gps_time, np.asarray(las.gps_time), rtol=0, atol=2e-6)
+
+
+def test_rounded_azimuth_export(tmp_path, drive):
+    """--azimuth rounded: the points of Corrector(azimuth="rounded") (beamcal-correct --azimuth
+    rounded, test_fast), not the default ones."""
+    import pyarrow.parquet as pq
+    out, summary = export(tmp_path, drive, "parquet", "--azimuth", "rounded")
+    assert summary["options"]["azimuth"] == "rounded"
+    table = pq.read_table(out).sort_by([("packet", "ascending")])
+    rounded = fast.Corrector(TABLE, azimuth="rounded").correct_pcap(drive)
+    default = fast.Corrector(TABLE).correct_pcap(drive)
+    key = lambda x, y, z: np.sort(np.stack([x, y, z], 1).view("V12").ravel())  # noqa: E731
+    got = key(*(table.column(c).to_numpy() for c in ("x_m", "y_m", "z_m")))
+    assert np.array_equal(got, key(rounded.x_m, rounded.y_m, rounded.z_m))
+    assert not np.array_equal(got, key(default.x_m, default.y_m, default.z_m))

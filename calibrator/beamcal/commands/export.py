@@ -35,6 +35,9 @@ def add_export_options(parser) -> None:
                         help="LAS header file source id (default 0)")
     parser.add_argument("--max-gap", type=float, default=d.max_gap_s, metavar="S",
                         help=f"a time gap longer than this ends a revolution (default {d.max_gap_s})")
+    parser.add_argument("--azimuth", choices=("interpolated", "rounded"), default=d.azimuth,
+                        help="firing angle: interpolated (default, as beamcal-correct) or rounded "
+                             "to 0.01 deg as velodyne-decoder 3.1 (beamcal-correct --azimuth rounded)")
 
 
 def options_from(args):
@@ -47,13 +50,13 @@ def options_from(args):
         raise UserError(f"--max-gap must be > 0, not {args.max_gap}")
     return ExportOptions(frame_id=args.frame_id, topic=args.topic, cut_cdeg=args.cut_deg * 100,
                          organized=args.organized, file_source_id=args.file_source_id,
-                         max_gap_s=args.max_gap)
+                         max_gap_s=args.max_gap, azimuth=args.azimuth)
 
 
-def load_corrector(path):
+def load_corrector(path, azimuth="interpolated"):
     from ..fast import Corrector, FastError
     try:
-        return Corrector(path)
+        return Corrector(path, azimuth=azimuth)
     except ImportError as error:
         raise UserError(str(error)) from None
     except FastError as error:
@@ -74,7 +77,7 @@ def run(args) -> int:
     from ..exports import ExportError, export_capture
     from ..fast import FastError
     options = options_from(args)
-    corrector = load_corrector(args.table)
+    corrector = load_corrector(args.table, options.azimuth)
     if not pathlib.Path(args.capture).is_file():
         raise UserError(f"{args.capture}: no such file")
     try:

@@ -45,6 +45,7 @@ class ExportOptions:
     chunk_packets: int = 2048
     file_source_id: int = 0               # LAS header
     port: int = 2368
+    azimuth: str = "interpolated"         # or "rounded": beamcal.fast.Corrector(azimuth=...)
 
     def key(self) -> dict:
         """The options that change an output (for batch resumption)."""
@@ -164,7 +165,13 @@ def export_capture(capture, table, fmt: str, out, options: Optional[ExportOption
     options = options or ExportOptions()
     cls = writer_class(fmt)
     capture = pathlib.Path(capture)
-    corrector = table if isinstance(table, Corrector) else Corrector(table)
+    if isinstance(table, Corrector):
+        corrector = table
+        if corrector.azimuth != options.azimuth:
+            raise ExportError(f"the corrector's azimuth mode is {corrector.azimuth!r}, the "
+                              f"options ask for {options.azimuth!r}")
+    else:
+        corrector = Corrector(table, azimuth=options.azimuth)
     out = pathlib.Path(out)
     started = time.monotonic()
     try:

@@ -122,7 +122,7 @@ def run_one(capture: str, table_bytes: bytes, fmt: str, out_dir: str, options: d
         # file is there with its JSON, leave it untouched
         return json.loads((out_dir / f"{capture.stem}.json").read_text())
     try:
-        summary = export_capture(capture, Corrector(table_bytes), fmt,
+        summary = export_capture(capture, Corrector(table_bytes, azimuth=options.get("azimuth", "interpolated")), fmt,
                                  out_dir / output_name(capture, fmt), ExportOptions(**options))
         summary.update(status="ok", key=key, worker_pid=os.getpid(),
                        output=output_name(capture, fmt))
@@ -181,7 +181,8 @@ def run_piece(capture: str, table_bytes: bytes, fmt: str, piece_dir: str, option
             shutil.rmtree(entry, ignore_errors=True) if entry.is_dir() else entry.unlink(missing_ok=True)
     result = {"source": str(capture), "status": "failed", "piece": number, "worker_pid": os.getpid()}
     try:
-        summary = export_capture(capture, Corrector(table_bytes), "las" if fmt == "laz" else fmt,
+        summary = export_capture(capture, Corrector(table_bytes, azimuth=options.get("azimuth", "interpolated")),
+                                 "las" if fmt == "laz" else fmt,
                                  target, ExportOptions(**options), piece=(first, stop))
         summary.update(status="ok", key=piece_key, piece=number, worker_pid=os.getpid())
         _write_json_atomically(summary_path, summary)
