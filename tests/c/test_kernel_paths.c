@@ -6,8 +6,9 @@
  * avx512 with clang).
  * Packets: sane single and dual return at 300-1200 rpm, zero ranges 0-60 %, banks at different
  * rotations, wild rotation steps and the wrap at 36000 (the window lookups' fallbacks), both
- * entry points (bc_correct_packet, bc_correct_decoded) and with and without the optional
- * arrays. Paths the CPU lacks are listed as not run (their ctest copies are skipped). */
+ * entry points (bc_correct_packet, bc_correct_decoded) and five sets of the optional arrays
+ * (all, none, the daemon's, and two partial ones: the avx2 compaction packs intensity, laser
+ * and time in its point loop only when all three are asked for). Paths the CPU lacks are listed as not run (their ctest copies are skipped). */
 #include <setjmp.h>
 #include <stdarg.h>
 #include <stddef.h>
@@ -60,24 +61,33 @@ static void set_arrays(t_points *tp, int config)
     } else if (config == 2) { /* what the benchmark and the daemon ask for */
         tp->p.block = NULL;
         tp->p.azimuth_cdeg = tp->p.range_raw = NULL;
+    } else if (config == 3) { /* part of it (the avx2 path packs these in separate loops) */
+        tp->p.laser_id = NULL;
+        tp->p.azimuth_cdeg = tp->p.range_raw = NULL;
+    } else if (config == 4) {
+        tp->p.intensity = tp->p.block = NULL;
+        tp->p.time_offset_100ns = NULL;
     }
 }
 
 /* compares got with ref (the generic path); returns the largest |dx|, |dy|, |dz| */
-static double compare(const char *what, bc_kernel_path_id path, int config)
+static double compare(const char *what, bc_kernel_path_id path)
 {
     assert_int_equal(got.p.count, ref.p.count);
     const size_t n = ref.p.count;
-    if (config != 1) {
+    /* every array the configuration asks for (set_arrays) */
+    if (ref.p.intensity)
         assert_memory_equal(got.intensity, ref.intensity, n);
+    if (ref.p.laser_id)
         assert_memory_equal(got.laser, ref.laser, n);
+    if (ref.p.time_offset_100ns)
         assert_memory_equal(got.toff, ref.toff, 2 * n);
-    }
-    if (config == 0) {
+    if (ref.p.block)
         assert_memory_equal(got.block, ref.block, n);
+    if (ref.p.azimuth_cdeg)
         assert_memory_equal(got.az, ref.az, 2 * n);
+    if (ref.p.range_raw)
         assert_memory_equal(got.range, ref.range, 2 * n);
-    }
     double worst = 0;
     const float *g[3] = {got.x, got.y, got.z}, *r[3] = {ref.x, ref.y, ref.z};
     for (int a = 0; a < 3; a++)
@@ -120,7 +130,7 @@ static void check_paths(const bc_table *t, unsigned packets, const char *what)
         double worst = 0;
         for (unsigned n = 0; n < packets; n++) {
             make_packet(n);
-            const int config = (int)(n % 3);
+            const int config = (int)(n % 5);
             /* every fourth packet with velodyne-decoder's rounded firing angle */
             const bc_azimuth_mode mode = n % 4 == 3 ? BC_AZIMUTH_ROUNDED : BC_AZIMUTH_INTERPOLATED;
             bc_kernel_set_azimuth_mode(kref, mode);
@@ -133,7 +143,7 @@ static void check_paths(const bc_table *t, unsigned packets, const char *what)
             assert_int_equal(bc_correct_packet(kref, pkt, sizeof pkt, &ref.p, &cr), BC_OK);
             assert_int_equal(bc_correct_packet(k, pkt, sizeof pkt, &got.p, &cg), BC_OK);
             assert_memory_equal(&cr, &cg, sizeof cr);
-            double w = compare(what, path, config);
+            double w = compare(what, path);
             worst = w > worst ? w : worst;
             assert_int_equal(bc_packet_decode(pkt, sizeof pkt, &dec), BC_OK);
             set_arrays(&ref, config);
@@ -141,7 +151,7 @@ static void check_paths(const bc_table *t, unsigned packets, const char *what)
             assert_int_equal(bc_correct_decoded(kref, &dec, &ref.p, &cr), BC_OK);
             assert_int_equal(bc_correct_decoded(k, &dec, &got.p, &cg), BC_OK);
             assert_memory_equal(&cr, &cg, sizeof cr);
-            w = compare(what, path, config);
+            w = compare(what, path);
             worst = w > worst ? w : worst;
         }
         print_message("%s: path %s agrees with generic on %u packets, max |dxyz| %.3g m%s\n",
