@@ -1,16 +1,21 @@
 #!/usr/bin/env python3
 """Batch benchmark and fault drill for `calibrate.py batch` on this machine.
 
-    tools/bench_batch.py [--files 8] [--revolutions 40] [--format laz] [--keep DIR]
+    tools/bench_batch.py [--files 8] [--revolutions 40] [--format laz] [--big-revolutions 300]
+                         [--keep DIR]
 
-1. Speed-up: the same N synthetic drives exported with --workers 1 and --workers 2 (fresh output
-   directories), wall time of each and the ratio.
+1. Speed-up: the same N synthetic drives (and one corrupt capture, which every batch must report
+   and skip: exit status 1, the others done) exported with --workers 1 and --workers 2 (fresh
+   output directories), wall time of each and the ratio.
 2. A worker killed mid-batch: a 2-worker batch is started, one worker process (a grandchild of
    this script, by its pid) is killed with SIGKILL once the first file is finished; the batch
    must still finish every file (Dask retries the lost task), the files finished before the kill
    untouched.
 3. The batch itself killed mid-run (SIGKILL of the calibrate.py process group this script
    started), then re-run: the re-run exports only the files without their JSON.
+4. One large drive (--big-revolutions) alone: one task (--split-mb 0, --workers 1) against four
+   pieces on two workers (--split-mb a quarter of its size): the speed-up within one file, and the
+   two outputs compared point for point.
 Last line: JSON.
 """
 from __future__ import annotations
@@ -31,15 +36,28 @@ sys.path.insert(0, str(ROOT / "tests" / "python"))
 TABLE = ROOT / "protocol" / "vectors" / "tables" / "factory_sztaki.bcal"
 
 
-def batch_command(drives, out, fmt, workers):
+def batch_command(drives, out, fmt, workers, *extra):
     return [sys.executable, str(ROOT / "calibrator" / "calibrate.py"), "batch", str(drives),
-            "--table", str(TABLE), "--format", fmt, "--out", str(out), "--workers", str(workers)]
+            "--table", str(TABLE), "--format", fmt, "--out", str(out), "--workers", str(workers),
+            *extra]
 
 
-def run_batch(drives, out, fmt, workers) -> tuple:
+def run_batch(drives, out, fmt, workers, *extra) -> tuple:
     start = time.monotonic()
-    result = subprocess.run(batch_command(drives, out, fmt, workers), capture_output=True, text=True)
+    result = subprocess.run(batch_command(drives, out, fmt, workers, *extra), capture_output=True,
+                            text=True)
     return time.monotonic() - start, result
+
+
+def summary_line(result) -> str:
+    lines = [line for line in result.stderr.splitlines() if " exported, " in line]
+    return lines[-1] if lines else result.stderr.strip()[-300:]
+
+
+def corrupt_reported(result) -> bool:
+    """Exit 1 with the corrupt capture (and nothing else) reported as failed."""
+    failed = [line for line in result.stderr.splitlines() if line.startswith("FAILED ")]
+    return result.returncode == 1 and len(failed) == 1 and "corrupt.pcap" in failed[0]
 
 
 def finished(out: pathlib.Path) -> dict:
@@ -54,11 +72,23 @@ def descendants(pid: int) -> list:
         return []
 
 
+def _same_points(a: pathlib.Path, b: pathlib.Path) -> bool:
+    if a.suffix in (".las", ".laz"):
+        import laspy
+        import numpy as np
+        return bool(np.array_equal(laspy.read(a).points.array, laspy.read(b).points.array))
+    if a.suffix == ".parquet":
+        import pyarrow.parquet as pq
+        return pq.read_table(a).equals(pq.read_table(b))
+    return a.read_bytes() == b.read_bytes()
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--files", type=int, default=8)
     parser.add_argument("--revolutions", type=float, default=40)
     parser.add_argument("--format", default="laz")
+    parser.add_argument("--big-revolutions", type=float, default=300)
     parser.add_argument("--keep", metavar="DIR")
     args = parser.parse_args(argv)
     from downstream_data import synthetic_drive
@@ -70,16 +100,20 @@ def main(argv=None) -> int:
         for i in range(args.files):
             synthetic_drive(drives / f"drive{i:02d}.pcap", revolutions=args.revolutions, seed=i)
         size = sum(p.stat().st_size for p in drives.glob("*.pcap"))
-        print(f"{args.files} drives, {size / 1e6:.0f} MB", file=sys.stderr)
-        walls = {}
+        (drives / "corrupt.pcap").write_bytes(b"\xd4\xc3\xb2\xa1" + bytes(range(256)) * 64)
+        print(f"{args.files} drives, {size / 1e6:.0f} MB, and corrupt.pcap; load "
+              f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}", file=sys.stderr)
+        walls, reported = {}, []
         for workers in (1, 2):
             wall, result = run_batch(drives, folder / f"out{workers}", args.format, workers)
-            if result.returncode != 0:
+            if not corrupt_reported(result):
                 print(result.stderr[-2000:], file=sys.stderr)
                 return 1
+            reported.append(True)
             walls[workers] = wall
             print(f"--workers {workers}: {wall:.1f} s", file=sys.stderr)
-        print(result.stderr.strip().splitlines()[-1], file=sys.stderr)
+        print(summary_line(result), file=sys.stderr)
+        report["corrupt_capture_reported_and_skipped"] = all(reported)
         report["speedup_2_vs_1"] = round(walls[1] / walls[2], 2)
         report["wall_s"] = {str(k): round(v, 1) for k, v in walls.items()}
         print(f"speed-up 2 workers vs 1: {walls[1] / walls[2]:.2f} x", file=sys.stderr)
@@ -97,7 +131,7 @@ def main(argv=None) -> int:
         victim = workers[-1].pid if workers else None
         if victim:
             os.kill(victim, signal.SIGKILL)
-        _, err = process.communicate(timeout=900)
+        _, err = process.communicate(timeout=1800)
         after = finished(out)
         kept = all(after.get(k) == v for k, v in before.items())
         report["worker_kill"] = {"killed_pid": victim, "finished_before_kill": len(before),
@@ -117,12 +151,37 @@ def main(argv=None) -> int:
         process.wait()
         before = finished(out)
         wall, result = run_batch(drives, out, args.format, 2)
-        summary = result.stderr.strip().splitlines()[-1]
+        summary = summary_line(result)
         after = finished(out)
         report["batch_kill"] = {"finished_before_kill": len(before), "rerun_exit": result.returncode,
                                 "files_done": len(after), "rerun_summary": summary,
                                 "finished_files_untouched": all(after.get(k) == v for k, v in before.items())}
         print(f"batch killed after {len(before)} file(s); re-run: {summary}", file=sys.stderr)
+
+        # 4. one large drive: one task against pieces on two workers
+        big = folder / "big"
+        big.mkdir(exist_ok=True)
+        synthetic_drive(big / "long.pcap", revolutions=args.big_revolutions, seed=99)
+        big_mb = (big / "long.pcap").stat().st_size / 1e6
+        load = " ".join(f"{x:.2f}" for x in os.getloadavg())
+        one_wall, one = run_batch(big, folder / "big_one", args.format, 1, "--split-mb", "0")
+        split_mb = f"{big_mb / 4 + 0.01:.2f}"
+        pieces_wall, pieces = run_batch(big, folder / "big_pieces", args.format, 2,
+                                        "--split-mb", split_mb)
+        if one.returncode or pieces.returncode:
+            print(one.stderr[-1000:] + pieces.stderr[-1000:], file=sys.stderr)
+            return 1
+        a = json.loads((folder / "big_one" / "long.json").read_text())
+        b = json.loads((folder / "big_pieces" / "long.json").read_text())
+        same = _same_points(folder / "big_one" / a["output"], folder / "big_pieces" / b["output"])
+        report["large_file"] = {"mb": round(big_mb), "points": a["points"], "pieces": b.get("pieces"),
+                                "one_task_s": round(one_wall, 1), "pieces_2_workers_s": round(pieces_wall, 1),
+                                "speedup": round(one_wall / pieces_wall, 2), "merge_s": b.get("merge_s"),
+                                "same_points": same, "counts_equal": a["points"] == b["points"]
+                                and a["drops"] == b["drops"], "load_before": load}
+        print(f"one {big_mb:.0f} MB drive ({a['points'] / 1e6:.1f} M points): one task {one_wall:.1f} s, "
+              f"{b.get('pieces')} pieces on 2 workers {pieces_wall:.1f} s (merge {b.get('merge_s')} s): "
+              f"{one_wall / pieces_wall:.2f} x; same points: {same}; load before {load}", file=sys.stderr)
     print(json.dumps(report))
     return 0
 

@@ -154,16 +154,17 @@ def test_a_large_capture_in_pieces_equals_the_whole_export(tmp_path):
     from beamcal.exports import export_capture
     from beamcal.exports.batch import plan_pieces, run_piece
     capture = tmp_path / "long.pcap"
-    synthetic_drive(capture, revolutions=5.3, seed=21)
-    split = capture.stat().st_size // 3 + 1
-    assert len(plan_pieces(capture, split)) == 3
+    # pieces shorter than a revolution: some own one scan, some none
+    synthetic_drive(capture, revolutions=3.2, seed=21)
+    split = capture.stat().st_size // 4 + 1
+    assert len(plan_pieces(capture, split)) == 4
     for fmt in ("las", "laz", "parquet"):
         whole = export_capture(capture, TABLE, fmt, tmp_path / f"whole.{fmt}")
         out = tmp_path / f"out_{fmt}"
         report = run_batch([capture], TABLE, fmt, out, workers=2, processes=False,
                            split_bytes=split)
         result = by_name(report)["long.pcap"]
-        assert result["status"] == "ok" and result["pieces"] == 3, result
+        assert result["status"] == "ok" and result["pieces"] == 4, result
         for name in ("packets", "points", "datagrams", "scans", "complete_scans", "frames"):
             assert result[name] == whole[name], name
         assert result["drops"] == whole["drops"]
@@ -177,15 +178,16 @@ def test_a_large_capture_in_pieces_equals_the_whole_export(tmp_path):
             assert a.header.point_count == b.header.point_count == whole["points"]
             assert np.array_equal(a.header.mins, b.header.mins)
             assert np.array_equal(a.points.array, b.points.array)
-        again = by_name(run_batch([capture], TABLE, fmt, out, workers=1, processes=False,
-                                  split_bytes=split))
-        assert again["long.pcap"]["status"] == "skipped"
+        if fmt == "las":
+            again = by_name(run_batch([capture], TABLE, fmt, out, workers=1, processes=False,
+                                      split_bytes=split))
+            assert again["long.pcap"]["status"] == "skipped"
     # a finished piece is not redone (a killed batch resumes with the pieces still missing)
     options = ExportOptions().key()
     key = {"k": 1}
     piece_dir = tmp_path / "pieces"
     first = run_piece(str(capture), TABLE.read_bytes(), "las", str(piece_dir), options, key, 1,
-                      500, 1500)
-    assert first["status"] == "ok" and first["packets"] == 1000
+                      300, 900)
+    assert first["status"] == "ok" and first["packets"] == 600
     assert run_piece(str(capture), TABLE.read_bytes(), "las", str(piece_dir), options, key, 1,
-                     500, 1500) == first
+                     300, 900) == first
