@@ -120,7 +120,8 @@ def test_unit_verifies(debs, tmp_path):
     for line in ("Type=notify", "WatchdogSec=", "Restart=on-failure", "ExecReload=/bin/kill -HUP $MAINPID",
                  "NoNewPrivileges=yes", "ProtectSystem=strict", "ProtectHome=yes", "PrivateTmp=yes",
                  "CapabilityBoundingSet=CAP_NET_ADMIN CAP_SYS_NICE CAP_IPC_LOCK", "ReadWritePaths=",
-                 "User=beamcal", "ExecStart=/usr/bin/beamcald --config /etc/beamcal/%i.conf"):
+                 "User=beamcal", "ExecStart=/usr/bin/beamcald --config /etc/beamcal/%i.conf",
+                 "SyslogLevelPrefix=yes", "CPUSchedulingPolicy=fifo"):
         assert line in unit, line
 
 
