@@ -13,7 +13,8 @@ Each of R rounds (default 3) measures, back to back so the machine's load is the
    chunk): with the columns beamcal-bench computes (x y z intensity laser time_offset: the
    headline ``binding_mpts_per_s``), with every kernel column (also azimuth, raw range, block),
    and with the derived ring / time / packet columns as well.
-Ratios are per round (same load); the JSON gives their median and minimum. Then a capture of
+Ratios are per round (same load); the JSON gives their median and minimum, and the ratio of
+the best passes (the least disturbed ones) beside. Then a capture of
 --big-capture-mb (default 1024; 0 skips) made of those packets is streamed through
 Corrector.stream with every column (libpcap reader included): throughput and the process's peak
 RSS. Last line: one JSON object with binding_mpts_per_s, c_kernel_mpts_per_s,
@@ -47,8 +48,9 @@ def last_json(text: str) -> dict:
 BENCH_COLUMNS = ("x_m", "y_m", "z_m", "intensity", "laser", "time_offset_100ns")
 
 
-def binding_rate(corrector, payloads, seconds: float, columns=None, derived=False) -> float:
-    """Median over passes of points per thread-CPU second; one chunk = the whole working set."""
+def binding_rate(corrector, payloads, seconds: float, columns=None, derived=False) -> tuple:
+    """(median, best) over passes of points per thread-CPU second; one chunk = the whole
+    working set."""
     n = len(payloads)
     for chunk in corrector.stream(payloads, chunk_packets=n, columns=columns):       # warm-up
         pass
@@ -62,7 +64,7 @@ def binding_rate(corrector, payloads, seconds: float, columns=None, derived=Fals
         spent = time.thread_time() - begin
         if spent > 0:
             rates.append(points / spent)
-    return float(np.median(rates))
+    return float(np.median(rates)), float(np.max(rates))
 
 
 def load() -> str:
@@ -117,24 +119,27 @@ def main(argv=None) -> int:
                 corrector = fast.Corrector(tmp / "table.bcal")
                 vd_rate = (c_json.get("velodyne_decoder_mpts_per_s") or 0) * 1e6 or None
                 model, path = c_json["model"], c_json.get("path")
-            row = {"c": c_json["mpts_per_s"] * 1e6,
-                   "binding": binding_rate(corrector, payloads, args.seconds, BENCH_COLUMNS),
-                   "all": binding_rate(corrector, payloads, args.seconds),
-                   "derived": binding_rate(corrector, payloads, args.seconds, derived=True),
+            row = {"c": c_json["mpts_per_s"] * 1e6, "c_best": c_json["best_pass_mpts_per_s"] * 1e6,
                    "load": load_before}
+            row["binding"], row["binding_best"] = binding_rate(corrector, payloads, args.seconds,
+                                                               BENCH_COLUMNS)
+            row["all"], _ = binding_rate(corrector, payloads, args.seconds)
+            row["derived"], _ = binding_rate(corrector, payloads, args.seconds, derived=True)
             rounds.append(row)
             print(f"round {r + 1}: C kernel (beamcal-bench, {model}, {path}) {row['c'] / 1e6:.0f} "
                   f"Mpts/s; binding, the same columns {row['binding'] / 1e6:.0f} Mpts/s "
                   f"({row['binding'] / row['c'] * 100:.0f} %), every kernel column "
                   f"{row['all'] / 1e6:.0f} ({row['all'] / row['c'] * 100:.0f} %), with ring/time/"
                   f"packet {row['derived'] / 1e6:.0f} ({row['derived'] / row['c'] * 100:.0f} %); "
-                  f"load {load_before}", file=sys.stderr)
+                  f"best passes {row['binding_best'] / 1e6:.0f} vs {row['c_best'] / 1e6:.0f} "
+                  f"({row['binding_best'] / row['c_best'] * 100:.0f} %); load {load_before}",
+                  file=sys.stderr)
 
         def median(key):
             return float(np.median([row[key] for row in rounds]))
 
-        def ratios(key):
-            return [row[key] / row["c"] for row in rounds]
+        def ratios(key, c="c"):
+            return [row[key] / row[c] for row in rounds]
 
         rate, c_rate = median("binding"), median("c")
         print(f"median of {len(rounds)} rounds: C kernel {c_rate / 1e6:.0f} Mpts/s, binding "
@@ -152,6 +157,10 @@ def main(argv=None) -> int:
                   "velodyne_decoder_mpts_per_s": round(vd_rate / 1e6, 2) if vd_rate else None,
                   "binding_vs_c_kernel": round(float(np.median(ratios("binding"))), 3),
                   "binding_vs_c_kernel_min": round(min(ratios("binding")), 3),
+                  "binding_best_pass_mpts_per_s": round(median("binding_best") / 1e6, 1),
+                  "c_kernel_best_pass_mpts_per_s": round(median("c_best") / 1e6, 1),
+                  "binding_vs_c_kernel_best_pass":
+                      round(float(np.median(ratios("binding_best", "c_best"))), 3),
                   "binding_all_columns_vs_c_kernel": round(float(np.median(ratios("all"))), 3),
                   "binding_with_derived_vs_c_kernel": round(float(np.median(ratios("derived"))), 3),
                   "binding_vs_velodyne_decoder": round(rate / vd_rate, 1) if vd_rate else None,
