@@ -92,10 +92,14 @@ def extension():
             spec = importlib.util.spec_from_file_location("_beamcal_fast", candidate, loader=loader)
             module = importlib.util.module_from_spec(spec)
             loader.exec_module(module)
-            if module.ffi.sizeof("bcf_packet") != PACKET_DTYPE.itemsize or \
-                    module.ffi.offsetof("bcf_packet", "points") != PACKET_DTYPE.fields["points"][1]:
-                raise ImportError(f"{candidate}: bcf_packet does not match PACKET_DTYPE: rebuild "
-                                  "it (make build-python-ext)")
+            try:
+                matches = module.ffi.sizeof("bcf_packet") == PACKET_DTYPE.itemsize and \
+                    module.ffi.offsetof("bcf_packet", "points") == PACKET_DTYPE.fields["points"][1]
+            except module.ffi.error:            # an extension older than bcf_packet
+                matches = False
+            if not matches:
+                raise ImportError(f"{candidate}: built from an older tools/build_fast.py (its "
+                                  "bcf_packet is not PACKET_DTYPE): run `make build-python-ext`")
             _EXTENSION = module
             return module
     raise ImportError("beamcal.fast: the extension _beamcal_fast is not built (looked in "
