@@ -14,7 +14,7 @@ worker's task is retried by Dask on another worker. The table travels to the wor
 so ``scheduler=ADDR`` works with any cluster whose workers can import beamcal (and its built
 extension).
 
-A capture larger than ``split_bytes`` (default 1 GiB) in a format whose pieces join exactly (las,
+A capture larger than ``split_bytes`` (default 1024 MB) in a format whose pieces join exactly (las,
 laz, parquet: SPLIT_FORMATS) is exported as pieces of consecutive datagrams, one task each
 (export_capture(piece=...): each revolution belongs to the piece its first point is in, so
 nothing is cut or doubled), into ``OUT/.<stem>.pieces-<key digest>/``, each piece with its own
@@ -43,7 +43,7 @@ from . import EXTENSIONS, ExportOptions
 
 CAPTURE_SUFFIXES = (".pcap", ".pcapng", ".cap")
 SPLIT_FORMATS = ("las", "laz", "parquet")
-DEFAULT_SPLIT_BYTES = 1 << 30
+DEFAULT_SPLIT_BYTES = 1024 * 10**6          # calibrate.py batch --split-mb 1024
 # a piece's own file before the merge: LAS for las and laz (compressed once, by the merge)
 PIECE_SUFFIX = {"las": ".las", "laz": ".las", "parquet": ".parquet"}
 _CALIBRATOR_DIR = pathlib.Path(__file__).resolve().parents[2]
