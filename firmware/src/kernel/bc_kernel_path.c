@@ -38,15 +38,28 @@
  *    (vqtbl2q_u8) per 4 angles.
  *
  * Packets with zero ranges, dual duplicates or disabled lasers (real scans: sky, absorbers) take
- * the compaction path: corrected into scratch, then the kept slots packed in wire order.
- *  - generic: a branch-free index list and copy loops;
- *  - avx512: compress-to-register of each 16/32/64-slot chunk and a full-width store at the
- *    running output position (VBMI2 for 8/16-bit lanes, else widened to 32 bits);
- *  - avx2 and neon: a left-pack table (bc_kernel.lpack8, the lane indices of the kept slots of
- *    every 8-bit mask): per 8 slots one permute (vpermd / vqtbl) of the loaded chunk and one
- *    full-width store at the running position.
+ * the compaction path: the kept slots packed in wire order.
+ *  - generic: corrected into scratch, a branch-free index list and copy loops;
+ *  - avx512: corrected into scratch, compress-to-register of each 16/32/64-slot chunk and a
+ *    full-width store at the running output position (VBMI2 for 8/16-bit lanes, else widened
+ *    to 32 bits);
+ *  - neon: corrected into scratch, then a left-pack table (bc_kernel.lpack8, the lane indices
+ *    of the kept slots of every 8-bit mask): per 8 slots one vqtbl of each loaded chunk and
+ *    one full-width store at the running position;
+ *  - avx2: no scratch: in the point loop each chunk's coordinates are left-packed in registers
+ *    (one vpermps each, the index from lpack32) and stored at the running position, a popcount
+ *    of the block's 32-bit keep mask (no arrays of masks and positions); intensity (pshufb),
+ *    laser id (added in a general register) and time (pshufb, lpack16) in the same loop when
+ *    all three are asked for; the other arrays after it, one loop each (bc_pack_rest).
  * The stores at pos[j] <= 8 j cover at most [8 j, 8 j + 8) <= 384 <= capacity: lanes past the
  * kept ones are overwritten by the next chunk or lie past count (allowed, bc_correct.h).
+ * On Zen 3 (AVX2, 10 % empty) the shuffles are what limits the compaction (two pipes, shared
+ * with the decoder's and the point loop's): packing intensity, laser and time as one 32-bit
+ * lane with one vpermd and splitting them after (8 shuffles per chunk) was no faster than
+ * three loops; the running popcounts instead of the mask/position arrays gave x1.10-1.15, the
+ * packing inside the point loop x1.20-1.33 over the kernel before both (side by side in one
+ * process, old and new function tables on the same packets), a single merged loop for the
+ * arrays after the points none.
  *
  * Measurements before the dispatch (one AVX-512 object), beamcal-bench kernel, clang 14 -O3
  * -march=native, Zen 4, thread CPU time, median pass (machine shared and noisy, 3+ runs each),
@@ -778,12 +791,10 @@ static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *byte
     bc_decode_avx2(kernel, bytes, length, range, azimuth, intensity, &angles,                  \
                    out->azimuth_cdeg != NULL, returns, zero, dual)
 
-/* The other arrays of a packed (not clean) packet after its points, one loop per array, chunk
- * j = slots 8 j .. 8 j + 7 to pos[j] with m = keep8[j]. Each array takes at most one byte
- * shuffle per chunk, the shuffles being what limits this on Zen 3 (two pipes, shared with the
- * decoder's and the permutes; a version packing intensity, laser and time as one 32-bit lane
- * with one vpermd and then splitting them took 8 shuffles per chunk and was no faster than
- * the loops it replaced):
+/* The other arrays of a packed (not clean) packet after its points, one loop per array (or
+ * intensity, laser and time in the point loop, bc_pack_chunk_ilt): chunk j = slots 8 j ..
+ * 8 j + 7 with mask m (byte j % 4 of keep32[j / 4]) to the running position. Each array takes
+ * at most one byte shuffle per chunk, the shuffles being what limits this on Zen 3:
  *  - intensity: lane k <- lane lpack8[m][k] (pshufb);
  *  - laser id: lpack8[m][k] + 8 (j % 8), eight bytes added in a general register, no shuffle;
  *  - block: j / 4 in every byte, a 64-bit store;
@@ -874,9 +885,10 @@ static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
                          _mm_load_si128((const __m128i *)(const void *)k->lpack16[m])));
 }
 
-/* One pass over the six columns, each bank with the angles of its block. With keep8 (a packet
- * that is not clean) each 8-slot chunk is left-packed in registers (bc_kernel.lpack8, one
- * vpermps per coordinate) and stored at its output position pos[chunk]: no scratch arrays.
+/* One pass over the six columns, each bank with the angles of its block. With keep32 (a packet
+ * that is not clean) each 8-slot chunk is left-packed in registers (bc_kernel.lpack32, one
+ * vpermps per coordinate) and stored at its output position, the running popcount of the
+ * masks: no scratch arrays; with pa (rest) intensity, laser and time go along (bc_pack_chunk_ilt).
  * A store at pos <= 8 chunk covers at most [8 chunk, 8 chunk + 8) <= 384 <= capacity; the lanes
  * past the kept ones are overwritten by the next chunk or lie past count (bc_correct.h). */
 #define BC_DEFINE_RUN_AVX2(model)                                                              \
