@@ -148,6 +148,14 @@
 #endif
 
 #if defined(__clang__)
+#define BC_NO_UNROLL _Pragma("clang loop unroll(disable)")
+#elif defined(__GNUC__)
+#define BC_NO_UNROLL _Pragma("GCC unroll 1")
+#else
+#define BC_NO_UNROLL
+#endif
+
+#if defined(__clang__)
 #define BC_VECTORIZE _Pragma("clang loop vectorize(enable) vectorize_width(16) interleave(enable)")
 #elif defined(__GNUC__)
 #define BC_VECTORIZE _Pragma("GCC ivdep")
@@ -891,7 +899,39 @@ static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
  * masks: no scratch arrays; with pa (rest) intensity, laser and time go along (bc_pack_chunk_ilt).
  * A store at pos <= 8 chunk covers at most [8 chunk, 8 chunk + 8) <= 384 <= capacity; the lanes
  * past the kept ones are overwritten by the next chunk or lie past count (bc_correct.h). */
-#define BC_DEFINE_RUN_AVX2(model)                                                              \
+/* One chunk of the point loop (in bc_run_*_impl: its variables) */
+#define BC_RUN_AVX2_CHUNK(model)                                                               \
+    {                                                                                          \
+        __m256 X, Y, Z, C, S;                                                                  \
+        if (rotate) {                                                                          \
+            const __m256 cd = _mm256_load_ps(ang->cd + j);                                     \
+            const __m256 sd = _mm256_load_ps(ang->sd + j);                                     \
+            C = _mm256_fmsub_ps(c0, cd, _mm256_mul_ps(s0, sd));                                \
+            S = _mm256_fmadd_ps(s0, cd, _mm256_mul_ps(c0, sd));                                \
+        } else {                                                                               \
+            C = _mm256_load_ps(c + j);                                                         \
+            S = _mm256_load_ps(s + j);                                                         \
+        }                                                                                      \
+        bc_##model##_8(k, l0 + j, C, S, range_raw + o + j, &X, &Y, &Z);                        \
+        unsigned at = o + j;                                                                   \
+        if (packed) {                                                                          \
+            const unsigned m = (kb >> j) & 0xffu;                                              \
+            const __m256i idx =                                                                \
+                _mm256_load_si256((const __m256i *)(const void *)k->lpack32[m]);               \
+            X = _mm256_permutevar8x32_ps(X, idx);                                              \
+            Y = _mm256_permutevar8x32_ps(Y, idx);                                              \
+            Z = _mm256_permutevar8x32_ps(Z, idx);                                              \
+            at = n;                                                                            \
+            n += (unsigned)__builtin_popcount(m);                                              \
+            if (rest)                                                                          \
+                bc_pack_chunk_ilt(k, pa, (o + j) / 8, m, at);                                  \
+        }                                                                                      \
+        _mm256_storeu_ps(x + at, X);                                                           \
+        _mm256_storeu_ps(y + at, Y);                                                           \
+        _mm256_storeu_ps(z + at, Z);                                                           \
+    }
+
+#define BC_DEFINE_RUN_AVX2(model, clean_loop)                                                  \
     static BC_ALWAYS_INLINE void bc_run_##model##_impl(                                        \
         const bc_kernel *restrict k, const uint16_t *restrict range_raw,                       \
         const bc_angles *restrict ang, float *restrict x, float *restrict y, float *restrict z, \
@@ -906,35 +946,14 @@ static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
             const float *s = ang->s[rotate ? 0 : ang->src[b]];                                 \
             const __m256 c0 = _mm256_broadcast_ss(ang->c0 + b);                                \
             const __m256 s0 = _mm256_broadcast_ss(ang->s0 + b);                                \
-            for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j += 8) {                        \
-                __m256 X, Y, Z, C, S;                                                          \
-                if (rotate) {                                                                  \
-                    const __m256 cd = _mm256_load_ps(ang->cd + j);                             \
-                    const __m256 sd = _mm256_load_ps(ang->sd + j);                             \
-                    C = _mm256_fmsub_ps(c0, cd, _mm256_mul_ps(s0, sd));                        \
-                    S = _mm256_fmadd_ps(s0, cd, _mm256_mul_ps(c0, sd));                        \
-                } else {                                                                       \
-                    C = _mm256_load_ps(c + j);                                                 \
-                    S = _mm256_load_ps(s + j);                                                 \
-                }                                                                              \
-                bc_##model##_8(k, l0 + j, C, S, range_raw + o + j, &X, &Y, &Z);                \
-                unsigned at = o + j;                                                           \
-                if (packed) {                                                                  \
-                    const unsigned m = (kb >> j) & 0xffu;                                      \
-                    const __m256i idx = _mm256_load_si256(                                     \
-                        (const __m256i *)(const void *)k->lpack32[m]);                         \
-                    X = _mm256_permutevar8x32_ps(X, idx);                                      \
-                    Y = _mm256_permutevar8x32_ps(Y, idx);                                      \
-                    Z = _mm256_permutevar8x32_ps(Z, idx);                                      \
-                    at = n;                                                                    \
-                    n += (unsigned)__builtin_popcount(m);                                      \
-                    if (rest)                                                                  \
-                        bc_pack_chunk_ilt(k, pa, (o + j) / 8, m, at);                          \
-                }                                                                              \
-                _mm256_storeu_ps(x + at, X);                                                   \
-                _mm256_storeu_ps(y + at, Y);                                                   \
-                _mm256_storeu_ps(z + at, Z);                                                   \
-            }                                                                                  \
+            /* the 4 chunks of a block unrolled, except for clean factory packets: as a loop   \
+             * they were ~6-8 % faster (packed ~10 % slower, eq1 clean ~3-7 % slower) */        \
+            if (packed)                                                                        \
+                for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j += 8)                      \
+                    BC_RUN_AVX2_CHUNK(model)                                                   \
+            else                                                                               \
+                clean_loop for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j += 8)           \
+                    BC_RUN_AVX2_CHUNK(model)                                                   \
         }                                                                                      \
     }                                                                                          \
     static void bc_run_##model(const bc_kernel *restrict k, const uint16_t *restrict range_raw, \
@@ -960,8 +979,8 @@ static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
         else                                                                                   \
             bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep32, pa, 1, 0, 0);            \
     }
-BC_DEFINE_RUN_AVX2(eq1)
-BC_DEFINE_RUN_AVX2(factory)
+BC_DEFINE_RUN_AVX2(eq1, )
+BC_DEFINE_RUN_AVX2(factory, BC_NO_UNROLL)
 
 static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
                           const uint16_t *azimuth, const float *frac, const bc_angles *angles,
