@@ -613,3 +613,31 @@ def test_pipeline_bench_runs_the_floor_in_the_same_invocation():
     for key in ("floor_cpu_percent", "daemon_cpu_ratio_to_floor", "floor_latency_p99_us", "latency_p99_us",
                 "latency_p99_ratio_to_floor", "load_average_1m"):
         assert key in r, key
+
+
+@pytest.mark.parametrize("extra,gro", [([], True), (["--no-gro"], False), (["--max-wait-us", "1000"], True)])
+def test_receive_options_keep_every_point(extra, gro):
+    """UDP_GRO (the default; this kernel has it), --no-gro, and the bounded wait (datagrams ~0.3 ms
+    apart, more often than every 500 us: the daemon waits after a wake-up and takes the next ones
+    into the same batch's free slots; here 200 datagrams took ~100 wake-ups with it, 200 without):
+    every packet corrected once, in order, whatever the timing."""
+    sink = Sink()
+    d = Daemon(TABLES / "perturbed_eq1.bcal", sink.addr, *extra)
+    valid = packets("single_all_lasers")
+    d.send(valid * 100, gap_s=0.0002)
+    sink.drain()
+    rc, stats, err, _ = d.stop()
+    sink.close()
+    assert rc == 0, err
+    check_accounting(stats)
+    assert stats["receive_gro"] is gro, stats
+    assert stats["packets_in"] == 100 * len(valid) and stats["kernel_drops"] == 0, stats
+    assert 0 < stats["receive_wakeups"] <= stats["datagrams_in"], stats
+    assert ("no GRO" in err) != gro, err
+    rows = expected_rows("single_all_lasers__perturbed_eq1")
+    want = np.concatenate([rows[k] for k in sorted(rows)] * 100)
+    got = _concat(sink.datagrams)
+    assert len(got) == len(want) == stats["points_sent"]
+    assert (got["laser_id"] == want["laser"]).all() and (got["intensity"] == want["intensity"]).all()
+    for axis in "xyz":
+        assert np.abs(got[f"{axis}_m"].astype(np.float64) - want[axis]).max() <= 1e-4
