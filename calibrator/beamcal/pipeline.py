@@ -328,19 +328,28 @@ def adjust(obs, start_table, poses0, planes0, options: adjustment_mod.Adjustment
 
 
 def adjust_dropping(obs, start_table, poses0, plane_ids, options: PipelineOptions, removals, say=None,
-                    max_drops: int = 10, warm=None):
+                    max_drops: int = 10, warm=None, dropped=None):
     """adjust() on planes fitted afresh; a plane or scan the adjustment refuses (degenerate points,
     a scan left with too few planes) is removed with the reason and the adjustment run again.
     Returns (result, obs, poses0, plane_ids, planes0, scan_index), scan_index mapping the input's
     scans to the output's (−1: removed). ``warm`` = (table, poses aligned with obs.scans) of an
     earlier adjustment of this network starts the iterations there (the same datum values, so
-    the same solution, in fewer iterations); poses0 stay the registration's."""
+    the same solution, in fewer iterations); poses0 stay the registration's. With ``warm``, the
+    planes that have too few usable points at the warm start's incidences are dropped first, all
+    at once (appended to ``dropped``), instead of one refused adjustment each."""
     say = say or (lambda message: None)
     adj = options.adjustment if warm is None else dataclasses.replace(options.adjustment, warm_start=True)
     scan_index = np.arange(len(obs.scans))
     for _ in range(max_drops + 1):
         table, poses = (start_table, poses0) if warm is None else (warm[0], warm[1][scan_index >= 0])
         planes0 = initial_planes(obs, table, poses)
+        if warm is not None and not options.strict_planes:
+            obs, plane_ids, planes0, weak = drop_weak_planes(obs, plane_ids, planes0, table, poses,
+                                                             adj.max_incidence_deg, adj.min_points_per_plane)
+            for plane_id, reason in weak:
+                say(f"warning: plane {plane_id} dropped: {reason}")
+            if dropped is not None:
+                dropped += weak
         try:
             result = adjust(obs, table, poses, planes0, adj, plane_ids, say)
             if warm is not None:
@@ -849,7 +858,8 @@ def calibrate_job(job, factory: CalibrationTable, options: Optional[PipelineOpti
                 say(f"warning: plane {plane_id} dropped: {reason}")
         result, obs, poses0, plane_ids, planes0, index = adjust_dropping(obs, start_table, poses0, plane_ids, opt,
                                                                          removals, say,
-                                                                         warm=(result.table, result.poses))
+                                                                         warm=(result.table, result.poses),
+                                                                         dropped=dropped)
         follow(index)
 
     split_done = set()
@@ -913,7 +923,8 @@ def calibrate_job(job, factory: CalibrationTable, options: Optional[PipelineOpti
         try:
             result, obs, poses0, plane_ids, planes0, index = adjust_dropping(obs, start_table, poses0, plane_ids,
                                                                              opt, removals, say,
-                                                                             warm=(warm_table, warm_poses))
+                                                                             warm=(warm_table, warm_poses),
+                                                                             dropped=dropped)
         except PipelineError as error:
             raise PipelineError(f"{error}. {_no_network_message(removals, job)}") from None
         follow(index)
