@@ -146,8 +146,9 @@ def test_existing_scheduler(tmp_path, drives, capsys):
 
 
 def test_a_large_capture_in_pieces_equals_the_whole_export(tmp_path):
-    """split_bytes below the capture size: one task per piece, joined by a merge task; the file
-    is the one-task export, point for point (scan numbers too), and the counts add up."""
+    """split_bytes below the capture size: one task per piece, joined by a merge task (laz: the
+    pieces' compressed chunks under one chunk table); the file is the one-task export, point for
+    point (scan numbers too), and the counts add up."""
     import laspy
     import numpy as np
     import pyarrow.parquet as pq
@@ -177,6 +178,9 @@ def test_a_large_capture_in_pieces_equals_the_whole_export(tmp_path):
             a, b = laspy.read(tmp_path / f"whole.{fmt}"), laspy.read(out / f"long.{fmt}")
             assert a.header.point_count == b.header.point_count == whole["points"]
             assert np.array_equal(a.header.mins, b.header.mins)
+            assert np.array_equal(a.header.maxs, b.header.maxs)
+            assert np.array_equal(a.header.number_of_points_by_return,
+                                  b.header.number_of_points_by_return)
             assert np.array_equal(a.points.array, b.points.array)
         if fmt == "las":
             again = by_name(run_batch([capture], TABLE, fmt, out, workers=1, processes=False,

@@ -152,8 +152,70 @@ def preroll_datagrams(options: "ExportOptions") -> int:
     return int(options.max_gap_s / 288e-6) + 64
 
 
+def owned_scans(stream, assembler, piece: Optional[tuple] = None, scan_offset: int = 0,
+                after_chunk=None):
+    """The scans of a stream, or with ``piece=(a, b)`` those whose first point is in a datagram
+    a <= index < b, numbered from scan_offset; stops once a later piece's scan is complete."""
+    first, stop = (0, None) if piece is None else piece
+    number = scan_offset
+
+    def owned(scan) -> Optional[bool]:
+        """True: the piece's scan; False: an earlier piece's; None: a later piece's (stop)."""
+        if piece is None:
+            return True
+        if len(scan) == 0:
+            return False
+        start = int(scan.columns["packet"].min())
+        if start < first:
+            return False
+        return None if stop is not None and start >= stop else True
+
+    def mine(scans):
+        nonlocal number
+        for scan in scans:
+            verdict = owned(scan)
+            if verdict is None:
+                return True
+            if verdict:
+                if piece is not None:
+                    scan.index = number
+                    number += 1
+                yield scan
+        return False
+
+    for chunk in stream:
+        finished = yield from mine(assembler.push(chunk))
+        if after_chunk is not None:
+            after_chunk()
+        if finished:
+            return
+    yield from mine(assembler.flush())
+
+
+def count_scans(capture, table, options: "ExportOptions", piece: tuple) -> dict:
+    """How many scans a piece of a capture owns (its counts too), without writing anything:
+    the scan numbers of the pieces after it start after these."""
+    options = options or ExportOptions()
+    corrector = table if isinstance(table, Corrector) else Corrector(table, azimuth=options.azimuth)
+    stream = _piece_stream(corrector, pathlib.Path(capture), options, piece)
+    assembler = ScanAssembler(options.cut_cdeg, options.max_gap_s, corrector.laser_count)
+    scans = sum(1 for _ in owned_scans(stream, assembler, piece))
+    return {"scans": scans, "packets": stream.stats.packets}
+
+
+def _piece_stream(corrector, capture, options, piece):
+    if piece is None:
+        return corrector.stream(capture, chunk_packets=options.chunk_packets, port=options.port)
+    first, stop = int(piece[0]), None if piece[1] is None else int(piece[1])
+    return corrector.stream(capture, chunk_packets=options.chunk_packets, port=options.port,
+                            skip_datagrams=max(0, first - preroll_datagrams(options)),
+                            count_range=(first, stop if stop is not None else 1 << 63),
+                            require_data=first == 0)
+
+
 def export_capture(capture, table, fmt: str, out, options: Optional[ExportOptions] = None,
-                   progress: bool = False, progress_stream=None, piece: Optional[tuple] = None) -> dict:
+                   progress: bool = False, progress_stream=None, piece: Optional[tuple] = None,
+                   scan_offset: int = 0) -> dict:
     """Correct a pcap / pcapng with a table (.bcal path, CalibrationTable or Corrector) and
     write it as ``fmt`` to ``out``. Returns the summary (a JSON-able dict).
 
@@ -161,7 +223,8 @@ def export_capture(capture, table, fmt: str, out, options: Optional[ExportOption
     to the end), for a capture exported in pieces (beamcal.exports.batch): the reading starts
     preroll_datagrams before a and goes on past b until the last such scan is complete; the
     counts are those of the datagrams a … b alone, so the pieces add up to the whole capture.
-    Scan numbers start at 0 in each piece (the merge renumbers them)."""
+    Scan numbers start at ``scan_offset`` in a piece (count_scans of the pieces before it, or
+    0 and the merge renumbers them)."""
     options = options or ExportOptions()
     cls = writer_class(fmt)
     capture = pathlib.Path(capture)
@@ -179,66 +242,23 @@ def export_capture(capture, table, fmt: str, out, options: Optional[ExportOption
     except OSError:
         raise FastError(f"{capture}: no such file") from None
     meter = Progress(f"export {capture.name} → {fmt}", total, progress_stream, progress)
-    if piece is None:
-        stream = corrector.stream(capture, chunk_packets=options.chunk_packets, port=options.port)
-        first, stop = 0, None
-    else:
-        first, stop = int(piece[0]), None if piece[1] is None else int(piece[1])
-        stream = corrector.stream(capture, chunk_packets=options.chunk_packets, port=options.port,
-                                  skip_datagrams=max(0, first - preroll_datagrams(options)),
-                                  count_range=(first, stop if stop is not None else 1 << 63),
-                                  require_data=first == 0)
+    if piece is not None:
+        piece = (int(piece[0]), None if piece[1] is None else int(piece[1]))
+    stream = _piece_stream(corrector, capture, options, piece)
     assembler = ScanAssembler(options.cut_cdeg, options.max_gap_s, corrector.laser_count)
     meta = {"source": capture.name, "table_id": f"{corrector.table_id:08x}",
             "table_label": corrector.label, "model": corrector.model}
     scans = complete = written_points = 0
-    local_index = 0
-
-    def owned(scan) -> Optional[bool]:
-        """True: the piece's scan; False: an earlier piece's; None: a later piece's (stop)."""
-        if piece is None:
-            return True
-        if len(scan) == 0:
-            return False
-        start = int(scan.columns["packet"].min())
-        if start < first:
-            return False
-        return None if stop is not None and start >= stop else True
-
     with atomic_output(out) as target:
         writer = cls(target, options, meta)
         try:
-            finished = False
-            for chunk in stream:
-                for scan in assembler.push(chunk):
-                    mine = owned(scan)
-                    if mine is None:
-                        finished = True
-                        break
-                    if mine:
-                        if piece is not None:
-                            scan.index = local_index
-                            local_index += 1
-                        writer.write_scan(scan)
-                        scans += 1
-                        complete += scan.complete
-                        written_points += len(scan)
-                meter.update(stream.stats.datagrams, scans, stream.stats.points)
-                if finished:
-                    break
-            if not finished:
-                for scan in assembler.flush():
-                    mine = owned(scan)
-                    if mine is None:
-                        break
-                    if mine:
-                        if piece is not None:
-                            scan.index = local_index
-                            local_index += 1
-                        writer.write_scan(scan)
-                        scans += 1
-                        complete += scan.complete
-                        written_points += len(scan)
+            for scan in owned_scans(stream, assembler, piece, scan_offset,
+                                    lambda: meter.update(stream.stats.datagrams, scans,
+                                                         stream.stats.points)):
+                writer.write_scan(scan)
+                scans += 1
+                complete += scan.complete
+                written_points += len(scan)
             writer.close()
         except BaseException:
             writer.abort()

@@ -19,7 +19,9 @@ laz, parquet: SPLIT_FORMATS) is exported as pieces of consecutive datagrams, one
 (export_capture(piece=...): each revolution belongs to the piece its first point is in, so
 nothing is cut or doubled), into ``OUT/.<stem>.pieces-<key digest>/``, each piece with its own
 JSON; a merge task then joins them into ``OUT/<stem>.<ext>`` (LAS records copied, the scan
-numbers renumbered; LAZ compressed there; Parquet row groups copied) and writes the JSON, whose
+numbers renumbered; Parquet row groups copied, renumbered; LAZ: the pieces compress in parallel,
+numbering their scans after a first pass that counts each piece's scans, and the merge copies
+their compressed chunks under one chunk table) and writes the JSON, whose
 counts are the pieces' sums (checked: the points written equal the points counted). A re-run
 redoes only the pieces that were not finished. rosbag2, mcap and pcd captures stay one task
 (their files carry capture-wide state: the per-capture time origin of PCD, the bag's index).
@@ -32,6 +34,7 @@ import json
 import os
 import pathlib
 import shutil
+import struct
 import sys
 import time
 import traceback
@@ -44,8 +47,9 @@ from . import EXTENSIONS, ExportOptions
 CAPTURE_SUFFIXES = (".pcap", ".pcapng", ".cap")
 SPLIT_FORMATS = ("las", "laz", "parquet")
 DEFAULT_SPLIT_BYTES = 1024 * 10**6          # calibrate.py batch --split-mb 1024
-# a piece's own file before the merge: LAS for las and laz (compressed once, by the merge)
-PIECE_SUFFIX = {"las": ".las", "laz": ".las", "parquet": ".parquet"}
+PIECE_SUFFIX = {"las": ".las", "laz": ".laz", "parquet": ".parquet"}
+LASZIP_RECORD_ID = 22204
+VARIABLE_CHUNKS = 0xFFFFFFFF
 _CALIBRATOR_DIR = pathlib.Path(__file__).resolve().parents[2]
 
 
@@ -158,9 +162,24 @@ def pieces_dir(out_dir: pathlib.Path, capture: pathlib.Path, key: dict) -> pathl
     return out_dir / f".{capture.stem}.pieces-{key_digest(key)}"
 
 
+def count_piece(capture: str, table_bytes: bytes, options: dict, first: int,
+                stop: Optional[int]) -> dict:
+    """The task that counts a piece's scans (laz: the pieces after it number theirs from there)."""
+    if str(_CALIBRATOR_DIR) not in sys.path:
+        sys.path.insert(0, str(_CALIBRATOR_DIR))
+    from . import count_scans
+    from ..fast import Corrector
+    try:
+        return dict(count_scans(capture, Corrector(table_bytes, azimuth=options.get("azimuth", "interpolated")),
+                                ExportOptions(**options), (first, stop)), status="ok")
+    except Exception as error:  # noqa: BLE001 - reported per file, the batch goes on
+        return {"status": "failed", "error": f"{type(error).__name__}: {error}"}
+
+
 def run_piece(capture: str, table_bytes: bytes, fmt: str, piece_dir: str, options: dict,
-              key: dict, number: int, first: int, stop: Optional[int]) -> dict:
-    """The task for one piece: its own file and JSON in piece_dir (skipped if already there)."""
+              key: dict, number: int, first: int, stop: Optional[int], *counts: dict) -> dict:
+    """The task for one piece: its own file and JSON in piece_dir (skipped if already there).
+    ``counts``: count_piece of the pieces before it (laz: the scan numbers start after theirs)."""
     if str(_CALIBRATOR_DIR) not in sys.path:
         sys.path.insert(0, str(_CALIBRATOR_DIR))
     from . import ExportError, export_capture
@@ -168,7 +187,12 @@ def run_piece(capture: str, table_bytes: bytes, fmt: str, piece_dir: str, option
     capture, piece_dir = pathlib.Path(capture), pathlib.Path(piece_dir)
     name = f"piece-{number:04d}"
     target, summary_path = piece_dir / (name + PIECE_SUFFIX[fmt]), piece_dir / f"{name}.json"
-    piece_key = dict(key, piece=[first, stop])
+    failed = [c for c in counts if c.get("status") != "ok"]
+    if failed:
+        return {"source": str(capture), "status": "failed", "piece": number,
+                "error": f"counting the scans: {failed[0].get('error')}"}
+    scan_offset = sum(c["scans"] for c in counts)
+    piece_key = dict(key, piece=[first, stop], scan_offset=scan_offset)
     try:
         recorded = json.loads(summary_path.read_text())
         if recorded.get("key") == piece_key and recorded.get("status") == "ok" and target.exists():
@@ -182,8 +206,8 @@ def run_piece(capture: str, table_bytes: bytes, fmt: str, piece_dir: str, option
     result = {"source": str(capture), "status": "failed", "piece": number, "worker_pid": os.getpid()}
     try:
         summary = export_capture(capture, Corrector(table_bytes, azimuth=options.get("azimuth", "interpolated")),
-                                 "las" if fmt == "laz" else fmt,
-                                 target, ExportOptions(**options), piece=(first, stop))
+                                 fmt, target, ExportOptions(**options), piece=(first, stop),
+                                 scan_offset=scan_offset)
         summary.update(status="ok", key=piece_key, piece=number, worker_pid=os.getpid())
         _write_json_atomically(summary_path, summary)
         return summary
@@ -193,6 +217,83 @@ def run_piece(capture: str, table_bytes: bytes, fmt: str, piece_dir: str, option
         result["error"] = f"{type(error).__name__}: {error}"
         result["traceback"] = traceback.format_exc(limit=5)
     return result
+
+
+def _laz_layout(path):
+    """(head bytes up to the points, laszip VLR record offset in head, chunk table, start of the
+    chunk bytes, end of the chunk bytes, points, by return (15), bounds (6), legacy?)."""
+    import lazrs
+    with open(path, "rb") as f:
+        head = bytearray(f.read(375))
+        header_size = struct.unpack_from("<H", head, 94)[0]
+        offset = struct.unpack_from("<I", head, 96)[0]
+        count = struct.unpack_from("<I", head, 100)[0]
+        f.seek(0)
+        head = bytearray(f.read(offset))
+        pos, record = header_size, None
+        for _ in range(count):
+            rid, length = struct.unpack_from("<HH", head, pos + 18)
+            if rid == LASZIP_RECORD_ID and head[pos + 2:pos + 16] == b"laszip encoded":
+                record = pos + 54
+            pos += 54 + length
+        if record is None:
+            raise ValueError(f"{path}: no laszip VLR")
+        vlr = lazrs.LazVlr(bytes(head[record:record + struct.unpack_from("<H", head, record - 34)[0]]))
+        table_offset = struct.unpack_from("<q", f.read(8))[0]
+        f.seek(offset)
+        points = struct.unpack_from("<Q", head, 247)[0]
+        table = [tuple(entry) for entry in lazrs.read_chunk_table(f, vlr)] if points else []
+    if table and not vlr.uses_variable_size_chunks():
+        # a fixed-size table holds no point counts (lazrs reports chunk_size for each): the last
+        # chunk has the rest
+        table[-1] = (points - vlr.chunk_size() * (len(table) - 1), table[-1][1])
+    return head, record, vlr, table, offset + 8, table_offset
+
+
+def concatenate_laz(parts, target):
+    """One LAZ of LAZ files written alike (same header, scales, offsets, point format): their
+    compressed chunks copied as they are, one chunk table of variable-size chunks."""
+    import lazrs
+    layouts = [_laz_layout(p) for p in parts]
+    head, record = bytearray(layouts[0][0]), layouts[0][1]
+    struct.pack_into("<I", head, record + 12, VARIABLE_CHUNKS)
+    record_length = struct.unpack_from("<H", head, record - 34)[0]
+    vlr = lazrs.LazVlr(bytes(head[record:record + record_length]))
+    total = sum(struct.unpack_from("<Q", l[0], 247)[0] for l in layouts)
+    by_return = np.sum([struct.unpack_from("<15Q", l[0], 255) for l in layouts], axis=0)
+    with_points = [l for l in layouts if struct.unpack_from("<Q", l[0], 247)[0]]
+    if with_points:
+        bounds = np.array([struct.unpack_from("<6d", l[0], 179) for l in with_points])
+        merged = [bounds[:, 0].max(), bounds[:, 1].min(), bounds[:, 2].max(), bounds[:, 3].min(),
+                  bounds[:, 4].max(), bounds[:, 5].min()]
+        struct.pack_into("<6d", head, 179, *merged)
+    struct.pack_into("<Q", head, 247, int(total))
+    struct.pack_into("<15Q", head, 255, *map(int, by_return))
+    legacy = total < 2**32 and not by_return[5:].any()
+    struct.pack_into("<I", head, 107, int(total) if legacy else 0)
+    struct.pack_into("<5I", head, 111, *(map(int, by_return[:5]) if legacy else [0] * 5))
+    table = []
+    with open(target, "wb") as out:
+        out.write(head)
+        out.write(b"\0" * 8)
+        for part, (_, _, _, chunks, start, end) in zip(parts, layouts):
+            if not chunks:
+                continue
+            with open(part, "rb") as f:
+                f.seek(start)
+                remaining = end - start
+                while remaining:
+                    block = f.read(min(remaining, 1 << 22))
+                    out.write(block)
+                    remaining -= len(block)
+            table += chunks
+        table_offset = out.tell()
+        lazrs.write_chunk_table(out, table, vlr)
+        end = out.tell()
+        out.seek(len(head))
+        out.write(struct.pack("<q", table_offset))
+    # no EVLRs after the points (the pieces have none)
+    return end
 
 
 def _merge_las(parts: list, target: pathlib.Path, compress: bool) -> None:
@@ -266,8 +367,10 @@ def merge_pieces(capture: str, fmt: str, out_dir: str, piece_dir: str, key: dict
         parts = [piece_dir / (f"piece-{p['piece']:04d}" + PIECE_SUFFIX[fmt]) for p in pieces]
         out = out_dir / output_name(capture, fmt)
         with atomic_output(out) as target:
-            if fmt in ("las", "laz"):
-                _merge_las(parts, target, compress=fmt == "laz")
+            if fmt == "laz":
+                concatenate_laz(parts, target)         # numbered by the pieces themselves
+            elif fmt == "las":
+                _merge_las(parts, target, compress=False)
             else:
                 _merge_parquet(parts, target)
         summary = _merged_summary(pieces, capture, out, fmt)
@@ -441,8 +544,15 @@ def _run_on_dask(todo, table_bytes, fmt, out_dir, options, workers, scheduler, p
                 where = pieces_dir(out_dir, capture, key)
                 if force:
                     shutil.rmtree(where, ignore_errors=True)
+                counts = []
+                if fmt == "laz":
+                    # compressed in the pieces: each needs its first scan number before it starts
+                    counts = [client.submit(count_piece, str(capture), table_bytes, options.key(),
+                                            a, b, key=f"beamcal-count-{capture.stem}-{digest}-{k}",
+                                            pure=False)
+                              for k, (a, b) in enumerate(plan[:-1])]
                 parts = [client.submit(run_piece, str(capture), table_bytes, fmt, str(where),
-                                       options.key(), key, k, a, b,
+                                       options.key(), key, k, a, b, *counts[:k],
                                        key=f"beamcal-piece-{capture.stem}-{digest}-{k}", pure=False)
                          for k, (a, b) in enumerate(plan)]
                 future = client.submit(merge_pieces, str(capture), fmt, str(out_dir), str(where),
