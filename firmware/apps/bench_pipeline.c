@@ -41,6 +41,7 @@ typedef struct bench_config {
     double multiplier, seconds;
     size_t datagram_bytes;
     int find_max, daemon_gro, gen_gso, verbose, daemon_realtime, realtime;
+    int repeat;                 /* --repeat N: N daemon/floor pairs, then a line of medians */
     int floor;                  /* this run: the floor stand-in (bench_floor.c) instead of beamcald */
     int no_floor;               /* --no-floor: the daemon only */
     const char *daemon_hold_us;
@@ -616,6 +617,18 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
     return 0;
 }
 
+/* The median of v[0..n) (sorts v). */
+static double median(double *v, int n)
+{
+    for (int i = 1; i < n; i++)
+        for (int j = i; j > 0 && v[j - 1] > v[j]; j--) {
+            double t = v[j];
+            v[j] = v[j - 1];
+            v[j - 1] = t;
+        }
+    return n == 0 ? 0 : n % 2 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
+}
+
 static int lossless(const run_result *r)
 {
     return r->daemon_ok && r->lost_packets == 0 && r->lost_points == 0 && r->kernel_drops == 0 &&
@@ -698,6 +711,7 @@ static const char USAGE[] =
     "                              [--daemon PATH] [--daemon-no-gro] [--daemon-realtime PRIO]\n"
     "                              [--realtime PRIO (daemon, floor, generator and sink SCHED_FIFO)]\n"
     "                              [--daemon-hold-us N] [--daemon-max-wait-us N] [--no-floor]\n"
+    "                              [--repeat N (N daemon/floor pairs, then a JSON line of medians)]\n"
     "                              [--no-generator-gso] [--verbose]\n"
     "Generator -> beamcald -> sink over 127.0.0.1 at N x 3472.17 packets/s for S seconds.\n"
     "--find-max raises N (10, 20, 30, 50, 70, 100, ...) until loss and prints the largest lossless N.\n"
@@ -710,12 +724,12 @@ static const char USAGE[] =
 int bc_bench_pipeline_main(int argc, char **argv)
 {
     bench_config cfg = {.multiplier = 1, .seconds = 5, .datagram_bytes = BC_STREAM_DEFAULT_DATAGRAM_BYTES,
-                        .gen_gso = 1, .daemon_gro = 1};
+                        .gen_gso = 1, .daemon_gro = 1, .repeat = 1};
     static char daemon_default[4096];
     if (argc > 1 && strcmp(argv[1], "--floor-forwarder") == 0)
         return bc_bench_floor_main(argc - 1, argv + 1);
     enum { O_MULT = 256, O_SEC, O_DGRAM, O_FIND, O_DAEMON, O_GRO, O_NOGSO, O_VERBOSE, O_RT, O_ALLRT, O_HOLD, O_NOFLOOR,
-           O_NOGRO, O_MAXWAIT, O_HELP };
+           O_NOGRO, O_MAXWAIT, O_REPEAT, O_HELP };
     static const struct option longopts[] = {
         {"multiplier", required_argument, 0, O_MULT}, {"seconds", required_argument, 0, O_SEC},
         {"datagram-bytes", required_argument, 0, O_DGRAM}, {"find-max", no_argument, 0, O_FIND},
@@ -723,7 +737,7 @@ int bc_bench_pipeline_main(int argc, char **argv)
         {"no-generator-gso", no_argument, 0, O_NOGSO}, {"daemon-realtime", required_argument, 0, O_RT},
         {"realtime", required_argument, 0, O_ALLRT}, {"daemon-hold-us", required_argument, 0, O_HOLD}, {"verbose", no_argument, 0, O_VERBOSE},
         {"no-floor", no_argument, 0, O_NOFLOOR}, {"daemon-no-gro", no_argument, 0, O_NOGRO},
-        {"daemon-max-wait-us", required_argument, 0, O_MAXWAIT},
+        {"daemon-max-wait-us", required_argument, 0, O_MAXWAIT}, {"repeat", required_argument, 0, O_REPEAT},
         {"help", no_argument, 0, O_HELP}, {0, 0, 0, 0}};
     optind = 1;
     for (;;) {
@@ -743,6 +757,7 @@ int bc_bench_pipeline_main(int argc, char **argv)
         case O_NOFLOOR: cfg.no_floor = 1; break;
         case O_NOGRO: cfg.daemon_gro = 0; break;
         case O_MAXWAIT: cfg.daemon_max_wait_us = optarg; break;
+        case O_REPEAT: cfg.repeat = atoi(optarg); break;
         case O_ALLRT:
             cfg.realtime = atoi(optarg) < 3 ? 3 : (atoi(optarg) > 99 ? 99 : atoi(optarg));
             cfg.daemon_realtime = cfg.realtime;
@@ -753,8 +768,9 @@ int bc_bench_pipeline_main(int argc, char **argv)
         }
     }
     if (!(cfg.multiplier > 0 && cfg.multiplier <= 2000) || !(cfg.seconds > 0 && cfg.seconds <= 600) ||
+        cfg.repeat < 1 || cfg.repeat > 20 ||
         bc_stream_points_per_datagram(cfg.datagram_bytes) == 0) {
-        fprintf(stderr, "beamcal-bench pipeline: need 0 < multiplier <= 2000, 0 < seconds <= 600, "
+        fprintf(stderr, "beamcal-bench pipeline: need 0 < multiplier <= 2000, 0 < seconds <= 600, 1 <= repeat <= 20, "
                         "48 <= datagram-bytes <= 65507\n");
         return 2;
     }
@@ -798,15 +814,50 @@ int bc_bench_pipeline_main(int argc, char **argv)
     memset(&fbest, 0, sizeof fbest);
     floor_summary fl = {0, NULL, 0, 0};
     if (!cfg.find_max) {
-        if (run_once(&cfg, cfg.multiplier, &r) != 0)
-            return 1;
-        print_human(&r, cfg.datagram_bytes, 0);
-        if (!cfg.no_floor && run_once(&fcfg, cfg.multiplier, &fr) == 0) {
-            print_human(&fr, cfg.datagram_bytes, 1);
-            fl.have = 1;
-            fl.same = &fr;
+        /* daemon and floor alternate, pair after pair: a loaded machine moves both */
+        enum { MAX_REPEAT = 20 };
+        static double d_cpu[MAX_REPEAT], f_cpu[MAX_REPEAT], ratio[MAX_REPEAT], d_p99[MAX_REPEAT], f_p99[MAX_REPEAT];
+        static double d_wake[MAX_REPEAT], f_wake[MAX_REPEAT], load[MAX_REPEAT];
+        int n = 0, all_lossless = 1, floor_lossless = 1;
+        for (int k = 0; k < cfg.repeat; k++) {
+            if (run_once(&cfg, cfg.multiplier, &r) != 0)
+                return 1;
+            print_human(&r, cfg.datagram_bytes, 0);
+            fl.have = 0;
+            fl.same = NULL;
+            if (!cfg.no_floor && run_once(&fcfg, cfg.multiplier, &fr) == 0) {
+                print_human(&fr, cfg.datagram_bytes, 1);
+                fl.have = 1;
+                fl.same = &fr;
+            }
+            print_json(&r, &cfg, 0, 0, &fl);
+            all_lossless &= lossless(&r);
+            d_cpu[n] = r.cpu_percent;
+            d_p99[n] = r.lat_p99;
+            d_wake[n] = r.wakeups_per_packet;
+            load[n] = r.load_1m;
+            f_cpu[n] = fl.same ? fr.cpu_percent : 0;
+            f_p99[n] = fl.same ? fr.lat_p99 : 0;
+            f_wake[n] = fl.same ? fr.wakeups_per_packet : 0;
+            ratio[n] = fl.same && fr.cpu_percent > 0 ? r.cpu_percent / fr.cpu_percent : 0;
+            floor_lossless &= fl.same && lossless(&fr);
+            n++;
         }
-        print_json(&r, &cfg, 0, 0, &fl);
+        if (cfg.repeat > 1) {
+            double lo = load[0], hi = load[0];
+            for (int k = 1; k < n; k++) {
+                lo = load[k] < lo ? load[k] : lo;
+                hi = load[k] > hi ? load[k] : hi;
+            }
+            printf("{\"mode\":\"pipeline-medians\",\"pairs\":%d,\"multiplier\":%.1f,\"datagram_bytes\":%zu,"
+                   "\"all_lossless\":%s,\"floor_all_lossless\":%s,\"daemon_cpu_percent\":%.2f,\"floor_cpu_percent\":%.2f,"
+                   "\"daemon_cpu_ratio_to_floor\":%.3f,\"latency_p99_us\":%.0f,\"floor_latency_p99_us\":%.0f,"
+                   "\"daemon_wakeups_per_packet\":%.3f,\"floor_wakeups_per_packet\":%.3f,"
+                   "\"load_average_1m_min\":%.2f,\"load_average_1m_max\":%.2f}\n",
+                   n, cfg.multiplier, cfg.datagram_bytes, all_lossless ? "true" : "false",
+                   floor_lossless ? "true" : "false", median(d_cpu, n), median(f_cpu, n), median(ratio, n),
+                   median(d_p99, n), median(f_p99, n), median(d_wake, n), median(f_wake, n), lo, hi);
+        }
         free(mem);
         return 0;
     }
