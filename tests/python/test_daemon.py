@@ -596,6 +596,9 @@ def test_journal_lines_carry_their_priority_prefix(tmp_path):
     assert rc == 1 and lines and all(line.startswith("<3>beamcald: ") for line in lines), lines
     rc, lines = _run_with_journal_stream(tmp_path, ["--table", TABLES / "identity.bcal", "--forward", "nonsense"])
     assert rc == 2 and lines and all(line.startswith("<3>") for line in lines), lines
+    rc, lines = _run_with_journal_stream(tmp_path, ["--bogus"])  # the whole usage text, each line <3>
+    assert rc == 2 and len(lines) > 40 and all(line.startswith("<3>") for line in lines), lines
+    assert lines[-1].startswith("<3>  --version"), lines[-3:]
     rc, lines = _run_with_journal_stream(tmp_path, run, journal=False)
     assert rc == 0 and lines and not any(line.startswith("<") for line in lines), lines
 

@@ -120,29 +120,45 @@ const char *bcd_log_prefix(FILE *f, int priority)
 
 void bcd_log(int priority, const char *format, ...)
 {
-    char msg[2048], out[4096];
-    va_list ap;
+    char small[1024], small_out[2048];
+    va_list ap, again;
     va_start(ap, format);
-    int n = vsnprintf(msg, sizeof msg, format, ap);
+    va_copy(again, ap);
+    int n = vsnprintf(small, sizeof small, format, ap);
     va_end(ap);
-    if (n < 0)
+    char *msg = small;
+    if (n >= (int)sizeof small && (msg = malloc((size_t)n + 1)) != NULL)
+        vsnprintf(msg, (size_t)n + 1, format, again);  /* a long one (the usage text after an error) */
+    va_end(again);
+    if (n < 0 || !msg) {
+        if (msg != small)
+            free(msg);
         return;
-    const char *prefix = bcd_log_prefix(stderr, priority);
-    size_t plen = strlen(prefix), len = 0;
-    /* the prefix at the start of every line; a missing final newline is added */
-    for (const char *line = msg; *line && len < sizeof out - 1;) {
-        const char *nl = strchr(line, '\n');
-        size_t ll = nl ? (size_t)(nl - line) : strlen(line);
-        if (len + plen + ll + 1 >= sizeof out)
-            ll = sizeof out - 2 - len - plen;
-        memcpy(out + len, prefix, plen);
-        memcpy(out + len + plen, line, ll);
-        len += plen + ll;
-        out[len++] = '\n';
-        line = nl ? nl + 1 : line + ll;
-        if (len + plen + 2 >= sizeof out)
-            break;
     }
-    fflush(stderr);
-    fwrite(out, 1, len, stderr);
+    const char *prefix = bcd_log_prefix(stderr, priority);
+    const size_t plen = strlen(prefix), mlen = strlen(msg);
+    size_t lines = 1;
+    for (const char *c = msg; *c; c++)
+        lines += *c == '\n';
+    const size_t cap = mlen + lines * plen + 2;
+    char *out = cap <= sizeof small_out ? small_out : malloc(cap);
+    if (out) {
+        /* the prefix at the start of every line; a missing final newline is added */
+        size_t len = 0;
+        for (const char *line = msg; *line;) {
+            const char *nl = strchr(line, '\n');
+            size_t ll = nl ? (size_t)(nl - line) : strlen(line);
+            memcpy(out + len, prefix, plen);
+            memcpy(out + len + plen, line, ll);
+            len += plen + ll;
+            out[len++] = '\n';
+            line += ll + (nl ? 1 : 0);
+        }
+        fflush(stderr);
+        fwrite(out, 1, len, stderr);
+        if (out != small_out)
+            free(out);
+    }
+    if (msg != small)
+        free(msg);
 }
