@@ -14,8 +14,10 @@ Vehicle: drives the loop counter-clockwise at v(t) = v_max·(1 − cos(2π t / s
 the corners); the sensor sits ``sensor_height_m`` above the ground, mounted with a small roll and
 pitch. Every firing has its own pose (the origin and the axes at its firing time): a moving scan.
 
-Sensor: as beamcal.simulation (same packet layout, encoder rule, noise and 2 mm quantisation);
-every ``packet_stride``-th packet is written (what the monitor's decimated queue sees).
+Sensor: as beamcal.simulation (same packet layout, encoder rule, the interpolated firing angle
+ε + φ as the truth, noise and 2 mm quantisation);
+1/``packet_stride`` of the packets are written, in bursts of ``packet_burst`` consecutive packets
+(what the monitor's decimated queue sees: its comparisons need consecutive packets).
 
 Changes (``DriveConfig.changes``): (time_s, lasers, parameter, delta): from ``time_s`` on the true
 table has ``parameter`` (one of δ β D s as "vert_correction_rad", "rot_correction_rad",
@@ -59,7 +61,8 @@ class DriveConfig:
     sensor_height_m: float = 1.9
     mount_roll_deg: float = 0.3
     mount_pitch_deg: float = -0.2
-    packet_stride: int = 16
+    packet_stride: int = 16            # 1/packet_stride of the packets are written …
+    packet_burst: int = 32             # … in bursts of this many consecutive packets
     rpm: float = 600.0
     max_range_m: float = 80.0
     min_range_m: float = 2.0
@@ -270,7 +273,7 @@ def simulate_drive(config: Optional[DriveConfig] = None, seed: int = 1, site: Op
     rng = np.random.default_rng([seed, 777])
     rate_cdeg_per_us = config.rpm * UNITS_PER_REV / 60e6
     n_total = int(np.floor(config.duration_s * 1e6 / PACKET_PERIOD_US))
-    keep = np.arange(0, n_total, max(1, int(config.packet_stride)))
+    keep = kept_packets(n_total, config)
     packet_us = keep * PACKET_PERIOD_US
     start_cdeg = rng.uniform(0, UNITS_PER_REV)
     start_us = rng.uniform(0, 3.0e9)
@@ -285,7 +288,11 @@ def simulate_drive(config: Optional[DriveConfig] = None, seed: int = 1, site: Op
     materials = None
     for lo in range(0, len(keep), per_chunk):
         hi = min(len(keep), lo + per_chunk)
-        eps = packets.encoder_angle_cdeg(rotation[lo:hi], np.zeros(hi - lo, bool))     # (p, 12, 32)
+        # the firing angle the decoder gives (sensor-packet.md): ε + φ, the interpolation
+        # between the block rotations without the 0.01° rounding (the monitor's corrected points
+        # use it; the rounded ε as the truth was an azimuth error of up to 0.005°)
+        eps_int, eps_frac = packets.encoder_angle(rotation[lo:hi], np.zeros(hi - lo, bool))  # (p, 12, 32)
+        eps = eps_int + eps_frac.astype(np.float64)
         laser = np.broadcast_to(laser_grid, eps.shape).reshape(-1)
         fire_s = ((packet_us[lo:hi, None, None] + slot_us[None]) * 1e-6).reshape(-1)
         par = _true_parameters(true_table, changes, laser, fire_s)
@@ -330,6 +337,15 @@ def simulate_drive(config: Optional[DriveConfig] = None, seed: int = 1, site: Op
     return DriveResult(config=config, seed=seed, office_table=office, true_table=true_table,
                        payloads=payloads, timestamps_s=timestamps, changes=changes,
                        returns=int(np.count_nonzero(raw_all)), packet_time_s=packet_us * 1e-6)
+
+
+def kept_packets(n_total: int, config: DriveConfig) -> np.ndarray:
+    """Indices of the packets written: bursts of ``packet_burst`` consecutive packets, one of
+    every ``packet_burst × packet_stride`` (1/packet_stride of the packets; what the monitor's
+    bc_monitor_offer pushes). packet_burst 1: every packet_stride-th packet."""
+    k = np.arange(n_total)
+    burst = max(1, int(config.packet_burst))
+    return k[k % (burst * max(1, int(config.packet_stride))) < burst]
 
 
 def _mount_rotation(config: DriveConfig) -> np.ndarray:

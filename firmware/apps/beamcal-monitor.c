@@ -29,8 +29,8 @@ static void usage(FILE *f)
             "                      (default 0.0075,0.0125,0.005,0.0005: the table carries none)\n"
             "  --h-stale H, --h-suspect H   CUSUM thresholds (default 18, 12)\n"
             "  --neighbour-ranks N, --neighbour-columns N   the local surface's lasers either side in\n"
-            "                      elevation order (14) and columns either side (2)\n"
-            "  --same-columns      neighbours from the same columns, not azimuth-aligned (the default aligns)\n"
+            "                      elevation order (6) and columns either side of the aligned one (2)\n"
+            "  --neighbour-beta DEG  only neighbours whose beta is within DEG of the laser's (4; 0: any)\n"
             "  --port N            sensor data port (default %u)\n"
             "  --quiet             no table on stdout\n"
             "Exit 0 (whatever the health), 1 bad input, 2 usage.\n", BC_PKT_DATA_PORT);
@@ -147,8 +147,8 @@ int main(int argc, char **argv)
             cfg.neighbour_ranks = atoi(argv[++i]);
         } else if (strcmp(a, "--neighbour-columns") == 0 && has) {
             cfg.neighbour_columns = atoi(argv[++i]);
-        } else if (strcmp(a, "--same-columns") == 0) {
-            cfg.align_azimuth = 0;
+        } else if (strcmp(a, "--neighbour-beta") == 0 && has) {
+            cfg.neighbour_beta_rad = atof(argv[++i]) / RAD2DEG;
         } else if (strcmp(a, "--quiet") == 0) {
             quiet = 1;
         } else if (a[0] != '-' && pcap_path == NULL) {

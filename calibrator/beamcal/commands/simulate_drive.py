@@ -2,7 +2,7 @@
 buildings, parked cars, poles, trees) at 0 … --v-max m/s with turns, written as a real sensor
 pcap, with calibration changes injected at a chosen time (beamcal.drive).
 
-Writes into --out: drive.pcap (every --packet-stride-th packet, UDP port 2368), office.bcal (the
+Writes into --out: drive.pcap (1/--packet-stride of the packets in bursts of --packet-burst, UDP port 2368), office.bcal (the
 table the monitor is given: the truth before any change), truth.yaml, truth.json (the changes and
 the configuration).
 
@@ -41,6 +41,8 @@ def configure(parser) -> None:
     parser.add_argument("--constant-speed", action="store_true", help="drive at --v-max throughout")
     parser.add_argument("--packet-stride", type=int, default=16,
                         help="write every n-th packet (default 16, the monitor's decimation)")
+    parser.add_argument("--packet-burst", type=int, default=32,
+                        help="in bursts of this many consecutive packets (default 32, the monitor's)")
     parser.add_argument("--start-arc", type=float, default=0.0, help="start position on the loop [m]")
     parser.add_argument("--change", action="append", default=[], metavar="T:LASERS:PARAM:DELTA",
                         help="inject a calibration change (see above); repeatable")
@@ -51,6 +53,7 @@ def run(args) -> int:
     changes = tuple(_change(c) for c in args.change)
     config = drive.DriveConfig(duration_s=args.seconds, v_max_m_s=args.v_max,
                                constant_speed=args.constant_speed, packet_stride=args.packet_stride,
+                               packet_burst=args.packet_burst,
                                start_arc_m=args.start_arc, changes=changes)
     try:
         for c in changes:

@@ -26,6 +26,11 @@ constexpr double kPi = 3.14159265358979323846;
 constexpr double kCdegToRad = kPi / 18000.0;
 // internal units of the parameters (conditioning): 0.001 deg, 0.001 deg, 1 mm, 1e-5
 constexpr double kUnit[kParams] = {kPi / 180.0 * 1e-3, kPi / 180.0 * 1e-3, 1e-3, 1e-5};
+// the sensor's motion over a burst, the nuisance: velocity (sensor frame) and yaw rate, in units
+// of 1 m/s and 0.01 rad/s, with a weak prior (50 m/s, 2 rad/s)
+constexpr int kNuisance = 4;
+constexpr double kNuisanceUnit[kNuisance] = {1.0, 1.0, 1.0, 0.01};
+constexpr double kNuisancePrior[kNuisance] = {50.0, 50.0, 50.0, 200.0};
 
 struct Point {
     float x, y, z;
@@ -70,6 +75,11 @@ struct bc_monitor {
     int laser_at[kMaxLasers]{};         // laser of each rank
     double office_sigma[kMaxLasers][kParams]{};
     beamcal::SpscQueue<Packet> queue;
+    std::vector<Packet> burst;          // consecutive packets being collected
+    std::vector<std::int32_t> grid;     // column x rank -> point of the burst
+    std::vector<double> col_az;
+    Eigen::MatrixXd ncn;
+    Eigen::Matrix<double, kNuisance, 1> last_motion = Eigen::Matrix<double, kNuisance, 1>::Zero();
 
     // consumer state
     Eigen::MatrixXd normal;             // 4L x 4L information of the current window
@@ -94,6 +104,7 @@ struct bc_monitor {
 
     std::thread thread;
     std::atomic<bool> running{false};
+    std::uint64_t offered = 0;          // producer side (bc_monitor_offer)
 
     explicit bc_monitor(std::size_t capacity) : queue(capacity) {}
 };
@@ -130,52 +141,109 @@ void jacobian(const LaserConst &k, double eps_rad, double range_m, Eigen::Matrix
     for (int p = 0; p < kParams; ++p) j.col(p) *= kUnit[p];
 }
 
-void process_packet(bc_monitor *m, const Packet &pkt) {
+// One burst of consecutive packets (firing columns 48 us apart, continuous in azimuth). For each
+// return p of laser i, the neighbours are the returns of the lasers next in elevation whose beams
+// point the same way: laser q's firing column closest in azimuth to p's beam (beta differs by up to
+// ~18 deg between lasers, so that column is up to ~100 columns, 5 ms, away, usually in another
+// packet of the burst) and the columns either side. Over those milliseconds the sensor moves (up to
+// 10 cm at 20 m/s, 0.2 deg of yaw in a corner), so the sensor's velocity and yaw rate are nuisance
+// parameters of the burst, eliminated from the window's normal matrix at the end of the burst.
+void process_burst(bc_monitor *m) {
     const auto &cfg = m->config;
-    std::int16_t grid[kColumns][kMaxLasers];
-    for (auto &col : grid) std::fill(std::begin(col), std::end(col), std::int16_t(-1));
-    for (std::uint32_t i = 0; i < pkt.count; ++i) {
-        const Point &p = pkt.points[i];
-        if (p.laser >= m->laser_count || !m->lasers[p.laser].used || p.range_raw == 0) continue;
-        const int col = std::min(kColumns - 1, int(p.block) / 2);
-        grid[col][m->rank_of[p.laser]] = std::int16_t(i);
+    const int nb = int(m->burst.size());
+    if (nb == 0) return;
+    const int G = nb * kColumns;
+    const int L = m->laser_count;
+    std::vector<std::int32_t> &grid = m->grid;
+    grid.assign(std::size_t(G) * L, -1);
+    std::vector<double> &col_az = m->col_az;        // unwrapped azimuth of each column [cdeg]
+    col_az.assign(G, NAN);
+    for (int k = 0; k < nb; ++k) {
+        const Packet &pkt = m->burst[k];
+        for (std::uint32_t i = 0; i < pkt.count; ++i) {
+            const Point &p = pkt.points[i];
+            const int col = k * kColumns + std::min(kColumns - 1, int(p.block) / 2);
+            if (std::isnan(col_az[col])) col_az[col] = p.azimuth_cdeg;
+            if (p.laser >= L || !m->lasers[p.laser].used || p.range_raw == 0) continue;
+            grid[std::size_t(col) * L + m->rank_of[p.laser]] = k * BC_PKT_POINTS_PER_PACKET + std::int32_t(i);
+        }
     }
-    // azimuth step between firing columns of this packet [rad] (0.173 deg at 600 rpm)
+    // azimuth step between firing columns [rad] (0.173 deg at 600 rpm), over the burst
     double col_rad = 0.1728 * kPi / 180.0;
     {
         int first = -1, last = -1;
-        for (std::uint32_t i = 0; i < pkt.count; ++i) {
-            if (pkt.points[i].block / 2 == 0 && first < 0) first = int(i);
-            if (pkt.points[i].block / 2 == kColumns - 1) last = int(i);
+        double unwrap = 0.0, prev = NAN, first_az = 0.0, last_az = 0.0;
+        for (int g = 0; g < G; ++g) {
+            if (std::isnan(col_az[g])) continue;
+            double a = col_az[g];
+            if (!std::isnan(prev)) {
+                if (a + unwrap < prev - 18000.0) unwrap += 36000.0;
+            }
+            a += unwrap;
+            prev = a;
+            if (first < 0) { first = g; first_az = a; }
+            last = g;
+            last_az = a;
         }
-        if (first >= 0 && last >= 0) {
-            const int d = (int(pkt.points[last].azimuth_cdeg) - int(pkt.points[first].azimuth_cdeg) + 36000) % 36000;
-            if (d > 0 && d < 3000) col_rad = d / double(kColumns - 1) * kCdegToRad;
+        if (last > first) {
+            const double d = (last_az - first_az) / double(last - first);
+            if (d > 0 && d < 500) col_rad = d * kCdegToRad;
         }
     }
+    const double col_dt = BC_PKT_FIRING_COLUMN_US * 1e-6;
+    auto point = [&](std::int32_t idx) -> const Point & {
+        return m->burst[idx / BC_PKT_POINTS_PER_PACKET].points[idx % BC_PKT_POINTS_PER_PACKET];
+    };
     const double sigma = cfg.range_sigma_m;
+    const double az_sigma = cfg.azimuth_sigma_rad;
+    const double max_dbeta = cfg.neighbour_beta_rad > 0 ? cfg.neighbour_beta_rad : 1e9;
     const int rmax = std::max(1, cfg.neighbour_ranks), cmax = std::max(0, cfg.neighbour_columns);
-    Eigen::Vector3d pts[64];
-    int who[64];
-    bool side[64];
-    for (int col = 0; col < kColumns; ++col) {
-        for (int rank = 0; rank < m->laser_count; ++rank) {
-            const int ip = grid[col][rank];
+    constexpr int kMaxN = 96;
+    Eigen::Vector3d pts[kMaxN];
+    std::int32_t who[kMaxN];
+    double dts[kMaxN];
+    bool side[kMaxN];
+    const int P = L * kParams;
+    Eigen::MatrixXd &ncn = m->ncn;       // calibration x nuisance block of this burst
+    ncn.setZero(P, kNuisance);
+    Eigen::Matrix<double, kNuisance, kNuisance> nnn = Eigen::Matrix<double, kNuisance, kNuisance>::Zero();
+    Eigen::Matrix<double, kNuisance, 1> bn = Eigen::Matrix<double, kNuisance, 1>::Zero();
+    // Two passes: the first (every third column) estimates the burst's motion with the table as
+    // it is; the second moves the neighbours to p's firing time with it before fitting the
+    // surfaces. Without it a neighbour strip fired milliseconds earlier slides sideways by up to
+    // 10 cm, and its noisy tilt across the strip, times that offset, biased beta of the ground
+    // lasers by 0.03-0.06 deg (14 of 64 false stales in a 20 s drive)
+    Eigen::Matrix<double, kNuisance, 1> motion = Eigen::Matrix<double, kNuisance, 1>::Zero();
+    for (int pass = 0; pass < 2; ++pass) {
+    const bool first_pass = pass == 0;
+    if (!first_pass) {
+        for (int k = 0; k < kNuisance; ++k) nnn(k, k) += 1.0 / (kNuisancePrior[k] * kNuisancePrior[k]);
+        const Eigen::LDLT<Eigen::Matrix<double, kNuisance, kNuisance>> solver1(nnn);
+        if (solver1.info() == Eigen::Success) motion = solver1.solve(bn);
+        for (int k = 0; k < kNuisance; ++k) motion(k) *= kNuisanceUnit[k];   // m/s, rad/s
+        nnn.setZero();
+        bn.setZero();
+    }
+    const Eigen::Vector3d vel(motion(0), motion(1), motion(2));
+    const double yaw_rate = motion(3);
+    for (int g = first_pass ? 1 : 0; g < G; g += first_pass ? 3 : 1) {
+        for (int rank = 0; rank < L; ++rank) {
+            const std::int32_t ip = grid[std::size_t(g) * L + rank];
             if (ip < 0) continue;
-            const Point &p = pkt.points[ip];
+            const Point &p = point(ip);
             // ground for the common mode: below the sensor, 3-40 m away, and locally level: the
             // returns of the lasers next in elevation in the same and adjacent columns rise by
             // less than 6 % of their horizontal distance from p (both sides)
             const double rho_h = std::hypot(double(p.x), double(p.y));
-            if (p.z < -1.0 && rho_h > 3.0 && rho_h < 40.0 && m->ground.size() < 200000) {
+            if (!first_pass && p.z < -1.0 && rho_h > 3.0 && rho_h < 40.0 && m->ground.size() < 200000) {
                 int level_up = 0, level_down = 0, steep = 0;
                 for (int dr = -2; dr <= 2; ++dr) {
-                    if (dr == 0 || rank + dr < 0 || rank + dr >= m->laser_count) continue;
+                    if (dr == 0 || rank + dr < 0 || rank + dr >= L) continue;
                     for (int dc = -1; dc <= 1; ++dc) {
-                        if (col + dc < 0 || col + dc >= kColumns) continue;
-                        const int iq = grid[col + dc][rank + dr];
+                        if (g + dc < 0 || g + dc >= G) continue;
+                        const std::int32_t iq = grid[std::size_t(g + dc) * L + rank + dr];
                         if (iq < 0) continue;
-                        const Point &q = pkt.points[iq];
+                        const Point &q = point(iq);
                         const double dh = std::hypot(double(q.x) - p.x, double(q.y) - p.y);
                         if (dh < 0.05) continue;
                         if (std::fabs(double(q.z) - p.z) < 0.06 * dh) (dr > 0 ? level_up : level_down) += 1;
@@ -185,27 +253,23 @@ void process_packet(bc_monitor *m, const Packet &pkt) {
                 if (level_up > 0 && level_down > 0 && steep == 0) m->ground.emplace_back(p.x, p.y, rho_h, p.z);
             }
             int n = 0, above = 0, below = 0;
-            // neighbours: the lasers next in elevation order, in the same and adjacent columns
-            // (simultaneous firings). The HDL-64E's lasers differ in beta by up to ~16 deg, so
-            // these beams point up to ~8 deg apart (docs/design.md: the model error this costs).
-            // align_azimuth instead takes each neighbour's column closest in azimuth to p's beam
-            // within the packet and skips lasers no column brings within 0.5 deg
             for (int dr = -rmax; dr <= rmax; ++dr) {
-                if (dr == 0 || rank + dr < 0 || rank + dr >= m->laser_count) continue;
+                if (dr == 0 || rank + dr < 0 || rank + dr >= L) continue;
                 const int lq = m->laser_at[rank + dr];
-                int c0 = col;
-                if (cfg.align_azimuth) {
-                    const double shift = (m->lasers[lq].beta - m->lasers[p.laser].beta) / col_rad;
-                    c0 = col + int(std::lround(shift));
-                    if (std::fabs(shift - std::lround(shift)) * col_rad > 0.5 * kPi / 180.0) continue;
-                }
+                if (std::fabs(m->lasers[lq].beta - m->lasers[p.laser].beta) > max_dbeta) continue;
+                const double shift = (m->lasers[lq].beta - m->lasers[p.laser].beta) / col_rad;
+                const int c0 = g + int(std::lround(shift));
                 for (int dc = -cmax; dc <= cmax; ++dc) {
-                    if (c0 + dc < 0 || c0 + dc >= kColumns || n >= 64) continue;
-                    const int iq = grid[c0 + dc][rank + dr];
+                    if (c0 + dc < 0 || c0 + dc >= G || n >= kMaxN) continue;
+                    const std::int32_t iq = grid[std::size_t(c0 + dc) * L + rank + dr];
                     if (iq < 0) continue;
-                    const Point &q = pkt.points[iq];
-                    pts[n] = Eigen::Vector3d(q.x, q.y, q.z);
+                    const Point &q = point(iq);
+                    // q moved to p's firing time: x_q - dt (omega z x x_q + V), dt = t_p - t_q
+                    const double dt = double(g - (c0 + dc)) * col_dt;
+                    pts[n] = Eigen::Vector3d(q.x - dt * (vel(0) - yaw_rate * q.y), q.y - dt * (vel(1) + yaw_rate * q.x),
+                                             q.z - dt * vel(2));
                     side[n] = dr > 0;
+                    dts[n] = dt;
                     who[n++] = iq;
                 }
             }
@@ -214,16 +278,17 @@ void process_packet(bc_monitor *m, const Packet &pkt) {
             // millimetres measured on flat ground)
             if (n < 5) continue;
             {
-                double ranges[64];
-                for (int j = 0; j < n; ++j) ranges[j] = pkt.points[who[j]].range_raw * BC_PKT_DISTANCE_UNIT_M;
+                double ranges[kMaxN];
+                for (int j = 0; j < n; ++j) ranges[j] = point(who[j]).range_raw * BC_PKT_DISTANCE_UNIT_M;
                 std::nth_element(ranges, ranges + n / 2, ranges + n);
                 const double med = ranges[n / 2];
                 int kept = 0;
                 for (int j = 0; j < n; ++j) {
-                    const double rq = pkt.points[who[j]].range_raw * BC_PKT_DISTANCE_UNIT_M;
+                    const double rq = point(who[j]).range_raw * BC_PKT_DISTANCE_UNIT_M;
                     if (std::fabs(rq - med) > 0.15 * med + 0.2) continue;
                     pts[kept] = pts[j];
                     who[kept] = who[j];
+                    dts[kept] = dts[j];
                     (side[j] ? above : below) += 1;
                     ++kept;
                 }
@@ -233,63 +298,117 @@ void process_packet(bc_monitor *m, const Packet &pkt) {
             Eigen::Vector3d c, values;
             Eigen::Matrix3d vec;
             fit_plane(pts, n, c, vec, values);
+            // planar within the noise (4 sigma^2 along the normal; the motion of the sensor over
+            // the burst moves neighbours by centimetres, but rigidly), not a line
             if (values(0) > 4.0 * sigma * sigma || values(1) < 9.0 * values(0) || values(1) < 1e-6) continue;
             const Eigen::Vector3d normal = vec.col(0), t1 = vec.col(1), t2 = vec.col(2);
             const Eigen::Vector3d pp(p.x, p.y, p.z);
             const double e = normal.dot(pp - c);
             const double tp1 = t1.dot(pp - c), tp2 = t2.dot(pp - c);
-            // the observation row: -n.J_p for p's laser, + w_j n.J_j for the neighbours'
-            int row_laser[64];
-            double row[64][kParams];
+            // p must lie inside its neighbours' patch (interpolated, not extrapolated)
+            if (tp1 * tp1 > 4.0 * values(1) || tp2 * tp2 > 4.0 * values(2)) continue;
+            // the observation row: -n.J_p for p's laser, + w_j n.J_j for the neighbours'; and the
+            // same with the in-plane axes t1, t2 instead of n, for the errors-in-variables
+            // correction below
+            int row_laser[kMaxN];
+            double row[kMaxN][kParams], rt1[kMaxN][kParams], rt2[kMaxN][kParams];
             int nrow = 0;
-            auto add = [&](int laser, const Eigen::Matrix<double, 1, kParams> &v) {
-                for (int k = 0; k < nrow; ++k) {
-                    if (row_laser[k] == laser) {
-                        for (int q = 0; q < kParams; ++q) row[k][q] += v(q);
-                        return;
-                    }
+            auto add = [&](int laser, const Eigen::Matrix<double, 3, kParams> &jw) {
+                const Eigen::Matrix<double, 1, kParams> v = normal.transpose() * jw, v1 = t1.transpose() * jw,
+                                                        v2 = t2.transpose() * jw;
+                int k = 0;
+                while (k < nrow && row_laser[k] != laser) ++k;
+                if (k == nrow) {
+                    row_laser[nrow++] = laser;
+                    for (int q = 0; q < kParams; ++q) row[k][q] = rt1[k][q] = rt2[k][q] = 0.0;
                 }
-                row_laser[nrow] = laser;
-                for (int q = 0; q < kParams; ++q) row[nrow][q] = v(q);
-                ++nrow;
+                for (int q = 0; q < kParams; ++q) {
+                    row[k][q] += v(q);
+                    rt1[k][q] += v1(q);
+                    rt2[k][q] += v2(q);
+                }
             };
             Eigen::Matrix<double, 3, kParams> jac;
             const LaserConst &kp = m->lasers[p.laser];
-            jacobian(kp, p.azimuth_cdeg * kCdegToRad, p.range_raw * BC_PKT_DISTANCE_UNIT_M, jac);
-            const Eigen::Vector3d up(kp.cos_d * std::sin(p.azimuth_cdeg * kCdegToRad - kp.beta),
-                                     kp.cos_d * std::cos(p.azimuth_cdeg * kCdegToRad - kp.beta), kp.sin_d);
-            double var = std::pow(normal.dot(up), 2);
-            add(p.laser, -(normal.transpose() * jac));
+            const double rp = p.range_raw * BC_PKT_DISTANCE_UNIT_M;
+            jacobian(kp, p.azimuth_cdeg * kCdegToRad, rp, jac);
+            const double thp = p.azimuth_cdeg * kCdegToRad - kp.beta;
+            const Eigen::Vector3d up(kp.cos_d * std::sin(thp), kp.cos_d * std::cos(thp), kp.sin_d);
+            const Eigen::Vector3d hp(std::cos(thp), -std::sin(thp), 0.0);     // along the azimuth
+            double var = std::pow(normal.dot(up), 2) * sigma * sigma +
+                         std::pow(normal.dot(hp) * rp * az_sigma, 2);
+            add(p.laser, -jac);
+            Eigen::Matrix<double, 3, kNuisance> nuj = Eigen::Matrix<double, 3, kNuisance>::Zero();
+            double var_q = 0.0;          // the neighbours' mean noise along the normal
             for (int j = 0; j < n; ++j) {
-                const Point &q = pkt.points[who[j]];
+                const Point &q = point(who[j]);
                 const Eigen::Vector3d d = pts[j] - c;
                 const double w = 1.0 / n + tp1 * t1.dot(d) / (n * values(1)) + tp2 * t2.dot(d) / (n * values(2));
                 const LaserConst &kq = m->lasers[q.laser];
-                jacobian(kq, q.azimuth_cdeg * kCdegToRad, q.range_raw * BC_PKT_DISTANCE_UNIT_M, jac);
+                const double rq = q.range_raw * BC_PKT_DISTANCE_UNIT_M;
+                jacobian(kq, q.azimuth_cdeg * kCdegToRad, rq, jac);
                 const double th = q.azimuth_cdeg * kCdegToRad - kq.beta;
                 const Eigen::Vector3d uq(kq.cos_d * std::sin(th), kq.cos_d * std::cos(th), kq.sin_d);
-                var += w * w * std::pow(normal.dot(uq), 2);
-                add(q.laser, w * (normal.transpose() * jac));
+                const Eigen::Vector3d hq(std::cos(th), -std::sin(th), 0.0);
+                const double vq = std::pow(normal.dot(uq), 2) * sigma * sigma + std::pow(normal.dot(hq) * rq * az_sigma, 2);
+                var += w * w * vq;
+                var_q += vq / n;
+                add(q.laser, w * jac);
+                // the sensor's motion between q's firing and p's: delta x_q = -dt (omega z x q + V)
+                const double f = -w * dts[j];
+                nuj.col(0) += Eigen::Vector3d(f * kNuisanceUnit[0], 0, 0);
+                nuj.col(1) += Eigen::Vector3d(0, f * kNuisanceUnit[1], 0);
+                nuj.col(2) += Eigen::Vector3d(0, 0, f * kNuisanceUnit[2]);
+                nuj.col(3) += Eigen::Vector3d(-pts[j](1), pts[j](0), 0.0) * (f * kNuisanceUnit[3]);
             }
-            var = std::max(var, 0.05) * sigma * sigma;
+            const Eigen::Matrix<double, 1, kNuisance> nu = normal.transpose() * nuj, nu1 = t1.transpose() * nuj,
+                                                      nu2 = t2.transpose() * nuj;
+            // Errors in variables: the fitted normal tilts by a_k ~ N(0, v_k) towards t_k
+            // (v_k = var_q / (n lambda_k)); the row (through n) and the residual (a_k tp_k, p's
+            // offset from the centroid) share that tilt, which biased every least-squares sum by
+            // v_k (t_k row) tp_k and v_k (t_k row)^2 (0.03-0.07 deg of beta on flat ground, where
+            // beta is seen only through the noisy tilt; the aligned column's rounding offsets p
+            // from the strip by up to half a column). Subtracted per observation (corrected LS).
+            const double v1 = var_q / (n * values(1)), v2 = var_q / (n * values(2));
+            var = std::max(var, 0.05 * sigma * sigma);
             if (std::fabs(e) > 5.0 * std::sqrt(var)) continue;      // an edge, a leaf, a blunder
             const double weight = 1.0 / var;
+            const Eigen::Matrix<double, kNuisance, kNuisance> nn_obs =
+                weight * (nu.transpose() * nu - v1 * nu1.transpose() * nu1 - v2 * nu2.transpose() * nu2);
+            const Eigen::Matrix<double, kNuisance, 1> bn_obs =
+                weight * (e * nu.transpose() - (v1 * tp1) * nu1.transpose() - (v2 * tp2) * nu2.transpose());
+            nnn.noalias() += nn_obs;
+            bn.noalias() += bn_obs;
+            if (first_pass) continue;
+            const double w1 = weight * v1, w2 = weight * v2;
             for (int a = 0; a < nrow; ++a) {
                 for (int pa = 0; pa < kParams; ++pa) {
                     const int ia = row_laser[a] * kParams + pa;
-                    const double va = row[a][pa] * weight;
-                    m->rhs(ia) += va * e;
+                    const double va = row[a][pa] * weight, va1 = rt1[a][pa] * w1, va2 = rt2[a][pa] * w2;
+                    m->rhs(ia) += va * e - va1 * tp1 - va2 * tp2;
                     for (int b = 0; b < nrow; ++b) {
                         for (int pb = 0; pb < kParams; ++pb) {
-                            m->normal(ia, row_laser[b] * kParams + pb) += va * row[b][pb];
+                            m->normal(ia, row_laser[b] * kParams + pb) += va * row[b][pb] - va1 * rt1[b][pb] - va2 * rt2[b][pb];
                         }
                     }
+                    ncn.row(ia).noalias() += va * nu - va1 * nu1 - va2 * nu2;
                 }
             }
             m->window_obs[p.laser] += 1;
             m->observations += 1;
         }
     }
+    }
+    // eliminate the burst's remaining motion (a weak prior keeps it regular: 50 m/s, 2 rad/s)
+    for (int k = 0; k < kNuisance; ++k) nnn(k, k) += 1.0 / (kNuisancePrior[k] * kNuisancePrior[k]);
+    const Eigen::LDLT<Eigen::Matrix<double, kNuisance, kNuisance>> solver(nnn);
+    if (solver.info() == Eigen::Success) {
+        const Eigen::MatrixXd t = solver.solve(ncn.transpose());       // kNuisance x P
+        m->normal.noalias() -= ncn * t;
+        m->rhs.noalias() -= t.transpose() * bn;
+        m->last_motion = motion;
+    }
+    m->burst.clear();
 }
 
 bool wls(const Eigen::MatrixXd &a, const Eigen::VectorXd &y, const Eigen::VectorXd &w, Eigen::VectorXd &x,
@@ -303,12 +422,16 @@ bool wls(const Eigen::MatrixXd &a, const Eigen::VectorXd &y, const Eigen::Vector
     return true;
 }
 
-void cusum_step(double x, double sd, double m0, double m1, double &up, double &down) {
+// One CUSUM step of the log likelihood ratio of drift m1 against m0, the step clipped to
+// +-max_step: one window alone (a model error of one scene, 13 sigma seen on clean drives) cannot
+// turn a parameter stale; a drift takes at least h_stale / max_step windows
+void cusum_step(double x, double sd, double m0, double m1, double max_step, double &up, double &down) {
     const double var = sd * sd;
     const double k = (m1 - m0) / var;
     const double mid = 0.5 * (m0 + m1);
-    up = std::max(0.0, up + k * (x - mid));
-    down = std::max(0.0, down + k * (-x - mid));
+    auto clip = [&](double v) { return std::max(-max_step, std::min(max_step, v)); };
+    up = std::max(0.0, up + clip(k * (x - mid)));
+    down = std::max(0.0, down + clip(k * (-x - mid)));
 }
 
 bc_monitor_state state_of(double stat, bool stale, const bc_monitor_config &cfg) {
@@ -392,14 +515,16 @@ void close_window(bc_monitor *m) {
             bool informative = false;
             for (int p = 0; p < kParams; ++p) {
                 const double e = est(p) * kUnit[p];
-                const double sd = std::sqrt(std::max(cov(p, p), 0.0)) * kUnit[p];
+                // the comparisons share neighbour returns (each is in up to ~60 of them), so the
+                // window's scatter is wider than its least-squares sigma: x sigma_inflation
+                const double sd = std::sqrt(std::max(cov(p, p), 0.0)) * kUnit[p] * cfg.sigma_inflation;
                 res[l].window_estimate[p] = e;
                 res[l].window_sigma[p] = sd;
                 const double so = m->office_sigma[l][p];
                 const double data_info = nl(p, p) * (so / kUnit[p]) * (so / kUnit[p]);   // N / P
                 if (m->window_obs[l] >= 20 && sd > 0 && data_info >= 4.0) {
                     informative = true;
-                    cusum_step(e, sd, cfg.m0_sigma * so, cfg.m1_sigma * so, m->cusum[l].up[p], m->cusum[l].down[p]);
+                    cusum_step(e, sd, cfg.m0_sigma * so, cfg.m1_sigma * so, cfg.max_step, m->cusum[l].up[p], m->cusum[l].down[p]);
                     Ewma &w = m->ewma[l];
                     const double info = alpha * w.info[p] + 1.0 / (sd * sd);
                     w.mean[p] = (alpha * w.info[p] * w.mean[p] + e / (sd * sd)) / info;
@@ -447,7 +572,7 @@ void close_window(bc_monitor *m) {
     }
     if (std::isfinite(g) && g_sd > 0 && g_sd < 3.0 * cfg.office_sigma_common_delta_rad) {
         const double so = cfg.office_sigma_common_delta_rad;
-        cusum_step(-g, g_sd, cfg.m0_sigma * so, cfg.m1_sigma * so, m->common_up, m->common_down);
+        cusum_step(-g, g_sd, cfg.m0_sigma * so, cfg.m1_sigma * so, cfg.max_step, m->common_up, m->common_down);
         const double info = alpha * m->common_info + 1.0 / (g_sd * g_sd);
         m->common_mean = (alpha * m->common_info * m->common_mean + (-g) / (g_sd * g_sd)) / info;
         m->common_info = info;
@@ -517,16 +642,31 @@ void close_window(bc_monitor *m) {
     std::fill(std::begin(m->window_obs), std::end(m->window_obs), 0);
 }
 
+// Does pkt continue the burst (the next packet of the sensor: 0.29 ms later, its first column
+// one column step after the burst's last)?
+bool continues(const bc_monitor *m, const Packet &pkt) {
+    if (m->burst.empty()) return true;
+    if (int(m->burst.size()) >= std::max(1, m->config.burst_packets)) return false;
+    const Packet &last = m->burst.back();
+    if (!(pkt.time_s - last.time_s < 1.5e-3) || pkt.time_s < last.time_s) return false;
+    if (pkt.count == 0 || last.count == 0) return false;
+    const int a0 = pkt.points[0].azimuth_cdeg, a1 = last.points[last.count - 1].azimuth_cdeg;
+    const int d = ((a0 - a1) % 36000 + 36000) % 36000;
+    return d < 200;      // 2 deg: the next packet, not one after a gap
+}
+
 void consume(bc_monitor *m, const Packet &pkt) {
+    if (!continues(m, pkt)) process_burst(m);
     if (std::isnan(m->window_start)) m->window_start = pkt.time_s;
     if (pkt.time_s >= m->window_start + m->config.window_s) {
+        process_burst(m);
         close_window(m);
         // windows follow the data time (a gap of the input closes one window, not many)
         m->window_start += m->config.window_s *
                            std::floor((pkt.time_s - m->window_start) / m->config.window_s);
     }
     m->last_time = pkt.time_s;
-    process_packet(m, pkt);
+    m->burst.push_back(pkt);
     m->processed += 1;
 }
 
@@ -539,6 +679,8 @@ void bc_monitor_default_config(bc_monitor_config *c) {
     c->window_s = 1.0;
     c->h_suspect = 12.0;
     c->h_stale = 18.0;
+    c->max_step = 6.0;
+    c->sigma_inflation = 2.0;
     c->m0_sigma = 2.0;
     c->m1_sigma = 4.0;
     c->office_sigma[0] = 0.0075 * kPi / 180.0;
@@ -548,10 +690,14 @@ void bc_monitor_default_config(bc_monitor_config *c) {
     c->office_sigma_common_delta_rad = 0.025 * kPi / 180.0;
     c->range_sigma_m = 0.015;
     c->ewma_tau_s = 20.0;
-    c->queue_capacity = 64;
-    c->neighbour_ranks = 14;
+    c->azimuth_sigma_rad = 0.01 * kPi / 180.0;
+    c->queue_capacity = 128;
+    c->neighbour_ranks = 6;
     c->neighbour_columns = 2;
+    c->neighbour_beta_rad = 4.0 * kPi / 180.0;
     c->align_azimuth = 1;
+    c->burst_packets = 32;
+    c->decimation = 16;
 }
 
 bc_status bc_monitor_create(const bc_table *table, const bc_monitor_config *config, const double *office_sigma,
@@ -591,6 +737,7 @@ bc_status bc_monitor_create(const bc_table *table, const bc_monitor_config *conf
     m->normal = Eigen::MatrixXd::Zero(P, P);
     m->rhs = Eigen::VectorXd::Zero(P);
     m->ground.reserve(4096);
+    m->burst.reserve(std::size_t(std::max(1, cfg.burst_packets)));
     m->summary.state = BC_MONITOR_NO_DATA;
     m->summary.common_state = BC_MONITOR_NO_DATA;
     m->summary.worst_laser = BC_MONITOR_NO_LASER;
@@ -627,6 +774,15 @@ int bc_monitor_push(bc_monitor *m, const bc_points *pts, double time_s) {
     }) ? 1 : 0;
 }
 
+int bc_monitor_offer(bc_monitor *m, const bc_points *pts, double time_s) {
+    if (!m) return 0;
+    const std::uint64_t burst = std::uint64_t(std::max(1, m->config.burst_packets));
+    const std::uint64_t period = burst * std::uint64_t(std::max(1, m->config.decimation));
+    const std::uint64_t k = m->offered++;
+    if (k % period >= burst) return 0;
+    return bc_monitor_push(m, pts, time_s);
+}
+
 size_t bc_monitor_process(bc_monitor *m, size_t max_items) {
     if (!m) return 0;
     size_t done = 0;
@@ -642,6 +798,7 @@ size_t bc_monitor_process(bc_monitor *m, size_t max_items) {
 
 void bc_monitor_flush(bc_monitor *m) {
     if (!m || std::isnan(m->window_start)) return;
+    process_burst(m);
     close_window(m);
     m->window_start = NAN;
 }

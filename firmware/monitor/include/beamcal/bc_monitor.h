@@ -38,16 +38,27 @@ typedef struct bc_monitor_config {
     double window_s;              /* one estimate and one CUSUM step per window of data time (1 s) */
     double h_suspect, h_stale;    /* CUSUM thresholds, log likelihood ratio (12, 18) */
     double m0_sigma, m1_sigma;    /* tolerated / detected drift in office sigmas (2, 4) */
+    double max_step;              /* largest CUSUM step of one window (6: stale takes >= 3) */
+    double sigma_inflation;       /* window sigma x this (2: the comparisons share returns) */
     /* office calibration sigma per parameter when the table carries none (documented default):
      * delta 0.0075 deg, beta 0.0125 deg, D 5 mm, s 0.05 %; common delta 0.025 deg */
     double office_sigma[BC_MONITOR_PARAMETERS];
     double office_sigma_common_delta_rad;
     double range_sigma_m;         /* range noise of one return (0.015 m) */
     double ewma_tau_s;            /* time constant of the reported estimates (20 s) */
-    uint32_t queue_capacity;      /* packets (64) */
-    int neighbour_ranks;          /* lasers above and below in elevation order searched (14) */
-    int neighbour_columns;        /* firing columns either side (2) */
-    int align_azimuth;            /* 1 (default): neighbours from the column closest to the beam azimuth */
+    double azimuth_sigma_rad;     /* firing-angle noise of one return (0.01 deg) */
+    uint32_t queue_capacity;      /* packets (128) */
+    int neighbour_ranks;          /* lasers above and below in elevation order searched (4) */
+    int neighbour_columns;        /* firing columns either side of the aligned one (1) */
+    int align_azimuth;            /* unused (neighbours are always aligned in azimuth) */
+    double neighbour_beta_rad;    /* only lasers whose beta is within this of p's (4 deg: their
+                                     aligned firing is <= 1.1 ms away; 0: any) */
+    /* Bursts: the comparisons need consecutive packets (a neighbour's beam points the same way
+     * up to ~100 firing columns, 17 packets, later). burst_packets: the longest burst (32);
+     * bc_monitor_offer pushes burst_packets consecutive packets of every
+     * burst_packets x decimation (16: 1/16 of the packets, a burst every 0.15 s) */
+    int burst_packets;
+    int decimation;
 } bc_monitor_config;
 
 typedef struct bc_monitor_laser {
@@ -93,6 +104,10 @@ void bc_monitor_destroy(bc_monitor *monitor);
  * time_s: its data time. Returns 1 if queued, 0 if dropped (queue full or no arrays).
  * Wait-free, no allocation, no system call. */
 int bc_monitor_push(bc_monitor *monitor, const bc_points *points, double time_s);
+/* Producer with the decimation: every packet of the point path is offered; the first
+ * burst_packets of every burst_packets x decimation are pushed (bc_monitor_push), the others
+ * skipped. Returns 1 if queued, 0 if skipped or dropped (full queue: counted). Same guarantees. */
+int bc_monitor_offer(bc_monitor *monitor, const bc_points *points, double time_s);
 
 /* Consumer: process up to max_items queued packets (0: all); returns how many. */
 size_t bc_monitor_process(bc_monitor *monitor, size_t max_items);
