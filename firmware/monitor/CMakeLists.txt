@@ -32,3 +32,11 @@ if(CMAKE_BUILD_TYPE STREQUAL "Debug")
   target_compile_options(beamcal_monitor PRIVATE -O1)
   target_compile_options(beamcal_monitor_shared PRIVATE -O1)
 endif()
+
+# beamcald runs the monitor (firmware/apps/beamcald/monitor_hook.c; off unless BEAMCALD_MONITOR is
+# set): linked here, where the library is defined (beamcald is defined before this directory)
+if(TARGET beamcald)
+  target_link_libraries(beamcald PRIVATE beamcal_monitor)
+  target_compile_definitions(beamcald PRIVATE BEAMCALD_MONITOR=1)
+  set_target_properties(beamcald PROPERTIES LINKER_LANGUAGE CXX)
+endif()

@@ -19,6 +19,7 @@
 #include "can_out.h"
 #include "events.h"
 #include "gps_time.h"
+#include "monitor_hook.h"
 #include "net.h"
 #include "notify.h"
 #include "options.h"
@@ -58,6 +59,7 @@ typedef struct daemon_state {
     bcd_can can;                        /* --can status channel */
     bcd_notify notify;                  /* systemd: READY=1, WATCHDOG=1, RELOADING=1, STOPPING=1 */
     bcd_events events;                  /* event log lines: loss bursts, CAN down/up */
+    bcd_monitor monitor;                /* calibration health monitor (monitor_hook.h) */
     bcd_rx_msg msgs[BCD_MAX_BATCH];
 } daemon_state;
 
@@ -109,6 +111,7 @@ static void process(daemon_state *s, const uint8_t *data, size_t length, uint64_
     s->pts.count = 0;
     if (bc_correct_packet(k, data, length, &s->pts, &s->c.correct) != BC_OK)
         return;
+    bcd_monitor_packet(&s->monitor, data, length, &s->pts, rx_ns);  /* wait-free; full queue: counted */
     uint16_t rot0 = le16(data + 2);
     int dual = rot0 == le16(data + 2 * BC_PKT_BLOCK_BYTES + 2);
     uint32_t gps = le32(data + BC_PKT_GPS_TIMESTAMP_OFFSET);
@@ -134,6 +137,8 @@ static void process(daemon_state *s, const uint8_t *data, size_t length, uint64_
     s->pending_t0[s->npending++] = t0_ns;
 }
 
+static void monitor_stats(void *monitor, FILE *out) { bcd_monitor_stats_json(monitor, out); }
+
 static void print_stats(daemon_state *s, const char *kind)
 {
     uint64_t t = now_ns(CLOCK_MONOTONIC);
@@ -144,7 +149,8 @@ static void print_stats(daemon_state *s, const char *kind)
     fputs(bcd_log_prefix(stdout, LOG_INFO), stdout);  /* "<6>" when stdout is the journal */
     bcd_stats_print(stdout, kind, (double)(t - s->start_ns) * 1e-9, interval, &s->c, &s->c_prev,
                     &s->lat_interval, &s->lat_total, bc_kernel_table_id(bcd_tables_active(&s->tables)),
-                    s->opt.table_path, bc_kernel_path(bcd_tables_active(&s->tables)), &s->gps);
+                    s->opt.table_path, bc_kernel_path(bcd_tables_active(&s->tables)), &s->gps,
+                    monitor_stats, &s->monitor);
     bcd_latency_clear(&s->lat_interval);
     s->c_prev = s->c;
     s->last_stats_ns = t;
@@ -168,6 +174,7 @@ static void reload(daemon_state *s, const char *why)
     if (bcd_tables_load(&s->tables, why) == 0) {
         s->c.table_reloads++;
         s->can.reload_refused = 0;
+        bcd_monitor_reload(&s->monitor, s->opt.table_path, bc_kernel_table_id(bcd_tables_active(&s->tables)));
     } else {
         s->c.table_reload_failures++;
         s->can.reload_refused = 1;
@@ -200,7 +207,7 @@ static int housekeeping(daemon_state *s)
     bcd_events_tick(&s->events, &s->c, t, s->have_can ? s->opt.can_iface : NULL);
     /* the watchdog is fed here and only here: a stalled loop stops feeding it */
     bcd_notify_watchdog(&s->notify, t);
-    /* (a monitor hook called once per housekeeping pass belongs here) */
+    bcd_monitor_tick(&s->monitor, t, s->have_can ? &s->can.tx : NULL, (uint64_t)(s->opt.can_interval_s * 1e9));
     if (s->opt.max_seconds > 0 && (double)(t - s->start_ns) * 1e-9 >= s->opt.max_seconds)
         return 1;
     return g_stop != 0;
@@ -391,6 +398,16 @@ static int alloc_points(bc_points *p)
     return p->x_m && p->y_m && p->z_m && p->intensity && p->laser_id && p->time_offset_100ns ? 0 : -1;
 }
 
+/* what the monitor needs besides the points: block, encoder angle, raw range */
+static int alloc_monitor_points(bc_points *p)
+{
+    size_t n = BC_PKT_POINTS_PER_PACKET;
+    p->azimuth_cdeg = aligned_alloc(64, n * sizeof(uint16_t));
+    p->range_raw = aligned_alloc(64, n * sizeof(uint16_t));
+    p->block = aligned_alloc(64, 64 * ((n + 63) / 64));
+    return p->azimuth_cdeg && p->range_raw && p->block ? 0 : -1;
+}
+
 int main(int argc, char **argv)
 {
     daemon_state *s = &S;
@@ -478,13 +495,20 @@ int main(int argc, char **argv)
         if (mlockall(MCL_CURRENT | MCL_FUTURE) != 0)
             bcd_log(LOG_WARNING, "beamcald: mlockall: %s\n", strerror(errno));
     }
+    if (bcd_monitor_open(&s->monitor, s->opt.table_path, bc_kernel_table_id(bcd_tables_active(&s->tables))) != 0 ||
+        (s->monitor.enabled && alloc_monitor_points(&s->pts) != 0)) {
+        bcd_log(LOG_ERR, "beamcald: monitor: cannot start\n");
+        return 1;
+    }
     s->start_ns = s->last_stats_ns = s->last_watch_ns = now_ns(CLOCK_MONOTONIC);
     s->can.last_publish_ns = s->start_ns;
     int rc = s->opt.pcap_in ? run_pcap(s) : run_network(s);
     if (bcd_pcap_out_close(s->pcap_out, &s->c) != 0 && rc == 0)
         rc = 1;
     s->pcap_out = NULL;
+    bcd_monitor_finish(&s->monitor);  /* the last window judged, its lines logged */
     print_stats(s, "final");
+    bcd_monitor_close(&s->monitor);
     bcd_notify_send(&s->notify, "STOPPING=1");
     bcd_notify_close(&s->notify);
     if (g_stop)
@@ -501,5 +525,6 @@ int main(int argc, char **argv)
     free(lengths);
     free(s->pts.x_m); free(s->pts.y_m); free(s->pts.z_m);
     free(s->pts.intensity); free(s->pts.laser_id); free(s->pts.time_offset_100ns);
+    free(s->pts.azimuth_cdeg); free(s->pts.range_raw); free(s->pts.block);
     return rc;
 }

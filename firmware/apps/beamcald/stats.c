@@ -105,7 +105,8 @@ static void json_string(FILE *out, const char *s)
 void bcd_stats_print(FILE *out, const char *kind, double uptime_s, double interval_s,
                      const bcd_counters *c, const bcd_counters *p, const bcd_latency *il,
                      const bcd_latency *tl, uint32_t table_id, const char *table_path,
-                     const char *kernel_path, const bcd_gps_time *g)
+                     const char *kernel_path, const bcd_gps_time *g,
+                     void (*extra)(void *context, FILE *out), void *extra_context)
 {
     const uint64_t *m = c->correct.malformed;
     uint64_t malformed_total = 0;
@@ -178,6 +179,8 @@ void bcd_stats_print(FILE *out, const char *kind, double uptime_s, double interv
                 names[k], (unsigned long long)l->count, bcd_latency_percentile(l, 0.50),
                 bcd_latency_percentile(l, 0.99), bcd_latency_percentile(l, 0.999), (double)l->max_ns / 1000.0);
     }
+    if (extra)
+        extra(extra_context, out);
     fputs("}\n", out);
     fflush(out);
 }

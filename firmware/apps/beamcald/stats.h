@@ -70,6 +70,8 @@ void bcd_latency_clear(bcd_latency *l);
 void bcd_stats_print(FILE *out, const char *kind, double uptime_s, double interval_s,
                      const bcd_counters *now, const bcd_counters *prev, const bcd_latency *interval_lat,
                      const bcd_latency *total_lat, uint32_t table_id, const char *table_path,
-                     const char *kernel_path, const bcd_gps_time *gps);
+                     const char *kernel_path, const bcd_gps_time *gps,
+                     void (*extra)(void *context, FILE *out), void *extra_context);
+/* extra (may be NULL): appends its own ,"key":value members before the line closes (the monitor) */
 
 #endif
