@@ -60,7 +60,7 @@ def trial(out: pathlib.Path, build: pathlib.Path, case: str, size: float, seed: 
             wrong.add(k)
             first_wrong = t if first_wrong is None else first_wrong
     final = {int(r["laser"]): r["state"] for r in rows if float(r["time_s"]) == float(rows[-1]["time_s"])}
-    return {"case": case, "size": size, "seed": seed, "laser": laser if case not in ("clean", "common_delta") else None,
+    return {"case": case, "size": size, "seed": seed, "seconds": seconds, "laser": laser if case not in ("clean", "common_delta") else None,
             "detected_s": None if first_right is None else first_right - change_s,
             "wrong_stale_at_s": first_wrong, "wrong_lasers": sorted(wrong),
             "target_final": final.get(target) if target is not None else None}
@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     if args.from_log:
         results = [json.loads(line) for line in args.from_log.read_text().splitlines() if line.startswith("{")]
         plan = list(dict.fromkeys((r["case"], r["size"]) for r in results))
-        table(plan, results)
+        table(plan, results, args.seconds)
         return 0
     wanted = set(args.cases.split(",")) if args.cases != "all" else None
     plan = []
@@ -102,20 +102,26 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "study.json").write_text(json.dumps({"trials": results, "seconds": args.seconds,
                                                      "wall_s": time.time() - start}, indent=1))
-    table(plan, results)
+    table(plan, results, args.seconds)
     return 0
 
 
-def table(plan, results) -> None:
-    print(f"\n{'case':>14} {'size':>8} {'n':>3} {'right stale ≤60 s':>18} {'median delay':>12} "
-          f"{'any wrong laser stale':>22}")
+def table(plan, results, seconds: float = 62.0) -> None:
+    """Per case: detections (the right laser or the common mode stale within 60 s of the change),
+    the median and largest delay, drives with another laser stale, and false stales per hour (every
+    other laser that went stale, over the driving time of the case: seconds per trial)."""
+    print(f"\n{'case':>14} {'size':>8} {'n':>3} {'right stale ≤60 s':>18} {'median delay':>12} {'max':>6} "
+          f"{'any wrong laser stale':>22} {'false stales/h':>14}")
     for case, size in plan:
         rs = [r for r in results if r["case"] == case and r["size"] == size]
         ok = [r for r in rs if r["detected_s"] is not None and r["detected_s"] <= 60.0]
         delays = [r["detected_s"] for r in ok]
         wrong = [r for r in rs if r["wrong_lasers"]]
+        hours = sum(r.get("seconds", seconds) for r in rs) / 3600.0
+        per_hour = sum(len(r["wrong_lasers"]) for r in rs) / hours if hours else float("nan")
         print(f"{case:>14} {size:>8.4g} {len(rs):>3} {len(ok):>8}/{len(rs):<9} "
-              f"{(np.median(delays) if delays else float('nan')):>12.1f} {len(wrong):>12}/{len(rs)}")
+              f"{(np.median(delays) if delays else float('nan')):>12.1f} {(max(delays) if delays else float('nan')):>6.1f} "
+              f"{len(wrong):>12}/{len(rs):<9} {per_hour:>14.0f}")
 
 
 if __name__ == "__main__":

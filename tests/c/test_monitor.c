@@ -90,6 +90,30 @@ static void queue_overload_drops_and_counts(void **state)
     bc_monitor_destroy(m);
 }
 
+/* bc_monitor_offer: bursts of burst_packets consecutive packets of every burst x decimation */
+static void offer_pushes_bursts(void **state)
+{
+    (void)state;
+    bc_monitor_config cfg;
+    bc_monitor_default_config(&cfg);
+    cfg.burst_packets = 4;
+    cfg.decimation = 3;
+    cfg.queue_capacity = 64;
+    bc_monitor *m = NULL;
+    assert_int_equal(bc_monitor_create(identity_table(), &cfg, NULL, &m), BC_OK);
+    bc_points pts = ground_packet(0);
+    int pushed[24];
+    for (int i = 0; i < 24; ++i)
+        pushed[i] = bc_monitor_offer(m, &pts, 1e-3 * i);
+    for (int i = 0; i < 24; ++i)
+        assert_int_equal(pushed[i], i % 12 < 4);
+    bc_monitor_summary s;
+    assert_int_equal(bc_monitor_get_summary(m, &s), BC_OK);
+    assert_int_equal(s.packets_pushed, 8);
+    assert_int_equal(s.packets_dropped, 0);
+    bc_monitor_destroy(m);
+}
+
 static void monitor_thread_consumes(void **state)
 {
     (void)state;
@@ -218,6 +242,7 @@ int main(void)
 {
     const struct CMUnitTest tests[] = {
         cmocka_unit_test(queue_overload_drops_and_counts),
+        cmocka_unit_test(offer_pushes_bursts),
         cmocka_unit_test(monitor_thread_consumes),
         cmocka_unit_test(plane_fit_exact),
         cmocka_unit_test(wls_exact),

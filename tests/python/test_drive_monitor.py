@@ -5,8 +5,11 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import socket
+import struct
 import subprocess
 import sys
+import threading
 
 import numpy as np
 import pytest
@@ -50,6 +53,12 @@ def test_simulated_drive_is_a_real_moving_capture(tmp_path):
     assert len(decoded.laser) > 100_000
     truth = json.loads((folder / "truth.json").read_text())
     assert truth["changes"] == [] and truth["config"]["packet_stride"] == 16
+    assert truth["config"]["packet_burst"] == 32
+    # bursts of 32 consecutive packets, one burst of every 512 (the monitor's bc_monitor_offer)
+    stamps = np.array([t for t, _ in pcap.iter_udp_payloads(folder / "drive.pcap")])
+    gaps = np.diff(stamps)
+    assert np.count_nonzero(gaps > 1e-3) == len(stamps) // 32 - 1
+    assert np.allclose(gaps[gaps < 1e-3], 1 / 3472.17, atol=2e-6)      # µs pcap stamps
 
 
 def test_monitor_json_contract_and_common_mode_detection(tmp_path):
@@ -69,7 +78,24 @@ def test_monitor_json_contract_and_common_mode_detection(tmp_path):
     assert all(abs(w) < 0.02 for w in before)          # no common change before 3 s
     assert all(abs(w - 0.1) < 0.02 for w in after)     # each window sees it after
     stale_at = min(t for t, s, _ in common if s == "stale") - t0
-    assert 3.0 <= stale_at <= 5.0
+    assert 5.0 <= stale_at <= 7.0      # at least h_stale / max_step = 3 windows after the change
+
+
+@pytest.fixture(scope="module")
+def laser17_drive(tmp_path_factory):
+    # laser 17 (delta -1 deg: walls, cars, poles) D +4 cm from 1 s on (twice the issue's size: the
+    # tests are the mechanism, tools/monitor_study.py the detection rates)
+    return simulate(tmp_path_factory.mktemp("drive"), "laser17", changes=((1.0, [17], "D", 0.04),))
+
+
+def test_one_laser_range_change_is_detected_and_named(laser17_drive):
+    folder = laser17_drive
+    report = run_monitor(folder)
+    states = {entry["laser"]: entry["state"] for entry in report["lasers"]}
+    assert states[17] == "stale"
+    assert report["worst_laser"] == 17
+    assert [k for k, s in states.items() if s == "stale"] == [17]
+    assert report["lasers"][17]["D_m"] == pytest.approx(0.04, abs=0.015)
 
 
 def test_static_capture(tmp_path):
@@ -77,3 +103,55 @@ def test_static_capture(tmp_path):
     report = run_monitor(folder)
     assert report["windows"] >= 2 and report["observations"] > 10_000
     assert report["common"]["state"] == "ok"
+
+
+def test_beamcald_runs_the_monitor(laser17_drive, tmp_path):
+    """beamcald's hook (BEAMCALD_MONITOR=sync: the monitor's work in the point path, so the replay
+    is reproducible): the stats JSON, a journal line per state change, the evidence snapshot when
+    laser 17 turns stale, BEAMCAL_MONITOR frames on the CAN test transport."""
+    daemon = monitor_binary().parent / "beamcald"
+    evidence = tmp_path / "evidence"
+    evidence.mkdir()
+    can_path = str(tmp_path / "can.sock")
+    rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    rx.bind(can_path)
+    rx.settimeout(0.05)
+    frames, done = [], threading.Event()
+
+    def receive():      # drained while the daemon runs (a Unix datagram queue holds only ~10)
+        while not done.is_set():
+            try:
+                frames.append(struct.unpack("<IB3x8s", rx.recv(64)))
+            except socket.timeout:
+                pass
+
+    receiver = threading.Thread(target=receive)
+    receiver.start()
+    env = {**os.environ, "BEAMCALD_MONITOR": "sync", "BEAMCALD_MONITOR_DECIMATION": "1",
+           "BEAMCALD_EVIDENCE_DIR": str(evidence)}
+    result = subprocess.run([str(daemon), "--table", str(laser17_drive / "office.bcal"), "--pcap",
+                             str(laser17_drive / "drive.pcap"), "--speed", "4", "--out-pcap", str(tmp_path / "out.pcap"),
+                             "--can", "unix:" + can_path, "--can-interval", "0.2"],
+                            env=env, capture_output=True, text=True, timeout=120)
+    done.set()
+    receiver.join()
+    rx.close()
+    assert result.returncode == 0, result.stderr
+    final = [json.loads(line.lstrip("<0123456789>")) for line in result.stdout.splitlines() if '"final"' in line][-1]
+    mon = final["monitor"]
+    assert mon["state"] == "stale" and mon["worst_laser"] == 17 and mon["worst_parameter"] == "D"
+    assert mon["packets_dropped"] == 0 and mon["packets_pushed"] == mon["packets_processed"] > 1000
+    assert [entry["laser"] for entry in mon["lasers"] if entry["state"] == "stale"] == [17]
+    journal = result.stdout + result.stderr
+    assert "monitor laser 17 ok -> suspect" in journal or "monitor laser 17 ok -> stale" in journal
+    assert "-> stale (D" in journal
+    pcaps = sorted(evidence.glob("evidence-*-laser17.pcap"))
+    assert len(pcaps) == 1 and mon["evidence_written"] == 1
+    snapshot = json.loads(pcaps[0].with_suffix(".json").read_text())
+    assert snapshot["worst_laser"] == 17 and snapshot["lasers"][17]["state"] == "stale"
+    stamps = [t for t, _ in pcap.iter_udp_payloads(pcaps[0])]
+    assert 500 < len(stamps) <= 1160                 # the ring: up to two revolutions of sensor packets
+    monitor_frames = [f for f in frames if f[0] == 0x6B4]
+    assert monitor_frames and mon["can_frames_sent"] == len(monitor_frames)
+    last = monitor_frames[-1][2]
+    assert last[0] & 3 == 2 and (last[0] >> 4 | (last[1] & 7) << 4) == 17     # state stale, worst laser 17
