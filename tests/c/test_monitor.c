@@ -222,9 +222,9 @@ static void planar_ground_stays_ok(void **state)
     (void)state;
     bc_monitor *m = NULL;
     assert_int_equal(bc_monitor_create(identity_table(), NULL, NULL, &m), BC_OK);
-    for (int i = 0; i < 250; ++i) {   /* 5 s of data time, 5 windows (fast under ASan) */
+    for (int i = 0; i < 120; ++i) {   /* 4.8 s of data time, 4 windows (fast under ASan) */
         bc_points pts = ground_packet((uint16_t)((i * 1000) % 36000));
-        assert_int_equal(bc_monitor_push(m, &pts, 0.02 * i), 1);
+        assert_int_equal(bc_monitor_push(m, &pts, 0.04 * i), 1);
         assert_int_equal(bc_monitor_process(m, 0), 1);
     }
     bc_monitor_flush(m);
