@@ -131,13 +131,25 @@ def fit_planes(points: np.ndarray, label: np.ndarray, n_planes: int) -> np.ndarr
     return out
 
 
+#: starting planes are fitted to at most this many returns of each (scan, plane) group (every
+#: k-th): they only start the iterations, and a 10 M-return job refits them several times
+INITIAL_PLANE_POINTS_PER_GROUP = 20000
+
+
 def initial_planes_from_points(observations: Observations, table: CalibrationTable, poses: np.ndarray,
-                               mask: Optional[np.ndarray] = None, n_planes: Optional[int] = None) -> np.ndarray:
-    """Plane (n, d) per label fitted to the points of the initial table and poses (NaN if < 3)."""
+                               mask: Optional[np.ndarray] = None, n_planes: Optional[int] = None,
+                               max_points_per_group: Optional[int] = INITIAL_PLANE_POINTS_PER_GROUP) -> np.ndarray:
+    """Plane (n, d) per label fitted to the points of the initial table and poses (NaN if < 3),
+    on every k-th return of the (scan, plane) groups above max_points_per_group (None: all)."""
     label = observations.plane
     if n_planes is None:
         n_planes = int(label.max()) + 1 if np.any(label >= 0) else 0
     keep = label >= 0 if mask is None else (mask & (label >= 0))
+    if max_points_per_group is not None and np.count_nonzero(keep) > max_points_per_group:
+        idx = np.flatnonzero(keep)
+        key = observations.scan[idx].astype(np.int64) * max(n_planes, 1) + label[idx]
+        keep = np.zeros(len(label), bool)
+        keep[idx[every_kth_per_group(key, max_points_per_group)]] = True
     pts = site_points(observations, table, poses, keep)
     return fit_planes(pts, np.where(keep, label, -1), n_planes)
 

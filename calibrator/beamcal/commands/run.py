@@ -358,7 +358,8 @@ def _versus_truth(job_manifest, job, factory, result, progress):
             out["pose_parameters_within_3sigma"] = check["pose_within"]
             if planes is None and getattr(job, "extracted", False):
                 from .. import adjustment
-                planes = np.asarray(adjustment.initial_planes_from_points(job.observations, true_table, poses))
+                planes = np.asarray(adjustment.initial_planes_from_points(
+                    job.observations, true_table, poses, max_points_per_group=None))
             if planes is not None:
                 out["misclosure_rmse_true_table_m"] = evaluation.misclosure_floor(
                     job.observations, true_table, poses, planes, mask=np.asarray(result.used, bool))
