@@ -73,6 +73,9 @@ class ExtractionOptions:
     normal_check_min_deg: float = 10.0   # (or 3 robust σ of the plane's deviations if larger)
     normal_check_deg: float = 25.0       # a return with a planar neighbourhood turned more than
                                          # this from its plane is not on it (intersection lines)
+    max_local_normal_tilt_deg: float = 1.0  # a plane tilted more than this against the mean of its
+                                         # returns' neighbourhood normals is two surfaces a step
+                                         # apart fitted as one (a car's body and cabin sides): dropped
     hypotheses: int = 200                # per RANSAC round
     component_deg: float = 3.0           # inliers connected through angular cells of this size …
     component_log_range: float = 0.15    # … and of this relative range
@@ -700,11 +703,14 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
     segment_info = (seg_normal, seg_d, seg_scan, _moments(local[labelled], seg_global[labelled], offset))
     for round_ in range(opt.rounds + 1):
         refined = round_ > 0
-        labels, planes, dropped_single, dropped_small, candidates = _label_round(
+        labels, planes, dropped_single, dropped_small, candidates, dropped_tilted = _label_round(
             local, local_normal, local_planar, seg_global, scan_of, (order, bounds), sample, poses, segment_info,
             refined, opt)
         say(f"  round {round_ + 1}: {len(planes)} planes over ≥ {opt.min_scans} scans, "
-            f"{dropped_single} seen by one scan only dropped, {int(np.count_nonzero(labels >= 0))} returns labelled"
+            f"{dropped_single} seen by one scan only dropped"
+            + (f", {dropped_tilted} tilted against their returns' own normals (surfaces a step apart) dropped"
+               if dropped_tilted else "")
+            + f", {int(np.count_nonzero(labels >= 0))} returns labelled"
             + (f", point-to-plane RMS {registration_rms_text}" if refined else ""))
         if round_ == opt.rounds or len(planes) == 0:
             break
@@ -718,12 +724,29 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
         registration_rms_text = f"{np.nanmin(registration_rms):.3f} … {np.nanmax(registration_rms):.3f} m"
     counts_out.update({"planes": int(len(planes)), "dropped_single_scan": int(dropped_single),
                        "dropped_too_few_points": int(dropped_small),
+                       "dropped_tilted": int(dropped_tilted),
                        "points_labelled": int(np.count_nonzero(labels >= 0)),
                        "points_per_scan": dict(zip((scan.name for scan in scans), map(int, np.bincount(
                            scan_of[labels >= 0], minlength=S))))})
     if registration_rms is not None:
         counts_out["registration_rms_m"] = [float(x) for x in registration_rms]
     return Extraction(labels=labels, candidates=candidates, planes=planes, poses=poses, counts=counts_out)
+
+
+def _local_normal_tilt(point_normal, point_planar, labels, planes):
+    """Per plane: the angle [deg] between its fitted normal and the mean of its returns' own
+    neighbourhood normals (those with a planar neighbourhood, signs aligned). A real plane's
+    returns agree with it; two parallel surfaces a step apart joined into one plane (a car's body
+    and cabin sides, a wall and a niche's back) are fitted by a plane tilted against both."""
+    P = len(planes)
+    use = (labels >= 0) & point_planar
+    k = labels[use]
+    pn = point_normal[use]
+    pn = pn * np.sign(np.einsum("ij,ij->i", pn, planes[k, :3]))[:, None]
+    mean = np.stack([np.bincount(k, pn[:, a], P) for a in range(3)], axis=1)
+    norm = np.linalg.norm(mean, axis=1)
+    cos = np.einsum("ij,ij->i", mean, planes[:, :3]) / np.maximum(norm, 1e-12)
+    return np.where(norm > 0, np.degrees(np.arccos(np.clip(cos, -1, 1))), np.nan)
 
 
 def _to_site(local: np.ndarray, order: np.ndarray, bounds: np.ndarray, poses: np.ndarray, rotate_only=False):
@@ -806,7 +829,7 @@ def _finish(site, point_cluster, scan_of, S, opt, origins=None, point_normal=Non
     K = int(point_cluster.max()) + 1 if np.any(lab) else 0
     if K == 0:
         none = np.full(len(point_cluster), -1, np.int64)
-        return none, np.zeros((0, 4)), 0, 0, none.copy()
+        return none, np.zeros((0, 4)), 0, 0, none.copy(), 0
     label = point_cluster.copy()
     member = point_cluster >= 0
     k = point_cluster[member]
@@ -859,6 +882,11 @@ def _finish(site, point_cluster, scan_of, S, opt, origins=None, point_normal=Non
     single = present & (scans_seen == 1)
     small = present & (scans_seen == 0)
     keep = present & (scans_seen >= opt.min_scans)
+    tilted = np.zeros(K, bool)
+    if point_normal is not None:
+        tilt = _local_normal_tilt(point_normal, point_planar, label, np.c_[normal, d])
+        tilted = keep & (tilt > opt.max_local_normal_tilt_deg)
+        keep &= ~tilted
     # points of a kept plane in a scan where it has too few of them are dropped too
     enough = per_scan >= opt.min_scan_points
     ok = lab.copy()
@@ -873,4 +901,5 @@ def _finish(site, point_cluster, scan_of, S, opt, origins=None, point_normal=Non
     candidates = np.full(len(point_cluster), -1, np.int64)
     cand = keep[k] & normal_ok
     candidates[np.flatnonzero(member)[cand]] = new_index[k[cand]]
-    return out, planes, int(np.count_nonzero(single)), int(np.count_nonzero(small)), candidates
+    return (out, planes, int(np.count_nonzero(single)), int(np.count_nonzero(small)), candidates,
+            int(np.count_nonzero(tilted)))

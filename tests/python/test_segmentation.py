@@ -75,11 +75,40 @@ def test_a_plane_seen_by_one_scan_only_is_dropped_and_counted():
     site[2 * n:, 2] = 3.0 + 0.01 * xy[2 * n:, 0]          # a second plane, seen by scan 0 only
     scan_of = np.r_[np.zeros(n), np.ones(n), np.zeros(n)].astype(np.int64)
     cluster = np.r_[np.zeros(2 * n), np.ones(n)].astype(np.int64)
-    labels, planes, single, small, candidates = segmentation._finish(site, cluster, scan_of, 2, segmentation.ExtractionOptions())
+    labels, planes, single, small, candidates, _ = segmentation._finish(site, cluster, scan_of, 2, segmentation.ExtractionOptions())
     assert single == 1 and small == 0 and len(planes) == 1
     assert np.all(labels[:2 * n] == 0) and np.all(labels[2 * n:] == -1)
     assert np.array_equal(candidates, labels)
     assert abs(abs(planes[0, 2]) - 1) < 1e-9
+
+
+def test_two_surfaces_a_step_apart_joined_as_one_plane_are_dropped():
+    # a car's side: the body face (z 0.3–1.1 m) and the cabin face 10 cm further in (z 1.1–1.7 m),
+    # both vertical; one plane fitted through both leans ~6° against the returns' own normals
+    rng = np.random.default_rng(1)
+    n = 400
+    x = rng.uniform(0, 4, 2 * n)
+    z = np.r_[rng.uniform(0.3, 1.1, n), rng.uniform(1.1, 1.7, n)]
+    y = np.r_[np.zeros(n), np.full(n, 0.1)]
+    wall_x = rng.uniform(0, 4, n)
+    wall = np.c_[wall_x, np.full(n, 5.0), rng.uniform(0, 3, n)]          # a real plane beside it
+    site = np.r_[np.c_[x, y, z], wall]
+    scan_of = np.tile(np.r_[np.zeros(n // 2), np.ones(n // 2)].astype(np.int64), 3)
+    cluster = np.r_[np.zeros(2 * n), np.ones(n)].astype(np.int64)
+    normals = np.tile([0.0, 1.0, 0.0], (3 * n, 1))
+    origins = np.array([[2.0, -6.0, 1.5], [1.0, -5.0, 1.5]])
+    options = segmentation.ExtractionOptions()
+    labels, planes, single, small, candidates, tilted = segmentation._finish(
+        site, cluster, scan_of, 2, options, origins, normals, np.ones(3 * n, bool))
+    assert tilted == 1 and single == 0 and len(planes) == 1
+    assert np.all(labels[:2 * n] == -1) and np.all(labels[2 * n:] == 0)
+    assert abs(abs(planes[0, 1]) - 1) < 1e-9
+    # the same surfaces without the step are one plane, kept
+    flat = site.copy()
+    flat[n:2 * n, 1] = 0.0
+    labels, planes, _, _, _, tilted = segmentation._finish(
+        flat, cluster, scan_of, 2, options, origins, normals, np.ones(3 * n, bool))
+    assert tilted == 0 and len(planes) == 2
 
 
 def test_a_manifest_without_station_positions_is_refused(site):
