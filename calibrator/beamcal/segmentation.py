@@ -73,9 +73,12 @@ class ExtractionOptions:
     normal_check_min_deg: float = 10.0   # (or 3 robust σ of the plane's deviations if larger)
     normal_check_deg: float = 25.0       # a return with a planar neighbourhood turned more than
                                          # this from its plane is not on it (intersection lines)
-    max_local_normal_tilt_deg: float = 1.0  # a plane tilted more than this against the mean of its
-                                         # returns' neighbourhood normals is two surfaces a step
-                                         # apart fitted as one (a car's body and cabin sides): dropped
+    max_local_normal_tilt_deg: Optional[float] = None  # a plane tilted more than this against the
+                                         # mean of its returns' own neighbourhood normals is taken for
+                                         # two surfaces a step apart fitted as one (a car's body and
+                                         # cabin sides) and dropped. Off: at 1° it also dropped real
+                                         # narrow planes (edge neighbourhoods), 64 in a hall, whose
+                                         # 90°-tilted scans were then left undetermined
     hypotheses: int = 200                # per RANSAC round
     component_deg: float = 3.0           # inliers connected through angular cells of this size …
     component_log_range: float = 0.15    # … and of this relative range
@@ -883,7 +886,7 @@ def _finish(site, point_cluster, scan_of, S, opt, origins=None, point_normal=Non
     small = present & (scans_seen == 0)
     keep = present & (scans_seen >= opt.min_scans)
     tilted = np.zeros(K, bool)
-    if point_normal is not None:
+    if point_normal is not None and opt.max_local_normal_tilt_deg is not None:
         tilt = _local_normal_tilt(point_normal, point_planar, label, np.c_[normal, d])
         tilted = keep & (tilt > opt.max_local_normal_tilt_deg)
         keep &= ~tilted

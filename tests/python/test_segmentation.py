@@ -97,7 +97,7 @@ def test_two_surfaces_a_step_apart_joined_as_one_plane_are_dropped():
     cluster = np.r_[np.zeros(2 * n), np.ones(n)].astype(np.int64)
     normals = np.tile([0.0, 1.0, 0.0], (3 * n, 1))
     origins = np.array([[2.0, -6.0, 1.5], [1.0, -5.0, 1.5]])
-    options = segmentation.ExtractionOptions()
+    options = segmentation.ExtractionOptions(max_local_normal_tilt_deg=1.0)
     labels, planes, single, small, candidates, tilted = segmentation._finish(
         site, cluster, scan_of, 2, options, origins, normals, np.ones(3 * n, bool))
     assert tilted == 1 and single == 0 and len(planes) == 1
