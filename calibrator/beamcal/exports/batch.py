@@ -115,8 +115,8 @@ def run_one(capture: str, table_bytes: bytes, fmt: str, out_dir: str, options: d
     {"status": "failed", "error": ...} instead (a crash of the worker is Dask's to retry)."""
     if str(_CALIBRATOR_DIR) not in sys.path:
         sys.path.insert(0, str(_CALIBRATOR_DIR))
-    from . import ExportError, export_capture
-    from ..fast import Corrector, FastError
+    from . import export_capture
+    from ..fast import Corrector
     capture = pathlib.Path(capture)
     out_dir = pathlib.Path(out_dir)
     started = time.monotonic()
@@ -132,11 +132,8 @@ def run_one(capture: str, table_bytes: bytes, fmt: str, out_dir: str, options: d
                        output=output_name(capture, fmt))
         _write_json_atomically(out_dir / f"{capture.stem}.json", summary)
         return summary
-    except (FastError, ExportError, OSError) as error:
-        result["error"] = str(error)
     except Exception as error:  # noqa: BLE001 - reported per file, the batch goes on
-        result["error"] = f"{type(error).__name__}: {error}"
-        result["traceback"] = traceback.format_exc(limit=5)
+        _record_failure(result, error)
     result["elapsed_s"] = round(time.monotonic() - started, 3)
     return result
 
@@ -182,8 +179,8 @@ def run_piece(capture: str, table_bytes: bytes, fmt: str, piece_dir: str, option
     ``counts``: count_piece of the pieces before it (laz: the scan numbers start after theirs)."""
     if str(_CALIBRATOR_DIR) not in sys.path:
         sys.path.insert(0, str(_CALIBRATOR_DIR))
-    from . import ExportError, export_capture
-    from ..fast import Corrector, FastError
+    from . import export_capture
+    from ..fast import Corrector
     capture, piece_dir = pathlib.Path(capture), pathlib.Path(piece_dir)
     name = f"piece-{number:04d}"
     target, summary_path = piece_dir / (name + PIECE_SUFFIX[fmt]), piece_dir / f"{name}.json"
@@ -211,12 +208,21 @@ def run_piece(capture: str, table_bytes: bytes, fmt: str, piece_dir: str, option
         summary.update(status="ok", key=piece_key, piece=number, worker_pid=os.getpid())
         _write_json_atomically(summary_path, summary)
         return summary
-    except (FastError, ExportError, OSError) as error:
-        result["error"] = str(error)
     except Exception as error:  # noqa: BLE001 - reported per file, the batch goes on
+        _record_failure(result, error)
+    return result
+
+
+def _record_failure(result: dict, error: Exception) -> None:
+    """The error of a failed file or piece in its result (inside the except block: a bug also
+    gets its traceback; the expected kinds, bad input or I/O, only their message)."""
+    from . import ExportError
+    from ..fast import FastError
+    if isinstance(error, (FastError, ExportError, OSError)):
+        result["error"] = str(error)
+    else:
         result["error"] = f"{type(error).__name__}: {error}"
         result["traceback"] = traceback.format_exc(limit=5)
-    return result
 
 
 def _laz_layout(path):
