@@ -168,6 +168,21 @@ static void laser_json(FILE *f, const bc_monitor_laser *l)
             l->estimate[0] * RAD2DEG, l->estimate[1] * RAD2DEG, l->estimate[2], l->estimate[3]);
 }
 
+/* the per-laser objects of a JSON array, comma-separated (the brackets are the caller's) */
+static void lasers_json(FILE *f, bc_monitor *mon)
+{
+    const int n = bc_monitor_laser_count(mon);
+    int written = 0;
+    for (int l = 0; l < n; l++) {
+        bc_monitor_laser out;
+        if (bc_monitor_get_laser(mon, l, &out) != BC_OK)
+            continue;
+        if (written++)
+            fputc(',', f);
+        laser_json(f, &out);
+    }
+}
+
 static int write_estimates(bcd_monitor *m, const char *path, const bc_monitor_summary *s, const char *why)
 {
     FILE *f = fopen(path, "w");
@@ -178,15 +193,7 @@ static int write_estimates(bcd_monitor *m, const char *path, const bc_monitor_su
             why, m->table_id, bc_monitor_state_name(s->state), s->worst_laser, (unsigned long long)s->windows,
             bc_monitor_state_name(s->common_state), s->common_delta_rad * RAD2DEG, s->common_delta_sigma_rad * RAD2DEG,
             s->common_statistic);
-    const int n = bc_monitor_laser_count(m->mon);
-    for (int l = 0; l < n; l++) {
-        bc_monitor_laser out;
-        if (bc_monitor_get_laser(m->mon, l, &out) != BC_OK)
-            continue;
-        if (l)
-            fputc(',', f);
-        laser_json(f, &out);
-    }
+    lasers_json(f, m->mon);
     fputs("]}\n", f);
     return fclose(f) == 0 ? 0 : -1;
 }
@@ -288,15 +295,7 @@ void bcd_monitor_stats_json(bcd_monitor *m, FILE *out)
             (unsigned long long)m->evidence_written, (unsigned long long)m->evidence_failed,
             (unsigned long long)m->can_frames_sent, (unsigned long long)m->can_send_errors,
             bc_monitor_state_name(s.common_state), s.common_delta_rad * RAD2DEG, s.common_statistic);
-    const int n = bc_monitor_laser_count(m->mon);
-    for (int l = 0; l < n; l++) {
-        bc_monitor_laser o;
-        if (bc_monitor_get_laser(m->mon, l, &o) != BC_OK)
-            continue;
-        if (l)
-            fputc(',', out);
-        laser_json(out, &o);
-    }
+    lasers_json(out, m->mon);
     fputs("]}", out);
 }
 
