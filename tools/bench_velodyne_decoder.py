@@ -81,14 +81,18 @@ def main(argv=None) -> int:
             return total
 
     points_per_pass = one_pass()          # warm-up, and the point count
-    passes, points = 0, 0
+    # the same statistic as beamcal-bench's own columns: the median pass in CPU time (of the
+    # process, so any thread of its reader counts), not wall time, which a loaded machine inflates
+    passes, rates = 0, []
     start = time.perf_counter()
     elapsed = 0.0
     while elapsed < args.seconds or passes == 0:
-        points += one_pass()
+        cpu = time.process_time()
+        points = one_pass()
+        rates.append(points / max(time.process_time() - cpu, 1e-9))
         passes += 1
         elapsed = time.perf_counter() - start
-    rate = points / elapsed
+    rate = float(np.median(rates))
     version = importlib.metadata.version("velodyne-decoder")
     print(f"velodyne-decoder {version} ({args.api}): {len(payloads)} packets, {points_per_pass} points"
           f" per pass, {passes} passes in {elapsed:.2f} s: {rate / 1e6:.2f} Mpts/s"
