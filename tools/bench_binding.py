@@ -4,21 +4,28 @@ the same packets in the same run, and peak memory streaming a large capture.
 
     tools/bench_binding.py [--rounds R] [--seconds S] [--big-capture-mb MB] [--build DIR]
 
-Each of R rounds (default 3) measures, back to back so the machine's load is the same:
+Each of R rounds (default 3):
 1. ``beamcal-bench kernel --keep DIR`` (the C kernel, factory table, decode + correct into a
    cache-resident buffer, median pass of thread CPU time; the first round also measures
    velodyne-decoder's Python API, tools/bench_velodyne_decoder.py, on its packets);
-2. the binding on the same packets and table from Python, the same statistic (median over passes
-   of points / thread CPU time, one pass = Corrector.stream over the (N, 1206) array in one
-   chunk): with the columns beamcal-bench computes (x y z intensity laser time_offset: the
-   headline ``binding_mpts_per_s``), with every kernel column (also azimuth, raw range, block),
-   and with the derived ring / time / packet columns as well.
-Ratios are per round (same load); the JSON gives their median and minimum, and the ratio of
-the best passes (the least disturbed ones) beside. Then a capture of
---big-capture-mb (default 1024; 0 skips) made of those packets is streamed through
-Corrector.stream with every column (libpcap reader included): throughput and the process's peak
-RSS. Last line: one JSON object with binding_mpts_per_s, c_kernel_mpts_per_s,
-velodyne_decoder_mpts_per_s, the ratios, the load averages and peak RSS.
+2. in this process, for S seconds, interleaved passes over the same packets and table: one pass
+   of beamcal-bench kernel's own loop (``bcf_bench_pass`` in the extension: the same
+   libbeamcal.a, every datagram into one cache-resident 384-point buffer), then one pass of the
+   binding from Python (Corrector.stream over the (N, 1206) array in one chunk) with the
+   columns beamcal-bench computes (x y z intensity laser time_offset: the headline
+   ``binding_mpts_per_s``), one with every kernel column (also azimuth, raw range, block), one
+   with the derived ring / time / packet columns as well. Each pass is timed in thread CPU time
+   (this process has one thread: its CPU time), the statistic of beamcal-bench.
+The headline ratio ``binding_vs_c_kernel`` is the median over the rounds of each round's median
+of pass-pair ratios (binding pass / the C pass just before it: the same load on both, which a
+comparison against a subprocess run seconds earlier on a shared machine is not);
+``binding_vs_beamcal_bench`` is the binding's median pass over beamcal-bench's (subprocess)
+median pass, per round, and ``c_in_process_vs_beamcal_bench`` shows that the in-process C
+pass measures what beamcal-bench does. Then a capture of --big-capture-mb (default 1024; 0
+skips) made of those packets is streamed through Corrector.stream with every column (libpcap
+reader included): throughput and the process's peak RSS. Last line: one JSON object with
+binding_mpts_per_s, c_kernel_mpts_per_s (beamcal-bench's), velodyne_decoder_mpts_per_s, the
+ratios, the load averages and peak RSS.
 """
 from __future__ import annotations
 
@@ -48,23 +55,54 @@ def last_json(text: str) -> dict:
 BENCH_COLUMNS = ("x_m", "y_m", "z_m", "intensity", "laser", "time_offset_100ns")
 
 
-def binding_rate(corrector, payloads, seconds: float, columns=None, derived=False) -> tuple:
-    """(median, best) over passes of points per thread-CPU second; one chunk = the whole
-    working set."""
-    n = len(payloads)
-    for chunk in corrector.stream(payloads, chunk_packets=n, columns=columns):       # warm-up
-        pass
-    rates, start = [], time.monotonic()
-    while time.monotonic() - start < seconds or len(rates) < 5:
-        points, begin = 0, time.thread_time()
-        for chunk in corrector.stream(payloads, chunk_packets=n, columns=columns):
-            points += len(chunk)
-            if derived:
-                chunk.time_s, chunk.ring, chunk.packet
-        spent = time.thread_time() - begin
-        if spent > 0:
-            rates.append(points / spent)
-    return float(np.median(rates)), float(np.max(rates))
+def binding_pass(corrector, payloads, columns=None, derived=False) -> float:
+    """Points per thread-CPU second of one binding pass (one chunk = the whole working set)."""
+    points, begin = 0, time.thread_time()
+    for chunk in corrector.stream(payloads, chunk_packets=len(payloads), columns=columns):
+        points += len(chunk)
+        if derived:
+            chunk.time_s, chunk.ring, chunk.packet
+    spent = time.thread_time() - begin
+    return points / spent if spent > 0 else float("nan")
+
+
+def c_pass(corrector, data, count, checksum) -> float:
+    """Points per thread-CPU second of one pass of beamcal-bench kernel's loop, in-process."""
+    begin = time.thread_time()
+    points = corrector._lib.bcf_bench_pass(corrector._kernel, data, count, checksum)
+    spent = time.thread_time() - begin
+    if points != count * 384:
+        raise RuntimeError(f"bcf_bench_pass: {points} points of {count} packets (refused ones?)")
+    return points / spent if spent > 0 else float("nan")
+
+
+def interleaved(corrector, payloads, seconds: float) -> dict:
+    """Per-pass rates of the C loop and the three binding variants, interleaved for `seconds`
+    (at least 7 passes each); medians, best passes and the median of per-pass ratios."""
+    ffi = corrector._ffi
+    data = ffi.from_buffer("uint8_t[]", payloads)
+    checksum = ffi.new("double *")
+    kinds = {"c": lambda: c_pass(corrector, data, len(payloads), checksum),
+             "binding": lambda: binding_pass(corrector, payloads, BENCH_COLUMNS),
+             "all": lambda: binding_pass(corrector, payloads),
+             "derived": lambda: binding_pass(corrector, payloads, derived=True)}
+    for run in kinds.values():                                                  # warm-up
+        run()
+    rates = {k: [] for k in kinds}
+    start = time.monotonic()
+    while time.monotonic() - start < seconds or len(rates["c"]) < 7:
+        for kind, run in kinds.items():
+            rates[kind].append(run())
+    out = {}
+    c = np.asarray(rates["c"])
+    for kind, values in rates.items():
+        values = np.asarray(values)
+        out[kind] = float(np.nanmedian(values))
+        out[kind + "_best"] = float(np.nanmax(values))
+        if kind != "c":
+            out[kind + "_ratio"] = float(np.nanmedian(values / c))
+    out["passes"] = len(c)
+    return out
 
 
 def load() -> str:
@@ -117,35 +155,41 @@ def main(argv=None) -> int:
                 table_io.write_table(table, tmp / "table.bcal")
                 payloads = np.fromfile(tmp / "packets.bin", np.uint8).reshape(-1, 1206)
                 corrector = fast.Corrector(tmp / "table.bcal")
+                if not hasattr(corrector._lib, "bcf_bench_pass"):
+                    sys.exit("bench_binding: the extension predates bcf_bench_pass: run "
+                             "`make build-python-ext` (tools/build_fast.py)")
                 vd_rate = (c_json.get("velodyne_decoder_mpts_per_s") or 0) * 1e6 or None
                 model, path = c_json["model"], c_json.get("path")
-            row = {"c": c_json["mpts_per_s"] * 1e6, "c_best": c_json["best_pass_mpts_per_s"] * 1e6,
-                   "load": load_before}
-            row["binding"], row["binding_best"] = binding_rate(corrector, payloads, args.seconds,
-                                                               BENCH_COLUMNS)
-            row["all"], _ = binding_rate(corrector, payloads, args.seconds)
-            row["derived"], _ = binding_rate(corrector, payloads, args.seconds, derived=True)
+            row = interleaved(corrector, payloads, args.seconds)
+            row.update(bench=c_json["mpts_per_s"] * 1e6, bench_best=c_json["best_pass_mpts_per_s"] * 1e6,
+                       load=load_before, load_after=load())
+            row["binding_vs_bench"] = row["binding"] / row["bench"]
+            row["c_vs_bench"] = row["c"] / row["bench"]
             rounds.append(row)
-            print(f"round {r + 1}: C kernel (beamcal-bench, {model}, {path}) {row['c'] / 1e6:.0f} "
-                  f"Mpts/s; binding, the same columns {row['binding'] / 1e6:.0f} Mpts/s "
-                  f"({row['binding'] / row['c'] * 100:.0f} %), every kernel column "
-                  f"{row['all'] / 1e6:.0f} ({row['all'] / row['c'] * 100:.0f} %), with ring/time/"
-                  f"packet {row['derived'] / 1e6:.0f} ({row['derived'] / row['c'] * 100:.0f} %); "
-                  f"best passes {row['binding_best'] / 1e6:.0f} vs {row['c_best'] / 1e6:.0f} "
-                  f"({row['binding_best'] / row['c_best'] * 100:.0f} %); load {load_before}",
-                  file=sys.stderr)
+            print(f"round {r + 1}: beamcal-bench kernel ({model}, {path}) {row['bench'] / 1e6:.0f} "
+                  f"Mpts/s; in this process, {row['passes']} interleaved passes each: C loop "
+                  f"{row['c'] / 1e6:.0f} Mpts/s ({row['c_vs_bench'] * 100:.0f} % of beamcal-bench), "
+                  f"binding, the same columns {row['binding'] / 1e6:.0f} Mpts/s "
+                  f"({row['binding_ratio'] * 100:.0f} % of the C pass beside it; "
+                  f"{row['binding_vs_bench'] * 100:.0f} % of beamcal-bench), every kernel column "
+                  f"{row['all'] / 1e6:.0f} ({row['all_ratio'] * 100:.0f} %), with ring/time/"
+                  f"packet {row['derived'] / 1e6:.0f} ({row['derived_ratio'] * 100:.0f} %); "
+                  f"best passes {row['binding_best'] / 1e6:.0f} vs {row['c_best'] / 1e6:.0f}; "
+                  f"load {load_before} -> {row['load_after']}", file=sys.stderr)
 
         def median(key):
             return float(np.median([row[key] for row in rounds]))
 
-        def ratios(key, c="c"):
-            return [row[key] / row[c] for row in rounds]
-
-        rate, c_rate = median("binding"), median("c")
-        print(f"median of {len(rounds)} rounds: C kernel {c_rate / 1e6:.0f} Mpts/s, binding "
-              f"{rate / 1e6:.0f} Mpts/s (per-round ratio median "
-              f"{np.median(ratios('binding')) * 100:.0f} %, min {min(ratios('binding')) * 100:.0f} %); "
-              f"velodyne-decoder "
+        rate, c_rate = median("binding"), median("bench")
+        print(f"median of {len(rounds)} rounds: beamcal-bench kernel {c_rate / 1e6:.0f} Mpts/s, C "
+              f"loop in this process {median('c') / 1e6:.0f}, binding {rate / 1e6:.0f} Mpts/s "
+              f"(pass-pair ratio per round "
+              + ", ".join(f"{row['binding_ratio'] * 100:.0f}" for row in rounds)
+              + " %; against beamcal-bench "
+              + ", ".join(f"{row['binding_vs_bench'] * 100:.0f}" for row in rounds)
+              + " %); every column "
+              + ", ".join(f"{row['all_ratio'] * 100:.0f}" for row in rounds)
+              + " %; velodyne-decoder "
               + (f"{vd_rate / 1e6:.1f} Mpts/s (binding {rate / vd_rate:.1f} x, every column "
                  f"{median('all') / vd_rate:.1f} x)" if vd_rate else "not measured"), file=sys.stderr)
         result = {"binding_mpts_per_s": round(rate / 1e6, 1),
@@ -153,20 +197,27 @@ def main(argv=None) -> int:
                   "binding_all_columns_mpts_per_s": round(median("all") / 1e6, 1),
                   "binding_with_derived_columns_mpts_per_s": round(median("derived") / 1e6, 1),
                   "c_kernel_mpts_per_s": round(c_rate / 1e6, 1),
-                  "c_kernel_measure": "beamcal-bench kernel mpts_per_s (median pass)",
+                  "c_kernel_measure": "beamcal-bench kernel mpts_per_s (median pass, thread CPU)",
+                  "c_kernel_in_process_mpts_per_s": round(median("c") / 1e6, 1),
+                  "c_in_process_vs_beamcal_bench": round(median("c_vs_bench"), 3),
                   "velodyne_decoder_mpts_per_s": round(vd_rate / 1e6, 2) if vd_rate else None,
-                  "binding_vs_c_kernel": round(float(np.median(ratios("binding"))), 3),
-                  "binding_vs_c_kernel_min": round(min(ratios("binding")), 3),
+                  "binding_vs_c_kernel": round(median("binding_ratio"), 3),
+                  "binding_vs_c_kernel_per_round": [round(row["binding_ratio"], 3) for row in rounds],
+                  "binding_vs_c_kernel_min": round(min(row["binding_ratio"] for row in rounds), 3),
+                  "binding_vs_c_kernel_measure": "median of per-pass ratios, binding pass / the "
+                                                 "in-process C pass before it (thread CPU time)",
+                  "binding_vs_beamcal_bench": round(median("binding_vs_bench"), 3),
+                  "binding_vs_beamcal_bench_per_round":
+                      [round(row["binding_vs_bench"], 3) for row in rounds],
                   "binding_best_pass_mpts_per_s": round(median("binding_best") / 1e6, 1),
-                  "c_kernel_best_pass_mpts_per_s": round(median("c_best") / 1e6, 1),
-                  "binding_vs_c_kernel_best_pass":
-                      round(float(np.median(ratios("binding_best", "c_best"))), 3),
-                  "binding_all_columns_vs_c_kernel": round(float(np.median(ratios("all"))), 3),
-                  "binding_with_derived_vs_c_kernel": round(float(np.median(ratios("derived"))), 3),
+                  "c_kernel_best_pass_mpts_per_s": round(median("bench_best") / 1e6, 1),
+                  "binding_all_columns_vs_c_kernel": round(median("all_ratio"), 3),
+                  "binding_with_derived_vs_c_kernel": round(median("derived_ratio"), 3),
                   "binding_vs_velodyne_decoder": round(rate / vd_rate, 1) if vd_rate else None,
                   "binding_all_columns_vs_velodyne_decoder":
                       round(median("all") / vd_rate, 1) if vd_rate else None,
                   "rounds": len(rounds), "load_per_round": [row["load"] for row in rounds],
+                  "passes_per_round": [row["passes"] for row in rounds],
                   "kernel_path": path, "packets": len(payloads), "seconds": args.seconds}
         if args.big_capture_mb > 0:
             path = tmp / "big.pcap"

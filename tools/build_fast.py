@@ -88,6 +88,8 @@ size_t bcf_correct_chunk(const bc_kernel *kernel, const uint8_t *data, size_t st
 void bcf_expand(const bcf_packet *packets, size_t count, const uint16_t *time_offset_100ns,
                 const uint8_t *laser, const uint8_t *ring_of_laser, double *time_s,
                 uint64_t *packet, uint8_t *ring);
+uint64_t bcf_bench_pass(const bc_kernel *kernel, const uint8_t *data, size_t count,
+                        double *checksum);
 """
 
 SOURCE = r"""
@@ -236,6 +238,36 @@ static void bcf_expand(const bcf_packet *packets, size_t count,
                 ring[k] = ring_of_laser[laser[k]];
         n = end;
     }
+}
+
+/* One pass of `beamcal-bench kernel`'s decode + correct loop (bench_kernel.c run_model_alt,
+ * mode 0): every datagram into the same cache-resident 384-point buffer (x y z intensity laser
+ * time_offset), for tools/bench_binding.py to time the C kernel in the binding's own process,
+ * interleaved with the binding's passes (the same load on both). Returns the points (0 if a
+ * packet was refused: the benchmark's packets are all valid). */
+static size_t bcf_correct_chunk_scratch(const bc_kernel *kernel, const uint8_t *data, size_t stride,
+                         const uint32_t *lengths, size_t count, uint64_t first_index,
+                         bcf_columns *out, bc_correct_counters *counters, bcf_packet *packets,
+                         bcf_time_state *time);
+uint64_t bcf_bench_pass(const bc_kernel *kernel, const uint8_t *data, size_t count,
+                               double *checksum)
+{
+    _Alignas(64) static float x[BC_PKT_POINTS_PER_PACKET], y[BC_PKT_POINTS_PER_PACKET],
+        z[BC_PKT_POINTS_PER_PACKET];
+    static uint8_t in[BC_PKT_POINTS_PER_PACKET], id[BC_PKT_POINTS_PER_PACKET];
+    static uint16_t to[BC_PKT_POINTS_PER_PACKET];
+    bc_points out = {x, y, z, in, id, to, NULL, NULL, NULL, BC_PKT_POINTS_PER_PACKET, 0};
+    bc_correct_counters cnt;
+    memset(&cnt, 0, sizeof cnt);
+    double acc = 0.0;
+    for (size_t i = 0; i < count; i++) {
+        if (bc_correct_packet(kernel, data + i * BC_PKT_PACKET_BYTES, BC_PKT_PACKET_BYTES, &out,
+                              &cnt) != BC_OK)
+            return 0;
+        acc += (double)x[i % BC_PKT_POINTS_PER_PACKET];
+    }
+    *checksum += acc;
+    return cnt.points;
 }
 
 /* Read past `count` datagrams (to start at a piece of a capture). Returns how many were

@@ -29,6 +29,7 @@ along the stream from ``reference_unix_s`` (default 0: seconds since the first h
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib.machinery
 import importlib.util
 import os
@@ -320,6 +321,17 @@ _DERIVED_FROM = {"time_s": "time_offset_100ns", "ring": "laser", "packet": None}
 
 def _column_set(columns) -> tuple:
     """(kernel columns to compute, derived columns to offer) of a ``columns=`` choice."""
+    if columns is None or isinstance(columns, (str, tuple)):
+        return _column_set_cached(columns)     # a stream per chunk of payloads: no re-parse
+    return _column_set_uncached(columns)
+
+
+@functools.lru_cache(maxsize=64)
+def _column_set_cached(columns) -> tuple:
+    return _column_set_uncached(columns)
+
+
+def _column_set_uncached(columns) -> tuple:
     if columns is None:
         return tuple(n for n, _ in _KERNEL_COLUMNS), tuple(n for n, _ in _DERIVED_COLUMNS)
     if isinstance(columns, str):
@@ -651,10 +663,11 @@ class PointStream:
                 raise FastError(f"payload array must be (N, {PACKET_BYTES}) uint8, not "
                                 f"{source.shape} {source.dtype}")
             capture = None if self.capture_s is None else np.asarray(self.capture_s, np.float64)
+            # one lengths array for every chunk (read-only to the kernel)
+            full = np.full(min(self.chunk_packets, len(source)), source.shape[1], np.uint32)
             for lo in range(0, len(source), self.chunk_packets):
                 hi = min(lo + self.chunk_packets, len(source))
-                lengths = np.full(hi - lo, source.shape[1], np.uint32)
-                yield source[lo:hi], lengths, None if capture is None else capture[lo:hi]
+                yield source[lo:hi], full[:hi - lo], None if capture is None else capture[lo:hi]
             return
         capture_iter = None if self.capture_s is None else iter(np.asarray(self.capture_s, np.float64))
         batch, stamps = [], []
