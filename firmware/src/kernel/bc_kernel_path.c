@@ -25,8 +25,12 @@
  *  - avx2, the default interpolated angle at a sane spin (<= 4130 rpm): no per-slot lookups at
  *    all: the angle of slot j of block b is rotation(b) + rate dt(j), so (cos, sin) by angle
  *    addition from the grid entry of the block rotation and cos, sin of rate dt(j) (short
- *    polynomials, once per packet): two products and two fused multiply-adds per 8 slots in
- *    the point loop (bc_angles.rotate; factory d+c ~900 -> ~1060 Mpts/s on Zen 3);
+ *    polynomials, once per packet), the per-laser cos(delta)cos(beta), cos(delta)sin(beta)
+ *    folded into them once per packet too (bc_angles.pc, qc): two products and two fused
+ *    multiply-adds per 8 slots in the point loop give u = cos(delta) sin(eps - beta) and
+ *    v = cos(delta) cos(eps - beta) directly, 15 multiplies/FMAs per 8 factory points instead
+ *    of 19 (bc_angles.rotate; factory d+c ~900 -> ~1060 Mpts/s on Zen 3, then x1.12-1.15 in
+ *    one process against the kernel before, 10 % empty x1.03-1.07);
  *  - avx2 otherwise (rounded mode, faster spins, decoded packets): no gathers (slow on AMD):
  *    the firing angles rise with the laser index, so 8 consecutive lasers of a column span at
  *    most ~5 units at 600 rpm (~10 at 1200): an 8- or 16-entry window of the split cos and sin
@@ -388,11 +392,16 @@ typedef struct bc_angles {
     _Alignas(32) float s[BC_PKT_BLOCK_COUNT][BC_PKT_LASERS_PER_BLOCK];
     uint8_t src[BC_PKT_BLOCK_COUNT];
     /* rotate (interpolated mode, rate <= BC_ROTATE_MAX_RATE): no per-slot lookups; the angle of
-     * slot j of block b is rotation(b) + rate dt(0, j) by angle addition,
-     * cos = c0[b] cd[j] - s0[b] sd[j], sin = s0[b] cd[j] + c0[b] sd[j] */
+     * slot j of block b is rotation(b) + d(j), d(j) = rate dt(0, j), by angle addition from
+     * c0[b], s0[b] = cos, sin of the grid entry of rotation(b) */
     int rotate;
     float c0[BC_PKT_BLOCK_COUNT], s0[BC_PKT_BLOCK_COUNT];
-    _Alignas(32) float cd[BC_PKT_LASERS_PER_BLOCK], sd[BC_PKT_LASERS_PER_BLOCK];
+    /* and the laser's own angles folded in, once per packet (d = rate dt(j), j = l % 32):
+     * P = cos(delta) cos(d - beta), Q = cos(delta) sin(d - beta), so that
+     * u = cos(delta) sin(eps - beta) = s0 P + c0 Q and v = cos(delta) cos(eps - beta) = c0 P - s0 Q:
+     * two products and two fused multiply-adds per 8 slots give both (the angle addition and
+     * then the laser's beta took eight) */
+    _Alignas(32) float pc[BC_NLASER], qc[BC_NLASER];
 } bc_angles;
 
 /* The angle addition is used up to this rate [0.01 deg/s] (4130 rpm; the sensor spins at
@@ -623,32 +632,30 @@ static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
 #endif
 
 #if BC_KIND_AVX2
-/* The two models for the 8 lasers l .. l + 7 in intrinsics: the operations of bc_point_eq1 and
- * bc_point_factory in the same order, each multiply-add fused (x86-64-v3 has FMA): 24 vector
- * operations per 8 factory points instead of 34. Written out because clang's vectorisation of
- * the C loops spilled registers and turned the two-point selects into vmaskmovps loads. */
-static inline void bc_eq1_8(const bc_kernel *restrict k, unsigned l, __m256 ce, __m256 se,
+/* The two models for the 8 lasers l .. l + 7 in intrinsics, from u = cos(delta) sin(theta) and
+ * v = cos(delta) cos(theta), theta = eps - beta (the caller's angle addition): the factory
+ * model as bc_point_factory, Eq. (1) as x = r u - g v, y = r v + g u with g = H / cos(delta)
+ * (H cos(theta) = g v, H sin(theta) = g u), each multiply-add fused (x86-64-v3 has FMA).
+ * Written out because clang's vectorisation of the C loops spilled registers and turned the
+ * two-point selects into vmaskmovps loads. */
+static inline void bc_eq1_8(const bc_kernel *restrict k, unsigned l, __m256 u, __m256 v,
                             const uint16_t *restrict raw, __m256 *x, __m256 *y, __m256 *z)
 {
     const __m256 rf = _mm256_cvtepi32_ps(
         _mm256_cvtepu16_epi32(_mm_loadu_si128((const __m128i *)(const void *)raw)));
     const __m256 r = _mm256_fmadd_ps(rf, _mm256_load_ps(k->range_scale + l),
                                      _mm256_load_ps(k->dist_m + l));
-    const __m256 A = _mm256_fmsub_ps(r, _mm256_load_ps(k->cd_cb + l), _mm256_load_ps(k->h_sb + l));
-    const __m256 B = _mm256_fmadd_ps(r, _mm256_load_ps(k->cd_sb + l), _mm256_load_ps(k->h_cb + l));
-    *x = (_mm256_fmsub_ps(se, A, _mm256_mul_ps(ce, B)));
-    *y = (_mm256_fmadd_ps(ce, A, _mm256_mul_ps(se, B)));
-    *z = (_mm256_fmadd_ps(r, _mm256_load_ps(k->sin_d + l),
-                                        _mm256_load_ps(k->vert_m + l)));
+    /* x = r u - H cos(theta), y = r v + H sin(theta) with H cos(theta) = g v, H sin = g u */
+    const __m256 g = _mm256_load_ps(k->h_over_cd + l);
+    *x = _mm256_fmsub_ps(r, u, _mm256_mul_ps(g, v));
+    *y = _mm256_fmadd_ps(r, v, _mm256_mul_ps(g, u));
+    *z = _mm256_fmadd_ps(r, _mm256_load_ps(k->sin_d + l), _mm256_load_ps(k->vert_m + l));
 }
 
-static inline void bc_factory_8(const bc_kernel *restrict k, unsigned l, __m256 ce, __m256 se,
+static inline void bc_factory_8(const bc_kernel *restrict k, unsigned l, __m256 u, __m256 v,
                                 const uint16_t *restrict raw, __m256 *x, __m256 *y, __m256 *z)
 {
-    const __m256 cc = _mm256_load_ps(k->cd_cb + l), cs = _mm256_load_ps(k->cd_sb + l);
     const __m256 g = _mm256_load_ps(k->h_over_cd + l);
-    const __m256 u = _mm256_fmsub_ps(se, cc, _mm256_mul_ps(ce, cs));
-    const __m256 v = _mm256_fmadd_ps(ce, cc, _mm256_mul_ps(se, cs));
     const __m256i ri = _mm256_cvtepu16_epi32(_mm_loadu_si128((const __m128i *)(const void *)raw));
     const __m256 r = _mm256_fmadd_ps(_mm256_cvtepi32_ps(ri),
                                      _mm256_set1_ps((float)BC_PKT_DISTANCE_UNIT_M),
@@ -738,12 +745,18 @@ static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *byte
             const __m256 d2 = _mm256_mul_ps(d, d);
             /* sin d = d (1 - d^2/6), cos d = 1 - d^2/2 (1 - d^2/12) */
             const __m256 one = _mm256_set1_ps(1.0f);
-            _mm256_store_ps(ang->sd + 8 * q,
-                            _mm256_mul_ps(d, _mm256_fnmadd_ps(d2, _mm256_set1_ps(1.0f / 6.0f), one)));
-            _mm256_store_ps(ang->cd + 8 * q,
-                            _mm256_fnmadd_ps(_mm256_mul_ps(d2, _mm256_set1_ps(0.5f)),
-                                             _mm256_fnmadd_ps(d2, _mm256_set1_ps(1.0f / 12.0f), one),
-                                             one));
+            const __m256 sd =
+                _mm256_mul_ps(d, _mm256_fnmadd_ps(d2, _mm256_set1_ps(1.0f / 6.0f), one));
+            const __m256 cd =
+                _mm256_fnmadd_ps(_mm256_mul_ps(d2, _mm256_set1_ps(0.5f)),
+                                 _mm256_fnmadd_ps(d2, _mm256_set1_ps(1.0f / 12.0f), one), one);
+            /* P = cd cos(d) cos(b) + cd sin(d) sin(b), Q = cd sin(d) cos(b) - cd cos(d) sin(b) */
+            for (unsigned bank = 0; bank < BC_NLASER; bank += BC_PKT_LASERS_PER_BLOCK) {
+                const __m256 cc = _mm256_load_ps(k->cd_cb + bank + 8 * q);
+                const __m256 cs = _mm256_load_ps(k->cd_sb + bank + 8 * q);
+                _mm256_store_ps(ang->pc + bank + 8 * q, _mm256_fmadd_ps(cd, cc, _mm256_mul_ps(sd, cs)));
+                _mm256_store_ps(ang->qc + bank + 8 * q, _mm256_fmsub_ps(sd, cc, _mm256_mul_ps(cd, cs)));
+            }
         }
         for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
             const uint16_t rb = dual ? rot[(b / 4u) * 4u + (b & 1u)] : rot[b];
@@ -902,17 +915,20 @@ static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
 /* One chunk of the point loop (in bc_run_*_impl: its variables) */
 #define BC_RUN_AVX2_CHUNK(model)                                                               \
     {                                                                                          \
-        __m256 X, Y, Z, C, S;                                                                  \
-        if (rotate) {                                                                          \
-            const __m256 cd = _mm256_load_ps(ang->cd + j);                                     \
-            const __m256 sd = _mm256_load_ps(ang->sd + j);                                     \
-            C = _mm256_fmsub_ps(c0, cd, _mm256_mul_ps(s0, sd));                                \
-            S = _mm256_fmadd_ps(s0, cd, _mm256_mul_ps(c0, sd));                                \
-        } else {                                                                               \
-            C = _mm256_load_ps(c + j);                                                         \
-            S = _mm256_load_ps(s + j);                                                         \
+        __m256 X, Y, Z, U, V;                                                                  \
+        if (rotate) { /* u = s0 P + c0 Q, v = c0 P - s0 Q (bc_angles.pc, qc) */               \
+            const __m256 P = _mm256_load_ps(ang->pc + l0 + j);                                 \
+            const __m256 Q = _mm256_load_ps(ang->qc + l0 + j);                                 \
+            U = _mm256_fmadd_ps(s0, P, _mm256_mul_ps(c0, Q));                                  \
+            V = _mm256_fmsub_ps(c0, P, _mm256_mul_ps(s0, Q));                                  \
+        } else { /* u = S cos(d)cos(b) - C cos(d)sin(b), v = C cos(d)cos(b) + S cos(d)sin(b) */ \
+            const __m256 C = _mm256_load_ps(c + j), S = _mm256_load_ps(s + j);                 \
+            const __m256 cc = _mm256_load_ps(k->cd_cb + l0 + j);                               \
+            const __m256 cs = _mm256_load_ps(k->cd_sb + l0 + j);                               \
+            U = _mm256_fmsub_ps(S, cc, _mm256_mul_ps(C, cs));                                  \
+            V = _mm256_fmadd_ps(C, cc, _mm256_mul_ps(S, cs));                                  \
         }                                                                                      \
-        bc_##model##_8(k, l0 + j, C, S, range_raw + o + j, &X, &Y, &Z);                        \
+        bc_##model##_8(k, l0 + j, U, V, range_raw + o + j, &X, &Y, &Z);                        \
         unsigned at = o + j;                                                                   \
         if (packed) {                                                                          \
             const unsigned m = (kb >> j) & 0xffu;                                              \
