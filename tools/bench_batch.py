@@ -15,7 +15,8 @@
    started), then re-run: the re-run exports only the files without their JSON.
 4. One large drive (--big-revolutions) alone: one task (--split-mb 0, --workers 1) against four
    pieces on two workers (--split-mb a quarter of its size): the speed-up within one file, and the
-   two outputs compared point for point.
+   two outputs compared point for point (rosbag2 / mcap: message for message).
+   ``--large-only rosbag2,mcap,pcd`` runs only this step, for each format given.
 Last line: JSON.
 """
 from __future__ import annotations
@@ -80,7 +81,51 @@ def _same_points(a: pathlib.Path, b: pathlib.Path) -> bool:
     if a.suffix == ".parquet":
         import pyarrow.parquet as pq
         return pq.read_table(a).equals(pq.read_table(b))
+    if a.suffix == ".rosbag2" or a.is_dir():
+        from rosbags.rosbag2 import Reader
+
+        def messages(path):
+            with Reader(path) as reader:
+                return [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
+        return messages(a) == messages(b)
+    if a.suffix == ".mcap":
+        from mcap.reader import make_reader
+
+        def messages(path):
+            with open(path, "rb") as handle:
+                return [(ch.topic, m.log_time, m.publish_time, m.sequence, bytes(m.data))
+                        for _, ch, m in make_reader(handle).iter_messages()]
+        return messages(a) == messages(b)
     return a.read_bytes() == b.read_bytes()
+
+
+def large_file(folder: pathlib.Path, fmt: str, revolutions: float) -> dict:
+    """One large drive: one task (--split-mb 0, 1 worker) against four pieces on two workers."""
+    from downstream_data import synthetic_drive
+    big = folder / "big"
+    big.mkdir(exist_ok=True)
+    if not (big / "long.pcap").exists():
+        synthetic_drive(big / "long.pcap", revolutions=revolutions, seed=99)
+    big_mb = (big / "long.pcap").stat().st_size / 1e6
+    load = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    one_wall, one = run_batch(big, folder / f"big_one_{fmt}", fmt, 1, "--split-mb", "0")
+    split_mb = f"{big_mb / 4 + 0.01:.2f}"
+    pieces_wall, pieces = run_batch(big, folder / f"big_pieces_{fmt}", fmt, 2, "--split-mb", split_mb)
+    if one.returncode or pieces.returncode:
+        print(one.stderr[-1000:] + pieces.stderr[-1000:], file=sys.stderr)
+        raise SystemExit(1)
+    a = json.loads((folder / f"big_one_{fmt}" / "long.json").read_text())
+    b = json.loads((folder / f"big_pieces_{fmt}" / "long.json").read_text())
+    same = _same_points(folder / f"big_one_{fmt}" / a["output"], folder / f"big_pieces_{fmt}" / b["output"])
+    print(f"{fmt}: one {big_mb:.0f} MB drive ({a['points'] / 1e6:.1f} M points): one task "
+          f"{one_wall:.1f} s, {b.get('pieces')} pieces on 2 workers {pieces_wall:.1f} s (merge "
+          f"{b.get('merge_s')} s): {one_wall / pieces_wall:.2f} x; same points: {same}; load "
+          f"before {load}", file=sys.stderr)
+    return {"format": fmt, "mb": round(big_mb), "points": a["points"], "pieces": b.get("pieces"),
+            "one_task_s": round(one_wall, 1), "pieces_2_workers_s": round(pieces_wall, 1),
+            "speedup": round(one_wall / pieces_wall, 2), "merge_s": b.get("merge_s"),
+            "same_points": same, "counts_equal": a["points"] == b["points"]
+            and a["drops"] == b["drops"], "load_before": load}
 
 
 def main(argv=None) -> int:
@@ -90,11 +135,18 @@ def main(argv=None) -> int:
     parser.add_argument("--format", default="laz")
     parser.add_argument("--big-revolutions", type=float, default=300)
     parser.add_argument("--keep", metavar="DIR")
+    parser.add_argument("--large-only", metavar="FORMATS",
+                        help="only step 4, for each of these comma-separated formats")
     args = parser.parse_args(argv)
     from downstream_data import synthetic_drive
     report = {}
     with tempfile.TemporaryDirectory(prefix="bench_batch.") as tmp:
         folder = pathlib.Path(args.keep or tmp)
+        if args.large_only:
+            report["large_file"] = [large_file(folder, fmt, args.big_revolutions)
+                                    for fmt in args.large_only.split(",")]
+            print(json.dumps(report))
+            return 0
         drives = folder / "drives"
         drives.mkdir(parents=True, exist_ok=True)
         for i in range(args.files):
@@ -159,29 +211,7 @@ def main(argv=None) -> int:
         print(f"batch killed after {len(before)} file(s); re-run: {summary}", file=sys.stderr)
 
         # 4. one large drive: one task against pieces on two workers
-        big = folder / "big"
-        big.mkdir(exist_ok=True)
-        synthetic_drive(big / "long.pcap", revolutions=args.big_revolutions, seed=99)
-        big_mb = (big / "long.pcap").stat().st_size / 1e6
-        load = " ".join(f"{x:.2f}" for x in os.getloadavg())
-        one_wall, one = run_batch(big, folder / "big_one", args.format, 1, "--split-mb", "0")
-        split_mb = f"{big_mb / 4 + 0.01:.2f}"
-        pieces_wall, pieces = run_batch(big, folder / "big_pieces", args.format, 2,
-                                        "--split-mb", split_mb)
-        if one.returncode or pieces.returncode:
-            print(one.stderr[-1000:] + pieces.stderr[-1000:], file=sys.stderr)
-            return 1
-        a = json.loads((folder / "big_one" / "long.json").read_text())
-        b = json.loads((folder / "big_pieces" / "long.json").read_text())
-        same = _same_points(folder / "big_one" / a["output"], folder / "big_pieces" / b["output"])
-        report["large_file"] = {"mb": round(big_mb), "points": a["points"], "pieces": b.get("pieces"),
-                                "one_task_s": round(one_wall, 1), "pieces_2_workers_s": round(pieces_wall, 1),
-                                "speedup": round(one_wall / pieces_wall, 2), "merge_s": b.get("merge_s"),
-                                "same_points": same, "counts_equal": a["points"] == b["points"]
-                                and a["drops"] == b["drops"], "load_before": load}
-        print(f"one {big_mb:.0f} MB drive ({a['points'] / 1e6:.1f} M points): one task {one_wall:.1f} s, "
-              f"{b.get('pieces')} pieces on 2 workers {pieces_wall:.1f} s (merge {b.get('merge_s')} s): "
-              f"{one_wall / pieces_wall:.2f} x; same points: {same}; load before {load}", file=sys.stderr)
+        report["large_file"] = large_file(folder, args.format, args.big_revolutions)
     print(json.dumps(report))
     return 0
 

@@ -195,3 +195,60 @@ def test_a_large_capture_in_pieces_equals_the_whole_export(tmp_path):
     assert first["status"] == "ok" and first["packets"] == 600
     assert run_piece(str(capture), TABLE.read_bytes(), "las", str(piece_dir), options, key, 1,
                      300, 900) == first
+
+
+def _bag_messages(path):
+    from rosbags.rosbag2 import Reader
+    with Reader(path) as reader:
+        return [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()], \
+            reader.message_count, reader.start_time, reader.end_time
+
+
+def _mcap_messages(path):
+    from mcap.reader import make_reader
+    with open(path, "rb") as handle:
+        reader = make_reader(handle)
+        messages = [(ch.topic, m.log_time, m.publish_time, m.sequence, bytes(m.data))
+                    for _, ch, m in reader.iter_messages()]
+        stats = reader.get_summary().statistics
+        metadata = [(r.name, r.metadata) for r in reader.iter_metadata()]
+    return messages, stats, metadata
+
+
+@pytest.mark.parametrize("fmt, organized", [("rosbag2", False), ("mcap", False), ("pcd", False),
+                                            ("pcd", True)])
+def test_ros_and_pcd_captures_in_pieces_equal_the_whole_export(tmp_path, fmt, organized):
+    """rosbag2: one split bag of the pieces' sqlite3 files, mcap: the pieces' compressed chunks
+    under one summary (sequence numbers continued), pcd: the capture's time origin and width
+    applied by the merge; each gives the one-task export's messages / bytes."""
+    from beamcal.exports import export_capture
+    from beamcal.exports.batch import plan_pieces
+    capture = tmp_path / "long.pcap"
+    synthetic_drive(capture, revolutions=3.2, seed=21)
+    split = capture.stat().st_size // 4 + 1
+    assert len(plan_pieces(capture, split)) == 4
+    options = ExportOptions(organized=organized)
+    whole_out = tmp_path / ("whole" + {"rosbag2": ".rosbag2", "mcap": ".mcap", "pcd": ".pcd"}[fmt])
+    whole = export_capture(capture, TABLE, fmt, whole_out, options)
+    out = tmp_path / "out"
+    result = by_name(run_batch([capture], TABLE, fmt, out, options, workers=2, processes=False,
+                               split_bytes=split))["long.pcap"]
+    assert result["status"] == "ok" and result["pieces"] == 4, result
+    for name in ("packets", "points", "datagrams", "scans", "complete_scans", "frames"):
+        assert result[name] == whole[name], name
+    assert result["time_span"] == whole["time_span"]
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []
+    merged = out / result["output"]
+    if fmt == "rosbag2":
+        a, b = _bag_messages(whole_out), _bag_messages(merged)
+        assert a == b and a[1] == whole["scans"]
+        assert len(list(merged.glob("*.db3"))) == 4          # a split bag: one file per piece
+    elif fmt == "mcap":
+        (a, sa, ma), (b, sb, mb) = _mcap_messages(whole_out), _mcap_messages(merged)
+        assert a == b and [m[3] for m in b] == list(range(whole["scans"]))
+        assert ma == mb
+        assert (sa.message_count, sa.message_start_time, sa.message_end_time,
+                sa.channel_message_counts) == (sb.message_count, sb.message_start_time,
+                                               sb.message_end_time, sb.channel_message_counts)
+    else:
+        assert whole_out.read_bytes() == merged.read_bytes()

@@ -4,8 +4,9 @@
         [--scheduler ADDR]
 
 Writes OUTDIR/<pcap stem>.<ext> (rosbag2: a <stem>.rosbag2 directory) and OUTDIR/<pcap stem>.json
-(packets, points, drops, time span, table id), atomically, one Dask task per file (a las / laz /
-parquet capture above --split-mb: one task per piece, then one that joins them). A local
+(packets, points, drops, time span, table id), atomically, one Dask task per file (a capture
+above --split-mb: one task per piece, then one that joins them; a rosbag2 of pieces is a split
+bag, one sqlite3 file per piece). A local
 cluster by default (one worker process per core, or --workers N); --scheduler ADDR uses an
 existing cluster (its workers must import beamcal). Files already done with the same table and
 options are skipped (--force redoes them); a failing file is reported and the others go on.
@@ -36,9 +37,9 @@ def configure(parser) -> None:
                         help="local cluster of threads in this process instead of worker processes")
     parser.add_argument("--force", action="store_true", help="redo files already done")
     parser.add_argument("--split-mb", type=float, default=1024, metavar="MB",
-                        help="las / laz / parquet: a capture larger than this is exported as "
-                             "pieces of about MB each, one task per piece, then joined "
-                             "(default 1024; 0: one task per file)")
+                        help="a capture larger than this is exported as pieces of about MB "
+                             "each, one task per piece, then joined (rosbag2: a split bag of "
+                             "one file per piece; default 1024; 0: one task per file)")
     add_export_options(parser)
 
 

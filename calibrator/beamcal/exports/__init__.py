@@ -251,6 +251,10 @@ def export_capture(capture, table, fmt: str, out, options: Optional[ExportOption
     scans = complete = written_points = 0
     with atomic_output(out) as target:
         writer = cls(target, options, meta)
+        if piece is not None and hasattr(writer, "start_piece"):
+            # a piece of a batch export (beamcal.exports.batch): writers whose file carries
+            # capture-wide state write what the merge task needs to join the pieces exactly
+            writer.start_piece(scan_offset)
         try:
             for scan in owned_scans(stream, assembler, piece, scan_offset,
                                     lambda: meter.update(stream.stats.datagrams, scans,

@@ -14,17 +14,21 @@ worker's task is retried by Dask on another worker. The table travels to the wor
 so ``scheduler=ADDR`` works with any cluster whose workers can import beamcal (and its built
 extension).
 
-A capture larger than ``split_bytes`` (default 1024 MB) in a format whose pieces join exactly (las,
-laz, parquet: SPLIT_FORMATS) is exported as pieces of consecutive datagrams, one task each
+A capture larger than ``split_bytes`` (default 1024 MB; every format: SPLIT_FORMATS) is exported
+as pieces of consecutive datagrams, one task each
 (export_capture(piece=...): each revolution belongs to the piece its first point is in, so
 nothing is cut or doubled), into ``OUT/.<stem>.pieces-<key digest>/``, each piece with its own
 JSON; a merge task then joins them into ``OUT/<stem>.<ext>`` (LAS records copied, the scan
 numbers renumbered; Parquet row groups copied, renumbered; LAZ: the pieces compress in parallel,
 numbering their scans after a first pass that counts each piece's scans, and the merge copies
-their compressed chunks under one chunk table) and writes the JSON, whose
-counts are the pieces' sums (checked: the points written equal the points counted). A re-run
-redoes only the pieces that were not finished. rosbag2, mcap and pcd captures stay one task
-(their files carry capture-wide state: the per-capture time origin of PCD, the bag's index).
+their compressed chunks under one chunk table; mcap: the same first pass numbers the messages'
+sequence, and the merge copies the pieces' compressed chunks and message indexes as they are
+under one summary; rosbag2: the pieces' sqlite3 files become the storage files of one split
+bag, as `ros2 bag record --max-bag-size` writes it, under one metadata.yaml; pcd: the pieces
+keep each scan's time relative to its start and an index of their scans, and the merge applies
+the capture's time origin and organized width, the bytes of a one-task export) and writes the
+JSON, whose counts are the pieces' sums (checked: the points written equal the points counted).
+A re-run redoes only the pieces that were not finished.
 """
 from __future__ import annotations
 
@@ -45,9 +49,13 @@ import numpy as np
 from . import EXTENSIONS, ExportOptions
 
 CAPTURE_SUFFIXES = (".pcap", ".pcapng", ".cap")
-SPLIT_FORMATS = ("las", "laz", "parquet")
+SPLIT_FORMATS = ("las", "laz", "parquet", "rosbag2", "mcap", "pcd")
 DEFAULT_SPLIT_BYTES = 1024 * 10**6          # calibrate.py batch --split-mb 1024
-PIECE_SUFFIX = {"las": ".las", "laz": ".laz", "parquet": ".parquet"}
+PIECE_SUFFIX = {"las": ".las", "laz": ".laz", "parquet": ".parquet", "rosbag2": ".rosbag2",
+                "mcap": ".mcap", "pcd": ".pcd"}
+# the pieces need the scan count of the pieces before them (count_piece): laz (scan numbers in
+# the compressed points), mcap (message sequence numbers inside the compressed chunks)
+COUNTED_FORMATS = ("laz", "mcap")
 LASZIP_RECORD_ID = 22204
 VARIABLE_CHUNKS = 0xFFFFFFFF
 _CALIBRATOR_DIR = pathlib.Path(__file__).resolve().parents[2]
@@ -350,6 +358,149 @@ def _merge_parquet(parts: list, target: pathlib.Path) -> None:
             writer.close()
 
 
+def _merge_mcap(parts: list, target: pathlib.Path) -> None:
+    """One MCAP of pieces written alike (one schema, one channel, the same metadata): the
+    pieces' Chunk and MessageIndex records copied as they are (no decompression), the summary
+    (schema, channel, statistics, chunk indexes at their new offsets, metadata index) rebuilt."""
+    import zlib
+    from mcap.records import (Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, MessageIndex,
+                              Metadata, MetadataIndex, Opcode, RecordBuilder, Schema, Statistics,
+                              SummaryOffset)
+    from mcap.stream_reader import MAGIC_SIZE, StreamReader
+    from mcap.reader import make_reader
+    magic = b"\x89MCAP0\r\n"
+    assert len(magic) == MAGIC_SIZE
+
+    def record_bytes(record) -> bytes:
+        builder = RecordBuilder()
+        record.write(builder)
+        return builder.end()
+
+    schemas, channels, indexes, metadata_indexes = {}, {}, [], []
+    stats = Statistics(message_count=0, schema_count=0, channel_count=0, attachment_count=0,
+                       metadata_count=0, chunk_count=0, message_start_time=0,
+                       message_end_time=0, channel_message_counts={})
+    with open(target, "wb") as out:
+        out.write(magic)
+        header = metadata = None
+        for k, part in enumerate(parts):
+            with open(part, "rb") as handle:
+                summary = make_reader(handle).get_summary()
+            schemas.update(summary.schemas)
+            channels.update(summary.channels)
+            piece = summary.statistics
+            if piece.message_count:
+                stats.message_start_time = piece.message_start_time if not stats.message_count \
+                    else min(stats.message_start_time, piece.message_start_time)
+                stats.message_end_time = max(stats.message_end_time, piece.message_end_time)
+            stats.message_count += piece.message_count
+            for channel, count in piece.channel_message_counts.items():
+                stats.channel_message_counts[channel] = stats.channel_message_counts.get(channel, 0) + count
+            chunk_start = chunk = None
+            with open(part, "rb") as handle:
+                for record in StreamReader(handle, emit_chunks=True).records:
+                    if isinstance(record, Header):
+                        if header is None:
+                            header = record
+                            out.write(record_bytes(record))
+                    elif isinstance(record, Metadata):
+                        if k == 0:
+                            offset, data = out.tell(), record_bytes(record)
+                            out.write(data)
+                            metadata_indexes.append(MetadataIndex(offset=offset, length=len(data),
+                                                                  name=record.name))
+                            stats.metadata_count += 1
+                        elif metadata is not None and record != metadata:
+                            raise ValueError(f"{part}: its metadata differ from the first piece's")
+                        metadata = record if k == 0 else metadata
+                    elif isinstance(record, Chunk):
+                        if chunk is not None:
+                            indexes.append(chunk)
+                        chunk_start, data = out.tell(), record_bytes(record)
+                        out.write(data)
+                        stats.chunk_count += 1
+                        chunk = ChunkIndex(
+                            message_start_time=record.message_start_time,
+                            message_end_time=record.message_end_time,
+                            chunk_start_offset=chunk_start, chunk_length=len(data),
+                            message_index_offsets={}, message_index_length=0,
+                            compression=record.compression, compressed_size=len(record.data),
+                            uncompressed_size=record.uncompressed_size)
+                    elif isinstance(record, MessageIndex):
+                        offset, data = out.tell(), record_bytes(record)
+                        out.write(data)
+                        chunk.message_index_offsets[record.channel_id] = offset
+                        chunk.message_index_length += len(data)
+                    elif isinstance(record, DataEnd):
+                        break
+            if chunk is not None:
+                indexes.append(chunk)
+        out.write(record_bytes(DataEnd(data_section_crc=0)))
+        stats.schema_count, stats.channel_count = len(schemas), len(channels)
+        summary_start = out.tell()
+        summary, offsets = bytearray(), []
+        for opcode, records in ((Opcode.SCHEMA, schemas.values()), (Opcode.CHANNEL, channels.values()),
+                                (Opcode.STATISTICS, [stats]), (Opcode.CHUNK_INDEX, indexes),
+                                (Opcode.ATTACHMENT_INDEX, []), (Opcode.METADATA_INDEX, metadata_indexes)):
+            start = len(summary)
+            for record in records:
+                summary += record_bytes(record)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start,
+                                         group_length=len(summary) - start))
+        summary_offset_start = summary_start + len(summary)
+        for offset in offsets:
+            summary += record_bytes(offset)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, summary_offset_start),
+                         zlib.crc32(bytes(summary)))
+        out.write(summary)
+        out.write(record_bytes(Footer(summary_start=summary_start,
+                                      summary_offset_start=summary_offset_start, summary_crc=crc)))
+        out.write(magic)
+
+
+def _merge_rosbag2(parts: list, target: pathlib.Path) -> None:
+    """One split rosbag2 of piece bags (each one sqlite3 file): their storage files linked into
+    one bag directory, as `ros2 bag record --max-bag-size` splits a bag, under one
+    metadata.yaml (files in capture order, message counts summed, the time span joined)."""
+    import yaml
+    target.mkdir()
+    infos, files, paths = [], [], []
+    for k, part in enumerate(parts):
+        info = yaml.safe_load((part / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        if info.get("compression_mode"):
+            raise ValueError(f"{part}: a compressed bag (not written by beamcal)")
+        for entry in info["files"]:
+            name = f"{target.name}_{len(paths)}.db3"
+            try:                # a link: the pieces stay whole until the merge has succeeded
+                os.link(part / entry["path"], target / name)
+            except OSError:
+                shutil.copy2(part / entry["path"], target / name)
+            files.append(dict(entry, path=name))
+            paths.append(name)
+        infos.append(info)
+    merged = dict(infos[0])
+    with_messages = [f for f in files if f["message_count"]]
+    start = min((f["starting_time"]["nanoseconds_since_epoch"] for f in with_messages), default=
+                infos[0]["starting_time"]["nanoseconds_since_epoch"])
+    end = max((f["starting_time"]["nanoseconds_since_epoch"] + f["duration"]["nanoseconds"]
+               for f in with_messages), default=start)
+    merged.update(files=files, relative_file_paths=paths,
+                  message_count=sum(i["message_count"] for i in infos),
+                  starting_time={"nanoseconds_since_epoch": start},
+                  duration={"nanoseconds": end - start})
+    topics = {}
+    for info in infos:
+        for topic in info["topics_with_message_count"]:
+            name = topic["topic_metadata"]["name"]
+            if name in topics:
+                topics[name]["message_count"] += topic["message_count"]
+            else:
+                topics[name] = dict(topic)
+    merged["topics_with_message_count"] = list(topics.values())
+    (target / "metadata.yaml").write_text(
+        yaml.safe_dump({"rosbag2_bagfile_information": merged}, sort_keys=True))
+
+
 def merge_pieces(capture: str, fmt: str, out_dir: str, piece_dir: str, key: dict,
                  *pieces: dict) -> dict:
     """The task that joins a capture's pieces into OUT/<stem>.<ext> and writes its JSON."""
@@ -377,8 +528,21 @@ def merge_pieces(capture: str, fmt: str, out_dir: str, piece_dir: str, key: dict
                 concatenate_laz(parts, target)         # numbered by the pieces themselves
             elif fmt == "las":
                 _merge_las(parts, target, compress=False)
-            else:
+            elif fmt == "parquet":
                 _merge_parquet(parts, target)
+            elif fmt == "mcap":
+                _merge_mcap(parts, target)
+            elif fmt == "rosbag2":
+                _merge_rosbag2(parts, target)
+            elif fmt == "pcd":
+                from .pcd import merge_pieces as merge_pcd
+                organized = bool(pieces[0]["options"].get("organized"))
+                written = merge_pcd(parts, target, organized)
+                # organized: rows padded or cut to the first scan's width, as one PcdWriter does
+                if not organized and written != counted:
+                    raise ValueError(f"the merged PCD holds {written} points of {counted}")
+            else:
+                raise ValueError(f"no merge for {fmt}")
         summary = _merged_summary(pieces, capture, out, fmt)
         summary.update(status="ok", key=key, worker_pid=os.getpid(),
                        output=output_name(capture, fmt), pieces=len(pieces),
@@ -551,7 +715,7 @@ def _run_on_dask(todo, table_bytes, fmt, out_dir, options, workers, scheduler, p
                 if force:
                     shutil.rmtree(where, ignore_errors=True)
                 counts = []
-                if fmt == "laz":
+                if fmt in COUNTED_FORMATS:
                     # compressed in the pieces: each needs its first scan number before it starts
                     counts = [client.submit(count_piece, str(capture), table_bytes, options.key(),
                                             a, b, key=f"beamcal-count-{capture.stem}-{digest}-{k}",

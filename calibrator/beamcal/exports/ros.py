@@ -89,6 +89,11 @@ class McapWriter:
         self.writer.add_metadata("beamcal", {k: str(v) for k, v in meta.items()})
         self.sequence = 0
 
+    def start_piece(self, scan_offset: int) -> None:
+        """A piece of a capture: its messages' sequence numbers continue the pieces before it
+        (scan_offset scans), so the merged file is the one-task export (batch.merge_mcap)."""
+        self.sequence = int(scan_offset)
+
     def write_scan(self, scan) -> None:
         log_ns, data = self.serializer.message(scan)
         sec, nanosec = stamp_parts(scan.start_time_s)
