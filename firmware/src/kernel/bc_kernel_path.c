@@ -639,10 +639,10 @@ static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
  * Written out because clang's vectorisation of the C loops spilled registers and turned the
  * two-point selects into vmaskmovps loads. */
 static inline void bc_eq1_8(const bc_kernel *restrict k, unsigned l, __m256 u, __m256 v,
-                            const uint16_t *restrict raw, __m256 *x, __m256 *y, __m256 *z)
+                            const uint32_t *restrict raw, __m256 *x, __m256 *y, __m256 *z)
 {
-    const __m256 rf = _mm256_cvtepi32_ps(
-        _mm256_cvtepu16_epi32(_mm_loadu_si128((const __m128i *)(const void *)raw)));
+    const __m256 rf =
+        _mm256_cvtepi32_ps(_mm256_load_si256((const __m256i *)(const void *)raw));
     const __m256 r = _mm256_fmadd_ps(rf, _mm256_load_ps(k->range_scale + l),
                                      _mm256_load_ps(k->dist_m + l));
     /* x = r u - H cos(theta), y = r v + H sin(theta) with H cos(theta) = g v, H sin = g u */
@@ -653,10 +653,10 @@ static inline void bc_eq1_8(const bc_kernel *restrict k, unsigned l, __m256 u, _
 }
 
 static inline void bc_factory_8(const bc_kernel *restrict k, unsigned l, __m256 u, __m256 v,
-                                const uint16_t *restrict raw, __m256 *x, __m256 *y, __m256 *z)
+                                const uint32_t *restrict raw, __m256 *x, __m256 *y, __m256 *z)
 {
     const __m256 g = _mm256_load_ps(k->h_over_cd + l);
-    const __m256i ri = _mm256_cvtepu16_epi32(_mm_loadu_si128((const __m128i *)(const void *)raw));
+    const __m256i ri = _mm256_load_si256((const __m256i *)(const void *)raw);
     const __m256 r = _mm256_fmadd_ps(_mm256_cvtepi32_ps(ri),
                                      _mm256_set1_ps((float)BC_PKT_DISTANCE_UNIT_M),
                                      _mm256_load_ps(k->dist_m + l));
@@ -678,15 +678,17 @@ static inline void bc_factory_8(const bc_kernel *restrict k, unsigned l, __m256 
 }
 
 /* bc_decode_core (bc_packet_core.h) for AVX2, the same results bit for bit, plus what the
- * points need: the 3-byte records of a block split into ranges and intensities by byte and
- * dword shuffles instead of the compiler's strided loads, the return masks from the registers,
+ * points need: the 3-byte records of a block split into ranges (zero-extended to 32 bits,
+ * range32: the point loop converts them without a widening shuffle; the 16-bit array is
+ * made by the caller only when asked for) and intensities by in-lane byte shuffles, the
+ * return masks from the registers,
  * and either the angle-addition terms (bc_angles.rotate: interpolated mode at a sane spin) or the
  * encoder angle rule 8 lanes at a time (the same binary32 operations; truncation through int32
  * as in bc_encoder_angle) with each block's (cos, sin) looked up from the angles still in
  * registers (reading them back from the just-stored azimuth array cost ~20 % of the rate: the
  * loads waited for the stores). epsilon itself only when want_azimuth or for the lookups. */
 static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *bytes, size_t length,
-                                uint16_t *restrict range_raw, uint16_t *restrict azimuth_cdeg,
+                                uint32_t *restrict range32, uint16_t *restrict azimuth_cdeg,
                                 uint8_t *restrict intensity_out, bc_angles *restrict ang,
                                 int want_azimuth, uint32_t *restrict returns,
                                 unsigned *zero_count, int *dual_return)
@@ -700,36 +702,51 @@ static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *byte
     const int dual = h.dual;
     const float rate = h.rate;
 
-    /* per 128-bit lane of 4 records (12 bytes): ranges to bytes 0-7, intensities to 8-11 */
-    const __m256i split = _mm256_setr_epi8(0, 1, 3, 4, 6, 7, 9, 10, 2, 5, 8, 11, -1, -1, -1, -1,
-                                           0, 1, 3, 4, 6, 7, 9, 10, 2, 5, 8, 11, -1, -1, -1, -1);
-    /* then across lanes: 8 ranges (16 bytes), 8 intensities (8 bytes), junk */
-    const __m256i gather = _mm256_setr_epi32(0, 1, 4, 5, 2, 6, 3, 7);
+    /* one 32-byte load per 8 records, from 4 bytes before the first: lane 0 holds records
+     * 0-3 of the eight at bytes 4-15, lane 1 records 4-7 at bytes 0-11, so one in-lane byte
+     * shuffle zero-extends the 8 ranges into the 32-bit lanes the point loop converts, and
+     * another puts the 4 intensities of each lane into dword q of that lane (or-ed over the
+     * 4 loads of a block, then one dword permute): 9 shuffles per block instead of 23 */
+    const __m256i rsplit = _mm256_setr_epi8(4, 5, -1, -1, 7, 8, -1, -1, 10, 11, -1, -1, 13, 14,
+                                            -1, -1, 0, 1, -1, -1, 3, 4, -1, -1, 6, 7, -1, -1, 9,
+                                            10, -1, -1);
+    /* isplit[q]: the intensities of lane 0 (bytes 6, 9, 12, 15) and lane 1 (2, 5, 8, 11) to
+     * bytes 4q .. 4q + 3 of the lane, zero elsewhere */
+#define Z -1
+    _Alignas(32) static const int8_t isplit[4][32] = {
+        {6, 9, 12, 15, Z, Z, Z, Z, Z, Z, Z, Z, Z, Z, Z, Z,
+         2, 5, 8, 11, Z, Z, Z, Z, Z, Z, Z, Z, Z, Z, Z, Z},
+        {Z, Z, Z, Z, 6, 9, 12, 15, Z, Z, Z, Z, Z, Z, Z, Z,
+         Z, Z, Z, Z, 2, 5, 8, 11, Z, Z, Z, Z, Z, Z, Z, Z},
+        {Z, Z, Z, Z, Z, Z, Z, Z, 6, 9, 12, 15, Z, Z, Z, Z,
+         Z, Z, Z, Z, Z, Z, Z, Z, 2, 5, 8, 11, Z, Z, Z, Z},
+        {Z, Z, Z, Z, Z, Z, Z, Z, Z, Z, Z, Z, 6, 9, 12, 15,
+         Z, Z, Z, Z, Z, Z, Z, Z, Z, Z, Z, Z, 2, 5, 8, 11},
+    };
+#undef Z
+    const __m256i iorder = _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7);
     unsigned nonzero = 0;
     for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {
-        const uint8_t *p = bytes + b * BC_PKT_BLOCK_BYTES + 4;
-        __m256i r[4];
+        /* records 8q .. 8q + 7 of the block; the last load ends at byte 1100 + 72 + 32 <= 1206 */
+        const uint8_t *p = bytes + b * BC_PKT_BLOCK_BYTES;
+        uint32_t *range = range32 + b * BC_PKT_LASERS_PER_BLOCK;
+        __m256i in = _mm256_setzero_si256();
+        uint32_t zero_mask = 0;
         for (unsigned q = 0; q < 4; q++) {
-            /* records 8q .. 8q + 7; the last load ends at byte 4 + 1100 + 100 <= 1206 */
-            const __m256i raw = _mm256_loadu2_m128i((const __m128i *)(const void *)(p + 24 * q + 12),
-                                                    (const __m128i *)(const void *)(p + 24 * q));
-            r[q] = _mm256_permutevar8x32_epi32(_mm256_shuffle_epi8(raw, split), gather);
+            const __m256i raw = _mm256_loadu_si256((const __m256i *)(const void *)(p + 24 * q));
+            const __m256i r = _mm256_shuffle_epi8(raw, rsplit);
+            _mm256_store_si256((__m256i *)(void *)(range + 8 * q), r);
+            in = _mm256_or_si256(in, _mm256_shuffle_epi8(raw, _mm256_load_si256(
+                                                  (const __m256i *)(const void *)isplit[q])));
+            /* returns[b]: bit j set if slot 32 b + j has a range (the emit rule before the dual
+             * duplicates, bc_keep_from_returns), from the registers */
+            zero_mask |= (uint32_t)_mm256_movemask_ps(
+                             _mm256_castsi256_ps(_mm256_cmpeq_epi32(r, _mm256_setzero_si256())))
+                         << (8 * q);
         }
-        const __m256i r0 = _mm256_permute2x128_si256(r[0], r[1], 0x20);
-        const __m256i r1 = _mm256_permute2x128_si256(r[2], r[3], 0x20);
-        const __m256i in = _mm256_permute2x128_si256(_mm256_unpacklo_epi64(r[0], r[1]),
-                                                     _mm256_unpacklo_epi64(r[2], r[3]), 0x31);
-        uint16_t *range = range_raw + b * BC_PKT_LASERS_PER_BLOCK;
-        _mm256_store_si256((__m256i *)(void *)range, r0);
-        _mm256_store_si256((__m256i *)(void *)(range + 16), r1);
-        _mm256_store_si256((__m256i *)(void *)(intensity_out + b * BC_PKT_LASERS_PER_BLOCK), in);
-        /* returns[b]: bit j set if slot 32 b + j has a range (the emit rule before the dual
-         * duplicates, bc_keep_from_returns), from the registers (no pass over the stored array) */
-        const __m256i z = _mm256_permute4x64_epi64(
-            _mm256_packs_epi16(_mm256_cmpeq_epi16(r0, _mm256_setzero_si256()),
-                               _mm256_cmpeq_epi16(r1, _mm256_setzero_si256())),
-            0xd8);
-        returns[b] = ~(uint32_t)_mm256_movemask_epi8(z);
+        _mm256_storeu_si256((__m256i *)(void *)(intensity_out + b * BC_PKT_LASERS_PER_BLOCK),
+                           _mm256_permutevar8x32_epi32(in, iorder));
+        returns[b] = ~zero_mask;
         nonzero += (unsigned)__builtin_popcount(returns[b]);
     }
 
@@ -809,7 +826,7 @@ static bc_status bc_decode_avx2(const bc_kernel *restrict k, const uint8_t *byte
     return BC_OK;
 }
 #define BC_DECODE(bytes, length, range, azimuth, intensity, zero, dual)                        \
-    bc_decode_avx2(kernel, bytes, length, range, azimuth, intensity, &angles,                  \
+    bc_decode_avx2(kernel, bytes, length, range32, azimuth, intensity_dst, &angles,            \
                    out->azimuth_cdeg != NULL, returns, zero, dual)
 
 /* The other arrays of a packed (not clean) packet after its points, one loop per array (or
@@ -928,7 +945,7 @@ static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
             U = _mm256_fmsub_ps(S, cc, _mm256_mul_ps(C, cs));                                  \
             V = _mm256_fmadd_ps(C, cc, _mm256_mul_ps(S, cs));                                  \
         }                                                                                      \
-        bc_##model##_8(k, l0 + j, U, V, range_raw + o + j, &X, &Y, &Z);                        \
+        bc_##model##_8(k, l0 + j, U, V, range32 + o + j, &X, &Y, &Z);                        \
         unsigned at = o + j;                                                                   \
         if (packed) {                                                                          \
             const unsigned m = (kb >> j) & 0xffu;                                              \
@@ -949,7 +966,7 @@ static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
 
 #define BC_DEFINE_RUN_AVX2(model, clean_loop)                                                  \
     static BC_ALWAYS_INLINE void bc_run_##model##_impl(                                        \
-        const bc_kernel *restrict k, const uint16_t *restrict range_raw,                       \
+        const bc_kernel *restrict k, const uint32_t *restrict range32,                         \
         const bc_angles *restrict ang, float *restrict x, float *restrict y, float *restrict z, \
         const uint32_t *restrict keep32, const bc_pack_arrays *restrict pa, const int packed,  \
         const int rotate, const int rest)                                                      \
@@ -972,41 +989,50 @@ static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
                     BC_RUN_AVX2_CHUNK(model)                                                   \
         }                                                                                      \
     }                                                                                          \
-    static void bc_run_##model(const bc_kernel *restrict k, const uint16_t *restrict range_raw, \
+    static void bc_run_##model(const bc_kernel *restrict k, const uint32_t *restrict range32,  \
                                const bc_angles *restrict ang, float *restrict x,               \
                                float *restrict y, float *restrict z)                           \
     {                                                                                          \
         if (ang->rotate)                                                                       \
-            bc_run_##model##_impl(k, range_raw, ang, x, y, z, NULL, NULL, 0, 1, 0);      \
+            bc_run_##model##_impl(k, range32, ang, x, y, z, NULL, NULL, 0, 1, 0);              \
         else                                                                                   \
-            bc_run_##model##_impl(k, range_raw, ang, x, y, z, NULL, NULL, 0, 0, 0);      \
+            bc_run_##model##_impl(k, range32, ang, x, y, z, NULL, NULL, 0, 0, 0);              \
     }                                                                                          \
     static void bc_run_##model##_packed(                                                       \
-        const bc_kernel *restrict k, const uint16_t *restrict range_raw,                       \
+        const bc_kernel *restrict k, const uint32_t *restrict range32,                         \
         const bc_angles *restrict ang, float *restrict x, float *restrict y, float *restrict z, \
         const uint32_t *restrict keep32, const bc_pack_arrays *restrict pa)                    \
     {                                                                                          \
         if (ang->rotate && pa)                                                                 \
-            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep32, pa, 1, 1, 1);            \
+            bc_run_##model##_impl(k, range32, ang, x, y, z, keep32, pa, 1, 1, 1);              \
         else if (ang->rotate)                                                                  \
-            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep32, pa, 1, 1, 0);            \
+            bc_run_##model##_impl(k, range32, ang, x, y, z, keep32, pa, 1, 1, 0);              \
         else if (pa)                                                                           \
-            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep32, pa, 1, 0, 1);            \
+            bc_run_##model##_impl(k, range32, ang, x, y, z, keep32, pa, 1, 0, 1);              \
         else                                                                                   \
-            bc_run_##model##_impl(k, range_raw, ang, x, y, z, keep32, pa, 1, 0, 0);            \
+            bc_run_##model##_impl(k, range32, ang, x, y, z, keep32, pa, 1, 0, 0);              \
     }
 BC_DEFINE_RUN_AVX2(eq1, )
 BC_DEFINE_RUN_AVX2(factory, BC_NO_UNROLL)
 
-static void bc_kernel_run(const bc_kernel *kernel, const uint16_t *range_raw,
-                          const uint16_t *azimuth, const float *frac, const bc_angles *angles,
-                          float *x, float *y, float *z)
+/* range32: the ranges zero-extended to 32 bits (the decoder's split, or widened from a decoded
+ * packet's) */
+static void bc_kernel_run32(const bc_kernel *kernel, const uint32_t *range32,
+                            const bc_angles *angles, float *x, float *y, float *z)
 {
-    (void)azimuth;
-    (void)frac;
-    (kernel->model_id == BC_MODEL_EQ1 ? bc_run_eq1 : bc_run_factory)(kernel, range_raw, angles,
-                                                                     x, y, z);
+    (kernel->model_id == BC_MODEL_EQ1 ? bc_run_eq1 : bc_run_factory)(kernel, range32, angles, x,
+                                                                     y, z);
 }
+
+/* n bytes (a multiple of 32) from src to dst: the fixed-size copies of a clean packet's other
+ * arrays inline (the library memcpy calls were ~5 % of the factory rate) */
+static BC_ALWAYS_INLINE void bc_copy32(void *restrict dst, const void *restrict src, size_t n)
+{
+    for (size_t i = 0; i < n; i += 32)
+        _mm256_storeu_si256((__m256i *)(void *)((uint8_t *)dst + i),
+                            _mm256_loadu_si256((const __m256i *)(const void *)((const uint8_t *)src + i)));
+}
+#define BC_COPY(dst, src, n) bc_copy32(dst, src, n)
 #endif
 
 #if BC_KIND_AVX512
@@ -1149,21 +1175,21 @@ static void bc_keep_from_emit(const bc_kernel *restrict kernel, const uint8_t *r
  * copy of them waited for the stores, no forwarding); the ranges are read again only for the
  * dual duplicates. Returns the number of dual duplicates. */
 static unsigned bc_keep_from_returns(const bc_kernel *restrict kernel,
-                                     const uint16_t *restrict range, const uint32_t *returns,
+                                     const uint32_t *restrict range32, const uint32_t *returns,
                                      int dual, bc_keep *restrict kp)
 {
     uint32_t dupm[BC_PKT_BLOCK_COUNT] = {0};
     unsigned dup = 0;
     if (dual)
         for (unsigned q = 2; q < BC_PKT_BLOCK_COUNT; q += (q % 4u == 3u) ? 3u : 1u) {
-            const __m256i *r = (const __m256i *)(const void *)(range + 32 * q);
-            const __m256i *t = (const __m256i *)(const void *)(range + 32 * (q - 2));
-            const __m256i same = _mm256_permute4x64_epi64(
-                _mm256_packs_epi16(_mm256_cmpeq_epi16(_mm256_load_si256(r), _mm256_load_si256(t)),
-                                   _mm256_cmpeq_epi16(_mm256_load_si256(r + 1),
-                                                      _mm256_load_si256(t + 1))),
-                0xd8);
-            const uint32_t d = returns[q] & (uint32_t)_mm256_movemask_epi8(same);
+            const __m256i *r = (const __m256i *)(const void *)(range32 + 32 * q);
+            const __m256i *t = (const __m256i *)(const void *)(range32 + 32 * (q - 2));
+            uint32_t same = 0;
+            for (unsigned c = 0; c < 4; c++)
+                same |= (uint32_t)_mm256_movemask_ps(_mm256_castsi256_ps(_mm256_cmpeq_epi32(
+                            _mm256_load_si256(r + c), _mm256_load_si256(t + c))))
+                        << (8 * c);
+            const uint32_t d = returns[q] & same;
             dup += (unsigned)__builtin_popcount(d);
             dupm[q] = d;
         }
@@ -1174,8 +1200,9 @@ static unsigned bc_keep_from_returns(const bc_kernel *restrict kernel,
 /* The packet that is not clean: the points computed, left-packed and stored (bc_run_*_packed),
  * then every other array packed (bc_pack_rest); time_offset: the firing time of each slot. */
 static void bc_correct_packed(const bc_kernel *restrict kernel, const uint16_t *restrict range,
+                              const uint32_t *restrict range32,
                               const uint16_t *restrict azimuth, const bc_angles *ang,
-                              const uint8_t *restrict intensity,
+                              const uint8_t *intensity,
                               const uint16_t *restrict time_offset, const bc_keep *restrict kp,
                               bc_points *out)
 {
@@ -1192,7 +1219,7 @@ static void bc_correct_packed(const bc_kernel *restrict kernel, const uint16_t *
         {in_loop ? NULL : out->time_offset_100ns, out->azimuth_cdeg, out->range_raw},
     };
     (kernel->model_id == BC_MODEL_EQ1 ? bc_run_eq1_packed : bc_run_factory_packed)(
-        kernel, range, ang, out->x_m, out->y_m, out->z_m, kp->keep32, in_loop ? &pa : NULL);
+        kernel, range32, ang, out->x_m, out->y_m, out->z_m, kp->keep32, in_loop ? &pa : NULL);
     bc_pack_rest(kernel, &rest, kp->keep32);
 }
 #endif /* AVX2 */
@@ -1365,14 +1392,19 @@ static size_t bc_compact(const bc_kernel *restrict kernel, const bc_slot_arrays 
 }
 #endif /* AVX-512 */
 
+#ifndef BC_COPY
+#define BC_COPY(dst, src, n) memcpy(dst, src, n)
+#endif
+
 /* Corrects the 384 slots and writes the points in wire order. A clean packet (no zero range,
  * no duplicate, every laser enabled) is corrected straight into the output; otherwise into a
  * scratch copy, then compacted (bc_compact). time_offset == NULL: the single/dual-return
  * firing-time table. */
 static void bc_correct_slots(const bc_kernel *restrict kernel, const uint16_t *restrict range,
+                             const uint32_t *restrict range32,
                              const uint16_t *restrict azimuth, const float *restrict frac,
                              const bc_angles *angles,
-                             const uint8_t *restrict intensity,
+                             const uint8_t *intensity,
                              const uint16_t *time_offset, int dual,
                              const uint8_t *restrict emit, const bc_keep *keep, unsigned zero,
                              unsigned dup, bc_points *out, bc_correct_counters *counters)
@@ -1383,19 +1415,26 @@ static void bc_correct_slots(const bc_kernel *restrict kernel, const uint16_t *r
     size_t n = BC_NSLOT;
     unsigned disabled = 0;
     if (clean) {
+#if BC_KIND_AVX2
+        (void)frac; /* the angles come in bc_angles */
+        bc_kernel_run32(kernel, range32, angles, out->x_m, out->y_m, out->z_m);
+#else
+        (void)range32;
         bc_kernel_run(kernel, range, azimuth, frac, angles, out->x_m, out->y_m, out->z_m);
-        if (out->intensity)
-            memcpy(out->intensity, intensity, BC_NSLOT);
+#endif
+        /* the intensities may have been decoded into out already (the avx2 decoder) */
+        if (out->intensity && out->intensity != intensity)
+            BC_COPY(out->intensity, intensity, BC_NSLOT);
         if (out->laser_id)
-            memcpy(out->laser_id, bc_slot_laser, BC_NSLOT);
+            BC_COPY(out->laser_id, bc_slot_laser, BC_NSLOT);
         if (out->time_offset_100ns && time_offset != out->time_offset_100ns)
-            memcpy(out->time_offset_100ns, time_offset, sizeof(uint16_t) * BC_NSLOT);
+            BC_COPY(out->time_offset_100ns, time_offset, sizeof(uint16_t) * BC_NSLOT);
         if (out->azimuth_cdeg)
-            memcpy(out->azimuth_cdeg, azimuth, sizeof(uint16_t) * BC_NSLOT);
+            BC_COPY(out->azimuth_cdeg, azimuth, sizeof(uint16_t) * BC_NSLOT);
         if (out->range_raw)
-            memcpy(out->range_raw, range, sizeof(uint16_t) * BC_NSLOT);
+            BC_COPY(out->range_raw, range, sizeof(uint16_t) * BC_NSLOT);
         if (out->block)
-            memcpy(out->block, bc_slot_block, BC_NSLOT);
+            BC_COPY(out->block, bc_slot_block, BC_NSLOT);
     } else {
 #if BC_KIND_AVX2
         bc_keep from_emit;
@@ -1403,7 +1442,8 @@ static void bc_correct_slots(const bc_kernel *restrict kernel, const uint16_t *r
             bc_keep_from_emit(kernel, emit, &from_emit);
             keep = &from_emit;
         }
-        bc_correct_packed(kernel, range, azimuth, angles, intensity, time_offset, keep, out);
+        bc_correct_packed(kernel, range, range32, azimuth, angles, intensity, time_offset, keep,
+                          out);
         n = keep->n;
         disabled = keep->disabled;
 #else
@@ -1431,10 +1471,17 @@ static void bc_correct_decoded_path(const bc_kernel *kernel, const bc_decoded_pa
     bc_angles angles_local;
     bc_angles_from_azimuth(kernel, packet->azimuth_cdeg, packet->azimuth_frac, &angles_local);
     const bc_angles *angles = &angles_local;
+    _Alignas(64) uint32_t range32[BC_NSLOT];
+    for (unsigned i = 0; i < BC_NSLOT; i += 8)
+        _mm256_store_si256((__m256i *)(void *)(range32 + i),
+                           _mm256_cvtepu16_epi32(_mm_loadu_si128(
+                               (const __m128i *)(const void *)(packet->range_raw + i))));
 #else
     const bc_angles *angles = NULL;
+    const uint32_t *range32 = NULL;
 #endif
-    bc_correct_slots(kernel, packet->range_raw, packet->azimuth_cdeg, packet->azimuth_frac, angles,
+    bc_correct_slots(kernel, packet->range_raw, range32, packet->azimuth_cdeg,
+                     packet->azimuth_frac, angles,
                      packet->intensity,
                      packet->time_offset_100ns, packet->dual_return, packet->emit, NULL,
                      (unsigned)(packet->no_return_count - packet->dual_duplicate_count),
@@ -1455,7 +1502,13 @@ static bc_status bc_correct_packet_path(const bc_kernel *kernel, const uint8_t *
     const uint8_t *emit = NULL; /* the kept slots come as bit masks (bc_keep_from_returns) */
     const float *frac = NULL;   /* applied by the decoder's lookups (bc_lookup8) */
     uint32_t returns[BC_PKT_BLOCK_COUNT]; /* bit masks of the slots with a range */
+    _Alignas(64) uint32_t range32[BC_NSLOT]; /* the ranges as the point loop converts them */
+    /* the intensities straight into the caller's array when it has one: a clean packet needs no
+     * copy, and the compaction packs them in place (chunk j is read before the stores at
+     * positions <= 8 j, which end at or before its own end) */
+    uint8_t *const intensity_dst = out->intensity ? out->intensity : intensity;
 #else
+    const uint32_t *range32 = NULL;
     const bc_angles *ang = NULL;
     _Alignas(64) uint8_t emit[BC_NSLOT];
     _Alignas(64) float frac[BC_NSLOT];
@@ -1473,20 +1526,30 @@ static bc_status bc_correct_packet_path(const bc_kernel *kernel, const uint8_t *
         return st;
     }
 #if BC_KIND_AVX2
+    const uint8_t *const intensity_src = intensity_dst;
+    if (out->range_raw) /* the 16-bit ranges only when asked for */
+        for (unsigned i = 0; i < BC_NSLOT; i += 16)
+            _mm256_store_si256((__m256i *)(void *)(range + i),
+                               _mm256_permute4x64_epi64(
+                                   _mm256_packus_epi32(
+                                       _mm256_load_si256((const __m256i *)(const void *)(range32 + i)),
+                                       _mm256_load_si256(
+                                           (const __m256i *)(const void *)(range32 + i + 8))),
+                                   0xd8));
     bc_keep keep;
     const bc_keep *kp = NULL;
     if (zero != 0 || dual || !kernel->all_enabled) {
-        dup = bc_keep_from_returns(kernel, range, returns, dual, &keep);
+        dup = bc_keep_from_returns(kernel, range32, returns, dual, &keep);
         kp = &keep;
     }
 #else
+    const uint8_t *const intensity_src = intensity;
     const bc_keep *kp = NULL;
     if (zero != 0 || dual || !kernel->all_enabled)
         dup = bc_emit_inline(range, dual, emit);
 #endif
-    bc_correct_slots(kernel, range, azimuth, frac, ang, intensity, NULL, dual, emit, kp, zero, dup,
-                     out,
-                     counters);
+    bc_correct_slots(kernel, range, range32, azimuth, frac, ang, intensity_src, NULL, dual, emit,
+                     kp, zero, dup, out, counters);
     return BC_OK;
 }
 
