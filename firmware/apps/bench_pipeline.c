@@ -42,6 +42,7 @@ typedef struct bench_config {
     size_t datagram_bytes;
     int find_max, daemon_gro, gen_gso, verbose, daemon_realtime, realtime;
     int repeat;                 /* --repeat N: N daemon/floor pairs, then a line of medians */
+    int pin;                    /* --pin CPU: generator, daemon (or floor) and sink on that CPU (-1: no) */
     int floor;                  /* this run: the floor stand-in (bench_floor.c) instead of beamcald */
     int no_floor;               /* --no-floor: the daemon only */
     const char *daemon_hold_us;
@@ -56,6 +57,8 @@ typedef struct run_result {
     uint64_t seq_gaps, seq_reorder, table_errors, decode_errors, verified, mismatched;
     int64_t lost_packets, lost_points;
     double lat_p50, lat_p99, lat_p999, lat_max, d_p50, d_p99, d_p999;
+    double fwd_p50, fwd_p99, fwd_p999, fwd_max;  /* kernel receive at the daemon -> at the sink */
+    double steal_percent;       /* hypervisor steal time of all CPUs during the run (/proc/stat) */
     double wakeups_per_packet;  /* receive calls that returned data / packets in */
     double load_1m;             /* /proc/loadavg at the end of the run */
     int daemon_ok;
@@ -79,6 +82,12 @@ typedef struct shared {
     int sink_fd;
     uint64_t lat[LAT_BUCKETS + 1];
     uint64_t lat_count, lat_max_ns;
+    /* forward latency: the sink's kernel receive time minus the daemon's kernel receive time of
+     * the datagram's first packet (its stream header's receive_time_ns): the daemon's wake-up,
+     * work and send, without the generator's own scheduling between its stamp and its send */
+    uint64_t fwd[LAT_BUCKETS + 1];
+    uint64_t fwd_count, fwd_max_ns;
+    int pin;
     uint64_t dgrams, points, seq_gaps, reorder, table_errors, decode_errors, verified, mismatched;
     int verify;                     /* 0 for the floor stand-in: its points are copied bytes */
 } shared;
@@ -276,6 +285,13 @@ static void sink_datagram(shared *sh, const uint8_t *d, size_t len, uint64_t rx_
         if (l > sh->lat_max_ns)
             sh->lat_max_ns = l;
     }
+    if (h.receive_time_ns && rx_ns >= h.receive_time_ns) {
+        uint64_t l = rx_ns - h.receive_time_ns;
+        sh->fwd[l / 1000u < LAT_BUCKETS ? l / 1000u : LAT_BUCKETS]++;
+        sh->fwd_count++;
+        if (l > sh->fwd_max_ns)
+            sh->fwd_max_ns = l;
+    }
     if (!sh->verify || sh->dgrams % SAMPLE_EVERY != 1)
         return;
     if (bc_stream_decode(d, len, &h, pts, 4096) != BC_OK) {
@@ -352,19 +368,52 @@ static void *sink(void *arg)
     return NULL;
 }
 
+static double histogram_percentile(const uint64_t *hist, uint64_t count, uint64_t max_ns, double p)
+{
+    if (!count)
+        return 0;
+    uint64_t rank = (uint64_t)(p * (double)count), seen = 0;
+    if (rank >= count)
+        rank = count - 1;
+    for (unsigned i = 0; i <= LAT_BUCKETS; i++) {
+        seen += hist[i];
+        if (seen > rank)
+            return i < LAT_BUCKETS ? (double)(i + 1) : (double)max_ns / 1000.0;
+    }
+    return (double)max_ns / 1000.0;
+}
+
 static double lat_percentile(const shared *sh, double p)
 {
-    if (!sh->lat_count)
-        return 0;
-    uint64_t rank = (uint64_t)(p * (double)sh->lat_count), seen = 0;
-    if (rank >= sh->lat_count)
-        rank = sh->lat_count - 1;
-    for (unsigned i = 0; i <= LAT_BUCKETS; i++) {
-        seen += sh->lat[i];
-        if (seen > rank)
-            return i < LAT_BUCKETS ? (double)(i + 1) : (double)sh->lat_max_ns / 1000.0;
+    return histogram_percentile(sh->lat, sh->lat_count, sh->lat_max_ns, p);
+}
+
+/* Steal and total time of all CPUs so far [ticks] (/proc/stat "cpu" line): a virtual machine's
+ * vCPU that the host does not run stalls every thread on it, real-time or not. */
+static void cpu_ticks(unsigned long long *steal, unsigned long long *total)
+{
+    unsigned long long v[8] = {0};
+    *steal = *total = 0;
+    FILE *f = fopen("/proc/stat", "r");
+    if (!f)
+        return;
+    if (fscanf(f, "cpu %llu %llu %llu %llu %llu %llu %llu %llu", &v[0], &v[1], &v[2], &v[3], &v[4], &v[5],
+               &v[6], &v[7]) == 8) {
+        for (int i = 0; i < 8; i++)
+            *total += v[i];
+        *steal = v[7];
     }
-    return (double)sh->lat_max_ns / 1000.0;
+    fclose(f);
+}
+
+static void pin_attr(pthread_attr_t *attr, int cpu)
+{
+    if (cpu < 0)
+        return;
+    cpu_set_t set;
+    CPU_ZERO(&set);
+    CPU_SET(cpu, &set);
+    pthread_attr_setaffinity_np(attr, sizeof set, &set);
 }
 
 static int free_udp_port(void)
@@ -511,6 +560,12 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
         return -1;
     pid_t pid = fork();
     if (pid == 0) {
+        if (cfg->pin >= 0) {
+            cpu_set_t set;
+            CPU_ZERO(&set);
+            CPU_SET(cfg->pin, &set);
+            sched_setaffinity(0, sizeof set, &set);  /* inherited across exec */
+        }
         dup2(pipefd[1], 1);
         close(pipefd[0]);
         if (!cfg->verbose) {
@@ -547,6 +602,10 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
         pthread_attr_setschedpolicy(&attr_gen, SCHED_FIFO);
         pthread_attr_setschedparam(&attr_gen, &sp_gen);
     }
+    pin_attr(&attr_sink, cfg->pin);
+    pin_attr(&attr_gen, cfg->pin);
+    unsigned long long steal0, total0, steal1, total1;
+    cpu_ticks(&steal0, &total0);
     if (pthread_create(&snk, &attr_sink, sink, &sh) != 0) {
         fprintf(stderr, "beamcal-bench pipeline: no real-time threads here; normal scheduling\n");
         pthread_create(&snk, NULL, sink, &sh);
@@ -558,6 +617,8 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
     pthread_attr_destroy(&attr_gen);
     pthread_join(gen, NULL);
     uint64_t w1 = now_ns(CLOCK_MONOTONIC);
+    cpu_ticks(&steal1, &total1);
+    r->steal_percent = total1 > total0 ? 100.0 * (double)(steal1 - steal0) / (double)(total1 - total0) : 0;
     usleep(200000);  /* let the daemon drain its queue */
     uint64_t cpu1 = proc_cpu_ns(pid), w2 = now_ns(CLOCK_MONOTONIC);
     kill(pid, SIGTERM);
@@ -613,6 +674,10 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
     r->lat_p99 = lat_percentile(&sh, 0.99);
     r->lat_p999 = lat_percentile(&sh, 0.999);
     r->lat_max = (double)sh.lat_max_ns / 1000.0;
+    r->fwd_p50 = histogram_percentile(sh.fwd, sh.fwd_count, sh.fwd_max_ns, 0.5);
+    r->fwd_p99 = histogram_percentile(sh.fwd, sh.fwd_count, sh.fwd_max_ns, 0.99);
+    r->fwd_p999 = histogram_percentile(sh.fwd, sh.fwd_count, sh.fwd_max_ns, 0.999);
+    r->fwd_max = (double)sh.fwd_max_ns / 1000.0;
     free((void *)sh.sent_ns);
     return 0;
 }
@@ -647,8 +712,11 @@ static void print_human(const run_result *r, size_t dgram, int floor)
            "verified %llu points, mismatched %llu\n",
            r->points_per_s / 1e6, (unsigned long long)r->received_dgrams, dgram, (unsigned long long)r->seq_gaps,
            (unsigned long long)r->table_errors, (unsigned long long)r->verified, (unsigned long long)r->mismatched);
-    printf("  %s receive: %.2f wake-ups per packet; load average %.2f at the end of the run\n",
-           floor ? "floor" : "daemon", r->wakeups_per_packet, r->load_1m);
+    printf("  %s receive: %.2f wake-ups per packet; load average %.2f at the end of the run, steal %.1f %% of "
+           "the CPUs' time\n", floor ? "floor" : "daemon", r->wakeups_per_packet, r->load_1m, r->steal_percent);
+    printf("  forward latency (kernel receive at the %s -> kernel receive at the sink) p50/p99/p99.9 "
+           "%.0f/%.0f/%.0f us (max %.0f)\n", floor ? "floor" : "daemon", r->fwd_p50, r->fwd_p99, r->fwd_p999,
+           r->fwd_max);
     printf("  %s CPU %.1f %% of one core (single thread), rx->send latency p50/p99/p99.9 %.0f/%.0f/%.0f us, "
            "end-to-end p50/p99/p99.9 %.0f/%.0f/%.0f us (max %.0f)  %s\n",
            floor ? "floor" : "daemon", r->cpu_percent, r->d_p50, r->d_p99, r->d_p999, r->lat_p50, r->lat_p99, r->lat_p999, r->lat_max,
@@ -674,7 +742,9 @@ static void print_json(const run_result *r, const bench_config *cfg, int with_ma
            "\"daemon_latency_p50_us\":%.0f,\"daemon_latency_p99_us\":%.0f,\"daemon_latency_p999_us\":%.0f,"
            "\"latency_p50_us\":%.0f,\"latency_p99_us\":%.0f,\"latency_p999_us\":%.0f,\"lossless\":%s,"
            "\"daemon_gro\":%s,\"generator_gso\":%s,\"daemon_realtime\":%d,\"bench_realtime\":%d,"
-           "\"daemon_max_wait_us\":%s,\"daemon_wakeups_per_packet\":%.3f,\"load_average_1m\":%.2f",
+           "\"daemon_max_wait_us\":%s,\"daemon_wakeups_per_packet\":%.3f,\"load_average_1m\":%.2f,"
+           "\"forward_latency_p50_us\":%.0f,\"forward_latency_p99_us\":%.0f,\"forward_latency_p999_us\":%.0f,"
+           "\"steal_percent\":%.2f,\"pinned_cpu\":%d",
            r->multiplier, cfg->seconds, cfg->datagram_bytes, r->target_pps, r->input_pps,
            (unsigned long long)r->sent, (unsigned long long)r->daemon_in, (long long)r->lost_packets,
            (long long)r->lost_points, (unsigned long long)r->kernel_drops, (unsigned long long)r->dropped_at_exit,
@@ -683,7 +753,8 @@ static void print_json(const run_result *r, const bench_config *cfg, int with_ma
            (unsigned long long)r->mismatched, r->points_per_s, r->cpu_percent, r->d_p50, r->d_p99, r->d_p999,
            r->lat_p50, r->lat_p99, r->lat_p999, lossless(r) ? "true" : "false", cfg->daemon_gro ? "true" : "false",
            cfg->gen_gso ? "true" : "false", cfg->daemon_realtime, cfg->realtime,
-           cfg->daemon_max_wait_us ? cfg->daemon_max_wait_us : "0", r->wakeups_per_packet, r->load_1m);
+           cfg->daemon_max_wait_us ? cfg->daemon_max_wait_us : "0", r->wakeups_per_packet, r->load_1m,
+           r->fwd_p50, r->fwd_p99, r->fwd_p999, r->steal_percent, cfg->pin);
     if (with_max)
         printf(",\"max_lossless_multiplier\":%.1f", max_lossless);
     if (fl && fl->have) {
@@ -693,10 +764,10 @@ static void print_json(const run_result *r, const bench_config *cfg, int with_ma
             printf(",\"floor_multiplier\":%.1f,\"floor_cpu_percent\":%.2f,\"floor_lossless\":%s,"
                    "\"floor_latency_p50_us\":%.0f,\"floor_latency_p99_us\":%.0f,\"floor_daemon_latency_p99_us\":%.0f,"
                    "\"floor_wakeups_per_packet\":%.3f,\"floor_load_average_1m\":%.2f,\"daemon_cpu_ratio_to_floor\":%.3f,"
-                   "\"latency_p99_ratio_to_floor\":%.3f",
+                   "\"latency_p99_ratio_to_floor\":%.3f,\"floor_forward_latency_p99_us\":%.0f,\"floor_steal_percent\":%.2f",
                    f->multiplier, f->cpu_percent, lossless(f) ? "true" : "false", f->lat_p50, f->lat_p99, f->d_p99,
                    f->wakeups_per_packet, f->load_1m, f->cpu_percent > 0 ? r->cpu_percent / f->cpu_percent : 0.0,
-                   f->lat_p99 > 0 ? r->lat_p99 / f->lat_p99 : 0.0);
+                   f->lat_p99 > 0 ? r->lat_p99 / f->lat_p99 : 0.0, f->fwd_p99, f->steal_percent);
         }
         if (fl->with_max)
             printf(",\"floor_max_lossless_multiplier\":%.1f,\"max_multiplier_ratio_to_floor\":%.3f", fl->max_lossless,
@@ -712,6 +783,7 @@ static const char USAGE[] =
     "                              [--realtime PRIO (daemon, floor, generator and sink SCHED_FIFO)]\n"
     "                              [--daemon-hold-us N] [--daemon-max-wait-us N] [--no-floor]\n"
     "                              [--repeat N (N daemon/floor pairs, then a JSON line of medians)]\n"
+    "                              [--pin CPU (generator, daemon / floor and sink on that CPU)]\n"
     "                              [--no-generator-gso] [--verbose]\n"
     "Generator -> beamcald -> sink over 127.0.0.1 at N x 3472.17 packets/s for S seconds.\n"
     "--find-max raises N (10, 20, 30, 50, 70, 100, ...) until loss and prints the largest lossless N.\n"
@@ -719,17 +791,21 @@ static const char USAGE[] =
     "same load: the same socket options (UDP_GRO unless --daemon-no-gro), receive batches, scheduling\n"
     "(--daemon-realtime), output bytes and GSO sends, no decoding or\n"
     "correction (bench_floor.c); the JSON line adds floor_cpu_percent, daemon_cpu_ratio_to_floor and,\n"
-    "with --find-max, floor_max_lossless_multiplier and max_multiplier_ratio_to_floor.\n";
+    "with --find-max, floor_max_lossless_multiplier and max_multiplier_ratio_to_floor.\n"
+    "Latency: end-to-end = the generator's clock just before its send -> the sink's kernel receive\n"
+    "time; forward = the daemon's kernel receive time (stream header) -> the sink's kernel receive time\n"
+    "(the daemon's wake-up, work and send only). --pin puts the daemon on the CPU whose send wakes it,\n"
+    "as a NIC's interrupt affinity would on the vehicle (no cross-CPU wake-up of an idle vCPU).\n";
 
 int bc_bench_pipeline_main(int argc, char **argv)
 {
     bench_config cfg = {.multiplier = 1, .seconds = 5, .datagram_bytes = BC_STREAM_DEFAULT_DATAGRAM_BYTES,
-                        .gen_gso = 1, .daemon_gro = 1, .repeat = 1};
+                        .gen_gso = 1, .daemon_gro = 1, .repeat = 1, .pin = -1};
     static char daemon_default[4096];
     if (argc > 1 && strcmp(argv[1], "--floor-forwarder") == 0)
         return bc_bench_floor_main(argc - 1, argv + 1);
     enum { O_MULT = 256, O_SEC, O_DGRAM, O_FIND, O_DAEMON, O_GRO, O_NOGSO, O_VERBOSE, O_RT, O_ALLRT, O_HOLD, O_NOFLOOR,
-           O_NOGRO, O_MAXWAIT, O_REPEAT, O_HELP };
+           O_NOGRO, O_MAXWAIT, O_REPEAT, O_PIN, O_HELP };
     static const struct option longopts[] = {
         {"multiplier", required_argument, 0, O_MULT}, {"seconds", required_argument, 0, O_SEC},
         {"datagram-bytes", required_argument, 0, O_DGRAM}, {"find-max", no_argument, 0, O_FIND},
@@ -738,6 +814,7 @@ int bc_bench_pipeline_main(int argc, char **argv)
         {"realtime", required_argument, 0, O_ALLRT}, {"daemon-hold-us", required_argument, 0, O_HOLD}, {"verbose", no_argument, 0, O_VERBOSE},
         {"no-floor", no_argument, 0, O_NOFLOOR}, {"daemon-no-gro", no_argument, 0, O_NOGRO},
         {"daemon-max-wait-us", required_argument, 0, O_MAXWAIT}, {"repeat", required_argument, 0, O_REPEAT},
+        {"pin", required_argument, 0, O_PIN},
         {"help", no_argument, 0, O_HELP}, {0, 0, 0, 0}};
     optind = 1;
     for (;;) {
@@ -758,6 +835,7 @@ int bc_bench_pipeline_main(int argc, char **argv)
         case O_NOGRO: cfg.daemon_gro = 0; break;
         case O_MAXWAIT: cfg.daemon_max_wait_us = optarg; break;
         case O_REPEAT: cfg.repeat = atoi(optarg); break;
+        case O_PIN: cfg.pin = atoi(optarg); break;
         case O_ALLRT:
             cfg.realtime = atoi(optarg) < 3 ? 3 : (atoi(optarg) > 99 ? 99 : atoi(optarg));
             cfg.daemon_realtime = cfg.realtime;
@@ -766,6 +844,11 @@ int bc_bench_pipeline_main(int argc, char **argv)
         case O_HELP: fputs(USAGE, stdout); return 0;
         default: fputs(USAGE, stderr); return 2;
         }
+    }
+    if (cfg.pin < -1 || cfg.pin >= sysconf(_SC_NPROCESSORS_ONLN)) {
+        fprintf(stderr, "beamcal-bench pipeline: --pin %d: this machine has CPUs 0..%ld\n", cfg.pin,
+                sysconf(_SC_NPROCESSORS_ONLN) - 1);
+        return 2;
     }
     if (!(cfg.multiplier > 0 && cfg.multiplier <= 2000) || !(cfg.seconds > 0 && cfg.seconds <= 600) ||
         cfg.repeat < 1 || cfg.repeat > 20 ||
@@ -818,7 +901,9 @@ int bc_bench_pipeline_main(int argc, char **argv)
         enum { MAX_REPEAT = 20 };
         static double d_cpu[MAX_REPEAT], f_cpu[MAX_REPEAT], ratio[MAX_REPEAT], d_p99[MAX_REPEAT], f_p99[MAX_REPEAT];
         static double d_wake[MAX_REPEAT], f_wake[MAX_REPEAT], load[MAX_REPEAT];
+        static double d_fwd[MAX_REPEAT], f_fwd[MAX_REPEAT], steal[MAX_REPEAT];
         int n = 0, all_lossless = 1, floor_lossless = 1;
+        int pass_e2e = 0, pass_fwd = 0, floor_pass_e2e = 0, floor_pass_fwd = 0;  /* p99 <= 100 us */
         for (int k = 0; k < cfg.repeat; k++) {
             if (run_once(&cfg, cfg.multiplier, &r) != 0)
                 return 1;
@@ -836,6 +921,13 @@ int bc_bench_pipeline_main(int argc, char **argv)
             d_p99[n] = r.lat_p99;
             d_wake[n] = r.wakeups_per_packet;
             load[n] = r.load_1m;
+            d_fwd[n] = r.fwd_p99;
+            steal[n] = r.steal_percent;
+            f_fwd[n] = fl.same ? fr.fwd_p99 : 0;
+            pass_e2e += r.lat_p99 <= 100;
+            pass_fwd += r.fwd_p99 <= 100;
+            floor_pass_e2e += fl.same && fr.lat_p99 <= 100;
+            floor_pass_fwd += fl.same && fr.fwd_p99 <= 100;
             f_cpu[n] = fl.same ? fr.cpu_percent : 0;
             f_p99[n] = fl.same ? fr.lat_p99 : 0;
             f_wake[n] = fl.same ? fr.wakeups_per_packet : 0;
@@ -853,10 +945,16 @@ int bc_bench_pipeline_main(int argc, char **argv)
                    "\"all_lossless\":%s,\"floor_all_lossless\":%s,\"daemon_cpu_percent\":%.2f,\"floor_cpu_percent\":%.2f,"
                    "\"daemon_cpu_ratio_to_floor\":%.3f,\"latency_p99_us\":%.0f,\"floor_latency_p99_us\":%.0f,"
                    "\"daemon_wakeups_per_packet\":%.3f,\"floor_wakeups_per_packet\":%.3f,"
-                   "\"load_average_1m_min\":%.2f,\"load_average_1m_max\":%.2f}\n",
+                   "\"load_average_1m_min\":%.2f,\"load_average_1m_max\":%.2f,"
+                   "\"forward_latency_p99_us\":%.0f,\"floor_forward_latency_p99_us\":%.0f,"
+                   "\"runs_latency_p99_le_100us\":%d,\"runs_forward_latency_p99_le_100us\":%d,"
+                   "\"floor_runs_latency_p99_le_100us\":%d,\"floor_runs_forward_latency_p99_le_100us\":%d,"
+                   "\"steal_percent_median\":%.2f,\"pinned_cpu\":%d,\"realtime\":%d}\n",
                    n, cfg.multiplier, cfg.datagram_bytes, all_lossless ? "true" : "false",
                    floor_lossless ? "true" : "false", median(d_cpu, n), median(f_cpu, n), median(ratio, n),
-                   median(d_p99, n), median(f_p99, n), median(d_wake, n), median(f_wake, n), lo, hi);
+                   median(d_p99, n), median(f_p99, n), median(d_wake, n), median(f_wake, n), lo, hi,
+                   median(d_fwd, n), median(f_fwd, n), pass_e2e, pass_fwd, floor_pass_e2e, floor_pass_fwd,
+                   median(steal, n), cfg.pin, cfg.daemon_realtime);
         }
         free(mem);
         return 0;
