@@ -110,28 +110,29 @@ def read_piece_scans(path) -> np.ndarray:
 
 def merge_pieces(parts, target, organized: bool) -> int:
     """One PCD of pieces (in capture order); the same file as one PcdWriter over the capture.
-    Reads one scan at a time. Returns the points written."""
+    The header is known from the pieces' scan indexes (points; organized: rows and the first
+    scan's width), so the scans stream straight into the target, one at a time. Returns the
+    points written."""
+    indexes = [read_piece_scans(part) for part in parts]
+    rows = [row for index in indexes for row in index]
+    if organized:
+        width = int(rows[0]["width"]) if rows else 0
+        header = header_text(width, int(sum(int(r["rows"]) for r in rows)))
+    else:
+        header = header_text(int(sum(int(r["rows"]) for r in rows)), 1)
     placer = _Placer(organized)
-    body_path = str(target) + ".body"
-    try:
-        with open(body_path, "wb") as body:
-            for part in parts:
-                scans = read_piece_scans(part)
-                with open(part, "rb") as handle:
-                    for row in scans:
-                        shape = (int(row["rows"]), int(row["width"])) if organized else \
-                            (int(row["rows"]),)
-                        count = int(np.prod(shape))
-                        data = handle.read(count * PCD_DTYPE.itemsize)
-                        out = np.frombuffer(data, PCD_DTYPE, count).reshape(shape).copy()
-                        body.write(np.ascontiguousarray(placer.place(out, float(row["start_s"]))).tobytes())
-        with open(target, "wb") as handle:
-            handle.write(placer.header().encode("ascii"))
-            with open(body_path, "rb") as body:
-                shutil.copyfileobj(body, handle, 1 << 22)
-    finally:
-        if os.path.exists(body_path):
-            os.unlink(body_path)
+    with open(target, "wb") as out:
+        out.write(header.encode("ascii"))
+        for part, scans in zip(parts, indexes):
+            with open(part, "rb") as handle:
+                for row in scans:
+                    shape = (int(row["rows"]), int(row["width"])) if organized else (int(row["rows"]),)
+                    count = int(np.prod(shape))
+                    data = handle.read(count * PCD_DTYPE.itemsize)
+                    scan = np.frombuffer(data, PCD_DTYPE, count).reshape(shape).copy()
+                    out.write(np.ascontiguousarray(placer.place(scan, float(row["start_s"]))).tobytes())
+    if placer.header() != header:
+        raise ValueError(f"{target}: the pieces' scan indexes disagree with their scans")
     return placer.points
 
 
