@@ -2,7 +2,7 @@
 """Throughput of velodyne-decoder (the pip package, 3.1) on raw HDL-64E S2 packets.
 
     tools/bench_velodyne_decoder.py --packets FILE.bin --calibration FILE.yaml [--seconds S]
-                                    [--api scan|stream]
+                                    [--api scan|stream] [--serve]
 
 FILE.bin: N concatenated 1206-byte payloads. Decodes the same packets repeatedly for S seconds
 (after one warm-up pass) and prints a human line on stderr, then ONE JSON line on stdout (the
@@ -13,6 +13,12 @@ native 32-byte point structs (as_pcl_structs=True: no per-point copy into Python
 decode + correction with the least Python overhead. --api stream: StreamDecoder.decode() per
 packet, as a live application would call it (Python call overhead per packet included).
 Range filtering is opened wide so that every non-zero return is a point, as in beamcal-bench.
+
+--serve (beamcal-bench kernel): after the set-up and the warm-up pass, one JSON line
+{"ready": true, ...}; then for every line "pass" on stdin one pass and one JSON line
+{"rate": points/s, "points": n} (CPU time of the process); on "quit" or end of input the usual
+summary lines. So the caller interleaves the passes with its own, round by round, under the
+same load.
 """
 import argparse
 import importlib.metadata
@@ -32,6 +38,7 @@ def main(argv=None) -> int:
     parser.add_argument("--calibration", required=True, type=pathlib.Path, help="ROS YAML")
     parser.add_argument("--seconds", type=float, default=3.0)
     parser.add_argument("--api", choices=("scan", "stream"), default="scan")
+    parser.add_argument("--serve", action="store_true", help="one pass per 'pass' line on stdin")
     args = parser.parse_args(argv)
     try:
         import velodyne_decoder as vd
@@ -81,19 +88,40 @@ def main(argv=None) -> int:
             return total
 
     points_per_pass = one_pass()          # warm-up, and the point count
+    # glibc gives the first few 12 MB clouds fresh mappings (page faults: half the rate) until
+    # its mmap threshold adapts to them; the steady state is what a long run sees
+    for _ in range(4):
+        one_pass()
+    version = importlib.metadata.version("velodyne-decoder")
+
     # the same statistic as beamcal-bench's own columns: the median pass in CPU time (of the
     # process, so any thread of its reader counts), not wall time, which a loaded machine inflates
+    def timed_pass() -> float:
+        cpu = time.process_time()
+        points = one_pass()
+        return points / max(time.process_time() - cpu, 1e-9)
+
     passes, rates = 0, []
     start = time.perf_counter()
     elapsed = 0.0
-    while elapsed < args.seconds or passes == 0:
-        cpu = time.process_time()
-        points = one_pass()
-        rates.append(points / max(time.process_time() - cpu, 1e-9))
+    if args.serve:
+        print(json.dumps({"ready": True, "points_per_pass": points_per_pass,
+                          "velodyne_decoder_version": version, "api": args.api}), flush=True)
+        for line in sys.stdin:
+            if line.strip() != "pass":
+                break
+            rates.append(timed_pass())
+            passes += 1
+            print(json.dumps({"rate": rates[-1], "points": points_per_pass}), flush=True)
+        elapsed = time.perf_counter() - start
+        if not rates:
+            rates.append(timed_pass())
+            passes += 1
+    while not args.serve and (elapsed < args.seconds or passes == 0):
+        rates.append(timed_pass())
         passes += 1
         elapsed = time.perf_counter() - start
     rate = float(np.median(rates))
-    version = importlib.metadata.version("velodyne-decoder")
     print(f"velodyne-decoder {version} ({args.api}): {len(payloads)} packets, {points_per_pass} points"
           f" per pass, {passes} passes in {elapsed:.2f} s: {rate / 1e6:.2f} Mpts/s"
           f" ({rate / 1333312:.1f}x the sensor rate)", file=sys.stderr, flush=True)

@@ -1,8 +1,13 @@
 /* beamcal-bench kernel: correction throughput per core on valid synthetic HDL-64E S2 packets,
  * decode + correct and correct-on-decoded, for both models, and velodyne-decoder on the same
- * packets (tools/bench_velodyne_decoder.py, run as a subprocess). Last line: one JSON object. */
+ * packets (tools/bench_velodyne_decoder.py --serve, a subprocess that runs one pass per request,
+ * interleaved round by round with passes of our factory decode+correct). Last line: one JSON
+ * object. */
 #define _POSIX_C_SOURCE 200809L
 #include <errno.h>
+#include <signal.h>
+#include <sys/types.h>
+#include <sys/wait.h>
 #include <math.h>
 #include <stdint.h>
 #include <stdio.h>
@@ -241,18 +246,68 @@ static int write_yaml(const char *path, const bc_table *t)
     return fclose(f);
 }
 
-/* Runs the velodyne-decoder script; returns points/s or -1 with a reason. */
-static double run_velodyne_decoder(const char *bin, const char *yaml, double seconds,
-                                   char *reason, size_t reason_len)
+/* velodyne-decoder as a server: tools/bench_velodyne_decoder.py --serve, one pass per "pass"
+ * line, its rate (process CPU time) as one JSON line back. */
+typedef struct vd_server {
+    pid_t pid;
+    FILE *to, *from;
+    char last[4096]; /* the last line it wrote that was not JSON (its error) */
+} vd_server;
+
+/* the next JSON line of the server, or NULL at its end */
+static const char *vd_read(vd_server *s, char *line, size_t len)
 {
+    while (fgets(line, (int)len, s->from)) {
+        line[strcspn(line, "\r\n")] = '\0';
+        if (line[0] == '{')
+            return line;
+        if (line[0])
+            snprintf(s->last, sizeof s->last, "%s", line);
+    }
+    return NULL;
+}
+
+static void vd_reason(const vd_server *s, const char *what, char *reason, size_t reason_len)
+{
+    snprintf(reason, reason_len, "bench_velodyne_decoder.py %s: %.300s", what, s->last);
+    for (char *c = reason; *c; c++)
+        if (*c == '"' || *c == '\\')
+            *c = '\'';
+}
+
+static void vd_stop(vd_server *s)
+{
+    if (s->to) {
+        fputs("quit\n", s->to);
+        fclose(s->to);
+        s->to = NULL;
+    }
+    if (s->from) {
+        char line[4096];
+        while (vd_read(s, line, sizeof line))
+            ;
+        fclose(s->from);
+        s->from = NULL;
+    }
+    if (s->pid > 0) {
+        int status;
+        waitpid(s->pid, &status, 0);
+        s->pid = 0;
+    }
+}
+
+/* Starts the server on the packets and table in bin, yaml; 0 when it is ready. */
+static int vd_start(vd_server *s, const char *bin, const char *yaml, char *reason,
+                    size_t reason_len)
+{
+    memset(s, 0, sizeof *s);
     const char *py = getenv("BEAMCAL_PYTHON");
-    char script[1024], cmd[4096];
+    char script[1024], pybuf[1024];
     const char *override = getenv("BEAMCAL_VD_SCRIPT"); /* for testing the plumbing */
     if (override && override[0])
         snprintf(script, sizeof script, "%.1000s", override);
     else
         snprintf(script, sizeof script, "%s/tools/bench_velodyne_decoder.py", BEAMCAL_SOURCE_DIR);
-    char pybuf[1024];
     if (py == NULL || py[0] == '\0') {
         snprintf(pybuf, sizeof pybuf, "%s/.venv/bin/python", BEAMCAL_SOURCE_DIR);
         py = pybuf;
@@ -261,30 +316,167 @@ static double run_velodyne_decoder(const char *bin, const char *yaml, double sec
         snprintf(reason, reason_len, "%.400s not found", script);
         return -1;
     }
-    snprintf(cmd, sizeof cmd, "'%s' '%s' --packets '%s' --calibration '%s' --seconds %g 2>&1",
-             py, script, bin, yaml, seconds);
-    FILE *p = popen(cmd, "r");
-    if (p == NULL) {
-        snprintf(reason, reason_len, "cannot start %.200s: %.200s", py, strerror(errno));
+    int in[2], outp[2];
+    if (pipe(in) != 0 || pipe(outp) != 0) {
+        snprintf(reason, reason_len, "pipe: %s", strerror(errno));
         return -1;
     }
-    char line[4096], last[4096] = "";
-    while (fgets(line, sizeof line, p))
-        if (line[0] != '\n')
-            snprintf(last, sizeof last, "%s", line);
-    const int rc = pclose(p);
-    last[strcspn(last, "\r\n")] = '\0';
-    const char *key = strstr(last, "\"points_per_s\"");
+    fflush(stdout);
+    const pid_t pid = fork();
+    if (pid < 0) {
+        snprintf(reason, reason_len, "fork: %s", strerror(errno));
+        return -1;
+    }
+    if (pid == 0) {
+        dup2(in[0], 0);
+        dup2(outp[1], 1);
+        dup2(outp[1], 2);
+        close(in[0]);
+        close(in[1]);
+        close(outp[0]);
+        close(outp[1]);
+        execl(py, py, script, "--packets", bin, "--calibration", yaml, "--serve", (char *)NULL);
+        fprintf(stderr, "cannot start %s: %s\n", py, strerror(errno));
+        _exit(127);
+    }
+    close(in[0]);
+    close(outp[1]);
+    s->pid = pid;
+    s->to = fdopen(in[1], "w");
+    s->from = fdopen(outp[0], "r");
+    if (s->to == NULL || s->from == NULL) {
+        snprintf(reason, reason_len, "fdopen: %s", strerror(errno));
+        vd_stop(s);
+        return -1;
+    }
+    char line[4096];
+    if (vd_read(s, line, sizeof line) == NULL || strstr(line, "\"ready\"") == NULL) {
+        vd_stop(s);
+        vd_reason(s, "failed", reason, reason_len);
+        return -1;
+    }
+    return 0;
+}
+
+/* One pass of the server: points/s, or -1 */
+static double vd_pass(vd_server *s)
+{
+    char line[4096];
+    if (fputs("pass\n", s->to) < 0 || fflush(s->to) != 0 || vd_read(s, line, sizeof line) == NULL)
+        return -1;
+    const char *key = strstr(line, "\"rate\"");
     double v = -1;
-    if (rc != 0 || key == NULL || sscanf(strchr(key, ':') + 1, "%lf", &v) != 1 || !(v > 0)) {
-        snprintf(reason, reason_len, "bench_velodyne_decoder.py failed (exit %d): %.300s", rc,
-                 last);
-        for (char *c = reason; *c; c++)
-            if (*c == '"' || *c == '\\')
-                *c = '\'';
+    if (key == NULL || sscanf(strchr(key, ':') + 1, "%lf", &v) != 1 || !(v > 0))
+        return -1;
+    return v;
+}
+
+/* One pass of factory decode+correct over the packets: per packet into out (the daemon's use:
+ * one datagram's points at a time), or with cloud into one array per field for the whole pass
+ * (what velodyne-decoder's ScanDecoder.decode returns: every point of the pass in memory, the
+ * output pointers moved on by each packet's count). Mpts/s in thread CPU time, or -1. */
+static double dc_pass(const bc_kernel *k, const uint8_t *packets, size_t count, bc_points *out,
+                      const bc_points *cloud, uint64_t *points, double *cpu, double *acc)
+{
+    bc_correct_counters cnt;
+    memset(&cnt, 0, sizeof cnt);
+    size_t at = 0;
+    const double c0 = cpu_s();
+    for (size_t i = 0; i < count; i++) {
+        if (cloud) {
+            out->x_m = cloud->x_m + at;
+            out->y_m = cloud->y_m + at;
+            out->z_m = cloud->z_m + at;
+            out->intensity = cloud->intensity + at;
+            out->laser_id = cloud->laser_id + at;
+            out->time_offset_100ns = cloud->time_offset_100ns + at;
+        }
+        if (bc_correct_packet(k, packets + i * BC_PKT_PACKET_BYTES, BC_PKT_PACKET_BYTES, out,
+                              &cnt) != BC_OK)
+            return -1;
+        *acc += (double)out->x_m[i % out->count];
+        at += out->count;
+    }
+    const double dt = cpu_s() - c0;
+    *points += cnt.points;
+    *cpu += dt;
+    return dt > 0 ? (double)cnt.points / dt / 1e6 : 0;
+}
+
+/* Our factory decode+correct and velodyne-decoder on the same packets, round by round for
+ * `seconds`: each round OURS_PER_ROUND passes of ours (into dc as well), as many into one
+ * cloud (cloud_dc), and one pass of velodyne-decoder's; ratio and cloud_ratio get our round's
+ * median over its pass, vd its rates. */
+#define OURS_PER_ROUND 15
+static int run_vd_rounds(const bc_table *table, const uint8_t *packets, size_t count,
+                         double seconds, vd_server *server, series *dc, series *cloud_dc,
+                         series *vd, series *ratio, series *cloud_ratio, char *reason,
+                         size_t reason_len)
+{
+    void *mem = aligned_alloc(64, (bc_kernel_size() + 63u) & ~(size_t)63u);
+    const size_t np = count * NPTS;
+    /* 64-byte aligned like the per-packet arrays (np is a multiple of 16) */
+    float *cx = aligned_alloc(64, np * sizeof(float) * 3);
+    uint8_t *c8 = aligned_alloc(64, np * 4);
+    bc_kernel *k = NULL;
+    if (mem == NULL || cx == NULL || c8 == NULL ||
+        bc_kernel_init_path(mem, bc_kernel_size(), table, kernel_path, &k) != BC_OK) {
+        free(mem);
+        free(cx);
+        free(c8);
+        snprintf(reason, reason_len, "kernel set-up failed");
         return -1;
     }
-    return v;
+    const bc_points cloud = {cx, cx + np, cx + 2 * np, c8, c8 + np, (uint16_t *)(void *)(c8 + 2 * np),
+                             NULL, NULL, NULL, NPTS, 0};
+    _Alignas(64) static float x[NPTS], y[NPTS], z[NPTS];
+    static uint8_t in[NPTS], id[NPTS];
+    static uint16_t to[NPTS];
+    const bc_points per_packet = {x, y, z, in, id, to, NULL, NULL, NULL, NPTS, 0};
+    const size_t cap = sizeof dc->rates / sizeof dc->rates[0];
+    double acc = 0, mine[OURS_PER_ROUND], in_cloud[OURS_PER_ROUND], cloud_cpu = 0;
+    uint64_t cloud_points = 0;
+    int rc = 0;
+    bc_points out = cloud;
+    /* the cloud's pages touched once before the rounds (so are velodyne-decoder's: warm-up) */
+    if (dc_pass(k, packets, count, &out, &cloud, &cloud_points, &cloud_cpu, &acc) < 0)
+        rc = -1;
+    cloud_points = 0;
+    cloud_cpu = 0;
+    const double t0 = now_s();
+    while (rc == 0 && now_s() - t0 < seconds && dc->n + OURS_PER_ROUND < cap &&
+           cloud_dc->n + OURS_PER_ROUND < cap && vd->n < cap) {
+        for (int p = 0; p < OURS_PER_ROUND && rc == 0; p++) {
+            out = per_packet;
+            mine[p] = dc_pass(k, packets, count, &out, NULL, &dc->points, &dc->cpu_s, &acc);
+            out = cloud;
+            in_cloud[p] = dc_pass(k, packets, count, &out, &cloud, &cloud_dc->points,
+                                  &cloud_dc->cpu_s, &acc);
+            rc = mine[p] < 0 || in_cloud[p] < 0 ? -1 : 0;
+            dc->rates[dc->n++] = mine[p];
+            cloud_dc->rates[cloud_dc->n++] = in_cloud[p];
+        }
+        if (rc != 0) {
+            snprintf(reason, reason_len, "a synthetic packet was refused");
+            break;
+        }
+        const double v = vd_pass(server);
+        if (!(v > 0)) {
+            vd_reason(server, "stopped", reason, reason_len);
+            rc = -1;
+            break;
+        }
+        vd->rates[vd->n++] = v / 1e6;
+        qsort(mine, OURS_PER_ROUND, sizeof mine[0], cmp_double);
+        qsort(in_cloud, OURS_PER_ROUND, sizeof in_cloud[0], cmp_double);
+        ratio->rates[ratio->n++] = mine[OURS_PER_ROUND / 2] * 1e6 / v;
+        cloud_ratio->rates[cloud_ratio->n++] = in_cloud[OURS_PER_ROUND / 2] * 1e6 / v;
+    }
+    sink = acc;
+    free(mem);
+    free(cx);
+    free(c8);
+    return rc;
 }
 
 static void usage(FILE *f)
@@ -383,9 +575,10 @@ int bc_bench_kernel_main(int argc, char **argv)
     }
 
     /* velodyne-decoder on the same packets with the same (factory) table, between the two
-     * halves of the factory measurement */
+     * halves of the factory measurement, its passes interleaved with ours round by round */
+    static series vd_rates, vd_ratio, cloud_dc, cloud_ratio;
     char dir[512], bin[600], yaml[600], reason[700] = "";
-    double vd = -1;
+    int vd_ok = 0;
     if (run_vd) {
         if (keep)
             snprintf(dir, sizeof dir, "%s", keep);
@@ -403,10 +596,16 @@ int bc_bench_kernel_main(int argc, char **argv)
             const int ok = f && fwrite(packets, BC_PKT_PACKET_BYTES, count, f) == count;
             if (f)
                 fclose(f);
+            vd_server server;
             if (!ok || write_yaml(yaml, &factory) != 0)
                 snprintf(reason, sizeof reason, "cannot write %s", dir);
-            else
-                vd = run_velodyne_decoder(bin, yaml, seconds, reason, sizeof reason);
+            else if (vd_start(&server, bin, yaml, reason, sizeof reason) == 0) {
+                vd_ok = run_vd_rounds(&factory, packets, count, seconds, &server, &f_dc,
+                                      &cloud_dc, &vd_rates, &vd_ratio, &cloud_ratio, reason,
+                                      sizeof reason) == 0 &&
+                        vd_ratio.n > 0;
+                vd_stop(&server);
+            }
             if (!keep) {
                 unlink(bin);
                 unlink(yaml);
@@ -420,6 +619,16 @@ int bc_bench_kernel_main(int argc, char **argv)
                                 &g_dc, &g_ratio)) {
         fprintf(stderr, "beamcal-bench kernel: setup failed\n");
         return 1;
+    }
+    double vd = -1, vd_x = 0, vd_best = 0, vd_mean = 0, x_best = 0, x_mean = 0;
+    double cloud = 0, cloud_best = 0, cloud_mean = 0, cloud_x = 0;
+    if (vd_ok) {
+        summarize(&vd_rates, &vd, &vd_best, &vd_mean);
+        vd *= 1e6; /* points/s */
+        vd_ratio.cpu_s = cloud_ratio.cpu_s = 0;
+        summarize(&vd_ratio, &vd_x, &x_best, &x_mean);
+        summarize(&cloud_dc, &cloud, &cloud_best, &cloud_mean);
+        summarize(&cloud_ratio, &cloud_x, &x_best, &x_mean);
     }
     free(gapped);
     result rf, re, rg;
@@ -454,7 +663,12 @@ int bc_bench_kernel_main(int argc, char **argv)
     const double headline = rf.decode_correct_mpts;
     if (vd > 0)
         printf("  velodyne-decoder   %8.1f Mpts/s on the same packets and table -> beamcal factory "
-               "decode+correct is %.1f x faster\n", vd / 1e6, headline * 1e6 / vd);
+               "decode+correct is %.1f x faster (median of %zu rounds, each %d passes of ours, %d "
+               "into one cloud and one of velodyne-decoder's; ratio of the medians %.1f)\n"
+               "  factory_two_point  decode+correct %7.1f into one cloud of the whole pass (as "
+               "velodyne-decoder returns its points) = %.1f x velodyne-decoder\n",
+               vd / 1e6, vd_x, vd_ratio.n, OURS_PER_ROUND, OURS_PER_ROUND, headline * 1e6 / vd,
+               cloud, cloud_x);
     else
         printf("  velodyne-decoder   not measured: %s\n", reason);
     printf("{\"mode\": \"kernel\", \"path\": \"%s\", \"cpu\": \"%s\", \"mpts_per_s\": %.1f, "
@@ -469,8 +683,10 @@ int bc_bench_kernel_main(int argc, char **argv)
            re.decode_correct_mpts, re.correct_mpts,
            headline * 1e6 / sensor);
     if (vd > 0)
-        printf("\"velodyne_decoder_mpts_per_s\": %.2f, \"x_velodyne_decoder\": %.1f, ", vd / 1e6,
-               headline * 1e6 / vd);
+        printf("\"velodyne_decoder_mpts_per_s\": %.2f, \"x_velodyne_decoder\": %.1f, "
+               "\"x_velodyne_decoder_rounds\": %zu, \"x_velodyne_decoder_of_medians\": %.1f, "
+               "\"cloud_mpts_per_s\": %.1f, \"x_velodyne_decoder_cloud\": %.1f, ",
+               vd / 1e6, vd_x, vd_ratio.n, headline * 1e6 / vd, cloud, cloud_x);
     else
         printf("\"velodyne_decoder_mpts_per_s\": null, \"x_velodyne_decoder\": null, "
                "\"velodyne_decoder_error\": \"%s\", ", reason);
