@@ -979,8 +979,9 @@ static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
             const float *s = ang->s[rotate ? 0 : ang->src[b]];                                 \
             const __m256 c0 = _mm256_broadcast_ss(ang->c0 + b);                                \
             const __m256 s0 = _mm256_broadcast_ss(ang->s0 + b);                                \
-            /* the 4 chunks of a block unrolled, except for clean factory packets: as a loop   \
-             * they were ~6-8 % faster (packed ~10 % slower, eq1 clean ~3-7 % slower) */        \
+            /* the 4 chunks of a block unrolled (clang; clean_loop may keep a variant rolled:  \
+             * the clean factory loop was ~6-8 % faster rolled before u, v came from bc_angles \
+             * P, Q, and is now ~4 % faster unrolled; packed rolled was ~10 % slower) */       \
             if (packed)                                                                        \
                 for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j += 8)                      \
                     BC_RUN_AVX2_CHUNK(model)                                                   \
@@ -1013,7 +1014,7 @@ static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
             bc_run_##model##_impl(k, range32, ang, x, y, z, keep32, pa, 1, 0, 0);              \
     }
 BC_DEFINE_RUN_AVX2(eq1, )
-BC_DEFINE_RUN_AVX2(factory, BC_NO_UNROLL)
+BC_DEFINE_RUN_AVX2(factory, )
 
 /* range32: the ranges zero-extended to 32 bits (the decoder's split, or widened from a decoded
  * packet's) */
@@ -1025,8 +1026,16 @@ static void bc_kernel_run32(const bc_kernel *kernel, const uint32_t *range32,
 }
 
 /* n bytes (a multiple of 32) from src to dst: the fixed-size copies of a clean packet's other
- * arrays inline (the library memcpy calls were ~5 % of the factory rate) */
-static BC_ALWAYS_INLINE void bc_copy32(void *restrict dst, const void *restrict src, size_t n)
+ * arrays inline (the library memcpy calls were ~5 % of the factory rate). clang turns such a
+ * loop back into a memcpy call unless the function that holds it says no (BC_NO_MEMCPY on
+ * bc_correct_slots). */
+#if defined(__clang__)
+#define BC_NO_MEMCPY __attribute__((no_builtin("memcpy")))
+#else
+#define BC_NO_MEMCPY
+#endif
+BC_NO_MEMCPY static BC_ALWAYS_INLINE void bc_copy32(void *restrict dst, const void *restrict src,
+                                                    size_t n)
 {
     for (size_t i = 0; i < n; i += 32)
         _mm256_storeu_si256((__m256i *)(void *)((uint8_t *)dst + i),
@@ -1395,12 +1404,16 @@ static size_t bc_compact(const bc_kernel *restrict kernel, const bc_slot_arrays 
 #ifndef BC_COPY
 #define BC_COPY(dst, src, n) memcpy(dst, src, n)
 #endif
+#ifndef BC_NO_MEMCPY
+#define BC_NO_MEMCPY
+#endif
 
 /* Corrects the 384 slots and writes the points in wire order. A clean packet (no zero range,
  * no duplicate, every laser enabled) is corrected straight into the output; otherwise into a
  * scratch copy, then compacted (bc_compact). time_offset == NULL: the single/dual-return
  * firing-time table. */
-static void bc_correct_slots(const bc_kernel *restrict kernel, const uint16_t *restrict range,
+BC_NO_MEMCPY static void bc_correct_slots(const bc_kernel *restrict kernel,
+                                          const uint16_t *restrict range,
                              const uint32_t *restrict range32,
                              const uint16_t *restrict azimuth, const float *restrict frac,
                              const bc_angles *angles,
