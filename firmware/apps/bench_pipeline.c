@@ -43,6 +43,7 @@ typedef struct bench_config {
     int find_max, daemon_gro, gen_gso, verbose, daemon_realtime, realtime;
     int repeat;                 /* --repeat N: N daemon/floor pairs, then a line of medians */
     int pin;                    /* --pin CPU: generator, daemon (or floor) and sink on that CPU (-1: no) */
+    int refine;                 /* --find-max: bisection steps between the last lossless and first lossy step */
     int floor;                  /* this run: the floor stand-in (bench_floor.c) instead of beamcald */
     int no_floor;               /* --no-floor: the daemon only */
     const char *daemon_hold_us;
@@ -786,7 +787,8 @@ static const char USAGE[] =
     "                              [--pin CPU (generator, daemon / floor and sink on that CPU)]\n"
     "                              [--no-generator-gso] [--verbose]\n"
     "Generator -> beamcald -> sink over 127.0.0.1 at N x 3472.17 packets/s for S seconds.\n"
-    "--find-max raises N (10, 20, 30, 50, 70, 100, ...) until loss and prints the largest lossless N.\n"
+    "--find-max raises N (10, 20, 30, 50, 70, 100, ...) until loss, then bisects --refine times (default\n"
+    "2) between the last lossless and the first lossy N, and prints the largest lossless N.\n"
     "In the same invocation (unless --no-floor) the floor stand-in runs in the daemon's place with the\n"
     "same load: the same socket options (UDP_GRO unless --daemon-no-gro), receive batches, scheduling\n"
     "(--daemon-realtime), output bytes and GSO sends, no decoding or\n"
@@ -800,12 +802,12 @@ static const char USAGE[] =
 int bc_bench_pipeline_main(int argc, char **argv)
 {
     bench_config cfg = {.multiplier = 1, .seconds = 5, .datagram_bytes = BC_STREAM_DEFAULT_DATAGRAM_BYTES,
-                        .gen_gso = 1, .daemon_gro = 1, .repeat = 1, .pin = -1};
+                        .gen_gso = 1, .daemon_gro = 1, .repeat = 1, .pin = -1, .refine = 2};
     static char daemon_default[4096];
     if (argc > 1 && strcmp(argv[1], "--floor-forwarder") == 0)
         return bc_bench_floor_main(argc - 1, argv + 1);
     enum { O_MULT = 256, O_SEC, O_DGRAM, O_FIND, O_DAEMON, O_GRO, O_NOGSO, O_VERBOSE, O_RT, O_ALLRT, O_HOLD, O_NOFLOOR,
-           O_NOGRO, O_MAXWAIT, O_REPEAT, O_PIN, O_HELP };
+           O_NOGRO, O_MAXWAIT, O_REPEAT, O_PIN, O_REFINE, O_HELP };
     static const struct option longopts[] = {
         {"multiplier", required_argument, 0, O_MULT}, {"seconds", required_argument, 0, O_SEC},
         {"datagram-bytes", required_argument, 0, O_DGRAM}, {"find-max", no_argument, 0, O_FIND},
@@ -814,7 +816,7 @@ int bc_bench_pipeline_main(int argc, char **argv)
         {"realtime", required_argument, 0, O_ALLRT}, {"daemon-hold-us", required_argument, 0, O_HOLD}, {"verbose", no_argument, 0, O_VERBOSE},
         {"no-floor", no_argument, 0, O_NOFLOOR}, {"daemon-no-gro", no_argument, 0, O_NOGRO},
         {"daemon-max-wait-us", required_argument, 0, O_MAXWAIT}, {"repeat", required_argument, 0, O_REPEAT},
-        {"pin", required_argument, 0, O_PIN},
+        {"pin", required_argument, 0, O_PIN}, {"refine", required_argument, 0, O_REFINE},
         {"help", no_argument, 0, O_HELP}, {0, 0, 0, 0}};
     optind = 1;
     for (;;) {
@@ -836,6 +838,7 @@ int bc_bench_pipeline_main(int argc, char **argv)
         case O_MAXWAIT: cfg.daemon_max_wait_us = optarg; break;
         case O_REPEAT: cfg.repeat = atoi(optarg); break;
         case O_PIN: cfg.pin = atoi(optarg); break;
+        case O_REFINE: cfg.refine = atoi(optarg) < 0 ? 0 : (atoi(optarg) > 6 ? 6 : atoi(optarg)); break;
         case O_ALLRT:
             cfg.realtime = atoi(optarg) < 3 ? 3 : (atoi(optarg) > 99 ? 99 : atoi(optarg));
             cfg.daemon_realtime = cfg.realtime;
@@ -963,9 +966,10 @@ int bc_bench_pipeline_main(int argc, char **argv)
     static const double steps[] = {10, 20, 30, 50, 70, 100, 130, 160, 200, 250, 300, 400, 500};
     static run_result floor_at[sizeof steps / sizeof steps[0]];
     int floor_ran[sizeof steps / sizeof steps[0]] = {0};
-    double max_ok = 0, floor_max = 0;
+    double max_ok = 0, floor_max = 0, daemon_fail = 0, floor_fail = 0;
     int daemon_done = 0, floor_done = cfg.no_floor;
     size_t best_i = 0;
+    int best_refined = 0;
     for (size_t i = 0; i < sizeof steps / sizeof steps[0] && !(daemon_done && floor_done); i++) {
         if (!daemon_done) {
             if (run_once(&cfg, steps[i], &r) != 0)
@@ -977,6 +981,7 @@ int bc_bench_pipeline_main(int argc, char **argv)
                 best_i = i;
             } else {
                 daemon_done = 1;
+                daemon_fail = steps[i];
             }
         }
         if (!floor_done) {
@@ -989,6 +994,42 @@ int bc_bench_pipeline_main(int argc, char **argv)
                 fbest = floor_at[i];
             } else {
                 floor_done = 1;
+                floor_fail = steps[i];
+            }
+        }
+    }
+    /* the coarse steps are 30-43 % apart near the limit: bisect between the last lossless and
+     * the first lossy multiplier, daemon and floor alternating again */
+    static run_result floor_refined;
+    for (int b = 0; b < cfg.refine; b++) {
+        if (daemon_fail > 0) {
+            double m = floor((max_ok + daemon_fail) / 2);
+            if (m > max_ok && m < daemon_fail) {
+                if (run_once(&cfg, m, &r) != 0)
+                    return 1;
+                print_human(&r, cfg.datagram_bytes, 0);
+                if (lossless(&r)) {
+                    max_ok = m;
+                    best = r;
+                    best_refined = 1;
+                } else {
+                    daemon_fail = m;
+                }
+            }
+        }
+        if (!cfg.no_floor && floor_fail > 0) {
+            double m = floor((floor_max + floor_fail) / 2);
+            if (m > floor_max && m < floor_fail) {
+                run_result fr2;
+                if (run_once(&fcfg, m, &fr2) != 0)
+                    return 1;
+                print_human(&fr2, cfg.datagram_bytes, 1);
+                if (lossless(&fr2)) {
+                    floor_max = m;
+                    fbest = fr2;
+                } else {
+                    floor_fail = m;
+                }
             }
         }
     }
@@ -996,7 +1037,14 @@ int bc_bench_pipeline_main(int argc, char **argv)
         fl.have = 1;
         fl.with_max = 1;
         fl.max_lossless = floor_max;
-        fl.same = max_ok > 0 && floor_ran[best_i] ? &floor_at[best_i] : NULL;
+        fl.same = max_ok > 0 && !best_refined && floor_ran[best_i] ? &floor_at[best_i] : NULL;
+        if (max_ok > 0 && fl.same == NULL) {
+            /* the CPU comparison needs the floor at the daemon's own maximum */
+            if (run_once(&fcfg, max_ok, &floor_refined) != 0)
+                return 1;
+            print_human(&floor_refined, cfg.datagram_bytes, 1);
+            fl.same = &floor_refined;
+        }
     }
     (void)fbest;
     print_json(max_ok > 0 ? &best : &r, &cfg, 1, max_ok, &fl);
