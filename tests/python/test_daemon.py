@@ -608,16 +608,20 @@ def test_pipeline_bench_runs_the_floor_in_the_same_invocation():
     the daemon and the floor stand-in both run, the sampled points are right, the JSON line has the
     keys the issue-10 acceptance reads."""
     p = subprocess.run([str(binary("beamcal-bench")), "pipeline", "--multiplier", "1", "--seconds", "0.4",
-                        "--repeat", "2"], capture_output=True, text=True, timeout=60)
+                        "--repeat", "2", "--pin", "0"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
     lines = [json.loads(line) for line in p.stdout.splitlines() if line.startswith("{")]
     assert [line["mode"] for line in lines] == ["pipeline", "pipeline", "pipeline-medians"], lines
     assert lines[-1]["pairs"] == 2 and "daemon_cpu_ratio_to_floor" in lines[-1], lines[-1]
+    medians = lines[-1]
+    assert medians["pinned_cpu"] == 0 and 0 <= medians["runs_latency_p99_le_100us"] <= 2, medians
+    assert 0 <= medians["runs_forward_latency_p99_le_100us"] <= 2, medians
     r = lines[0]
     assert r["verified_points"] > 0 and r["mismatched_points"] == 0 and r["table_id_errors"] == 0, r
     assert r["daemon_gro"] is True and r["daemon_wakeups_per_packet"] > 0 and r["floor_wakeups_per_packet"] > 0, r
     for key in ("floor_cpu_percent", "daemon_cpu_ratio_to_floor", "floor_latency_p99_us", "latency_p99_us",
-                "latency_p99_ratio_to_floor", "load_average_1m"):
+                "latency_p99_ratio_to_floor", "load_average_1m", "forward_latency_p99_us",
+                "floor_forward_latency_p99_us", "steal_percent"):
         assert key in r, key
 
 
