@@ -408,6 +408,7 @@ static double dc_pass(const bc_kernel *k, const uint8_t *packets, size_t count, 
  * cloud (cloud_dc), and one pass of velodyne-decoder's; ratio and cloud_ratio get our round's
  * median over its pass, vd its rates. */
 #define OURS_PER_ROUND 15
+#define MIN_ROUNDS 40
 static int run_vd_rounds(const bc_table *table, const uint8_t *packets, size_t count,
                          double seconds, vd_server *server, series *dc, series *cloud_dc,
                          series *vd, series *ratio, series *cloud_ratio, char *reason,
@@ -444,7 +445,10 @@ static int run_vd_rounds(const bc_table *table, const uint8_t *packets, size_t c
     cloud_points = 0;
     cloud_cpu = 0;
     const double t0 = now_s();
-    while (rc == 0 && now_s() - t0 < seconds && dc->n + OURS_PER_ROUND < cap &&
+    /* at least MIN_ROUNDS (a loaded machine gave 7 rounds in 2 s of wall time), at most 10 times
+     * the time asked for */
+    while (rc == 0 && (now_s() - t0 < seconds || ratio->n < MIN_ROUNDS) &&
+           now_s() - t0 < 10 * seconds && dc->n + OURS_PER_ROUND < cap &&
            cloud_dc->n + OURS_PER_ROUND < cap && vd->n < cap) {
         for (int p = 0; p < OURS_PER_ROUND && rc == 0; p++) {
             out = per_packet;
