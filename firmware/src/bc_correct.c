@@ -256,7 +256,40 @@ bc_azimuth_mode bc_kernel_azimuth_mode(const bc_kernel *kernel)
     return kernel && kernel->frac_scale == 0.0f ? BC_AZIMUTH_ROUNDED : BC_AZIMUTH_INTERPOLATED;
 }
 
-/* laser_id[i] == i % 64 for every decoded packet (banks alternate upper, lower) */
+/* The checks of a decoded packet (bc_correct_decoded): laser_id[i] == i % 64 (banks alternate
+ * upper, lower) and every epsilon < 36000 (the grid index). With SSE2 (the x86-64 baseline) 16
+ * bytes or 8 angles per step: the compiler widened the plain loops to 32-bit lanes, and they
+ * were most of bc_correct_decoded's time in the correct-only benchmark. */
+#if defined(__SSE2__)
+#include <emmintrin.h>
+static int bc_slots_in_order(const uint8_t *laser_id)
+{
+    static const uint8_t order[BC_NLASER] = {
+        0,  1,  2,  3,  4,  5,  6,  7,  8,  9,  10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21,
+        22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43,
+        44, 45, 46, 47, 48, 49, 50, 51, 52, 53, 54, 55, 56, 57, 58, 59, 60, 61, 62, 63};
+    __m128i differ = _mm_setzero_si128();
+    for (unsigned i = 0; i < BC_NSLOT; i += 16) {
+        const __m128i got = _mm_loadu_si128((const __m128i *)(const void *)(laser_id + i));
+        const __m128i want =
+            _mm_loadu_si128((const __m128i *)(const void *)(order + i % BC_NLASER));
+        differ = _mm_or_si128(differ, _mm_xor_si128(got, want));
+    }
+    return _mm_movemask_epi8(_mm_cmpeq_epi8(differ, _mm_setzero_si128())) == 0xffff;
+}
+
+static int bc_azimuth_in_range(const uint16_t *azimuth)
+{
+    /* a - (36000 - 1), saturated, is non-zero exactly for a >= 36000 */
+    const __m128i last = _mm_set1_epi16((short)(BC_PKT_ROTATION_UNITS_PER_REV - 1));
+    __m128i over = _mm_setzero_si128();
+    for (unsigned i = 0; i < BC_NSLOT; i += 8)
+        over = _mm_or_si128(
+            over, _mm_subs_epu16(_mm_loadu_si128((const __m128i *)(const void *)(azimuth + i)),
+                                 last));
+    return _mm_movemask_epi8(_mm_cmpeq_epi8(over, _mm_setzero_si128())) == 0xffff;
+}
+#else
 static int bc_slots_in_order(const uint8_t *laser_id)
 {
     unsigned differ = 0;
@@ -264,6 +297,15 @@ static int bc_slots_in_order(const uint8_t *laser_id)
         differ |= (unsigned)(laser_id[i] ^ (i % BC_NLASER));
     return differ == 0;
 }
+
+static int bc_azimuth_in_range(const uint16_t *azimuth)
+{
+    unsigned az_max = 0;
+    for (unsigned i = 0; i < BC_NSLOT; i++)
+        az_max = azimuth[i] > az_max ? azimuth[i] : az_max;
+    return az_max < BC_PKT_ROTATION_UNITS_PER_REV;
+}
+#endif
 
 bc_status bc_correct_decoded(const bc_kernel *kernel, const bc_decoded_packet *packet,
                              bc_points *out, bc_correct_counters *counters)
@@ -278,10 +320,7 @@ bc_status bc_correct_decoded(const bc_kernel *kernel, const bc_decoded_packet *p
         packet->dual_duplicate_count > packet->no_return_count)
         return BC_ERR_PACKET_BLOCK_ID;
     /* the encoder grid has 36000 entries: a hand-made packet must not index past it */
-    unsigned az_max = 0;
-    for (unsigned i = 0; i < BC_NSLOT; i++)
-        az_max = packet->azimuth_cdeg[i] > az_max ? packet->azimuth_cdeg[i] : az_max;
-    if (az_max >= BC_PKT_ROTATION_UNITS_PER_REV)
+    if (!bc_azimuth_in_range(packet->azimuth_cdeg))
         return BC_ERR_PACKET_ROTATION;
     kernel->ops->correct_decoded(kernel, packet, out, counters);
     return BC_OK;

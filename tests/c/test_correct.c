@@ -241,6 +241,26 @@ static void test_malformed_counted_nothing_written(void **state)
     assert_int_equal(bc_packet_decode(pkt, 1206, &dec), BC_OK);
     dec.laser_id[3] = 9;
     assert_int_equal(bc_correct_decoded(k, &dec, &tp.p, NULL), BC_ERR_PACKET_BLOCK_ID);
+    /* every slot is checked (the SSE2 checks go 16 ids / 8 angles at a time): the last ones, a
+     * later column, and an epsilon at or past the grid's 36000 entries */
+    assert_int_equal(bc_packet_decode(pkt, 1206, &dec), BC_OK);
+    dec.laser_id[383] = 62;
+    assert_int_equal(bc_correct_decoded(k, &dec, &tp.p, NULL), BC_ERR_PACKET_BLOCK_ID);
+    assert_int_equal(bc_packet_decode(pkt, 1206, &dec), BC_OK);
+    dec.laser_id[200] = (uint8_t)(200 % 64 + 128);
+    assert_int_equal(bc_correct_decoded(k, &dec, &tp.p, NULL), BC_ERR_PACKET_BLOCK_ID);
+    const unsigned az_slots[] = {0, 7, 8, 200, 383};
+    for (unsigned i = 0; i < sizeof az_slots / sizeof az_slots[0]; i++) {
+        const uint16_t bad[] = {36000, 36001, 65535};
+        for (unsigned v = 0; v < 3; v++) {
+            assert_int_equal(bc_packet_decode(pkt, 1206, &dec), BC_OK);
+            dec.azimuth_cdeg[az_slots[i]] = bad[v];
+            assert_int_equal(bc_correct_decoded(k, &dec, &tp.p, NULL), BC_ERR_PACKET_ROTATION);
+        }
+        assert_int_equal(bc_packet_decode(pkt, 1206, &dec), BC_OK);
+        dec.azimuth_cdeg[az_slots[i]] = 35999;
+        assert_int_equal(bc_correct_decoded(k, &dec, &tp.p, NULL), BC_OK);
+    }
     /* kernel init errors */
     assert_int_equal(bc_kernel_init(NULL, &t, &k), BC_ERR_NULL_ARGUMENT);
     assert_int_equal(bc_kernel_init((char *)mem + 4, &t, &k), BC_ERR_ALIGNMENT);
