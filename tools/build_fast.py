@@ -245,11 +245,7 @@ static void bcf_expand(const bcf_packet *packets, size_t count,
  * time_offset), for tools/bench_binding.py to time the C kernel in the binding's own process,
  * interleaved with the binding's passes (the same load on both). Returns the points (0 if a
  * packet was refused: the benchmark's packets are all valid). */
-static size_t bcf_correct_chunk_scratch(const bc_kernel *kernel, const uint8_t *data, size_t stride,
-                         const uint32_t *lengths, size_t count, uint64_t first_index,
-                         bcf_columns *out, bc_correct_counters *counters, bcf_packet *packets,
-                         bcf_time_state *time);
-uint64_t bcf_bench_pass(const bc_kernel *kernel, const uint8_t *data, size_t count,
+static uint64_t bcf_bench_pass(const bc_kernel *kernel, const uint8_t *data, size_t count,
                                double *checksum)
 {
     _Alignas(64) static float x[BC_PKT_POINTS_PER_PACKET], y[BC_PKT_POINTS_PER_PACKET],
