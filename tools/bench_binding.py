@@ -10,8 +10,9 @@ Each of R rounds (default 3):
    velodyne-decoder's Python API, tools/bench_velodyne_decoder.py, on its packets);
 2. in this process, for S seconds, interleaved passes over the same packets and table: one pass
    of beamcal-bench kernel's own loop (``bcf_bench_pass`` in the extension: the same
-   libbeamcal.a, every datagram into one cache-resident 384-point buffer), then one pass of the
-   binding from Python (Corrector.stream over the (N, 1206) array in one chunk) with the
+   libbeamcal.a, every datagram into one cache-resident 384-point buffer), one of the binding's
+   C call alone (bcf_correct_chunk into the chunk's columns: what writing the output to memory
+   costs the kernel, without Python), then one pass of the binding from Python (Corrector.stream over the (N, 1206) array in one chunk) with the
    columns beamcal-bench computes (x y z intensity laser time_offset: the headline
    ``binding_mpts_per_s``), one with every kernel column (also azimuth, raw range, block), one
    with the derived ring / time / packet columns as well. Each pass is timed in thread CPU time
@@ -76,13 +77,40 @@ def c_pass(corrector, data, count, checksum) -> float:
     return points / spent if spent > 0 else float("nan")
 
 
+def chunk_call(corrector, payloads):
+    """One pass of the binding's own C call (bcf_correct_chunk, the bench's columns, into the
+    pool's chunk-sized columns) timed without the Python around it: the C kernel writing its
+    output where the binding's chunk lives (6 MB per pass), the cost the L1 loop does not have."""
+    from beamcal import fast
+    ffi, lib = corrector._ffi, corrector._lib
+    count = len(payloads)
+    kernel_columns = fast._column_set(BENCH_COLUMNS)[0]
+    columns, out = corrector._buffers.get(count * 384, kernel_columns)
+    packets = np.empty(count, fast.PACKET_DTYPE)
+    packets["capture_s"] = np.nan
+    lengths = np.full(count, payloads.shape[1], np.uint32)
+    data, lp = ffi.from_buffer("uint8_t[]", payloads), ffi.from_buffer("uint32_t[]", lengths)
+    pp = ffi.from_buffer("bcf_packet[]", packets)
+    counters, state = ffi.new("bc_correct_counters *"), ffi.new("bcf_time_state *")
+
+    def run() -> float:
+        begin = time.thread_time()
+        points = lib.bcf_correct_chunk(corrector._kernel, data, payloads.shape[1], lp, count, 0,
+                                       out, counters, pp, state)
+        spent = time.thread_time() - begin
+        return points / spent if spent > 0 else float("nan")
+    return run, columns
+
+
 def interleaved(corrector, payloads, seconds: float) -> dict:
     """Per-pass rates of the C loop and the three binding variants, interleaved for `seconds`
     (at least 7 passes each); medians, best passes and the median of per-pass ratios."""
     ffi = corrector._ffi
     data = ffi.from_buffer("uint8_t[]", payloads)
     checksum = ffi.new("double *")
+    chunk, keep = chunk_call(corrector, payloads)      # keep: the pool's columns stay its own
     kinds = {"c": lambda: c_pass(corrector, data, len(payloads), checksum),
+             "chunk": chunk,
              "binding": lambda: binding_pass(corrector, payloads, BENCH_COLUMNS),
              "all": lambda: binding_pass(corrector, payloads),
              "derived": lambda: binding_pass(corrector, payloads, derived=True)}
@@ -164,17 +192,20 @@ def main(argv=None) -> int:
             row.update(bench=c_json["mpts_per_s"] * 1e6, bench_best=c_json["best_pass_mpts_per_s"] * 1e6,
                        load=load_before, load_after=load())
             row["binding_vs_bench"] = row["binding"] / row["bench"]
+            row.update(cloud=(c_json.get("cloud_mpts_per_s") or 0) * 1e6)
             row["c_vs_bench"] = row["c"] / row["bench"]
             rounds.append(row)
             print(f"round {r + 1}: beamcal-bench kernel ({model}, {path}) {row['bench'] / 1e6:.0f} "
                   f"Mpts/s; in this process, {row['passes']} interleaved passes each: C loop "
                   f"{row['c'] / 1e6:.0f} Mpts/s ({row['c_vs_bench'] * 100:.0f} % of beamcal-bench), "
+                  f"C into the chunk's columns {row['chunk'] / 1e6:.0f} ({row['chunk_ratio'] * 100:.0f} %), "
                   f"binding, the same columns {row['binding'] / 1e6:.0f} Mpts/s "
                   f"({row['binding_ratio'] * 100:.0f} % of the C pass beside it; "
                   f"{row['binding_vs_bench'] * 100:.0f} % of beamcal-bench), every kernel column "
                   f"{row['all'] / 1e6:.0f} ({row['all_ratio'] * 100:.0f} %), with ring/time/"
                   f"packet {row['derived'] / 1e6:.0f} ({row['derived_ratio'] * 100:.0f} %); "
                   f"best passes {row['binding_best'] / 1e6:.0f} vs {row['c_best'] / 1e6:.0f}; "
+                  f"beamcal-bench into one cloud {row['cloud'] / 1e6:.0f}; "
                   f"load {load_before} -> {row['load_after']}", file=sys.stderr)
 
         def median(key):
@@ -200,6 +231,12 @@ def main(argv=None) -> int:
                   "c_kernel_measure": "beamcal-bench kernel mpts_per_s (median pass, thread CPU)",
                   "c_kernel_in_process_mpts_per_s": round(median("c") / 1e6, 1),
                   "c_in_process_vs_beamcal_bench": round(median("c_vs_bench"), 3),
+                  "c_into_chunk_columns_mpts_per_s": round(median("chunk") / 1e6, 1),
+                  "c_into_chunk_columns_vs_c_kernel": round(median("chunk_ratio"), 3),
+                  "beamcal_bench_cloud_mpts_per_s": round(median("cloud") / 1e6, 1) or None,
+                  "binding_vs_c_into_chunk_columns": round(median("binding") / median("chunk"), 3),
+                  "binding_vs_beamcal_bench_cloud":
+                      round(rate / median("cloud"), 3) if median("cloud") else None,
                   "velodyne_decoder_mpts_per_s": round(vd_rate / 1e6, 2) if vd_rate else None,
                   "binding_vs_c_kernel": round(median("binding_ratio"), 3),
                   "binding_vs_c_kernel_per_round": [round(row["binding_ratio"], 3) for row in rounds],

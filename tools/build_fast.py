@@ -98,6 +98,7 @@ SOURCE = r"""
 #include <string.h>
 #include "beamcal/bc_correct.h"
 #include "beamcal/bc_pcap_reader.h"
+#include <emmintrin.h>
 
 typedef struct {
     float *x_m, *y_m, *z_m;
@@ -171,10 +172,10 @@ static double bcf_packet_time(bcf_time_state *t, uint32_t gps_us, double capture
  * index, status, gps_us, points (how many of the points are datagram i's, in order), dual
  * (dual return mode) and time_s; `time` keeps the hour count and the first / last time across
  * calls. One pass: the per-chunk cost from Python is one call. */
-static size_t bcf_correct_chunk(const bc_kernel *kernel, const uint8_t *data, size_t stride,
-                                const uint32_t *lengths, size_t count, uint64_t first_index,
-                                bcf_columns *out, bc_correct_counters *counters,
-                                bcf_packet *packets, bcf_time_state *time)
+static size_t bcf_correct_direct(const bc_kernel *kernel, const uint8_t *data, size_t stride,
+                                 const uint32_t *lengths, size_t count, uint64_t first_index,
+                                 bcf_columns *out, bc_correct_counters *counters,
+                                 bcf_packet *packets, bcf_time_state *time)
 {
     size_t n = 0;
     for (size_t i = 0; i < count; i++) {
@@ -212,6 +213,111 @@ static size_t bcf_correct_chunk(const bc_kernel *kernel, const uint8_t *data, si
         }
     }
     return n;
+}
+
+/* Streaming (non-temporal) copy: the destination's cache lines are written without being read
+ * first and without filling the cache. */
+static void bcf_nt_copy(void *dst, const void *src, size_t bytes)
+{
+    uint8_t *d = dst;
+    const uint8_t *s = src;
+    size_t head = (16u - ((uintptr_t)d & 15u)) & 15u;
+    if (head > bytes)
+        head = bytes;
+    memcpy(d, s, head);
+    d += head; s += head; bytes -= head;
+    for (; bytes >= 64; bytes -= 64, d += 64, s += 64) {
+        __m128i a = _mm_loadu_si128((const __m128i *)s), b = _mm_loadu_si128((const __m128i *)(s + 16));
+        __m128i c = _mm_loadu_si128((const __m128i *)(s + 32)), e = _mm_loadu_si128((const __m128i *)(s + 48));
+        _mm_stream_si128((__m128i *)d, a);
+        _mm_stream_si128((__m128i *)(d + 16), b);
+        _mm_stream_si128((__m128i *)(d + 32), c);
+        _mm_stream_si128((__m128i *)(d + 48), e);
+    }
+    for (; bytes >= 16; bytes -= 16, d += 16, s += 16)
+        _mm_stream_si128((__m128i *)d, _mm_loadu_si128((const __m128i *)s));
+    memcpy(d, s, bytes);
+}
+
+/* bcf_correct_direct for chunks whose columns do not fit in the cache: each datagram is
+ * corrected into one L1-resident 384-point set of columns and streamed from there into the
+ * chunk's columns. A kernel storing straight into 6+ MB of columns reads every line before
+ * writing it (the stores' read-for-ownership) through memory the other jobs share; measured on
+ * 1000 packets with the bench's columns, interleaved: 549-638 Mpts/s direct, 663-758 this way. */
+static size_t bcf_correct_streaming(const bc_kernel *kernel, const uint8_t *data, size_t stride,
+                                    const uint32_t *lengths, size_t count, uint64_t first_index,
+                                    bcf_columns *out, bc_correct_counters *counters,
+                                    bcf_packet *packets, bcf_time_state *time)
+{
+    enum { K = BC_PKT_POINTS_PER_PACKET };
+    _Alignas(64) static float sx[K], sy[K], sz[K];
+    _Alignas(64) static uint8_t sin_[K], sid[K], sbl[K];
+    _Alignas(64) static uint16_t sto[K], saz[K], sra[K];
+    size_t n = 0;
+    for (size_t i = 0; i < count; i++) {
+        const uint8_t *bytes = data + i * stride;
+        bcf_packet *p = &packets[i];
+#define BCF_S(column, s) ((out->column) != NULL ? (s) : NULL)
+        bc_points pts = {sx, sy, sz, BCF_S(intensity, sin_), BCF_S(laser, sid),
+                         BCF_S(time_offset_100ns, sto), BCF_S(azimuth_cdeg, saz),
+                         BCF_S(range_raw, sra), BCF_S(block, sbl), K, 0};
+#undef BCF_S
+        size_t length = lengths[i];
+        if (length > stride)
+            length = stride + 1u;
+        const bc_status st = bc_correct_packet(kernel, bytes, length, &pts, counters);
+        p->index = first_index + i;
+        p->status = (uint8_t)st;
+        p->gps_us = 0;
+        p->points = 0;
+        p->dual = 0;
+        p->time_s = NAN;
+        if (st == BC_OK) {
+            const size_t m = pts.count;
+            bcf_nt_copy(out->x_m + n, sx, m * 4);
+            bcf_nt_copy(out->y_m + n, sy, m * 4);
+            bcf_nt_copy(out->z_m + n, sz, m * 4);
+            if (out->intensity) bcf_nt_copy(out->intensity + n, sin_, m);
+            if (out->laser) bcf_nt_copy(out->laser + n, sid, m);
+            if (out->block) bcf_nt_copy(out->block + n, sbl, m);
+            if (out->time_offset_100ns) bcf_nt_copy(out->time_offset_100ns + n, sto, m * 2);
+            if (out->azimuth_cdeg) bcf_nt_copy(out->azimuth_cdeg + n, saz, m * 2);
+            if (out->range_raw) bcf_nt_copy(out->range_raw + n, sra, m * 2);
+            p->gps_us = (uint32_t)bytes[1200] | (uint32_t)bytes[1201] << 8 |
+                        (uint32_t)bytes[1202] << 16 | (uint32_t)bytes[1203] << 24;
+            p->points = (uint16_t)m;
+            p->dual = bytes[2] == bytes[202] && bytes[3] == bytes[203];
+            p->time_s = bcf_packet_time(time, p->gps_us, p->capture_s);
+            if (!time->have_time || p->time_s < time->first_s)
+                time->first_s = p->time_s;
+            if (!time->have_time || p->time_s > time->last_s)
+                time->last_s = p->time_s;
+            time->have_time = 1;
+            n += m;
+        }
+    }
+    _mm_sfence();
+    return n;
+}
+
+/* Above this many bytes of columns per chunk (twice a 1 MiB L2) the output goes around the
+ * cache; below it the consumer finds its chunk in the cache. */
+#define BCF_STREAMING_BYTES (2u << 20)
+
+static size_t bcf_correct_chunk(const bc_kernel *kernel, const uint8_t *data, size_t stride,
+                                const uint32_t *lengths, size_t count, uint64_t first_index,
+                                bcf_columns *out, bc_correct_counters *counters,
+                                bcf_packet *packets, bcf_time_state *time)
+{
+    size_t bytes_per_point = 12;
+    bytes_per_point += (out->intensity != NULL) + (out->laser != NULL) + (out->block != NULL);
+    bytes_per_point += 2u * ((out->time_offset_100ns != NULL) + (out->azimuth_cdeg != NULL) +
+                             (out->range_raw != NULL));
+    if (count * BC_PKT_POINTS_PER_PACKET * bytes_per_point > BCF_STREAMING_BYTES)
+        return bcf_correct_streaming(kernel, data, stride, lengths, count, first_index, out,
+                                     counters, packets, time);
+    return bcf_correct_direct(kernel, data, stride, lengths, count, first_index, out, counters,
+                              packets, time);
 }
 
 /* Per-point columns from the packet table: absolute time (packet time + firing offset; needs
