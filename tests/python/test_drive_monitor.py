@@ -2,6 +2,7 @@
 captures: real pcaps of a moving sensor, the JSON contract, common-mode detection, a static capture. Deterministic seeds; a few seconds of driving each."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -127,11 +128,14 @@ def test_beamcald_runs_the_monitor(laser17_drive, tmp_path):
 
     receiver = threading.Thread(target=receive)
     receiver.start()
-    env = {**os.environ, "BEAMCALD_MONITOR": "sync", "BEAMCALD_MONITOR_DECIMATION": "1",
-           "BEAMCALD_EVIDENCE_DIR": str(evidence)}
-    result = subprocess.run([str(daemon), "--table", str(laser17_drive / "office.bcal"), "--pcap",
-                             str(laser17_drive / "drive.pcap"), "--speed", "4", "--out-pcap", str(tmp_path / "out.pcap"),
-                             "--can", "unix:" + can_path, "--can-interval", "0.2"],
+    # the monitor's settings as --config keys (the long option names: --monitor sync,
+    # --monitor-decimation 1, --evidence-dir DIR); the environment's aliases must not be needed
+    config = tmp_path / "beamcald.conf"
+    config.write_text(f"monitor = sync\nmonitor-decimation = 1\nevidence-dir = {evidence}\n")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("BEAMCALD_")}
+    result = subprocess.run([str(daemon), "--config", str(config), "--table", str(laser17_drive / "office.bcal"),
+                             "--pcap", str(laser17_drive / "drive.pcap"), "--speed", "4", "--out-pcap",
+                             str(tmp_path / "out.pcap"), "--can", "unix:" + can_path, "--can-interval", "0.2"],
                             env=env, capture_output=True, text=True, timeout=120)
     done.set()
     receiver.join()
@@ -155,3 +159,36 @@ def test_beamcald_runs_the_monitor(laser17_drive, tmp_path):
     assert monitor_frames and mon["can_frames_sent"] == len(monitor_frames)
     last = monitor_frames[-1][2]
     assert last[0] & 3 == 2 and (last[0] >> 4 | (last[1] & 7) << 4) == 17     # state stale, worst laser 17
+
+
+@pytest.mark.parametrize("how", ["environment", "option-off"])
+def test_beamcald_monitor_environment_aliases(tmp_path, how):
+    """BEAMCALD_MONITOR / BEAMCALD_MONITOR_DECIMATION (the first version's switches) still turn
+    the monitor on where --monitor is not given; --monitor off overrides them."""
+    folder = simulate(tmp_path, "short", duration_s=1.5)
+    daemon = monitor_binary().parent / "beamcald"
+    env = {**os.environ, "BEAMCALD_MONITOR": "sync", "BEAMCALD_MONITOR_DECIMATION": "1"}
+    extra = ["--monitor", "off"] if how == "option-off" else []
+    result = subprocess.run([str(daemon), "--table", str(folder / "office.bcal"), "--pcap", str(folder / "drive.pcap"),
+                             "--max", "--out-pcap", str(tmp_path / "out.pcap"), *extra],
+                            env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    final = [json.loads(line.lstrip("<0123456789>")) for line in result.stdout.splitlines() if '"final"' in line][-1]
+    if how == "environment":
+        assert final["monitor"]["packets_processed"] > 100
+    else:
+        assert "monitor" not in final
+
+
+def test_recast_from_a_clean_base_is_the_full_simulation():
+    """simulate_drive(base=clean drive) re-casts only the changed laser's firings
+    (tools/monitor_study.py): the same payloads as simulating the changed drive in full."""
+    config = drive.DriveConfig(duration_s=1.5, v_max_m_s=12.0, constant_speed=True,
+                               changes=((0.5, [40], "beta", 0.05), (0.8, [3], "D", 0.02)))
+    full = drive.simulate_drive(config, seed=4)
+    base = drive.simulate_drive(dataclasses.replace(config, changes=()), seed=4)
+    recast = drive.simulate_drive(config, seed=4, base=base)
+    assert np.array_equal(recast.payloads, full.payloads)
+    assert not np.array_equal(base.payloads, full.payloads)
+    with pytest.raises(ValueError):
+        drive.simulate_drive(config, seed=5, base=base)

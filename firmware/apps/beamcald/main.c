@@ -495,7 +495,8 @@ int main(int argc, char **argv)
         if (mlockall(MCL_CURRENT | MCL_FUTURE) != 0)
             bcd_log(LOG_WARNING, "beamcald: mlockall: %s\n", strerror(errno));
     }
-    if (bcd_monitor_open(&s->monitor, s->opt.table_path, bc_kernel_table_id(bcd_tables_active(&s->tables))) != 0 ||
+    if (bcd_monitor_open(&s->monitor, s->opt.table_path, bc_kernel_table_id(bcd_tables_active(&s->tables)),
+                         s->opt.monitor_mode, s->opt.monitor_decimation, s->opt.evidence_dir) != 0 ||
         (s->monitor.enabled && alloc_monitor_points(&s->pts) != 0)) {
         bcd_log(LOG_ERR, "beamcald: monitor: cannot start\n");
         return 1;

@@ -51,17 +51,32 @@ static void reset_states(bcd_monitor *m)
     m->windows_seen = 0;
 }
 
-int bcd_monitor_open(bcd_monitor *m, const char *table_path, uint32_t table_id)
+/* The monitor's settings: the options (--monitor, --monitor-decimation, --evidence-dir, or the
+ * same keys in the --config file) where given, else the environment variables of the first
+ * version, kept as aliases: BEAMCALD_MONITOR=1|sync|0, BEAMCALD_MONITOR_DECIMATION=N,
+ * BEAMCALD_EVIDENCE_DIR=DIR. mode: -1 (unset), 0 off, 1 own thread, 2 sync. */
+static int monitor_mode_of(int mode)
+{
+    if (mode >= 0)
+        return mode;
+    const char *on = getenv("BEAMCALD_MONITOR");
+    if (!on || !on[0] || strcmp(on, "0") == 0 || strcmp(on, "off") == 0)
+        return 0;
+    return strcmp(on, "sync") == 0 ? 2 : 1;
+}
+
+int bcd_monitor_open(bcd_monitor *m, const char *table_path, uint32_t table_id, int mode, unsigned decimation,
+                     const char *evidence_dir)
 {
     memset(m, 0, sizeof *m);
-    const char *on = getenv("BEAMCALD_MONITOR");
-    m->enabled = on && strcmp(on, "0") != 0 && strcmp(on, "off") != 0 && on[0];
+    mode = monitor_mode_of(mode);
+    m->enabled = mode != 0;
     if (!m->enabled)
         return 0;
-    m->sync = strcmp(on, "sync") == 0;
+    m->sync = mode == 2;
     const char *dec = getenv("BEAMCALD_MONITOR_DECIMATION");   /* 1: a capture decimated already */
-    m->decimation = dec ? atoi(dec) : 0;
-    const char *dir = getenv("BEAMCALD_EVIDENCE_DIR");
+    m->decimation = decimation ? (int)decimation : dec ? atoi(dec) : 0;
+    const char *dir = evidence_dir ? evidence_dir : getenv("BEAMCALD_EVIDENCE_DIR");
     if (dir && strlen(dir) < sizeof m->evidence_dir)
         strcpy(m->evidence_dir, dir);
     m->ring = malloc((size_t)BCD_MONITOR_EVIDENCE_PACKETS * BC_PKT_PACKET_BYTES);
@@ -77,7 +92,7 @@ int bcd_monitor_open(bcd_monitor *m, const char *table_path, uint32_t table_id)
     m->table_id = table_id;
     reset_states(m);
     bcd_log(LOG_INFO, "beamcald: monitor on%s (table id %08x), evidence %s%s\n", m->sync ? ", in the point path (sync)" : "", table_id,
-            m->evidence_dir[0] ? "in " : "off (BEAMCALD_EVIDENCE_DIR unset)", m->evidence_dir);
+            m->evidence_dir[0] ? "in " : "off (no --evidence-dir)", m->evidence_dir);
     return 0;
 }
 
@@ -313,14 +328,17 @@ void bcd_monitor_close(bcd_monitor *m)
 
 #else  /* built without the monitor */
 
-int bcd_monitor_open(bcd_monitor *m, const char *table_path, uint32_t table_id)
+int bcd_monitor_open(bcd_monitor *m, const char *table_path, uint32_t table_id, int mode, unsigned decimation,
+                     const char *evidence_dir)
 {
     (void)table_path;
     (void)table_id;
+    (void)decimation;
+    (void)evidence_dir;
     memset(m, 0, sizeof *m);
     const char *on = getenv("BEAMCALD_MONITOR");
-    if (on && on[0] && strcmp(on, "0") != 0)
-        bcd_log(LOG_WARNING, "beamcald: BEAMCALD_MONITOR set, but this build has no monitor (BEAMCAL_MONITOR off)\n");
+    if (mode > 0 || (mode < 0 && on && on[0] && strcmp(on, "0") != 0 && strcmp(on, "off") != 0))
+        bcd_log(LOG_WARNING, "beamcald: the monitor was asked for, but this build has none (BEAMCAL_MONITOR off)\n");
     return 0;
 }
 void bcd_monitor_reload(bcd_monitor *m, const char *table_path, uint32_t table_id)

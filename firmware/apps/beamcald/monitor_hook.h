@@ -5,10 +5,12 @@
  * a journal line per state change, an evidence snapshot (the last revolutions as a pcap and the
  * estimates as JSON) when a laser or the common mode turns stale.
  *
- * Switched on by the environment until beamcald's options carry it: BEAMCALD_MONITOR=1 (or
- * sync: the monitor's work done in the point path, for reproducible replays),
- * BEAMCALD_MONITOR_DECIMATION=N (1 for a capture already decimated, as the drive simulator's), and
- * BEAMCALD_EVIDENCE_DIR=DIR for the snapshots (none without it). Without the C++ monitor
+ * Switched on by beamcald's options (or the same keys in its --config file): --monitor on|sync|off
+ * (sync: the monitor's work done in the point path, for reproducible replays),
+ * --monitor-decimation N (1 for a capture already decimated, as the drive simulator's) and
+ * --evidence-dir DIR for the snapshots (none without it). Where an option is not given, the
+ * environment variables of the first version still apply as aliases: BEAMCALD_MONITOR=1|sync|0,
+ * BEAMCALD_MONITOR_DECIMATION=N, BEAMCALD_EVIDENCE_DIR=DIR. Without the C++ monitor
  * (BEAMCAL_MONITOR off at build time) every call is a no-op. */
 #ifndef BCD_MONITOR_HOOK_H
 #define BCD_MONITOR_HOOK_H
@@ -25,7 +27,7 @@
 typedef struct bcd_monitor {
     void *mon;                  /* bc_monitor *, NULL: off */
     int enabled;
-    int decimation;             /* BEAMCALD_MONITOR_DECIMATION (0: the monitor's 16) */
+    int decimation;             /* --monitor-decimation (0: the monitor's 16) */
     int sync;                   /* BEAMCALD_MONITOR=sync: processed in the point path, no thread
                                    (reproducible replays and tests; a full queue cannot happen) */
     char evidence_dir[1024];
@@ -43,9 +45,12 @@ typedef struct bcd_monitor {
     size_t ring_head, ring_count;
 } bcd_monitor;
 
-/* Reads BEAMCALD_MONITOR / BEAMCALD_EVIDENCE_DIR; starts the monitor on the table file (the one
- * just loaded, id table_id). 0 also when off; -1 on failure (logged). */
-int bcd_monitor_open(bcd_monitor *m, const char *table_path, uint32_t table_id);
+/* Starts the monitor on the table file (the one just loaded, id table_id). mode: -1 unset
+ * (BEAMCALD_MONITOR decides), 0 off, 1 own thread, 2 sync; decimation 0: BEAMCALD_MONITOR_DECIMATION
+ * or the monitor's 16; evidence_dir NULL: BEAMCALD_EVIDENCE_DIR or none. 0 also when off; -1 on
+ * failure (logged). */
+int bcd_monitor_open(bcd_monitor *m, const char *table_path, uint32_t table_id, int mode, unsigned decimation,
+                     const char *evidence_dir);
 /* After a reload that succeeded: a new monitor on the new table (the old one is joined). */
 void bcd_monitor_reload(bcd_monitor *m, const char *table_path, uint32_t table_id);
 /* Point path, after a successful bc_correct_packet (pts with block, azimuth_cdeg, range_raw). */

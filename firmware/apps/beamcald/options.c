@@ -83,6 +83,16 @@ static const char USAGE[] =
     "                        interface (e.g. can0); unix:PATH sends each frame as a 16-byte\n"
     "                        struct can_frame to a bound Unix datagram socket (tests)\n"
     "  --can-interval S      seconds between CAN publish cycles, 0.01..3600 (default 1)\n"
+    "  --monitor MODE        calibration health monitor (docs/design.md, issue 12): off, on (its\n"
+    "                        own thread) or sync (its work in the point path: reproducible\n"
+    "                        replays); default: the environment's BEAMCALD_MONITOR=1|sync|0,\n"
+    "                        else off. Needs a build with the monitor (BEAMCAL_MONITOR)\n"
+    "  --monitor-decimation N  bursts of 32 consecutive packets of every 32 x N go to the\n"
+    "                        monitor, 1..1024 (default 16; 1 for a capture decimated already,\n"
+    "                        as the drive simulator's; alias BEAMCALD_MONITOR_DECIMATION)\n"
+    "  --evidence-dir DIR    where the monitor writes an evidence snapshot (the last two\n"
+    "                        revolutions as pcap + the estimates as JSON) when a laser turns\n"
+    "                        stale (default: BEAMCALD_EVIDENCE_DIR, else none)\n"
     "  --kernel-path P       correction kernel: generic, avx2, avx512, avx512vbmi2 or neon\n"
     "                        (default: BEAMCAL_KERNEL_PATH, else the best this CPU runs);\n"
     "                        a path the CPU cannot run is refused at start\n"
@@ -147,7 +157,8 @@ static int parse_unsigned(const char *arg, double lo, double hi, const char *ran
 enum { O_TABLE = 256, O_LISTEN, O_FORWARD, O_DGRAM, O_STATS, O_PCAP, O_SPEED, O_MAX, O_OUT_PCAP,
        O_FWD_POS, O_POS_LISTEN, O_POS_PORT, O_WATCH, O_GRO, O_NO_GSO, O_BATCH, O_TTL, O_RCVBUF,
        O_MAX_SECONDS, O_REALTIME, O_HOLD, O_MCIF, O_CAN, O_CAN_INTERVAL, O_KERNEL_PATH, O_SOURCE,
-       O_NO_GRO, O_MAX_WAIT, O_CONFIG, O_CHECK_CONFIG, O_VERSION, O_HELP };
+       O_NO_GRO, O_MAX_WAIT, O_MONITOR, O_MONITOR_DECIMATION, O_EVIDENCE_DIR, O_CONFIG, O_CHECK_CONFIG,
+       O_VERSION, O_HELP };
 
 static const struct option longopts[] = {
     {"table", required_argument, 0, O_TABLE},
@@ -178,6 +189,9 @@ static const struct option longopts[] = {
     {"can", required_argument, 0, O_CAN},
     {"can-interval", required_argument, 0, O_CAN_INTERVAL},
     {"kernel-path", required_argument, 0, O_KERNEL_PATH},
+    {"monitor", required_argument, 0, O_MONITOR},
+    {"monitor-decimation", required_argument, 0, O_MONITOR_DECIMATION},
+    {"evidence-dir", required_argument, 0, O_EVIDENCE_DIR},
     {"config", required_argument, 0, O_CONFIG},
     {"check-config", no_argument, 0, O_CHECK_CONFIG},
     {"version", no_argument, 0, O_VERSION},
@@ -322,6 +336,27 @@ static int apply_option(bcd_options *opt, parse_state *ps, int id, const char *a
     case O_CAN_INTERVAL:
         ps->have_can_interval = 1;
         return parse_range(arg, 0.01, 3600.0, "must be 0.01..3600 seconds", &opt->can_interval_s, why, cap);
+    case O_MONITOR:
+        if (strcmp(arg, "off") == 0 || strcmp(arg, "0") == 0)
+            opt->monitor_mode = BCD_MONITOR_OFF;
+        else if (strcmp(arg, "on") == 0 || strcmp(arg, "1") == 0 || strcmp(arg, "thread") == 0)
+            opt->monitor_mode = BCD_MONITOR_THREAD;
+        else if (strcmp(arg, "sync") == 0)
+            opt->monitor_mode = BCD_MONITOR_SYNC;
+        else {
+            snprintf(why, cap, "expected off, on or sync");
+            return -1;
+        }
+        return 0;
+    case O_MONITOR_DECIMATION:
+        return parse_unsigned(arg, 1, 1024, "must be 1..1024", &opt->monitor_decimation, why, cap);
+    case O_EVIDENCE_DIR:
+        if (!arg[0]) {
+            snprintf(why, cap, "expected a directory");
+            return -1;
+        }
+        opt->evidence_dir = arg;
+        return 0;
     case O_KERNEL_PATH:
         opt->kernel_path = bc_kernel_path_from_name(arg);
         if (opt->kernel_path != BC_KERNEL_PATH_COUNT)
@@ -554,6 +589,7 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
     opt->position_port = BC_PKT_POSITION_PORT;
     bcd_parse_addr("0.0.0.0", BC_PKT_DATA_PORT, &opt->listen);
     opt->can_interval_s = 1.0;
+    opt->monitor_mode = BCD_MONITOR_UNSET;
     parse_state ps;
     memset(&ps, 0, sizeof ps);
     opterr = 0;
