@@ -12,7 +12,7 @@ Each of R rounds (default 3):
    of beamcal-bench kernel's own loop (``bcf_bench_pass`` in the extension: the same
    libbeamcal.a, every datagram into one cache-resident 384-point buffer), one of the binding's
    C call alone (bcf_correct_chunk into the chunk's columns: what writing the output to memory
-   costs the kernel, without Python), then one pass of the binding from Python (Corrector.stream over the (N, 1206) array in one chunk) with the
+   costs the kernel, without Python), then one pass of the binding from Python (Corrector.stream over the (N, 1206) array in chunks of --chunk-packets, default fast.DEFAULT_CHUNK_PACKETS) with the
    columns beamcal-bench computes (x y z intensity laser time_offset: the headline
    ``binding_mpts_per_s``), one with every kernel column (also azimuth, raw range, block), one
    with the derived ring / time / packet columns as well. Each pass is timed in thread CPU time
@@ -56,10 +56,16 @@ def last_json(text: str) -> dict:
 BENCH_COLUMNS = ("x_m", "y_m", "z_m", "intensity", "laser", "time_offset_100ns")
 
 
+CHUNK_PACKETS = None        # --chunk-packets; None: the binding's default (fast.DEFAULT_CHUNK_PACKETS)
+
+
 def binding_pass(corrector, payloads, columns=None, derived=False) -> float:
-    """Points per thread-CPU second of one binding pass (one chunk = the whole working set)."""
+    """Points per thread-CPU second of one binding pass (Corrector.stream over the working set
+    in chunks of CHUNK_PACKETS, as a user's loop gets them)."""
+    from beamcal import fast
+    chunk_packets = CHUNK_PACKETS or fast.DEFAULT_CHUNK_PACKETS
     points, begin = 0, time.thread_time()
-    for chunk in corrector.stream(payloads, chunk_packets=len(payloads), columns=columns):
+    for chunk in corrector.stream(payloads, chunk_packets=chunk_packets, columns=columns):
         points += len(chunk)
         if derived:
             chunk.time_s, chunk.ring, chunk.packet
@@ -93,10 +99,15 @@ def chunk_call(corrector, payloads):
     pp = ffi.from_buffer("bcf_packet[]", packets)
     counters, state = ffi.new("bc_correct_counters *"), ffi.new("bcf_time_state *")
 
+    step = CHUNK_PACKETS or fast.DEFAULT_CHUNK_PACKETS
+    stride = payloads.shape[1]
+
     def run() -> float:
-        begin = time.thread_time()
-        points = lib.bcf_correct_chunk(corrector._kernel, data, payloads.shape[1], lp, count, 0,
-                                       out, counters, pp, state)
+        points, begin = 0, time.thread_time()
+        for lo in range(0, count, step):             # the binding's chunks, into one set
+            points += lib.bcf_correct_chunk(corrector._kernel, data + lo * stride, stride,
+                                            lp + lo, min(step, count - lo), lo, out, counters,
+                                            pp + lo, state)
         spent = time.thread_time() - begin
         return points / spent if spent > 0 else float("nan")
     return run, columns
@@ -168,7 +179,11 @@ def main(argv=None) -> int:
     parser.add_argument("--packets", type=int, default=1000)
     parser.add_argument("--big-capture-mb", type=int, default=1024)
     parser.add_argument("--build", default=str(ROOT / "build"))
+    parser.add_argument("--chunk-packets", type=int,
+                        help="the binding's chunk size (default: fast.DEFAULT_CHUNK_PACKETS)")
     args = parser.parse_args(argv)
+    global CHUNK_PACKETS
+    CHUNK_PACKETS = args.chunk_packets
     from beamcal import calfiles, fast, table_io
     build = pathlib.Path(args.build)
     rounds = []
@@ -255,7 +270,8 @@ def main(argv=None) -> int:
                       round(median("all") / vd_rate, 1) if vd_rate else None,
                   "rounds": len(rounds), "load_per_round": [row["load"] for row in rounds],
                   "passes_per_round": [row["passes"] for row in rounds],
-                  "kernel_path": path, "packets": len(payloads), "seconds": args.seconds}
+                  "kernel_path": path, "packets": len(payloads), "seconds": args.seconds,
+                  "chunk_packets": CHUNK_PACKETS or fast.DEFAULT_CHUNK_PACKETS}
         if args.big_capture_mb > 0:
             path = tmp / "big.pcap"
             packets = big_capture(path, payloads, args.big_capture_mb)

@@ -90,6 +90,7 @@ void bcf_expand(const bcf_packet *packets, size_t count, const uint16_t *time_of
                 uint64_t *packet, uint8_t *ring);
 uint64_t bcf_bench_pass(const bc_kernel *kernel, const uint8_t *data, size_t count,
                         double *checksum);
+extern size_t bcf_streaming_bytes;
 """
 
 SOURCE = r"""
@@ -250,9 +251,11 @@ static size_t bcf_correct_streaming(const bc_kernel *kernel, const uint8_t *data
                                     bcf_packet *packets, bcf_time_state *time)
 {
     enum { K = BC_PKT_POINTS_PER_PACKET };
-    _Alignas(64) static float sx[K], sy[K], sz[K];
-    _Alignas(64) static uint8_t sin_[K], sid[K], sbl[K];
-    _Alignas(64) static uint16_t sto[K], saz[K], sra[K];
+    /* on the stack (8 KB): the C call runs without the GIL, and threads (a Dask worker's, a
+     * user's) may correct chunks at the same time */
+    _Alignas(64) float sx[K], sy[K], sz[K];
+    _Alignas(64) uint8_t sin_[K], sid[K], sbl[K];
+    _Alignas(64) uint16_t sto[K], saz[K], sra[K];
     size_t n = 0;
     for (size_t i = 0; i < count; i++) {
         const uint8_t *bytes = data + i * stride;
@@ -301,8 +304,9 @@ static size_t bcf_correct_streaming(const bc_kernel *kernel, const uint8_t *data
 }
 
 /* Above this many bytes of columns per chunk (twice a 1 MiB L2) the output goes around the
- * cache; below it the consumer finds its chunk in the cache. */
-#define BCF_STREAMING_BYTES (2u << 20)
+ * cache; below it the consumer finds its chunk in the cache. A variable: the benchmark and the
+ * tests set it to compare the two paths on the same chunks. */
+static size_t bcf_streaming_bytes = 2u << 20;
 
 static size_t bcf_correct_chunk(const bc_kernel *kernel, const uint8_t *data, size_t stride,
                                 const uint32_t *lengths, size_t count, uint64_t first_index,
@@ -313,7 +317,7 @@ static size_t bcf_correct_chunk(const bc_kernel *kernel, const uint8_t *data, si
     bytes_per_point += (out->intensity != NULL) + (out->laser != NULL) + (out->block != NULL);
     bytes_per_point += 2u * ((out->time_offset_100ns != NULL) + (out->azimuth_cdeg != NULL) +
                              (out->range_raw != NULL));
-    if (count * BC_PKT_POINTS_PER_PACKET * bytes_per_point > BCF_STREAMING_BYTES)
+    if (count * BC_PKT_POINTS_PER_PACKET * bytes_per_point > bcf_streaming_bytes)
         return bcf_correct_streaming(kernel, data, stride, lengths, count, first_index, out,
                                      counters, packets, time);
     return bcf_correct_direct(kernel, data, stride, lengths, count, first_index, out, counters,
@@ -354,10 +358,10 @@ static void bcf_expand(const bcf_packet *packets, size_t count,
 static uint64_t bcf_bench_pass(const bc_kernel *kernel, const uint8_t *data, size_t count,
                                double *checksum)
 {
-    _Alignas(64) static float x[BC_PKT_POINTS_PER_PACKET], y[BC_PKT_POINTS_PER_PACKET],
+    _Alignas(64) float x[BC_PKT_POINTS_PER_PACKET], y[BC_PKT_POINTS_PER_PACKET],
         z[BC_PKT_POINTS_PER_PACKET];
-    static uint8_t in[BC_PKT_POINTS_PER_PACKET], id[BC_PKT_POINTS_PER_PACKET];
-    static uint16_t to[BC_PKT_POINTS_PER_PACKET];
+    _Alignas(64) uint8_t in[BC_PKT_POINTS_PER_PACKET], id[BC_PKT_POINTS_PER_PACKET];
+    _Alignas(64) uint16_t to[BC_PKT_POINTS_PER_PACKET];
     bc_points out = {x, y, z, in, id, to, NULL, NULL, NULL, BC_PKT_POINTS_PER_PACKET, 0};
     bc_correct_counters cnt;
     memset(&cnt, 0, sizeof cnt);

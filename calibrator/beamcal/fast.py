@@ -47,7 +47,13 @@ PACKET_BYTES = pc.SENSOR_PACKET["packet_bytes"]
 POINTS_PER_PACKET = pc.SENSOR_PACKET["points_per_packet"]
 DATA_PORT = pc.SENSOR_PACKET["data_port"]
 HOUR_S = 3600.0
-DEFAULT_CHUNK_PACKETS = 2048            # ≈ 786 k points, ≈ 33 MB of columns per chunk
+# ≈ 98 k points, 1.6 MB of the bench's columns (2.1 MB with every kernel column): two chunks
+# alive (the one the consumer holds, the one being made) stay in the cache. Streaming 8000
+# packets (tools/bench_binding.py's, load 6.7), Mpts/s by chunk size 64 / 128 / 256 / 512 /
+# 1000 / 2048 packets: the bench's columns 466 / 579 / 687 / 644 / 635 / 655, the same with
+# the consumer summing x and z 285 / 350 / 429 / 319 / 327 / 349, every column 196 / 253 /
+# 291 / 219 / 227 / 232 (it was 2048).
+DEFAULT_CHUNK_PACKETS = 256
 
 POINT_DTYPE = np.dtype([
     ("x_m", "<f4"), ("y_m", "<f4"), ("z_m", "<f4"),
@@ -230,6 +236,8 @@ class PointChunk:
         self.columns = columns if isinstance(columns, _Columns) else _Columns(columns)
         self.packets = packets
         self.packet_base = packet_base
+        # every column has the length of x_m (a kernel column, never derived)
+        self._length = len(dict.__getitem__(self.columns, "x_m"))
 
     def __getattr__(self, name):
         columns = self.__dict__.get("columns")
@@ -240,7 +248,7 @@ class PointChunk:
         raise AttributeError(name)
 
     def __len__(self) -> int:
-        return len(self.x_m)
+        return self._length
 
     @property
     def xyz_m(self) -> np.ndarray:
@@ -578,11 +586,15 @@ class PointStream:
         index = self.skip_datagrams
         # the hour count of GPS stamps without capture times, kept across chunks (in C)
         time_state = self.corrector._ffi.new("bcf_time_state *", {"reference_s": self.reference_unix_s})
+        correct, columns = self.corrector._chunk, self.columns
         for data, lengths, capture in chunks:
-            for lo, hi, stats in self._pieces(index, data.shape[0]):
-                yield self.corrector._chunk(data[lo:hi], lengths[lo:hi],
-                                            None if capture is None else capture[lo:hi], stats,
-                                            index + lo, time_state, self.columns)
+            if self.count_range is None:            # the common case: no piece boundaries
+                yield correct(data, lengths, capture, self.stats, index, time_state, columns)
+            else:
+                for lo, hi, stats in self._pieces(index, data.shape[0]):
+                    yield correct(data[lo:hi], lengths[lo:hi],
+                                  None if capture is None else capture[lo:hi], stats,
+                                  index + lo, time_state, columns)
             index += data.shape[0]
         if self.require_data and self.stats.packets + self.outside_stats.packets == 0:
             if self.stats.datagrams == 0:

@@ -269,3 +269,34 @@ def test_a_capture_cut_short_keeps_everything_before_the_cut(simulated, tmp_path
     whole, _ = fast.correct_pcap(simulated / "factory.bcal", capture)
     n = stats.datagrams
     assert np.array_equal(chunk.xyz_m, whole.xyz_m[whole.packet < n])
+
+
+def test_threads_correcting_at_the_same_time_get_their_own_points(simulated):
+    """The C call runs without the GIL: two threads streaming large chunks (the streaming path,
+    > 2 MiB of columns) at once each get exactly the single-threaded points (the path's
+    per-datagram buffer is per call, not shared)."""
+    import threading
+    table = simulated / "factory.bcal"
+    captures = sorted((simulated / "scans").glob("*.pcap"))
+    expected = {c: fast.Corrector(table).correct_pcap(c) for c in captures}
+    results, errors = {}, []
+
+    def work(capture, key):
+        try:
+            corrector = fast.Corrector(table)
+            for _ in range(3):
+                chunk = fast.PointChunk.concatenate(corrector.stream(capture, chunk_packets=4096))
+                results.setdefault(key, []).append(chunk)
+        except Exception as error:  # noqa: BLE001 - re-raised in the test thread
+            errors.append(error)
+
+    threads = [threading.Thread(target=work, args=(c, (c, k))) for k in range(2) for c in captures]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    for (capture, _), chunks in results.items():
+        for chunk in chunks:
+            for name in ("x_m", "y_m", "z_m", "intensity", "laser", "time_offset_100ns"):
+                assert np.array_equal(getattr(chunk, name), getattr(expected[capture], name)), name
