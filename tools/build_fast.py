@@ -80,6 +80,7 @@ typedef struct {
 typedef struct {
     double reference_s, base_s, last_gps_s, first_s, last_s;
     int started, have_time;
+    int capture_unknown;    /* set: no capture times, bcf_correct_chunk sets capture_s NaN */
 } bcf_time_state;
 size_t bcf_correct_chunk(const bc_kernel *kernel, const uint8_t *data, size_t stride,
                          const uint32_t *lengths, size_t count, uint64_t first_index,
@@ -141,6 +142,7 @@ typedef struct {
 typedef struct {
     double reference_s, base_s, last_gps_s, first_s, last_s;
     int started, have_time;
+    int capture_unknown;    /* set: no capture times, bcf_correct_chunk sets capture_s NaN */
 } bcf_time_state;
 
 #define BCF_HOUR_S 3600.0
@@ -169,7 +171,8 @@ static double bcf_packet_time(bcf_time_state *t, uint32_t gps_us, double capture
 /* Correct `count` datagrams stored `stride` bytes apart (lengths[i] their true lengths; a
  * length above stride is refused by the kernel's length check before any read). Columns must
  * hold count * 384 points; x_m, y_m, z_m are required, any other column may be NULL (not
- * computed). Returns the points written. packets[i] (capture_s preset by the caller) gets
+ * computed). Returns the points written. packets[i] (capture_s preset by the caller, or set
+ * NaN here when time->capture_unknown) gets
  * index, status, gps_us, points (how many of the points are datagram i's, in order), dual
  * (dual return mode) and time_s; `time` keeps the hour count and the first / last time across
  * calls. One pass: the per-chunk cost from Python is one call. */
@@ -182,6 +185,8 @@ static size_t bcf_correct_direct(const bc_kernel *kernel, const uint8_t *data, s
     for (size_t i = 0; i < count; i++) {
         const uint8_t *bytes = data + i * stride;
         bcf_packet *p = &packets[i];
+        if (time->capture_unknown)
+            p->capture_s = NAN;
 #define BCF_AT(column) ((column) != NULL ? (column) + n : NULL)
         bc_points pts = {out->x_m + n, out->y_m + n, out->z_m + n, BCF_AT(out->intensity),
                          BCF_AT(out->laser), BCF_AT(out->time_offset_100ns),
@@ -260,6 +265,8 @@ static size_t bcf_correct_streaming(const bc_kernel *kernel, const uint8_t *data
     for (size_t i = 0; i < count; i++) {
         const uint8_t *bytes = data + i * stride;
         bcf_packet *p = &packets[i];
+        if (time->capture_unknown)
+            p->capture_s = NAN;
 #define BCF_S(column, s) ((out->column) != NULL ? (s) : NULL)
         bc_points pts = {sx, sy, sz, BCF_S(intensity, sin_), BCF_S(laser, sid),
                          BCF_S(time_offset_100ns, sto), BCF_S(azimuth_cdeg, saz),

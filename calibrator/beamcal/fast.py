@@ -476,7 +476,9 @@ class Corrector:
         count = data.shape[0]
         cols, out = self._buffers.get(count * POINTS_PER_PACKET, kernel_columns)
         packets = np.empty(count, PACKET_DTYPE)
-        packets["capture_s"] = np.nan if capture_s is None else capture_s
+        if capture_s is not None:
+            packets["capture_s"] = capture_s
+        time_state.capture_unknown = capture_s is None     # C sets NaN: no numpy fill
         if not data.flags.c_contiguous:
             data = np.ascontiguousarray(data)
         if lengths.dtype != np.uint32 or not lengths.flags.c_contiguous:
