@@ -245,7 +245,7 @@ static void bcf_nt_copy(void *dst, const void *src, size_t bytes)
     memcpy(d, s, bytes);
 }
 
-/* bcf_correct_direct for chunks whose columns do not fit in the cache: each datagram is
+/* bcf_correct_direct for chunks whose columns do not stay in the cache: each datagram is
  * corrected into one L1-resident 384-point set of columns and streamed from there into the
  * chunk's columns. A kernel storing straight into 6+ MB of columns reads every line before
  * writing it (the stores' read-for-ownership) through memory the other jobs share; measured on
@@ -310,10 +310,13 @@ static size_t bcf_correct_streaming(const bc_kernel *kernel, const uint8_t *data
     return n;
 }
 
-/* Above this many bytes of columns per chunk (twice a 1 MiB L2) the output goes around the
- * cache; below it the consumer finds its chunk in the cache. A variable: the benchmark and the
- * tests set it to compare the two paths on the same chunks. */
-static size_t bcf_streaming_bytes = 2u << 20;
+/* Above this many bytes of columns per chunk the output goes around the cache; below it the
+ * consumer finds its chunk (and the one before it) in the cache. Streaming 8000 packets with
+ * the bench's columns: 1000- and 2048-packet chunks (6.1 / 12.6 MB) 459 / 543 Mpts/s stored
+ * directly, 573 / 654 streamed (load 6.6); 384 / 512 / 768-packet chunks (2.4 / 3.1 / 4.7 MB)
+ * 414 / 413 / 400 directly, 311 / 317 / 332 streamed (load 16). A variable: the benchmark and
+ * the tests set it to compare the two paths on the same chunks. */
+static size_t bcf_streaming_bytes = 5u << 20;
 
 static size_t bcf_correct_chunk(const bc_kernel *kernel, const uint8_t *data, size_t stride,
                                 const uint32_t *lengths, size_t count, uint64_t first_index,

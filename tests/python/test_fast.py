@@ -134,7 +134,7 @@ def test_simulated_scan_chunking_and_sources(simulated):
     whole = corrector.correct_pcap(capture)
     assert len(whole) > 1000
     assert_same_as_c(whole, table, capture)
-    # chunk size changes nothing (the whole capture is one chunk of ~12 MB of columns, which the
+    # chunk size changes nothing (the whole capture is one chunk of ~7 MB of columns, which the
     # extension streams around the cache from an L1 buffer; 7-packet chunks are stored directly)
     small = fast.PointChunk.concatenate(corrector.stream(capture, chunk_packets=7))
     for name in fast.POINT_DTYPE.names:
