@@ -222,6 +222,8 @@ class DriveResult:
     changes: list                      # normalised changes
     returns: int
     packet_time_s: np.ndarray          # (P,) first firing of each packet after the start
+    raw: Optional[np.ndarray] = None   # (P, 12, 32) raw ranges (a base for simulate_drive)
+    intensity: Optional[np.ndarray] = None
 
     def truth(self) -> dict:
         return {"seed": self.seed,
@@ -264,9 +266,16 @@ def _true_parameters(table: CalibrationTable, changes, laser, fire_s) -> dict:
 
 
 def simulate_drive(config: Optional[DriveConfig] = None, seed: int = 1, site: Optional[Site] = None,
-                   progress=None) -> DriveResult:
+                   progress=None, base: Optional[DriveResult] = None) -> DriveResult:
+    """base: the same drive without changes (same seed, config with changes=()); then only the
+    firings a change affects are ray-cast again and the rest are taken from it. The random
+    streams are drawn as in a full simulation, so the result is the full simulation's (checked
+    by tests/python/test_drive_monitor.py); a one-laser change costs ~1/64 of a drive."""
     config = config or DriveConfig()
     changes = [normalise_change(c) for c in config.changes]
+    if base is not None:
+        if base.seed != seed or base.config != dataclasses.replace(config, changes=()) or base.raw is None:
+            raise ValueError("base: the same drive (seed, configuration) without changes")
     site = site or build_street(config)
     loop = Loop(config.loop_x_m, config.loop_y_m, config.corner_radius_m)
     true_table, office = base_tables(config, seed)
@@ -286,6 +295,7 @@ def simulate_drive(config: Optional[DriveConfig] = None, seed: int = 1, site: Op
     inten_all = np.zeros_like(raw_all, dtype=np.uint8)
     per_chunk = max(1, int(round(config.chunk_s * 1e6 / (PACKET_PERIOD_US * max(1, config.packet_stride)))))
     materials = None
+    near_cache: dict = {}
     for lo in range(0, len(keep), per_chunk):
         hi = min(len(keep), lo + per_chunk)
         # the firing angle the decoder gives (sensor-packet.md): ε + φ, the interpolation
@@ -295,8 +305,20 @@ def simulate_drive(config: Optional[DriveConfig] = None, seed: int = 1, site: Op
         eps = eps_int + eps_frac.astype(np.float64)
         laser = np.broadcast_to(laser_grid, eps.shape).reshape(-1)
         fire_s = ((packet_us[lo:hi, None, None] + slot_us[None]) * 1e-6).reshape(-1)
-        par = _true_parameters(true_table, changes, laser, fire_s)
         true_rad = eps.reshape(-1) * CDEG_TO_RAD + rng.normal(0, config.encoder_sigma_rad, laser.shape)
+        range_noise = rng.normal(0.0, config.range_sigma_m, laser.shape)
+        if base is not None:
+            # only the firings a change affects (every ray's hit is its own: the same result as
+            # casting them all, the random streams drawn in full above)
+            cast = np.zeros(laser.shape, bool)
+            for time_s, lasers, _, _ in changes:
+                cast |= (fire_s >= time_s) & (True if lasers == "all" else np.isin(laser, lasers))
+            raw_all[lo:hi] = base.raw[lo:hi]
+            inten_all[lo:hi] = base.intensity[lo:hi]
+            if not cast.any():
+                continue
+            laser, fire_s, true_rad, range_noise = laser[cast], fire_s[cast], true_rad[cast], range_noise[cast]
+        par = _true_parameters(true_table, changes, laser, fire_s)
         theta = true_rad - par["rot_correction_rad"]
         delta = par["vert_correction_rad"]
         h, v = par["horiz_offset_m"], par["vert_offset_m"]
@@ -313,11 +335,11 @@ def simulate_drive(config: Optional[DriveConfig] = None, seed: int = 1, site: Op
                            r10 * ol[:, 0] + r11 * ol[:, 1] + xy[:, 1],
                            ol[:, 2] + config.sensor_height_m], axis=1)
         direction = np.stack([r00 * dl[:, 0] + r01 * dl[:, 1], r10 * dl[:, 0] + r11 * dl[:, 1], dl[:, 2]], axis=1)
-        near = _near_site(site, origin, config.max_range_m)
+        near = _near_site(site, origin, config.max_range_m, near_cache if base is not None else None)
         hits = near.intersect(origin, direction, max_range_m=config.max_range_m,
                               min_range_m=config.min_range_m)
         range_true = (hits.distance_m - par["dist_offset_m"]) / par["dist_scale"]
-        noisy = range_true + rng.normal(0.0, config.range_sigma_m, range_true.shape)
+        noisy = range_true + range_noise
         with np.errstate(invalid="ignore"):
             raw = np.where(hits.hit, np.rint(noisy / DISTANCE_UNIT_M), 0.0)
         raw = np.where((raw >= 1) & (raw <= 65535), raw, 0).astype(np.uint16)
@@ -325,8 +347,12 @@ def simulate_drive(config: Optional[DriveConfig] = None, seed: int = 1, site: Op
         with np.errstate(invalid="ignore"):
             inten = 40.0 + 150.0 * np.sqrt(np.cos(np.where(valid, hits.incidence_rad, 0.0)))
         intensity = np.where(valid, np.clip(np.rint(inten), 1, 255), 0).astype(np.uint8)
-        raw_all[lo:hi] = raw.reshape(hi - lo, BLOCKS, POSITIONS)
-        inten_all[lo:hi] = intensity.reshape(hi - lo, BLOCKS, POSITIONS)
+        if base is not None:
+            raw_all[lo:hi].reshape(-1)[cast] = raw
+            inten_all[lo:hi].reshape(-1)[cast] = intensity
+        else:
+            raw_all[lo:hi] = raw.reshape(hi - lo, BLOCKS, POSITIONS)
+            inten_all[lo:hi] = intensity.reshape(hi - lo, BLOCKS, POSITIONS)
         if progress:
             progress(f"drive: {fire_s[-1]:.2f} s of {config.duration_s:g} s, "
                      f"{len(near.patches)} patches near")
@@ -336,7 +362,8 @@ def simulate_drive(config: Optional[DriveConfig] = None, seed: int = 1, site: Op
     del materials
     return DriveResult(config=config, seed=seed, office_table=office, true_table=true_table,
                        payloads=payloads, timestamps_s=timestamps, changes=changes,
-                       returns=int(np.count_nonzero(raw_all)), packet_time_s=packet_us * 1e-6)
+                       returns=int(np.count_nonzero(raw_all)), packet_time_s=packet_us * 1e-6,
+                       raw=raw_all, intensity=inten_all)
 
 
 def kept_packets(n_total: int, config: DriveConfig) -> np.ndarray:
@@ -353,13 +380,27 @@ def _mount_rotation(config: DriveConfig) -> np.ndarray:
     return rotation_matrix(np.deg2rad(config.mount_roll_deg), np.deg2rad(config.mount_pitch_deg), 0.0)
 
 
-def _near_site(site: Site, origins: np.ndarray, reach_m: float) -> Site:
-    """The patches whose bounding sphere comes within reach_m of the origins' bounding sphere."""
+_NEAR_CELL_M = 20.0         # _near_site: one patch selection per cell of this size …
+_NEAR_SPREAD_M = 10.0       # … for chunks whose origins stay within this of their mean
+
+
+def _near_site(site: Site, origins: np.ndarray, reach_m: float, cache: Optional[dict] = None) -> Site:
+    """A Site of the patches that can be hit within reach_m from the origins (a superset: the hits
+    are those of the whole site). With a cache (kept over one drive) the selection is made per
+    20 m cell of the origins' mean with a margin, and reused by every chunk in that cell:
+    building a Site was most of a re-cast drive's time."""
     centre = origins.mean(axis=0)
     spread = float(np.sqrt(np.max(np.sum((origins - centre) ** 2, axis=1))))
-    keep = np.linalg.norm(site._centres - centre, axis=1) - site._radii <= reach_m + spread
-    patches = [p for p, k in zip(site.patches, keep) if k]
-    return Site(patches, np.zeros((0, 4)), [], kind=site.kind)
+    if cache is None or spread > _NEAR_SPREAD_M:
+        keep = np.linalg.norm(site._centres - centre, axis=1) - site._radii <= reach_m + spread
+        return Site([p for p, k in zip(site.patches, keep) if k], np.zeros((0, 4)), [], kind=site.kind)
+    cell = tuple(np.floor(centre[:2] / _NEAR_CELL_M).astype(int))
+    if cell not in cache:
+        mid = np.r_[(np.array(cell) + 0.5) * _NEAR_CELL_M, centre[2]]
+        margin = reach_m + _NEAR_SPREAD_M + _NEAR_CELL_M * np.sqrt(0.5) + abs(centre[2]) + 5.0
+        keep = np.linalg.norm(site._centres[:, :2] - mid[:2], axis=1) - site._radii <= margin
+        cache[cell] = Site([p for p, k in zip(site.patches, keep) if k], np.zeros((0, 4)), [], kind=site.kind)
+    return cache[cell]
 
 
 def write_drive(result: DriveResult, out_dir) -> dict:

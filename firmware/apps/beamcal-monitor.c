@@ -2,11 +2,13 @@
  * Runs the calibration health monitor (firmware/monitor) over a capture, the same library and
  * queue as on the vehicle (every packet is queued and drained at once, so none is dropped), and
  * prints the per-laser table. Works on drives and static captures alike. */
+#define _POSIX_C_SOURCE 200809L
 #include <errno.h>
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <time.h>
 
 #include "beamcal/bc_correct.h"
 #include "beamcal/bc_monitor.h"
@@ -23,7 +25,9 @@ static void usage(FILE *f)
             "  --json OUT.json     {\"lasers\": [{laser, state, estimates ...}], \"common\": {...}, ...}\n"
             "  --history OUT.csv   one row per window and laser (laser -1: common mode):\n"
             "                      time_s,laser,state,statistic,delta_deg,beta_deg,D_m,s,\n"
-            "                      window_delta_deg,window_beta_deg,window_D_m,window_s (tools/plot_monitor.py)\n"
+            "                      window_delta_deg,window_beta_deg,window_D_m,window_s,\n"
+            "                      window_delta_sigma_deg,window_beta_sigma_deg,window_D_sigma_m,window_s_sigma\n"
+            "                      (tools/plot_monitor.py; window values nan where not measured)\n"
             "  --window S          window of one estimate and CUSUM step (default 1 s)\n"
             "  --office-sigma d,b,D,s   office sigma of delta [deg], beta [deg], D [m], s [1]\n"
             "                      (default 0.0075,0.0125,0.005,0.0005: the table carries none)\n"
@@ -31,8 +35,17 @@ static void usage(FILE *f)
             "  --neighbour-ranks N, --neighbour-columns N   the local surface's lasers either side in\n"
             "                      elevation order (6) and columns either side of the aligned one (2)\n"
             "  --neighbour-beta DEG  only neighbours whose beta is within DEG of the laser's (4; 0: any)\n"
+            "  --centre-stride K   comparison centres on every K-th firing column of a burst (2)\n"
+            "  --patch-outlier-sigma K  a local surface only if every neighbour is within K of\n"
+            "                      its noise sigmas of the plane (4; 1e9: off)\n"
             "  --port N            sensor data port (default %u)\n"
             "  --quiet             no table on stdout\n"
+            "  --bench N           the monitor's cost: the capture corrected into memory first, then N\n"
+            "                      fresh monitors over it, each timed in thread CPU time (push and\n"
+            "                      process, not the reading and correction); prints the median, min\n"
+            "                      and max as %% of one core over the capture's data time (a capture\n"
+            "                      of the monitor's decimated bursts, as the simulator writes: the\n"
+            "                      cost at 1x sensor rate). Exit 0.\n"
             "Exit 0 (whatever the health), 1 bad input, 2 usage.\n", BC_PKT_DATA_PORT);
 }
 
@@ -96,20 +109,130 @@ static void history_rows(FILE *h, bc_monitor *m)
         if (bc_monitor_get_laser(m, laser, &l) != BC_OK) {
             continue;
         }
-        fprintf(h, "%.3f,%d,%s,%.4g,%.6g,%.6g,%.6g,%.6g,%.6g,%.6g,%.6g,%.6g\n", s.time_s, laser,
-                bc_monitor_state_name(l.state), l.statistic, l.estimate[0] * RAD2DEG,
+        fprintf(h, "%.3f,%d,%s,%.4g,%.6g,%.6g,%.6g,%.6g,%.6g,%.6g,%.6g,%.6g,%.6g,%.6g,%.6g,%.6g\n", s.time_s,
+                laser, bc_monitor_state_name(l.state), l.statistic, l.estimate[0] * RAD2DEG,
                 l.estimate[1] * RAD2DEG, l.estimate[2], l.estimate[3], l.window_estimate[0] * RAD2DEG,
-                l.window_estimate[1] * RAD2DEG, l.window_estimate[2], l.window_estimate[3]);
+                l.window_estimate[1] * RAD2DEG, l.window_estimate[2], l.window_estimate[3],
+                l.window_sigma[0] * RAD2DEG, l.window_sigma[1] * RAD2DEG, l.window_sigma[2], l.window_sigma[3]);
     }
-    fprintf(h, "%.3f,-1,%s,%.4g,%.6g,nan,nan,nan,%.6g,nan,nan,nan\n", s.time_s,
+    fprintf(h, "%.3f,-1,%s,%.4g,%.6g,nan,nan,nan,%.6g,nan,nan,nan,%.6g,nan,nan,nan\n", s.time_s,
             bc_monitor_state_name(s.common_state), s.common_statistic, s.common_delta_rad * RAD2DEG,
-            s.common_window_delta_rad * RAD2DEG);
+            s.common_window_delta_rad * RAD2DEG, s.common_window_sigma_rad * RAD2DEG);
+}
+
+static double thread_cpu_s(void)
+{
+    struct timespec t;
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &t);
+    return (double)t.tv_sec + 1e-9 * (double)t.tv_nsec;
+}
+
+static int cmp_double(const void *a, const void *b)
+{
+    const double x = *(const double *)a, y = *(const double *)b;
+    return (x > y) - (x < y);
+}
+
+/* --bench N: the capture's corrected packets in memory, then N monitors over them, each timed in
+ * thread CPU time around bc_monitor_push + bc_monitor_process (what the monitor costs: the point
+ * path's reading and correction excluded) */
+static int run_bench(bc_pcap_reader *reader, bc_kernel *kernel, const bc_table *table,
+                     const bc_monitor_config *cfg, int rounds)
+{
+    enum { P = BC_PKT_POINTS_PER_PACKET };
+    size_t cap = 1024, n = 0;
+    float *xyz = malloc(cap * P * 3 * sizeof(float));
+    uint8_t *lb = malloc(cap * P * 2);
+    uint16_t *ar = malloc(cap * P * 2 * sizeof(uint16_t));
+    double *t = malloc(cap * sizeof(double));
+    uint32_t *count = malloc(cap * sizeof(uint32_t));
+    static float x[P], y[P], z[P];
+    static uint8_t inten[P], laser[P], block[P];
+    static uint16_t toff[P], az[P], rng[P];
+    bc_points pts = {x, y, z, inten, laser, toff, az, rng, block, P, 0};
+    bc_correct_counters cnt;
+    memset(&cnt, 0, sizeof cnt);
+    const uint8_t *payload;
+    size_t length;
+    uint64_t ts_ns = 0;
+    int ok = xyz && lb && ar && t && count;
+    while (ok && bc_pcap_next(reader, &payload, &length, &ts_ns, NULL) == 1) {
+        if (bc_correct_packet(kernel, payload, length, &pts, &cnt) != BC_OK) {
+            continue;
+        }
+        if (n == cap) {
+            cap *= 2;
+            float *a = realloc(xyz, cap * P * 3 * sizeof(float));
+            xyz = a ? a : xyz;
+            uint8_t *b = realloc(lb, cap * P * 2);
+            lb = b ? b : lb;
+            uint16_t *c = realloc(ar, cap * P * 2 * sizeof(uint16_t));
+            ar = c ? c : ar;
+            double *d = realloc(t, cap * sizeof(double));
+            t = d ? d : t;
+            uint32_t *e = realloc(count, cap * sizeof(uint32_t));
+            count = e ? e : count;
+            if (!a || !b || !c || !d || !e) {
+                ok = 0;
+                break;
+            }
+        }
+        memcpy(xyz + n * P * 3, x, sizeof x);
+        memcpy(xyz + n * P * 3 + P, y, sizeof y);
+        memcpy(xyz + n * P * 3 + 2 * P, z, sizeof z);
+        memcpy(lb + n * P * 2, laser, sizeof laser);
+        memcpy(lb + n * P * 2 + P, block, sizeof block);
+        memcpy(ar + n * P * 2, az, sizeof az);
+        memcpy(ar + n * P * 2 + P, rng, sizeof rng);
+        t[n] = (double)ts_ns * 1e-9;
+        count[n] = (uint32_t)pts.count;
+        n += 1;
+    }
+    double *cpu = malloc((size_t)rounds * sizeof(double));
+    if (!ok || n < 2 || cpu == NULL) {
+        fprintf(stderr, "beamcal-monitor: --bench: %s\n", n < 2 ? "fewer than 2 packets" : "out of memory");
+        free(xyz), free(lb), free(ar), free(t), free(count), free(cpu);
+        return 1;
+    }
+    const double span_s = t[n - 1] - t[0];
+    uint64_t dropped = 0, processed = 0;
+    for (int r = 0; r < rounds; ++r) {
+        bc_monitor *m = NULL;
+        if (bc_monitor_create(table, cfg, NULL, &m) != BC_OK) {
+            free(xyz), free(lb), free(ar), free(t), free(count), free(cpu);
+            return 1;
+        }
+        const double c0 = thread_cpu_s();
+        for (size_t k = 0; k < n; ++k) {
+            bc_points q = {xyz + k * P * 3, xyz + k * P * 3 + P, xyz + k * P * 3 + 2 * P, inten,
+                           lb + k * P * 2, toff, ar + k * P * 2, ar + k * P * 2 + P, lb + k * P * 2 + P,
+                           P, count[k]};
+            (void)bc_monitor_push(m, &q, t[k]);
+            bc_monitor_process(m, 0);
+        }
+        bc_monitor_flush(m);
+        cpu[r] = thread_cpu_s() - c0;
+        bc_monitor_summary s;
+        if (bc_monitor_get_summary(m, &s) == BC_OK) {
+            dropped = s.packets_dropped;
+            processed = s.packets_processed;
+        }
+        bc_monitor_destroy(m);
+    }
+    qsort(cpu, (size_t)rounds, sizeof(double), cmp_double);
+    printf("monitor cost: %zu packets over %.2f s of data, %d rounds: thread CPU median %.3f s "
+           "(min %.3f, max %.3f) = %.2f %% of one core (min %.2f, max %.2f); processed %llu, dropped %llu\n",
+           n, span_s, rounds, cpu[rounds / 2], cpu[0], cpu[rounds - 1], 100.0 * cpu[rounds / 2] / span_s,
+           100.0 * cpu[0] / span_s, 100.0 * cpu[rounds - 1] / span_s, (unsigned long long)processed,
+           (unsigned long long)dropped);
+    free(xyz), free(lb), free(ar), free(t), free(count), free(cpu);
+    return 0;
 }
 
 int main(int argc, char **argv)
 {
     const char *pcap_path = NULL, *table_path = NULL, *json_path = NULL, *history_path = NULL;
-    int quiet = 0;
+    int quiet = 0, bench = 0;
     unsigned port = BC_PKT_DATA_PORT;
     bc_monitor_config cfg;
     bc_monitor_default_config(&cfg);
@@ -147,8 +270,16 @@ int main(int argc, char **argv)
             cfg.neighbour_ranks = atoi(argv[++i]);
         } else if (strcmp(a, "--neighbour-columns") == 0 && has) {
             cfg.neighbour_columns = atoi(argv[++i]);
+        } else if (strcmp(a, "--patch-outlier-sigma") == 0 && has) {
+            cfg.patch_outlier_sigma = atof(argv[++i]);
+        } else if (strcmp(a, "--centre-stride") == 0 && has) {
+            cfg.centre_stride = atoi(argv[++i]);
+        } else if (strcmp(a, "--decimation") == 0 && has) {
+            cfg.decimation = atoi(argv[++i]);
         } else if (strcmp(a, "--neighbour-beta") == 0 && has) {
             cfg.neighbour_beta_rad = atof(argv[++i]) / RAD2DEG;
+        } else if (strcmp(a, "--bench") == 0 && has) {
+            bench = atoi(argv[++i]);
         } else if (strcmp(a, "--quiet") == 0) {
             quiet = 1;
         } else if (a[0] != '-' && pcap_path == NULL) {
@@ -207,7 +338,8 @@ int main(int argc, char **argv)
     }
     if (hist) {
         fputs("time_s,laser,state,statistic,delta_deg,beta_deg,D_m,s,window_delta_deg,"
-              "window_beta_deg,window_D_m,window_s\n", hist);
+              "window_beta_deg,window_D_m,window_s,window_delta_sigma_deg,window_beta_sigma_deg,"
+              "window_D_sigma_m,window_s_sigma\n", hist);
     }
     static float x[BC_PKT_POINTS_PER_PACKET], y[BC_PKT_POINTS_PER_PACKET], z[BC_PKT_POINTS_PER_PACKET];
     static uint8_t inten[BC_PKT_POINTS_PER_PACKET], laser[BC_PKT_POINTS_PER_PACKET], block[BC_PKT_POINTS_PER_PACKET];
@@ -220,6 +352,13 @@ int main(int argc, char **argv)
     uint64_t ts_ns = 0;
     int rc;
     uint64_t windows = 0, packets = 0;
+    if (bench > 0) {
+        rc = run_bench(reader, kernel, &table, &cfg, bench);
+        bc_pcap_close(reader);
+        bc_monitor_destroy(mon);
+        free(kmem);
+        return rc;
+    }
     while ((rc = bc_pcap_next(reader, &payload, &length, &ts_ns, NULL)) == 1) {
         if (bc_correct_packet(kernel, payload, length, &pts, &cnt) != BC_OK) {
             continue;

@@ -59,6 +59,23 @@ struct Ewma {
     double mean[kParams] = {0, 0, 0, 0};
 };
 
+// One laser's comparisons in the current burst: normal equations of its own four parameters (the
+// neighbours' at the office values) and its coupling to the burst's motion
+struct BurstLaser {
+    Eigen::Matrix4d n = Eigen::Matrix4d::Zero();
+    Eigen::Vector4d b = Eigen::Vector4d::Zero();
+    Eigen::Matrix4d c = Eigen::Matrix4d::Zero();   // parameters x nuisance
+    std::uint32_t obs = 0;
+};
+
+// One laser's window: per parameter the sums over the bursts of the single-parameter normal
+// equations (b_k, N_k) and of their squares, for the between-burst (sandwich) variance
+struct WindowLaser {
+    double sb[kParams] = {0, 0, 0, 0}, sn[kParams] = {0, 0, 0, 0};
+    double sbb[kParams] = {0, 0, 0, 0}, sbn[kParams] = {0, 0, 0, 0}, snn[kParams] = {0, 0, 0, 0};
+    int bursts = 0;
+};
+
 bc_monitor_state worse(bc_monitor_state a, bc_monitor_state b) {
     if (a == BC_MONITOR_NO_DATA) return b;
     if (b == BC_MONITOR_NO_DATA) return a;
@@ -78,12 +95,12 @@ struct bc_monitor {
     std::vector<Packet> burst;          // consecutive packets being collected
     std::vector<std::int32_t> grid;     // column x rank -> point of the burst
     std::vector<double> col_az;
-    Eigen::MatrixXd ncn;
     Eigen::Matrix<double, kNuisance, 1> last_motion = Eigen::Matrix<double, kNuisance, 1>::Zero();
 
     // consumer state
-    Eigen::MatrixXd normal;             // 4L x 4L information of the current window
-    Eigen::VectorXd rhs;
+    BurstLaser burst_laser[kMaxLasers];
+    WindowLaser window_laser[kMaxLasers];
+    double vif[kMaxLasers][kParams]{};  // variance inflation: between-burst / least-squares (EWMA)
     std::vector<Eigen::Vector4d> ground;   // x, y, rho_h, z of ground points in the window
     double window_start = NAN;
     double last_time = NAN;
@@ -92,6 +109,7 @@ struct bc_monitor {
     std::uint64_t processed = 0, observations = 0, ground_points = 0, windows = 0;
     Cusum cusum[kMaxLasers];
     Ewma ewma[kMaxLasers];
+    double window_x[kMaxLasers][kParams]{}, window_sd[kMaxLasers][kParams]{};
     bool judged[kMaxLasers]{};
     bool stale[kMaxLasers]{};
     double common_up = 0, common_down = 0, common_info = 0, common_mean = 0;
@@ -203,9 +221,6 @@ void process_burst(bc_monitor *m) {
     std::int32_t who[kMaxN];
     double dts[kMaxN];
     bool side[kMaxN];
-    const int P = L * kParams;
-    Eigen::MatrixXd &ncn = m->ncn;       // calibration x nuisance block of this burst
-    ncn.setZero(P, kNuisance);
     Eigen::Matrix<double, kNuisance, kNuisance> nnn = Eigen::Matrix<double, kNuisance, kNuisance>::Zero();
     Eigen::Matrix<double, kNuisance, 1> bn = Eigen::Matrix<double, kNuisance, 1>::Zero();
     // Two passes: the first (every third column) estimates the burst's motion with the table as
@@ -226,7 +241,10 @@ void process_burst(bc_monitor *m) {
     }
     const Eigen::Vector3d vel(motion(0), motion(1), motion(2));
     const double yaw_rate = motion(3);
-    for (int g = first_pass ? 1 : 0; g < G; g += first_pass ? 3 : 1) {
+    // centres: every centre_stride-th column (each neighbour return is in many comparisons
+    // anyway); the motion pass every third of those
+    const int stride = std::max(1, cfg.centre_stride);
+    for (int g = first_pass ? 1 : 0; g < G; g += first_pass ? 3 * stride : stride) {
         for (int rank = 0; rank < L; ++rank) {
             const std::int32_t ip = grid[std::size_t(g) * L + rank];
             if (ip < 0) continue;
@@ -234,7 +252,7 @@ void process_burst(bc_monitor *m) {
             // ground for the common mode: below the sensor, 3-40 m away, and locally level: the
             // returns of the lasers next in elevation in the same and adjacent columns rise by
             // less than 6 % of their horizontal distance from p (both sides)
-            const double rho_h = std::hypot(double(p.x), double(p.y));
+            const double rho_h = std::sqrt(double(p.x) * p.x + double(p.y) * p.y);   // (hypot: 15 % of the time)
             if (!first_pass && p.z < -1.0 && rho_h > 3.0 && rho_h < 40.0 && m->ground.size() < 200000) {
                 int level_up = 0, level_down = 0, steep = 0;
                 for (int dr = -2; dr <= 2; ++dr) {
@@ -244,9 +262,11 @@ void process_burst(bc_monitor *m) {
                         const std::int32_t iq = grid[std::size_t(g + dc) * L + rank + dr];
                         if (iq < 0) continue;
                         const Point &q = point(iq);
-                        const double dh = std::hypot(double(q.x) - p.x, double(q.y) - p.y);
-                        if (dh < 0.05) continue;
-                        if (std::fabs(double(q.z) - p.z) < 0.06 * dh) (dr > 0 ? level_up : level_down) += 1;
+                        const double dx = double(q.x) - p.x, dy = double(q.y) - p.y;
+                        const double dh2 = dx * dx + dy * dy;
+                        if (dh2 < 0.05 * 0.05) continue;
+                        const double dz = double(q.z) - p.z;
+                        if (dz * dz < 0.06 * 0.06 * dh2) (dr > 0 ? level_up : level_down) += 1;
                         else steep += 1;
                     }
                 }
@@ -307,60 +327,57 @@ void process_burst(bc_monitor *m) {
             const double tp1 = t1.dot(pp - c), tp2 = t2.dot(pp - c);
             // p must lie inside its neighbours' patch (interpolated, not extrapolated)
             if (tp1 * tp1 > 4.0 * values(1) || tp2 * tp2 > 4.0 * values(2)) continue;
-            // the observation row: -n.J_p for p's laser, + w_j n.J_j for the neighbours'; and the
-            // same with the in-plane axes t1, t2 instead of n, for the errors-in-variables
-            // correction below
-            int row_laser[kMaxN];
-            double row[kMaxN][kParams], rt1[kMaxN][kParams], rt2[kMaxN][kParams];
-            int nrow = 0;
-            auto add = [&](int laser, const Eigen::Matrix<double, 3, kParams> &jw) {
-                const Eigen::Matrix<double, 1, kParams> v = normal.transpose() * jw, v1 = t1.transpose() * jw,
-                                                        v2 = t2.transpose() * jw;
-                int k = 0;
-                while (k < nrow && row_laser[k] != laser) ++k;
-                if (k == nrow) {
-                    row_laser[nrow++] = laser;
-                    for (int q = 0; q < kParams; ++q) row[k][q] = rt1[k][q] = rt2[k][q] = 0.0;
-                }
-                for (int q = 0; q < kParams; ++q) {
-                    row[k][q] += v(q);
-                    rt1[k][q] += v1(q);
-                    rt2[k][q] += v2(q);
-                }
-            };
+            // The observation: e = n.(p - c) against p's own four parameters, -n.J_p (the
+            // neighbours' parameters at the office values: a changed neighbour q moves the patch by
+            // its share of the points, w_q ~ 1/n, which no neighbour test mistakes for its own
+            // change at the sizes tested: 1/5 .. 1/12 of a 4-sigma change), and the same through
+            // the in-plane axes t1, t2 for the errors-in-variables correction below
             Eigen::Matrix<double, 3, kParams> jac;
             const LaserConst &kp = m->lasers[p.laser];
             const double rp = p.range_raw * BC_PKT_DISTANCE_UNIT_M;
             jacobian(kp, p.azimuth_cdeg * kCdegToRad, rp, jac);
-            const double thp = p.azimuth_cdeg * kCdegToRad - kp.beta;
-            const Eigen::Vector3d up(kp.cos_d * std::sin(thp), kp.cos_d * std::cos(thp), kp.sin_d);
-            const Eigen::Vector3d hp(std::cos(thp), -std::sin(thp), 0.0);     // along the azimuth
-            double var = std::pow(normal.dot(up), 2) * sigma * sigma +
-                         std::pow(normal.dot(hp) * rp * az_sigma, 2);
-            add(p.laser, -jac);
+            const Eigen::Matrix<double, 1, kParams> row = -(normal.transpose() * jac), row1 = -(t1.transpose() * jac),
+                                                    row2 = -(t2.transpose() * jac);
+            // the noise along the normal of a return: range noise along the beam, firing-angle
+            // noise across it (the beam direction from the point itself: q / |q|, no trigonometry)
+            auto noise_var = [&](const Eigen::Vector3d &x, double range_m) {
+                const double rr = x.norm(), rh = std::sqrt(x(0) * x(0) + x(1) * x(1));
+                if (!(rr > 0) || !(rh > 0)) return sigma * sigma;
+                const double nu = normal.dot(x) / rr;
+                const double nh = (normal(0) * x(1) - normal(1) * x(0)) / rh;
+                return nu * nu * sigma * sigma + std::pow(nh * range_m * az_sigma, 2);
+            };
+            double var = noise_var(pp, rp);
             Eigen::Matrix<double, 3, kNuisance> nuj = Eigen::Matrix<double, 3, kNuisance>::Zero();
             double var_q = 0.0;          // the neighbours' mean noise along the normal
+            bool one_surface = true;
             for (int j = 0; j < n; ++j) {
                 const Point &q = point(who[j]);
                 const Eigen::Vector3d d = pts[j] - c;
                 const double w = 1.0 / n + tp1 * t1.dot(d) / (n * values(1)) + tp2 * t2.dot(d) / (n * values(2));
-                const LaserConst &kq = m->lasers[q.laser];
-                const double rq = q.range_raw * BC_PKT_DISTANCE_UNIT_M;
-                jacobian(kq, q.azimuth_cdeg * kCdegToRad, rq, jac);
-                const double th = q.azimuth_cdeg * kCdegToRad - kq.beta;
-                const Eigen::Vector3d uq(kq.cos_d * std::sin(th), kq.cos_d * std::cos(th), kq.sin_d);
-                const Eigen::Vector3d hq(std::cos(th), -std::sin(th), 0.0);
-                const double vq = std::pow(normal.dot(uq), 2) * sigma * sigma + std::pow(normal.dot(hq) * rq * az_sigma, 2);
+                const double vq = noise_var(Eigen::Vector3d(q.x, q.y, q.z), q.range_raw * BC_PKT_DISTANCE_UNIT_M);
+                // every neighbour on the plane within its own noise along the normal (4 sigma,
+                // the 2 mm range quantum as a floor): a patch with one return of another surface
+                // (a car's side over the ground, a kerb of leaves) passed the looser test above
+                // (4 x 15 mm^2 of variance, where ground returns have ~4 mm along the normal) and
+                // pulled the plane: ground lasers at -10 .. -16 deg that meet parked cars had
+                // biases of 2-4 office sigmas in delta / s / D, parked as well as driving
+                const double dn = normal.dot(d);
+                if (dn * dn > cfg.patch_outlier_sigma * cfg.patch_outlier_sigma * (vq + 1e-6)) {
+                    one_surface = false;
+                    break;
+                }
                 var += w * w * vq;
                 var_q += vq / n;
-                add(q.laser, w * jac);
                 // the sensor's motion between q's firing and p's: delta x_q = -dt (omega z x q + V)
                 const double f = -w * dts[j];
-                nuj.col(0) += Eigen::Vector3d(f * kNuisanceUnit[0], 0, 0);
-                nuj.col(1) += Eigen::Vector3d(0, f * kNuisanceUnit[1], 0);
-                nuj.col(2) += Eigen::Vector3d(0, 0, f * kNuisanceUnit[2]);
-                nuj.col(3) += Eigen::Vector3d(-pts[j](1), pts[j](0), 0.0) * (f * kNuisanceUnit[3]);
+                nuj(0, 0) += f * kNuisanceUnit[0];
+                nuj(1, 1) += f * kNuisanceUnit[1];
+                nuj(2, 2) += f * kNuisanceUnit[2];
+                nuj(0, 3) += -pts[j](1) * (f * kNuisanceUnit[3]);
+                nuj(1, 3) += pts[j](0) * (f * kNuisanceUnit[3]);
             }
+            if (!one_surface) continue;
             const Eigen::Matrix<double, 1, kNuisance> nu = normal.transpose() * nuj, nu1 = t1.transpose() * nuj,
                                                       nu2 = t2.transpose() * nuj;
             // Errors in variables: the fitted normal tilts by a_k ~ N(0, v_k) towards t_k
@@ -373,43 +390,57 @@ void process_burst(bc_monitor *m) {
             var = std::max(var, 0.05 * sigma * sigma);
             if (std::fabs(e) > 5.0 * std::sqrt(var)) continue;      // an edge, a leaf, a blunder
             const double weight = 1.0 / var;
-            const Eigen::Matrix<double, kNuisance, kNuisance> nn_obs =
-                weight * (nu.transpose() * nu - v1 * nu1.transpose() * nu1 - v2 * nu2.transpose() * nu2);
-            const Eigen::Matrix<double, kNuisance, 1> bn_obs =
-                weight * (e * nu.transpose() - (v1 * tp1) * nu1.transpose() - (v2 * tp2) * nu2.transpose());
-            nnn.noalias() += nn_obs;
-            bn.noalias() += bn_obs;
-            if (first_pass) continue;
             const double w1 = weight * v1, w2 = weight * v2;
-            for (int a = 0; a < nrow; ++a) {
-                for (int pa = 0; pa < kParams; ++pa) {
-                    const int ia = row_laser[a] * kParams + pa;
-                    const double va = row[a][pa] * weight, va1 = rt1[a][pa] * w1, va2 = rt2[a][pa] * w2;
-                    m->rhs(ia) += va * e - va1 * tp1 - va2 * tp2;
-                    for (int b = 0; b < nrow; ++b) {
-                        for (int pb = 0; pb < kParams; ++pb) {
-                            m->normal(ia, row_laser[b] * kParams + pb) += va * row[b][pb] - va1 * rt1[b][pb] - va2 * rt2[b][pb];
-                        }
-                    }
-                    ncn.row(ia).noalias() += va * nu - va1 * nu1 - va2 * nu2;
-                }
-            }
+            nnn.noalias() += weight * (nu.transpose() * nu) - w1 * (nu1.transpose() * nu1) - w2 * (nu2.transpose() * nu2);
+            bn.noalias() += (weight * e) * nu.transpose() - (w1 * tp1) * nu1.transpose() - (w2 * tp2) * nu2.transpose();
+            if (first_pass) continue;
+            BurstLaser &bl = m->burst_laser[p.laser];
+            bl.n.noalias() += weight * (row.transpose() * row) - w1 * (row1.transpose() * row1) - w2 * (row2.transpose() * row2);
+            bl.b.noalias() += (weight * e) * row.transpose() - (w1 * tp1) * row1.transpose() - (w2 * tp2) * row2.transpose();
+            bl.c.noalias() += weight * (row.transpose() * nu) - w1 * (row1.transpose() * nu1) - w2 * (row2.transpose() * nu2);
+            bl.obs += 1;
             m->window_obs[p.laser] += 1;
             m->observations += 1;
         }
     }
     }
-    // eliminate the burst's remaining motion (a weak prior keeps it regular: 50 m/s, 2 rad/s)
+    // eliminate the burst's remaining motion per laser (a weak prior keeps it regular: 50 m/s,
+    // 2 rad/s; the coupling between lasers through the shared motion estimate, which rests on
+    // every laser's comparisons, is left out), then add the burst to the window: the sums of the
+    // single-parameter normal equations and of their squares (bursts are 0.15 s and a revolution's
+    // sixth apart, independent scenes: their scatter is the window's variance, with every
+    // correlation between comparisons of one burst, shared neighbours and the scene's own
+    // surfaces, in it)
     for (int k = 0; k < kNuisance; ++k) nnn(k, k) += 1.0 / (kNuisancePrior[k] * kNuisancePrior[k]);
     const Eigen::LDLT<Eigen::Matrix<double, kNuisance, kNuisance>> solver(nnn);
-    if (solver.info() == Eigen::Success) {
-        const Eigen::MatrixXd t = solver.solve(ncn.transpose());       // kNuisance x P
-        m->normal.noalias() -= ncn * t;
-        m->rhs.noalias() -= t.transpose() * bn;
-        m->last_motion = motion;
+    const bool motion_ok = solver.info() == Eigen::Success;
+    if (motion_ok) m->last_motion = motion;
+    const Eigen::Matrix<double, kNuisance, 1> bn_solved = motion_ok ? Eigen::Matrix<double, kNuisance, 1>(solver.solve(bn))
+                                                                    : Eigen::Matrix<double, kNuisance, 1>::Zero();
+    for (int l = 0; l < L; ++l) {
+        BurstLaser &bl = m->burst_laser[l];
+        if (bl.obs == 0) continue;
+        if (motion_ok) {
+            const Eigen::Matrix4d t = solver.solve(bl.c.transpose());
+            bl.n.noalias() -= bl.c * t;
+            bl.b.noalias() -= bl.c * bn_solved;
+        }
+        WindowLaser &wl = m->window_laser[l];
+        for (int q = 0; q < kParams; ++q) {
+            const double bq = bl.b(q), nq = bl.n(q, q);
+            if (!(nq > 0)) continue;
+            wl.sb[q] += bq;
+            wl.sn[q] += nq;
+            wl.sbb[q] += bq * bq;
+            wl.sbn[q] += bq * nq;
+            wl.snn[q] += nq * nq;
+        }
+        wl.bursts += 1;
+        bl = BurstLaser{};
     }
     m->burst.clear();
 }
+
 
 bool wls(const Eigen::MatrixXd &a, const Eigen::VectorXd &y, const Eigen::VectorXd &w, Eigen::VectorXd &x,
          Eigen::MatrixXd &cov) {
@@ -448,81 +479,40 @@ void close_window(bc_monitor *m) {
     bc_monitor_laser res[kMaxLasers];
     std::memset(res, 0, sizeof res);
     if (window_total > 0) {
-        // Neighbour comparisons see a laser's change against its neighbours: a change of one
-        // laser (a spike across the elevation order) is seen well, a pattern smooth across the
-        // lasers (common or linear in elevation) hardly at all. So each laser is estimated
-        // conditionally (the others as in the office table), after the lasers that explain the
-        // window best have been estimated jointly and their effect on the others removed.
-        const Eigen::MatrixXd &n = m->normal;
-        Eigen::VectorXd b = m->rhs;
-        auto block_info = [&](int l) {
-            Eigen::Matrix4d nb = n.block<kParams, kParams>(l * kParams, l * kParams);
-            for (int p = 0; p < kParams; ++p) {
-                const double sig = m->office_sigma[l][p] / kUnit[p];
-                nb(p, p) += 1.0 / (sig * sig);      // the office calibration as the prior
-            }
-            return nb;
-        };
-        std::vector<int> chosen;
-        Eigen::VectorXd joint;
-        Eigen::MatrixXd joint_cov;
-        for (int round = 0; round < 4; ++round) {
-            double best = 25.0;                 // chi-square (4 dof) of a laser worth explaining
-            int which = -1;
-            for (int l = 0; l < L; ++l) {
-                if (m->window_obs[l] < 20 || std::find(chosen.begin(), chosen.end(), l) != chosen.end()) continue;
-                const Eigen::Vector4d bl = b.segment<kParams>(l * kParams);
-                const double chi2 = bl.dot(block_info(l).ldlt().solve(bl));
-                if (chi2 > best) { best = chi2; which = l; }
-            }
-            if (which < 0) break;
-            chosen.push_back(which);
-            const int k = int(chosen.size()) * kParams;
-            Eigen::MatrixXd ne(k, k);
-            Eigen::VectorXd be(k);
-            for (std::size_t a = 0; a < chosen.size(); ++a) {
-                be.segment<kParams>(a * kParams) = m->rhs.segment<kParams>(chosen[a] * kParams);
-                for (std::size_t c = 0; c < chosen.size(); ++c)
-                    ne.block<kParams, kParams>(a * kParams, c * kParams) =
-                        a == c ? block_info(chosen[a]) : Eigen::Matrix4d(n.block<kParams, kParams>(chosen[a] * kParams, chosen[c] * kParams));
-            }
-            Eigen::LDLT<Eigen::MatrixXd> solver(ne);
-            joint = solver.solve(be);
-            joint_cov = solver.solve(Eigen::MatrixXd::Identity(k, k));
-            b = m->rhs;
-            for (std::size_t a = 0; a < chosen.size(); ++a)
-                b.noalias() -= n.middleCols<kParams>(chosen[a] * kParams) * joint.segment<kParams>(a * kParams);
-        }
+        // Per laser and parameter the single-parameter estimate x = sum b / sum N (the other
+        // three at the office values): on flat ground delta, D and s all move a return along the
+        // vertical, and a joint estimate with the office prior split a 2 cm D change into 55 % D
+        // and the rest delta and s, none of them reaching m1; each single-parameter estimate sees
+        // the whole displacement (the parameter named is the one whose pattern fits best, the
+        // laser is the right one). Its variance is the between-burst (sandwich) variance
+        // B/(B-1) sum (b_k - x N_k)^2 / (sum N)^2, through an EWMA of its ratio to the
+        // least-squares variance 1 / sum N (the variance inflation: the comparisons of a burst
+        // share neighbour returns and one scene; one window's 6-7 bursts alone give a noisy
+        // ratio, so it is pooled over vif_windows windows, starting at sigma_inflation^2).
+        const double beta_v = std::exp(-1.0 / std::max(cfg.vif_windows, 1.0));
         for (int l = 0; l < L; ++l) {
             m->total_obs[l] += m->window_obs[l];
-            Eigen::Vector4d est;
-            Eigen::Matrix4d cov;
-            const auto it = std::find(chosen.begin(), chosen.end(), l);
-            // the estimate regularised by the office prior, (N + P)^-1 b, with its posterior
-            // covariance (N + P)^-1; a parameter enters the CUSUM only where the window's own
-            // information is at least 4x the prior's (shrinkage below 20 %): directions the window
-            // does not see stay at the office values instead of amplifying small model errors
-            const Eigen::Matrix4d nl = n.block<kParams, kParams>(l * kParams, l * kParams);
-            if (it != chosen.end()) {
-                const int a = int(it - chosen.begin());
-                est = joint.segment<kParams>(a * kParams);
-                cov = joint_cov.block<kParams, kParams>(a * kParams, a * kParams);
-            } else {
-                const Eigen::LDLT<Eigen::Matrix4d> solver(block_info(l));
-                est = solver.solve(Eigen::Vector4d(b.segment<kParams>(l * kParams)));
-                cov = solver.solve(Eigen::Matrix4d::Identity());
-            }
+            WindowLaser &wl = m->window_laser[l];
             bool informative = false;
             for (int p = 0; p < kParams; ++p) {
-                const double e = est(p) * kUnit[p];
-                // the comparisons share neighbour returns (each is in up to ~60 of them), so the
-                // window's scatter is wider than its least-squares sigma: x sigma_inflation
-                const double sd = std::sqrt(std::max(cov(p, p), 0.0)) * kUnit[p] * cfg.sigma_inflation;
+                double &vif = m->vif[l][p];
+                if (vif <= 0) vif = cfg.sigma_inflation * cfg.sigma_inflation;
+                res[l].window_estimate[p] = NAN;
+                res[l].window_sigma[p] = NAN;
+                if (!(wl.sn[p] > 0) || wl.bursts < 2) { m->ewma[l].info[p] *= alpha; continue; }
+                const double x = wl.sb[p] / wl.sn[p];
+                const double sandwich = (wl.sbb[p] - 2.0 * x * wl.sbn[p] + x * x * wl.snn[p]) /
+                                        (wl.sn[p] * wl.sn[p]) * wl.bursts / (wl.bursts - 1.0);
+                const double ls = 1.0 / wl.sn[p];
+                vif = beta_v * vif + (1.0 - beta_v) * std::max(sandwich / ls, 1.0);
+                const double e = x * kUnit[p];
+                const double sd = std::sqrt(ls * std::max(vif, 1.0)) * kUnit[p];
                 res[l].window_estimate[p] = e;
                 res[l].window_sigma[p] = sd;
                 const double so = m->office_sigma[l][p];
-                const double data_info = nl(p, p) * (so / kUnit[p]) * (so / kUnit[p]);   // N / P
-                if (m->window_obs[l] >= 20 && sd > 0 && data_info >= 4.0) {
+                // a parameter enters the test only where the window resolves it: sigma <= the
+                // office sigma (the CUSUM's steps are then dominated by the drift, not the noise)
+                if (m->window_obs[l] >= 20 && sd > 0 && sd <= cfg.max_window_sigma * so) {
                     informative = true;
                     cusum_step(e, sd, cfg.m0_sigma * so, cfg.m1_sigma * so, cfg.max_step, m->cusum[l].up[p], m->cusum[l].down[p]);
                     Ewma &w = m->ewma[l];
@@ -534,6 +524,7 @@ void close_window(bc_monitor *m) {
                 }
             }
             if (informative) m->judged[l] = true;
+            wl = WindowLaser{};
         }
     }
     // common mode: the ground seen as a cone z = a + b x + c y + g rho_h; g = -(common delta)
@@ -636,8 +627,6 @@ void close_window(bc_monitor *m) {
         m->summary = s;
     }
     // next window
-    m->normal.setZero();
-    m->rhs.setZero();
     m->ground.clear();
     std::fill(std::begin(m->window_obs), std::end(m->window_obs), 0);
 }
@@ -681,6 +670,8 @@ void bc_monitor_default_config(bc_monitor_config *c) {
     c->h_stale = 18.0;
     c->max_step = 6.0;
     c->sigma_inflation = 2.0;
+    c->vif_windows = 30.0;
+    c->max_window_sigma = 1.0;
     c->m0_sigma = 2.0;
     c->m1_sigma = 4.0;
     c->office_sigma[0] = 0.0075 * kPi / 180.0;
@@ -698,6 +689,8 @@ void bc_monitor_default_config(bc_monitor_config *c) {
     c->align_azimuth = 1;
     c->burst_packets = 32;
     c->decimation = 16;
+    c->centre_stride = 2;
+    c->patch_outlier_sigma = 4.0;
 }
 
 bc_status bc_monitor_create(const bc_table *table, const bc_monitor_config *config, const double *office_sigma,
@@ -733,9 +726,6 @@ bc_status bc_monitor_create(const bc_table *table, const bc_monitor_config *conf
         return table->vert_correction_rad[a] < table->vert_correction_rad[b];
     });
     for (int r = 0; r < m->laser_count; ++r) m->rank_of[m->laser_at[r]] = r;
-    const int P = m->laser_count * kParams;
-    m->normal = Eigen::MatrixXd::Zero(P, P);
-    m->rhs = Eigen::VectorXd::Zero(P);
     m->ground.reserve(4096);
     m->burst.reserve(std::size_t(std::max(1, cfg.burst_packets)));
     m->summary.state = BC_MONITOR_NO_DATA;

@@ -39,7 +39,11 @@ typedef struct bc_monitor_config {
     double h_suspect, h_stale;    /* CUSUM thresholds, log likelihood ratio (12, 18) */
     double m0_sigma, m1_sigma;    /* tolerated / detected drift in office sigmas (2, 4) */
     double max_step;              /* largest CUSUM step of one window (6: stale takes >= 3) */
-    double sigma_inflation;       /* window sigma x this (2: the comparisons share returns) */
+    double sigma_inflation;       /* starting window sigma x this (2: the comparisons share
+                                     returns); then the measured between-burst variance ratio */
+    double vif_windows;           /* windows the variance ratio is pooled over (EWMA, 30) */
+    double max_window_sigma;      /* a parameter is tested in windows whose sigma is at most
+                                     this x its office sigma (1) */
     /* office calibration sigma per parameter when the table carries none (documented default):
      * delta 0.0075 deg, beta 0.0125 deg, D 5 mm, s 0.05 %; common delta 0.025 deg */
     double office_sigma[BC_MONITOR_PARAMETERS];
@@ -59,6 +63,9 @@ typedef struct bc_monitor_config {
      * burst_packets x decimation (16: 1/16 of the packets, a burst every 0.15 s) */
     int burst_packets;
     int decimation;
+    int centre_stride;            /* comparison centres on every k-th firing column of a burst (2) */
+    double patch_outlier_sigma;   /* a patch is one surface if every neighbour lies within this many
+                                     of its own noise sigmas of the plane (4) */
 } bc_monitor_config;
 
 typedef struct bc_monitor_laser {
