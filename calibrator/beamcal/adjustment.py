@@ -90,6 +90,10 @@ class AdjustmentOptions:
     # removed a few groups: no coarse subsample, and the robust weights start from the initial
     # misclosures instead of 1 (unit weights would first pull the solution to the outliers)
     warm_start: bool = False
+    # stop once the coarse subsample has converged (large jobs only): a preliminary solution for a
+    # caller that selects points again and adjusts once more (the pipeline's reselect); its
+    # covariance and variance factor are the subsample's, its misclosures cover every point
+    preliminary: bool = False
     observation_corrections: bool = True   # False: plain weighted LSQ on the conditions (comparison only)
     progress: Optional[Callable[[str], None]] = None
 
@@ -750,6 +754,7 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
              "the steps are below 1σ")
     last_n = None
     coarse_updates = 0
+    r_final = counts["r"]        # the coarse subsample's in a preliminary adjustment
     while it_round < opt.max_iterations:
         it += 1
         it_round += 1
@@ -779,6 +784,15 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
             if opt.robust == "huber" and (step_sigma < 1.0 or it >= 3) and coarse_updates < opt.robust_max_updates:
                 coarse_settled = _robust_weights(solver, step.e, opt) < 1e-2
                 coarse_updates += 1
+            if step_sigma < 1.0 and coarse_settled and opt.weak_parameter_check:
+                # σ/√k bounds the full points' σ from below (every group keeps at least 1/k of its
+                # points, so 1/k of its information): a parameter undetermined here is
+                # undetermined with every point too, refused before the expensive full steps
+                _check_weak(sig * s0 / math.sqrt(n_points // opt.coarse_points), fidx, names, obs, opt)
+            if opt.preliminary and step_sigma < 1.0 and coarse_settled:
+                converged = True
+                r_final = r_now
+                break
             if (step_sigma < 1.0 and coarse_settled) or it >= 15:
                 solver = full
                 solver.init_corrections()
@@ -826,9 +840,11 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
         for line in defects:
             note(line)
     elapsed = time.perf_counter() - t_start
-    vf = omega / counts["r"]
+    vf = omega / r_final
+    preliminary = r_final != counts["r"]
     note(f"{'converged' if converged else 'NOT converged'} after {it} iterations, {elapsed:.2f} s, "
-         f"variance factor {vf:.4f}")
+         f"variance factor {vf:.4f}" + (" (preliminary: the coarse subsample only)" if preliminary else ""))
+    counts["preliminary"] = preliminary
     counts["iterations"] = it
     counts["seconds"] = elapsed
     counts["omega"] = omega

@@ -420,6 +420,25 @@ def _robust_sigma(values: np.ndarray) -> float:
     return 1.4826 * float(np.median(np.abs(values - np.median(values)))) if len(values) else float("nan")
 
 
+def group_medians(values: np.ndarray, group: np.ndarray, n_groups: int) -> np.ndarray:
+    """Per group 0..n_groups−1 the (upper) median of its non-negative values, NaN where empty.
+    One float sort of group + value/scale (a lexsort of millions of rows is many times slower)."""
+    values = np.asarray(values, np.float64)
+    group = np.asarray(group, np.int64)
+    out = np.full(n_groups, np.nan)
+    if not len(values):
+        return out
+    top = float(values.max())
+    scale = top * (1.0 + 1e-9) if top > 0 else 1.0
+    order = np.argsort(group + values / scale)
+    ordered = values[order]
+    size = np.bincount(group, minlength=n_groups)
+    start = np.cumsum(size) - size
+    present = size > 0
+    out[present] = ordered[start[present] + size[present] // 2]
+    return out
+
+
 def _in_plane_axes(normals: np.ndarray) -> tuple:
     """Unit axes (u, v) in planes of normals (N, 3): u horizontal (x for horizontal planes), v = n × u."""
     up = np.where(np.abs(normals[:, 2:3]) > 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 1.0]]))
@@ -438,14 +457,8 @@ def group_statistics(obs: Observations, result, options: ScreeningOptions) -> di
     m = mis[use]
     count = np.bincount(g, minlength=S * P).astype(np.float64)
     mean = np.bincount(g, m, minlength=S * P) / np.maximum(count, 1)
-    # robust σ per group: 1.4826 × median |m − mean| (sorted once)
-    dev = np.abs(m - mean[g])
-    order = np.lexsort((dev, g))
-    gs, ds = g[order], dev[order]
-    start = np.searchsorted(gs, np.arange(S * P))
-    size = np.bincount(gs, minlength=S * P)
-    mid = np.minimum(start + size // 2, max(len(ds) - 1, 0))
-    spread = np.where(size > 0, 1.4826 * ds[mid] if len(ds) else 0.0, np.nan)
+    # robust σ per group: 1.4826 × median |m − mean|
+    spread = 1.4826 * group_medians(np.abs(m - mean[g]), g, S * P)
     sigma = _robust_sigma(m)
     n_eff = np.minimum(count, options.group_points_cap)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -832,7 +845,12 @@ def calibrate_job(job, factory: CalibrationTable, options: Optional[PipelineOpti
     obs, plane_ids, poses0, _, removals, index = drop_thin_scans(
         obs, plane_ids, poses0, network["rms"], 3, adj_opt.min_points_per_plane, say)
     follow(index)
-    result, obs, poses0, plane_ids, planes0, index = adjust_dropping(obs, start_table, poses0, plane_ids, opt,
+    # extracted labels are selected again with the first solution and adjusted once more: the first
+    # solution need not be the full points' (the coarse subsample's is as good for the selection)
+    reselecting = candidates is not None and opt.reselect_passes > 0
+    first = (dataclasses.replace(opt, adjustment=dataclasses.replace(adj_opt, preliminary=True))
+             if reselecting else opt)
+    result, obs, poses0, plane_ids, planes0, index = adjust_dropping(obs, start_table, poses0, plane_ids, first,
                                                                      removals, say)
     follow(index)
     for clean_pass in range(opt.reselect_passes if candidates is not None else 0):

@@ -15,6 +15,11 @@
    plane are split off, and every return keeps its label only within a few factory-table RMS of
    its global plane (asymmetric: less behind it, where window glass and what is seen through gaps
    lie) and only if its neighbourhood normal is not turned from the plane (intersection lines).
+4. Edges: a return next to a return of another label (or of none) in its scan's range image
+   (lasers × firings) is dropped. At an intersection line the other surface's returns lie within
+   the distance limits (a floor strip at a wall's foot, a reveal's side at a recess's back) and
+   their neighbourhoods are not planar, so the normal test keeps them; in the hall they were three
+   quarters of the wrongly labelled returns and cost more accuracy than all the rest.
 
 The thresholds assume a survey-grade setting: an HDL-64E-class scanner, a factory table good to a
 few centimetres (≈ 4 cm point-to-plane RMS, up to ≈ 0.15 m at long range), and prior poses from a
@@ -79,6 +84,12 @@ class ExtractionOptions:
                                          # cabin sides) and dropped. Off: at 1° it also dropped real
                                          # narrow planes (edge neighbourhoods), 64 in a hall, whose
                                          # 90°-tilted scans were then left undetermined
+    edge_rows: int = 2                   # a return whose neighbours in its scan's range image (within this
+    edge_columns: int = 2                # many lasers above/below and firings left/right) carry another
+                                         # label is dropped: at an intersection line the other surface's
+                                         # returns lie within the distance limits of this plane (a floor
+                                         # strip at a wall's foot), one-sided residuals that bias the
+                                         # lasers that see it; 0, 0 = off
     hypotheses: int = 200                # per RANSAC round
     component_deg: float = 3.0           # inliers connected through angular cells of this size …
     component_log_range: float = 0.15    # … and of this relative range
@@ -725,7 +736,12 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
             say(f"  registration on the extracted planes failed ({error}); keeping the prior poses")
             break
         registration_rms_text = f"{np.nanmin(registration_rms):.3f} … {np.nanmax(registration_rms):.3f} m"
+    edge = label_edges(candidates, observations, table, opt.edge_rows, opt.edge_columns)
+    labels, candidates, planes, edge_dropped = _without(edge, labels, candidates, planes, scan_of, S, opt)
+    say(f"  {int(np.count_nonzero(edge))} returns at the edges of their plane in the range image dropped"
+        + (f", and with them {edge_dropped} plane(s) no longer seen by {opt.min_scans} scans" if edge_dropped else ""))
     counts_out.update({"planes": int(len(planes)), "dropped_single_scan": int(dropped_single),
+                       "dropped_at_edges": int(np.count_nonzero(edge)),
                        "dropped_too_few_points": int(dropped_small),
                        "dropped_tilted": int(dropped_tilted),
                        "points_labelled": int(np.count_nonzero(labels >= 0)),
@@ -734,6 +750,74 @@ def extract_planes(observations: Observations, table: model.CalibrationTable, pr
     if registration_rms is not None:
         counts_out["registration_rms_m"] = [float(x) for x in registration_rms]
     return Extraction(labels=labels, candidates=candidates, planes=planes, poses=poses, counts=counts_out)
+
+
+def _without(drop, labels, candidates, planes, scan_of, S, opt):
+    """Labels and candidates without the returns ``drop``; the planes that are then seen by fewer
+    than min_scans scans (min_scan_points each) go too, and a plane's returns in a scan where it
+    keeps fewer than min_scan_points. Returns (labels, candidates, planes, planes dropped)."""
+    labels = np.where(drop, -1, labels)
+    candidates = np.where(drop, -1, candidates)
+    P = len(planes)
+    lab = labels >= 0
+    per_scan = np.bincount(labels[lab] * S + scan_of[lab], minlength=P * S).reshape(P, S)
+    enough = per_scan >= opt.min_scan_points
+    keep = np.count_nonzero(enough, axis=1) >= opt.min_scans
+    new_index = np.where(keep, np.cumsum(keep) - 1, -1)
+
+    def renumber(values):
+        on = values >= 0
+        ok = on.copy()
+        ok[on] = keep[values[on]] & enough[values[on], scan_of[on]]
+        return np.where(ok, new_index[np.maximum(values, 0)], -1)
+    return renumber(labels), renumber(candidates), planes[keep], int(np.count_nonzero(~keep))
+
+
+def label_edges(labels: np.ndarray, observations: Observations, table: model.CalibrationTable,
+                rows: int = 1, columns: int = 2) -> np.ndarray:
+    """True for the labelled returns next to a return with another label (−1 included) in their
+    scan's range image: lasers ordered by vertical angle × firings in azimuth (encoder − β, in
+    steps of the scan's firing spacing), one image per revolution. Empty cells (no return) do
+    not count, so a plane's border with the sky or with glass keeps its returns."""
+    N = len(labels)
+    edge = np.zeros(N, bool)
+    if N == 0 or (rows <= 0 and columns <= 0):
+        return edge
+    laser = np.asarray(observations.laser, np.int64)
+    row_of = np.empty(table.laser_count, np.int64)
+    row_of[np.argsort(table.vert_correction_rad, kind="stable")] = np.arange(table.laser_count)
+    scan = np.asarray(observations.scan, np.int64)
+    enc = np.asarray(observations.encoder_rad, np.float64)
+    for j in range(len(observations.scans)):
+        idx = np.flatnonzero(scan == j)          # capture order
+        if len(idx) < 2:
+            continue
+        e = enc[idx]
+        rev = np.r_[0, np.cumsum(np.diff(e) < -math.pi)]
+        # firing spacing: the median step of one laser's encoder angle within a revolution
+        ref = laser[idx] == np.bincount(laser[idx]).argmax()
+        steps = np.diff(e[ref])
+        steps = steps[steps > 0]                 # (not the revolution wraps)
+        if not len(steps):
+            continue
+        spacing = float(np.median(steps))
+        n_col = max(1, int(round(2 * math.pi / spacing)))
+        az = np.mod(e - table.rot_correction_rad[laser[idx]], 2 * math.pi)
+        col = np.minimum((az / spacing).astype(np.int64), n_col - 1)
+        row = row_of[laser[idx]]
+        R, L = int(rev.max()) + 1, table.laser_count
+        image = np.full((R, L + 2 * rows, n_col), -2, np.int64)     # −2: no return
+        image[rev, row + rows, col] = labels[idx]
+        own = labels[idx]
+        hit = np.zeros(len(idx), bool)
+        for dr in range(-rows, rows + 1):
+            for dc in range(-columns, columns + 1):
+                if dr == 0 and dc == 0:
+                    continue
+                other = image[rev, row + rows + dr, (col + dc) % n_col]
+                hit |= (other != -2) & (other != own)
+        edge[idx] = hit & (own >= 0)
+    return edge
 
 
 def _local_normal_tilt(point_normal, point_planar, labels, planes):

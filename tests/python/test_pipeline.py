@@ -175,3 +175,15 @@ def test_baseline_misfits_compare_level_scan_stations_with_the_survey():
     fits = pipeline.baseline_misfits(obs, SimpleNamespace(poses=poses))
     assert [label for label, _, _ in fits] == ["A–B", "A–C"]
     assert fits[0][1] == pytest.approx(0.0, abs=1e-12) and fits[1][2] == pytest.approx(-3.0)
+
+
+def test_group_medians_are_each_groups_upper_median():
+    rng = np.random.default_rng(3)
+    for n, groups in ((1, 1), (57, 5), (20000, 900)):
+        group = rng.integers(0, groups + 2, n)          # some groups empty
+        values = np.abs(rng.normal(size=n)) * rng.choice([1e-4, 1.0, 50.0], n)
+        got = pipeline.group_medians(values, group, groups + 2)
+        for k in range(groups + 2):
+            mine = np.sort(values[group == k])
+            expected = mine[len(mine) // 2] if len(mine) else np.nan
+            assert got[k] == expected or (np.isnan(expected) and np.isnan(got[k]))

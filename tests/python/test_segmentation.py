@@ -224,3 +224,43 @@ def test_a_wrong_prior_azimuth_is_corrected(site):
     assert abs(relative_error(corrected)) < 0.3, relative_error(corrected)
     on_planes = np.count_nonzero((result.labels >= 0) & (bare.observations.scan == j))
     assert on_planes > 0.5 * np.count_nonzero(bare.observations.scan == j)
+
+
+def _image_observations(labels_by_row_col, lasers=8, firings=400, revolutions=2):
+    """Returns on a range image of ``lasers`` rows (vertical angles from laser 0 down) × firings,
+    in capture order (firing by firing, every laser), ``revolutions`` times over; labels from the
+    function of (row, firing)."""
+    from beamcal.model import CalibrationTable
+    table = CalibrationTable.identity(lasers)
+    table.vert_correction_rad = -np.radians(np.arange(lasers) * 0.4)
+    table.rot_correction_rad = np.zeros(lasers)
+    firing = np.tile(np.repeat(np.arange(firings), lasers), revolutions)
+    laser = np.tile(np.arange(lasers), firings * revolutions)
+    enc = (firing + 0.5) * (2 * np.pi / firings)
+    label = np.array([labels_by_row_col(l, f) for l, f in zip(laser, firing)])
+    obs = Observations(scan=np.zeros(len(laser), np.int32), laser=laser.astype(np.int32),
+                       range_m=np.full(len(laser), 10.0), encoder_rad=enc, plane=label.astype(np.int32),
+                       intensity=np.zeros(len(laser), np.uint8), scans=[ScanInfo(name="s")])
+    return obs, table, laser, firing, label
+
+
+def test_label_edges_are_the_returns_next_to_another_label_in_the_range_image():
+    # plane 0 left of firing 200, plane 1 right of it; rows 0-1 of firings 300-309 unlabelled (−1);
+    # firings 100-109 have no return at all in row 5 (−2: removed below)
+    def lab(row, f):
+        if 300 <= f < 310 and row < 2:
+            return -1
+        return 0 if f < 200 else 1
+    obs, table, laser, firing, label = _image_observations(lab)
+    keep = ~((laser == 5) & (firing >= 100) & (firing < 110))
+    obs = obs.subset(keep)
+    laser, firing, label = laser[keep], firing[keep], label[keep]
+    edge = segmentation.label_edges(label, obs, table, rows=2, columns=2)
+    # across the 0|1 border: two firings either side (and the wrap 399|0 is plane 1|0 too)
+    near_border = (np.abs(firing - 199.5) < 2) | (firing < 2) | (firing > 397)
+    near_unlabelled = (firing >= 298) & (firing < 312) & (laser < 4) & (label >= 0)
+    assert np.array_equal(edge, (near_border | near_unlabelled) & (label >= 0))
+    # a gap without returns is no border, and unlabelled returns are never edges
+    assert not edge[(laser == 4) & (firing >= 100) & (firing < 110)].any()
+    assert not edge[label < 0].any()
+    assert not segmentation.label_edges(label, obs, table, rows=0, columns=0).any()
