@@ -102,6 +102,7 @@ def main(argv=None) -> int:
     p.add_argument("--cases", default="all", help="comma list of delta,beta,D,s,common_delta,clean,third")
     p.add_argument("--scale", type=float, default=1.0,
                    help="multiply every change size (1/3: the sizes that must not be stale)")
+    p.add_argument("--first-seed", type=int, default=1, help="seeds first-seed .. first-seed + trials - 1")
     p.add_argument("--jobs", type=int, default=1, help="seeds run in parallel (processes)")
     p.add_argument("--reuse", action="store_true", help="keep the drives already in OUT (rerun the monitor only)")
     p.add_argument("--simulate-only", action="store_true", help="write the drives, run no monitor")
@@ -133,7 +134,7 @@ def main(argv=None) -> int:
     start = time.time()
     work = dict(out=args.out, build=args.build, plan=plan, seconds=args.seconds, reuse=args.reuse,
                 monitor_args=tuple(args.monitor_args.split()), simulate_only=args.simulate_only)
-    seeds = range(1, args.trials + 1)
+    seeds = range(args.first_seed, args.first_seed + args.trials)
     if args.jobs > 1:
         with concurrent.futures.ProcessPoolExecutor(args.jobs) as pool:
             for rs in pool.map(run_seed, seeds, [work] * len(seeds)):
