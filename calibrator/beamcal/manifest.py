@@ -33,10 +33,11 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from . import geometry, model
-from .observations import Baseline, Observations, ScanInfo
+from .observations import Baseline, Observations, ScanInfo, thin_per_group
 
 MIN_PLANAR_POINTS = 200       # per scan, after labelling
 MIN_POINTS_PER_PLANE_FIT = 30
+REGISTRATION_POINTS_PER_GROUP = 20000
 #: with a prior from the coarse registration (beamcal.segmentation, good to decimetres in the
 #: field book's frame), a registration that moves a scan farther than this keeps the prior
 #: position; a field book's prior is not clamped (scan 0's heading error turns the whole frame)
@@ -386,12 +387,20 @@ def register_scans(observations: Observations, table: model.CalibrationTable,
     say = progress or (lambda message: None)
     S = len(observations.scans)
     P = int(observations.plane.max()) + 1 if len(observations) else 0
+    labelled = observations.plane >= 0
+    group = np.where(labelled, observations.scan * P + observations.plane, S * P)
+    # the fits and the RMS on about REGISTRATION_POINTS_PER_GROUP returns of each (scan, plane),
+    # the weights from every return
+    full_count = np.bincount(group, minlength=S * P + 1).astype(np.float64)
+    observations = observations.subset(thin_per_group(np.where(labelled, group, -1), REGISTRATION_POINTS_PER_GROUP))
+    labelled = observations.plane >= 0
+    group = np.where(labelled, observations.scan * P + observations.plane, S * P)
     local = (model.eq1_points(table, observations.laser, observations.range_m, observations.encoder_rad)
              if table.model == "eq1" else
              model.factory_points(table, observations.laser, observations.range_m, observations.encoder_rad))
-    labelled = observations.plane >= 0
-    group = np.where(labelled, observations.scan * P + observations.plane, S * P)
-    normal, d, count, ok = _plane_fits(local, group, S * P + 1)
+    normal, d, _, ok = _plane_fits(local, group, S * P + 1)
+    count = full_count
+    ok &= count >= MIN_POINTS_PER_PLANE_FIT
     normal, d, count, ok = (normal[:-1].reshape(S, P, 3), d[:-1].reshape(S, P), count[:-1].reshape(S, P),
                             ok[:-1].reshape(S, P))
     poses = np.array(prior, dtype=np.float64, copy=True)

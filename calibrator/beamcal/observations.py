@@ -89,3 +89,16 @@ def every_kth_per_group(key: np.ndarray, cap: int) -> np.ndarray:
     rank = np.arange(len(key)) - np.repeat(start, size)
     stride = np.repeat(np.maximum(1, -(-size // cap)), size)
     return np.sort(order[rank % stride == 0])
+
+
+def thin_per_group(group: np.ndarray, cap: int) -> np.ndarray:
+    """Mask keeping about ``cap`` rows of each group (group ≥ 0; rows of group < 0 are never
+    kept): each row with probability cap / size by a fixed hash of its index, so the same rows are
+    picked on every run, without the sort that every_kth_per_group needs."""
+    group = np.asarray(group, np.int64)
+    on = group >= 0
+    size = np.bincount(group[on]).astype(np.float64) if np.any(on) else np.zeros(1)
+    share = np.minimum(1.0, cap / np.maximum(size, 1.0))
+    row = np.arange(len(group), dtype=np.uint64)
+    uniform = ((row * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(40)).astype(np.float64) / float(1 << 24)
+    return on & (uniform < share[np.maximum(group, 0)])

@@ -35,7 +35,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from . import geometry, model
-from .observations import Observations
+from .observations import Observations, thin_per_group
 
 
 class ExtractionError(ValueError):
@@ -130,6 +130,20 @@ def _group_pca(points: np.ndarray, group: np.ndarray, groups: int, weight=None):
     cov[count <= 0] = np.eye(3)
     values, vectors = np.linalg.eigh(cov)
     return count, mean, np.clip(values, 0, None), vectors
+
+
+FIT_POINTS_PER_PLANE = 20000    # the relabelling's plane fits use about this many returns a plane
+
+
+def _label_pca(points: np.ndarray, label: np.ndarray, groups: int, cap: int = FIT_POINTS_PER_PLANE):
+    """_group_pca of the returns with label ≥ 0, on about ``cap`` of each label's returns (a
+    deterministic hash of the row picks them with probability cap / count): a plane's fit from
+    2·10⁴ returns is as good as from its millions for the distance tests it serves, at a fraction
+    of the cost. The counts returned are those of every labelled return."""
+    count = np.bincount(label[label >= 0], minlength=groups).astype(np.float64)
+    pick = thin_per_group(label, cap)
+    _, mean, values, vectors = _group_pca(points[pick], label[pick], groups)
+    return count, mean, values, vectors
 
 
 def _oriented(normal, centroid):
@@ -886,7 +900,7 @@ def _split_off_plane(site, point_cluster, seg_global, cluster, opt):
     K = int(cluster.max()) + 1 if len(cluster) else 0
     lab = point_cluster >= 0
     for _ in range(2):
-        cnt, mean, _, vec = _group_pca(site[lab], point_cluster[lab], K)
+        cnt, mean, _, vec = _label_pca(site, np.where(lab, point_cluster, -1), K)
         normal = vec[:, :, 0]
         d = -np.einsum("ij,ij->i", normal, mean)
         dist = np.einsum("ij,ij->i", site[lab], normal[point_cluster[lab]]) + d[point_cluster[lab]]
@@ -923,7 +937,7 @@ def _finish(site, point_cluster, scan_of, S, opt, origins=None, point_normal=Non
     stride = max(1, len(k) // 500000)
     for _ in range(2):
         lab = label >= 0
-        cnt, mean, _, vec = _group_pca(site[lab], label[lab], K)
+        cnt, mean, _, vec = _label_pca(site, label, K)
         normal = vec[:, :, 0]
         d = -np.einsum("ij,ij->i", normal, mean)
         signed = np.einsum("ij,ij->i", site[member], normal[k]) + d[k]
@@ -980,7 +994,7 @@ def _finish(site, point_cluster, scan_of, S, opt, origins=None, point_normal=Non
     ok[lab] = keep[label[lab]] & enough[label[lab], scan_of[lab]]
     new_index = np.cumsum(keep) - 1
     out = np.where(ok, new_index[np.maximum(label, 0)], -1).astype(np.int64)
-    cnt, mean, _, vec = _group_pca(site[ok], out[ok], int(np.count_nonzero(keep)))
+    cnt, mean, _, vec = _label_pca(site, np.where(ok, out, -1), int(np.count_nonzero(keep)))
     normal = vec[:, :, 0]
     planes = np.c_[normal, -np.einsum("ij,ij->i", normal, mean)] if len(cnt) else np.zeros((0, 4))
     # candidates: members of a kept plane with an agreeing neighbourhood normal, whatever their
