@@ -22,3 +22,16 @@ def test_every_kth_per_group_keeps_about_cap_of_each(keys, cap):
         got = int(np.count_nonzero(key[kept] == g))
         assert got == (size if size <= cap else -(-size // -(-size // cap)))
         assert 1 <= got <= max(cap, 1)
+
+
+def test_thin_per_group_keeps_small_groups_whole_and_about_cap_of_large_ones():
+    from beamcal.observations import thin_per_group
+    rng = np.random.default_rng(5)
+    group = np.concatenate([np.full(50, 0), np.full(100000, 1), np.full(7, -1), np.full(30000, 3)])
+    group = group[rng.permutation(len(group))]
+    keep = thin_per_group(group, 2000)
+    assert np.all(keep[group == 0]) and not np.any(keep[group == -1])
+    for k in (1, 3):
+        assert abs(int(np.count_nonzero(keep[group == k])) - 2000) < 4 * np.sqrt(2000)
+    assert np.array_equal(keep, thin_per_group(group, 2000))          # the same rows every time
+    assert not thin_per_group(np.full(5, -1), 10).any() and len(thin_per_group(np.zeros(0, np.int64), 3)) == 0
