@@ -196,10 +196,10 @@ def initial_planes(obs: Observations, table: CalibrationTable, poses: np.ndarray
     return np.asarray(adjustment_mod.initial_planes_from_points(obs, table, poses), dtype=np.float64)
 
 
-def drop_weak_planes(obs, plane_ids, planes, table, poses, max_incidence_deg, min_points):
+def drop_weak_planes(obs, plane_ids, planes, table, poses, max_incidence_deg, min_points, say=None):
     """Relabel (−1) the points of planes the adjustment cannot use — fewer than min_points below
-    the incidence limit, or seen by one scan only — and renumber. Returns (obs, plane_ids, planes,
-    [(plane id, reason)])."""
+    the incidence limit, or seen by one scan only — and renumber; each is reported to ``say``.
+    Returns (obs, plane_ids, planes, [(plane id, reason)])."""
     dropped = []
     labelled = obs.plane >= 0
     incidence = adjustment_mod.incidence_angles(obs, table, poses, planes, labelled)
@@ -227,6 +227,8 @@ def drop_weak_planes(obs, plane_ids, planes, table, poses, max_incidence_deg, mi
         kill = weak[np.maximum(obs.plane, 0)] & labelled
         labelled &= ~kill
         usable &= ~kill
+    for plane_id, reason in dropped if say is not None else ():
+        say(f"warning: plane {plane_id} dropped: {reason}")
     if not dropped:
         return obs, plane_ids, planes, dropped
     return (*_renumber_planes(obs.subset(labelled), plane_ids, planes), dropped)
@@ -256,9 +258,7 @@ def initialise(obs, plane_ids, start_table, factory, prior, options: PipelineOpt
     if not options.strict_planes:
         obs, plane_ids, planes0, dropped = drop_weak_planes(
             obs, plane_ids, planes0, start_table, poses0, options.adjustment.max_incidence_deg,
-            options.adjustment.min_points_per_plane)
-        for plane_id, reason in dropped:
-            say(f"warning: plane {plane_id} dropped: {reason}")
+            options.adjustment.min_points_per_plane, say)
         if dropped:
             say(f"{len(planes0)} planes kept, {len(obs)} labelled points")
     return obs, plane_ids, poses0, planes0, np.asarray(rms, dtype=np.float64), dropped
@@ -345,9 +345,7 @@ def adjust_dropping(obs, start_table, poses0, plane_ids, options: PipelineOption
         planes0 = initial_planes(obs, table, poses)
         if warm is not None and not options.strict_planes:
             obs, plane_ids, planes0, weak = drop_weak_planes(obs, plane_ids, planes0, table, poses,
-                                                             adj.max_incidence_deg, adj.min_points_per_plane)
-            for plane_id, reason in weak:
-                say(f"warning: plane {plane_id} dropped: {reason}")
+                                                             adj.max_incidence_deg, adj.min_points_per_plane, say)
             if dropped is not None:
                 dropped += weak
         try:
@@ -870,10 +868,9 @@ def calibrate_job(job, factory: CalibrationTable, options: Optional[PipelineOpti
         planes0 = initial_planes(obs, start_table, poses0)
         if not opt.strict_planes:
             obs, plane_ids, planes0, more = drop_weak_planes(
-                obs, plane_ids, planes0, start_table, poses0, adj_opt.max_incidence_deg, adj_opt.min_points_per_plane)
+                obs, plane_ids, planes0, start_table, poses0, adj_opt.max_incidence_deg, adj_opt.min_points_per_plane,
+                say)
             dropped += more
-            for plane_id, reason in more:
-                say(f"warning: plane {plane_id} dropped: {reason}")
         result, obs, poses0, plane_ids, planes0, index = adjust_dropping(obs, start_table, poses0, plane_ids, opt,
                                                                          removals, say,
                                                                          warm=(result.table, result.poses),
@@ -929,10 +926,9 @@ def calibrate_job(job, factory: CalibrationTable, options: Optional[PipelineOpti
             raise PipelineError(_no_network_message(removals, job))
         planes0 = initial_planes(obs, start_table, poses0)
         obs, plane_ids, planes0, more = drop_weak_planes(
-            obs, plane_ids, planes0, start_table, poses0, adj_opt.max_incidence_deg, adj_opt.min_points_per_plane)
+            obs, plane_ids, planes0, start_table, poses0, adj_opt.max_incidence_deg, adj_opt.min_points_per_plane,
+            say)
         dropped += more
-        for plane_id, reason in more:
-            say(f"warning: plane {plane_id} dropped: {reason}")
         obs, plane_ids, poses0, _, more_removals, index = drop_thin_scans(
             obs, plane_ids, poses0, network["rms"], 3, adj_opt.min_points_per_plane, say)
         follow(index)
