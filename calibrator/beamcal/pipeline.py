@@ -362,7 +362,9 @@ def adjust_dropping(obs, start_table, poses0, plane_ids, options: PipelineOption
                 raise
             reason = str(error).split(": ", 1)[-1]
             removed_scans = sum(1 for r in removals if r.kind == "scan")
-            room = max(2, len(scan_index) // 4) - removed_scans
+            # a quarter of the campaign's scans (those left plus those removed so far, here or in
+            # an earlier step), not of what is left: each re-adjustment would shrink it
+            room = max(2, (int(np.count_nonzero(scan_index >= 0)) + removed_scans) // 4) - removed_scans
             if error.plane is None and room < 1:
                 raise PipelineError(f"{error}; {removed_scans} scan(s) were removed already, "
                                     "so the network itself is too weak. " + _no_network_message(removals, None))
