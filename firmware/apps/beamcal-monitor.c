@@ -120,6 +120,21 @@ static void history_rows(FILE *h, bc_monitor *m)
             s.common_window_delta_rad * RAD2DEG, s.common_window_sigma_rad * RAD2DEG);
 }
 
+/* One packet's corrected points, every column (caller-owned, reused for each packet). */
+typedef struct {
+    float x[BC_PKT_POINTS_PER_PACKET], y[BC_PKT_POINTS_PER_PACKET], z[BC_PKT_POINTS_PER_PACKET];
+    uint8_t intensity[BC_PKT_POINTS_PER_PACKET], laser[BC_PKT_POINTS_PER_PACKET], block[BC_PKT_POINTS_PER_PACKET];
+    uint16_t time_offset[BC_PKT_POINTS_PER_PACKET], azimuth[BC_PKT_POINTS_PER_PACKET],
+        range[BC_PKT_POINTS_PER_PACKET];
+} packet_columns;
+
+static bc_points packet_points(packet_columns *c)
+{
+    bc_points pts = {c->x, c->y, c->z, c->intensity, c->laser, c->time_offset, c->azimuth, c->range, c->block,
+                     BC_PKT_POINTS_PER_PACKET, 0};
+    return pts;
+}
+
 static double thread_cpu_s(void)
 {
     struct timespec t;
@@ -146,10 +161,8 @@ static int run_bench(bc_pcap_reader *reader, bc_kernel *kernel, const bc_table *
     uint16_t *ar = malloc(cap * P * 2 * sizeof(uint16_t));
     double *t = malloc(cap * sizeof(double));
     uint32_t *count = malloc(cap * sizeof(uint32_t));
-    static float x[P], y[P], z[P];
-    static uint8_t inten[P], laser[P], block[P];
-    static uint16_t toff[P], az[P], rng[P];
-    bc_points pts = {x, y, z, inten, laser, toff, az, rng, block, P, 0};
+    static packet_columns columns;
+    bc_points pts = packet_points(&columns);
     bc_correct_counters cnt;
     memset(&cnt, 0, sizeof cnt);
     const uint8_t *payload;
@@ -177,13 +190,13 @@ static int run_bench(bc_pcap_reader *reader, bc_kernel *kernel, const bc_table *
                 break;
             }
         }
-        memcpy(xyz + n * P * 3, x, sizeof x);
-        memcpy(xyz + n * P * 3 + P, y, sizeof y);
-        memcpy(xyz + n * P * 3 + 2 * P, z, sizeof z);
-        memcpy(lb + n * P * 2, laser, sizeof laser);
-        memcpy(lb + n * P * 2 + P, block, sizeof block);
-        memcpy(ar + n * P * 2, az, sizeof az);
-        memcpy(ar + n * P * 2 + P, rng, sizeof rng);
+        memcpy(xyz + n * P * 3, columns.x, sizeof columns.x);
+        memcpy(xyz + n * P * 3 + P, columns.y, sizeof columns.y);
+        memcpy(xyz + n * P * 3 + 2 * P, columns.z, sizeof columns.z);
+        memcpy(lb + n * P * 2, columns.laser, sizeof columns.laser);
+        memcpy(lb + n * P * 2 + P, columns.block, sizeof columns.block);
+        memcpy(ar + n * P * 2, columns.azimuth, sizeof columns.azimuth);
+        memcpy(ar + n * P * 2 + P, columns.range, sizeof columns.range);
         t[n] = (double)ts_ns * 1e-9;
         count[n] = (uint32_t)pts.count;
         n += 1;
@@ -204,8 +217,8 @@ static int run_bench(bc_pcap_reader *reader, bc_kernel *kernel, const bc_table *
         }
         const double c0 = thread_cpu_s();
         for (size_t k = 0; k < n; ++k) {
-            bc_points q = {xyz + k * P * 3, xyz + k * P * 3 + P, xyz + k * P * 3 + 2 * P, inten,
-                           lb + k * P * 2, toff, ar + k * P * 2, ar + k * P * 2 + P, lb + k * P * 2 + P,
+            bc_points q = {xyz + k * P * 3, xyz + k * P * 3 + P, xyz + k * P * 3 + 2 * P, columns.intensity,
+                           lb + k * P * 2, columns.time_offset, ar + k * P * 2, ar + k * P * 2 + P, lb + k * P * 2 + P,
                            P, count[k]};
             (void)bc_monitor_push(m, &q, t[k]);
             bc_monitor_process(m, 0);
@@ -341,10 +354,8 @@ int main(int argc, char **argv)
               "window_beta_deg,window_D_m,window_s,window_delta_sigma_deg,window_beta_sigma_deg,"
               "window_D_sigma_m,window_s_sigma\n", hist);
     }
-    static float x[BC_PKT_POINTS_PER_PACKET], y[BC_PKT_POINTS_PER_PACKET], z[BC_PKT_POINTS_PER_PACKET];
-    static uint8_t inten[BC_PKT_POINTS_PER_PACKET], laser[BC_PKT_POINTS_PER_PACKET], block[BC_PKT_POINTS_PER_PACKET];
-    static uint16_t toff[BC_PKT_POINTS_PER_PACKET], az[BC_PKT_POINTS_PER_PACKET], rng[BC_PKT_POINTS_PER_PACKET];
-    bc_points pts = {x, y, z, inten, laser, toff, az, rng, block, BC_PKT_POINTS_PER_PACKET, 0};
+    static packet_columns columns;
+    bc_points pts = packet_points(&columns);
     bc_correct_counters cnt;
     memset(&cnt, 0, sizeof cnt);
     const uint8_t *payload;
