@@ -192,11 +192,23 @@ bc_status bc_kernel_init_path(void *memory, size_t size, const bc_table *table,
             if (m & (1u << b))
                 k->lpack8[m][n++] = (uint8_t)b;
         for (unsigned i = 0; i < 8; i++) {
-            k->lpack32[m][i] = k->lpack8[m][i];
+            k->lpk[m].idx32[i] = k->lpack8[m][i];
+            k->lpk[m].idx8[i] = k->lpack8[m][i];
+            k->lpk[m].time[i] = (uint16_t)(k->toff_slot[0][k->lpack8[m][i]] - k->toff_slot[0][0]);
             k->lpack16[m][2 * i] = (uint8_t)(2 * k->lpack8[m][i]);
             k->lpack16[m][2 * i + 1] = (uint8_t)(2 * k->lpack8[m][i] + 1);
         }
     }
+    for (unsigned l = 0; l < BC_NLASER; l++)
+        k->chunk_laser[l] = (uint8_t)(l & ~7u);
+    k->toff_pattern = 1;
+    for (unsigned dual = 0; dual < 2; dual++)
+        for (unsigned i = 0; i < BC_NSLOT; i++) {
+            const uint16_t t0 = k->toff_slot[dual][i & ~7u];
+            k->tchunk[dual][i] = t0;
+            if (k->toff_slot[dual][i] != (uint16_t)(t0 + k->lpk[255].time[i % 8u]))
+                k->toff_pattern = 0;
+        }
     /* two-point region R < 25.04 m with R = raw * 0.002 in float64, as the reference does it */
     int32_t near_raw = 0;
     while ((double)near_raw * BC_PKT_DISTANCE_UNIT_M < BC_TABLE_TWO_POINT_FAR_M)

@@ -72,11 +72,27 @@ struct bc_kernel {
     int all_enabled;
     uint32_t table_id;
     uint8_t model_id;
-    /* the left-pack table widened for the AVX2 compaction: lpack32[m][k] = lpack8[m][k] (the
-     * vpermps index, loaded without a widening shuffle), lpack16[m][2k + b] = 2 lpack8[m][k] + b
+    /* the left-pack table widened for the AVX2 compaction: lpack16[m][2k + b] = 2 lpack8[m][k] + b
      * (the byte shuffle of 8 uint16 lanes) */
-    _Alignas(64) uint32_t lpack32[256][8];
     _Alignas(64) uint8_t lpack16[256][16];
+    /* what the AVX2 point loop's compaction of a chunk with mask m loads, in one 64-byte entry
+     * (one scaled index for all three): idx32[k] = lpack8[m][k] (the vpermps index), idx8 =
+     * lpack8[m], time[k] = tpat[lpack8[m][k]]: the firing times of a packed chunk without a
+     * shuffle. Chunk j's slot 8 j + k fires at toff_slot[d][8 j] + tpat[k] in both return modes
+     * (protocol/sensor-packet.md: 6 us per group of 4 lasers, the 0/1.26/2.46/3.66 us pattern),
+     * so its packed times are tchunk[d][8 j ..] + time; tchunk[d][i] = toff_slot[d][8 (i / 8)];
+     * toff_pattern: the tables were checked to have that form (else the byte shuffle) */
+    _Alignas(64) struct bc_lpack_entry {
+        uint32_t idx32[8];
+        uint16_t time[8];
+        uint8_t idx8[8];
+        uint8_t pad[8];
+    } lpk[256];
+    _Alignas(64) uint16_t tchunk[2][BC_NSLOT];
+    /* the laser id of the first slot of chunk j in every byte, at byte 8 (j % 8): laser id l0
+     * + lpack8[m] by a byte add, addressed from the kernel like every table of the loop */
+    _Alignas(64) uint8_t chunk_laser[BC_NLASER];
+    int toff_pattern;
 };
 
 /* The per-path entry points (kernel/bc_kernel_path.c with BC_PATH_SUFFIX). */

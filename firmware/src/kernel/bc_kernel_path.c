@@ -51,19 +51,32 @@
  *    of the kept slots of every 8-bit mask): per 8 slots one vqtbl of each loaded chunk and
  *    one full-width store at the running position;
  *  - avx2: no scratch: in the point loop each chunk's coordinates are left-packed in registers
- *    (one vpermps each, the index from lpack32) and stored at the running position, a popcount
- *    of the block's 32-bit keep mask (no arrays of masks and positions); intensity (pshufb),
- *    laser id (added in a general register) and time (pshufb, lpack16) in the same loop when
- *    all three are asked for; the other arrays after it, one loop each (bc_pack_rest).
+ *    (one vpermps each, the index from lpk[m].idx32) and stored at the running position, a
+ *    popcount of the chunk's mask byte (no arrays of masks and positions); intensity (pshufb,
+ *    in place), laser id (a byte add) and time (a 16-bit add of the chunk's base time and the
+ *    packed firing pattern, lpk[m].time) in the same loop when all three are asked for; the
+ *    other arrays after it, one loop each (bc_pack_rest).
  * The stores at pos[j] <= 8 j cover at most [8 j, 8 j + 8) <= 384 <= capacity: lanes past the
  * kept ones are overwritten by the next chunk or lie past count (allowed, bc_correct.h).
- * On Zen 3 (AVX2, 10 % empty) the shuffles are what limits the compaction (two pipes, shared
- * with the decoder's and the point loop's): packing intensity, laser and time as one 32-bit
- * lane with one vpermd and splitting them after (8 shuffles per chunk) was no faster than
- * three loops; the running popcounts instead of the mask/position arrays gave x1.10-1.15, the
- * packing inside the point loop x1.20-1.33 over the kernel before both (side by side in one
- * process, old and new function tables on the same packets), a single merged loop for the
- * arrays after the points none.
+ * On Zen 3 (AVX2, 10 % empty) the compaction is limited by memory operations and the one
+ * cross-lane shuffle pipe, not by the multiply-adds: without the three vpermps per chunk
+ * (wrong output, measured only) the packed loop ran at the clean loop's rate per slot
+ * (gap/clean 0.89, 10 % fewer points), with them 0.70 on the points alone; vpermilps (in-lane,
+ * 0.5 cycle against ~1.3 for vpermps in a throughput loop here) and two 128-bit stores per
+ * coordinate were no faster (twice the stores), nor was correcting into scratch and packing
+ * in a second loop (0.50 against 0.54). The loop is short of general registers: the six output
+ * pointers, the kernel and three indices; every extra pointer was a reload from the stack per
+ * chunk (up to 9 per chunk of ~60 instructions). Hence every table the chunk reads is addressed
+ * from the kernel (one 64-byte entry per mask, the chunk laser ids, the time bases at a fixed
+ * offset per return mode: the rest variants BC_REST_*), the mask is read as a byte, the
+ * intensities are packed in place, and the packed path is inlined into the packet path (its
+ * ranges, angles and masks on that frame's stack, rsp-relative). Gap/clean went from 0.48-0.54
+ * to 0.57-0.59 (10 % empty 764 -> 930 Mpts/s in beamcal-bench kernel at load ~7).
+ * Earlier: packing intensity, laser and time as one 32-bit lane with one vpermd and splitting
+ * them after (8 shuffles per chunk) was no faster than three loops; the running popcounts
+ * instead of the mask/position arrays gave x1.10-1.15, the packing inside the point loop
+ * x1.20-1.33 over the kernel before both (side by side in one process, old and new function
+ * tables on the same packets), a single merged loop for the arrays after the points none.
  *
  * Measurements before the dispatch (one AVX-512 object), beamcal-bench kernel, clang 14 -O3
  * -march=native, Zen 4, thread CPU time, median pass (machine shared and noisy, 3+ runs each),
@@ -844,7 +857,24 @@ typedef struct bc_pack_arrays {
     uint8_t *dst_intensity, *dst_laser, *dst_block;
     const uint16_t *src16[3];
     uint16_t *dst16[3];
+    /* src16[0] is the kernel's time table of the return mode and has the chunk pattern: its
+     * chunk bases (bc_kernel.tchunk), the packed times by an add instead of a shuffle */
+    const uint16_t *tchunk;
 } bc_pack_arrays;
+
+/* The packed firing times of chunk j (mask m): the chunk's base time plus the packed pattern
+ * (bc_kernel.tchunk, lpk[m].time: a 16-bit add, no shuffle), or the byte shuffle of the
+ * caller's times */
+static BC_ALWAYS_INLINE __m128i bc_pack_time(const bc_kernel *restrict k,
+                                             const bc_pack_arrays *restrict pa, unsigned j,
+                                             unsigned m)
+{
+    if (pa->tchunk)
+        return _mm_add_epi16(_mm_load_si128((const __m128i *)(const void *)(pa->tchunk + 8 * j)),
+                             _mm_load_si128((const __m128i *)(const void *)k->lpk[m].time));
+    return _mm_shuffle_epi8(_mm_loadu_si128((const __m128i *)(const void *)(pa->src16[0] + 8 * j)),
+                            _mm_load_si128((const __m128i *)(const void *)k->lpack16[m]));
+}
 
 /* for chunk j = 4 b + q (slots 8 j .. 8 j + 7): its mask m and output position at */
 #define BC_FOR_CHUNKS(keep32, body)                                                            \
@@ -889,7 +919,13 @@ static void bc_pack_rest(const bc_kernel *restrict k, const bc_pack_arrays *pa,
             memcpy(dst + at, &e, sizeof e);
         });
     }
-    for (unsigned a = 0; a < 3; a++) {
+    if (pa->dst16[0]) {
+        uint16_t *dst = pa->dst16[0];
+        BC_FOR_CHUNKS(keep32, {
+            _mm_storeu_si128((__m128i *)(void *)(dst + at), bc_pack_time(k, pa, j, m));
+        });
+    }
+    for (unsigned a = 1; a < 3; a++) {
         if (!pa->dst16[a])
             continue;
         const uint16_t *src = pa->src16[a];
@@ -903,28 +939,47 @@ static void bc_pack_rest(const bc_kernel *restrict k, const bc_pack_arrays *pa,
     }
 }
 
+/* the firing times of the packed chunks in the point loop (bc_pack_chunk_ilt): the kernel's
+ * single- or dual-return table by the add of bc_pack_time at a fixed offset from the kernel
+ * (one register fewer in the loop), or the caller's times by the byte shuffle */
+#define BC_REST_NONE 0
+#define BC_REST_SINGLE 1
+#define BC_REST_DUAL 2
+#define BC_REST_CALLER 3
+
 /* Intensity, laser id and firing time of chunk j (mask m) to position at, inside the point
- * loop (bc_run_*_packed when the caller asks for all three) */
+ * loop (bc_run_*_packed when the caller asks for all three). Every operand is addressed from
+ * the kernel, the chunk index or the three output arrays (the loop runs short of general
+ * registers: each extra pointer was a reload per chunk): the intensities are packed in place
+ * (pa->intensity == pa->dst_intensity: chunk j is read before the stores at positions <= 8 j,
+ * which end at or before its own start), the laser ids are lpack8[m] plus the chunk's first id
+ * (a byte add, no general-register arithmetic), the times by bc_pack_time. */
 static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
                                                const bc_pack_arrays *restrict pa, unsigned j,
-                                               unsigned m, unsigned at)
+                                               unsigned m, unsigned at, const int rest)
 {
+    const __m128i l8 = _mm_loadl_epi64((const __m128i *)(const void *)k->lpk[m].idx8);
+    uint8_t *const in = pa->dst_intensity;
+    const __m128i i8 = _mm_loadl_epi64((const __m128i *)(const void *)(in + 8 * j));
+    _mm_storel_epi64((__m128i *)(void *)(in + at), _mm_shuffle_epi8(i8, l8));
     _mm_storel_epi64(
-        (__m128i *)(void *)(pa->dst_intensity + at),
-        _mm_shuffle_epi8(_mm_loadl_epi64((const __m128i *)(const void *)(pa->intensity + 8 * j)),
-                         _mm_loadl_epi64((const __m128i *)(const void *)k->lpack8[m])));
-    uint64_t e;
-    memcpy(&e, k->lpack8[m], sizeof e);
-    e += 0x0808080808080808u * (j % 8u);
-    memcpy(pa->dst_laser + at, &e, sizeof e);
-    _mm_storeu_si128(
-        (__m128i *)(void *)(pa->dst16[0] + at),
-        _mm_shuffle_epi8(_mm_loadu_si128((const __m128i *)(const void *)(pa->src16[0] + 8 * j)),
-                         _mm_load_si128((const __m128i *)(const void *)k->lpack16[m])));
+        (__m128i *)(void *)(pa->dst_laser + at),
+        _mm_add_epi8(l8, _mm_loadl_epi64((const __m128i *)(const void *)(k->chunk_laser +
+                                                                        8 * (j % 8u)))));
+    __m128i t;
+    if (rest == BC_REST_CALLER)
+        t = _mm_shuffle_epi8(
+            _mm_loadu_si128((const __m128i *)(const void *)(pa->src16[0] + 8 * j)),
+            _mm_load_si128((const __m128i *)(const void *)k->lpack16[m]));
+    else
+        t = _mm_add_epi16(_mm_load_si128((const __m128i *)(const void *)(
+                              k->tchunk[rest == BC_REST_DUAL] + 8 * j)),
+                          _mm_load_si128((const __m128i *)(const void *)k->lpk[m].time));
+    _mm_storeu_si128((__m128i *)(void *)(pa->dst16[0] + at), t);
 }
 
 /* One pass over the six columns, each bank with the angles of its block. With keep32 (a packet
- * that is not clean) each 8-slot chunk is left-packed in registers (bc_kernel.lpack32, one
+ * that is not clean) each 8-slot chunk is left-packed in registers (bc_kernel.lpk, one
  * vpermps per coordinate) and stored at its output position, the running popcount of the
  * masks: no scratch arrays; with pa (rest) intensity, laser and time go along (bc_pack_chunk_ilt).
  * A store at pos <= 8 chunk covers at most [8 chunk, 8 chunk + 8) <= 384 <= capacity; the lanes
@@ -948,16 +1003,16 @@ static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
         bc_##model##_8(k, l0 + j, U, V, range32 + o + j, &X, &Y, &Z);                        \
         unsigned at = o + j;                                                                   \
         if (packed) {                                                                          \
-            const unsigned m = (kb >> j) & 0xffu;                                              \
+            const unsigned m = keep8[(o + j) / 8];                                             \
             const __m256i idx =                                                                \
-                _mm256_load_si256((const __m256i *)(const void *)k->lpack32[m]);               \
+                _mm256_load_si256((const __m256i *)(const void *)k->lpk[m].idx32);             \
             X = _mm256_permutevar8x32_ps(X, idx);                                              \
             Y = _mm256_permutevar8x32_ps(Y, idx);                                              \
             Z = _mm256_permutevar8x32_ps(Z, idx);                                              \
             at = n;                                                                            \
             n += (unsigned)__builtin_popcount(m);                                              \
             if (rest)                                                                          \
-                bc_pack_chunk_ilt(k, pa, (o + j) / 8, m, at);                                  \
+                bc_pack_chunk_ilt(k, pa, (o + j) / 8, m, at, rest);                            \
         }                                                                                      \
         _mm256_storeu_ps(x + at, X);                                                           \
         _mm256_storeu_ps(y + at, Y);                                                           \
@@ -972,8 +1027,9 @@ static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
         const int rotate, const int rest)                                                      \
     {                                                                                          \
         unsigned n = 0; /* points stored so far */                                             \
+        /* the mask of chunk j (byte j % 4 of keep32[j / 4]) read as a byte: no register */     \
+        const uint8_t *keep8 = (const uint8_t *)(const void *)keep32;                          \
         for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {                                    \
-            const uint32_t kb = packed ? keep32[b] : 0;                                        \
             const unsigned o = b * BC_PKT_LASERS_PER_BLOCK, l0 = o % BC_NLASER;                \
             const float *c = ang->c[rotate ? 0 : ang->src[b]];                                 \
             const float *s = ang->s[rotate ? 0 : ang->src[b]];                                 \
@@ -999,19 +1055,26 @@ static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
         else                                                                                   \
             bc_run_##model##_impl(k, range32, ang, x, y, z, NULL, NULL, 0, 0, 0);              \
     }                                                                                          \
-    static void bc_run_##model##_packed(                                                       \
+    static BC_ALWAYS_INLINE void bc_run_##model##_packed(                                      \
         const bc_kernel *restrict k, const uint32_t *restrict range32,                         \
         const bc_angles *restrict ang, float *restrict x, float *restrict y, float *restrict z, \
         const uint32_t *restrict keep32, const bc_pack_arrays *restrict pa)                    \
     {                                                                                          \
-        if (ang->rotate && pa)                                                                 \
-            bc_run_##model##_impl(k, range32, ang, x, y, z, keep32, pa, 1, 1, 1);              \
+        /* rest: BC_REST_* (the variants the daemon and the binding use: rotate, single) */    \
+        const int rest = pa == NULL ? BC_REST_NONE                                             \
+                         : pa->tchunk == k->tchunk[0] ? BC_REST_SINGLE                         \
+                         : pa->tchunk == k->tchunk[1] ? BC_REST_DUAL                           \
+                                                      : BC_REST_CALLER;                        \
+        if (ang->rotate && rest == BC_REST_SINGLE)                                             \
+            bc_run_##model##_impl(k, range32, ang, x, y, z, keep32, pa, 1, 1, BC_REST_SINGLE); \
+        else if (ang->rotate && rest == BC_REST_NONE)                                          \
+            bc_run_##model##_impl(k, range32, ang, x, y, z, keep32, pa, 1, 1, BC_REST_NONE);   \
         else if (ang->rotate)                                                                  \
-            bc_run_##model##_impl(k, range32, ang, x, y, z, keep32, pa, 1, 1, 0);              \
-        else if (pa)                                                                           \
-            bc_run_##model##_impl(k, range32, ang, x, y, z, keep32, pa, 1, 0, 1);              \
+            bc_run_##model##_impl(k, range32, ang, x, y, z, keep32, pa, 1, 1, rest);           \
+        else if (rest == BC_REST_NONE)                                                         \
+            bc_run_##model##_impl(k, range32, ang, x, y, z, keep32, pa, 1, 0, BC_REST_NONE);   \
         else                                                                                   \
-            bc_run_##model##_impl(k, range32, ang, x, y, z, keep32, pa, 1, 0, 0);              \
+            bc_run_##model##_impl(k, range32, ang, x, y, z, keep32, pa, 1, 0, rest);           \
     }
 BC_DEFINE_RUN_AVX2(eq1, )
 BC_DEFINE_RUN_AVX2(factory, )
@@ -1208,27 +1271,45 @@ static unsigned bc_keep_from_returns(const bc_kernel *restrict kernel,
 
 /* The packet that is not clean: the points computed, left-packed and stored (bc_run_*_packed),
  * then every other array packed (bc_pack_rest); time_offset: the firing time of each slot. */
-static void bc_correct_packed(const bc_kernel *restrict kernel, const uint16_t *restrict range,
-                              const uint32_t *restrict range32,
-                              const uint16_t *restrict azimuth, const bc_angles *ang,
-                              const uint8_t *intensity,
-                              const uint16_t *restrict time_offset, const bc_keep *restrict kp,
-                              bc_points *out)
+static BC_ALWAYS_INLINE void bc_correct_packed(const bc_kernel *restrict kernel,
+                                               const uint16_t *restrict range,
+                                               const uint32_t *restrict range32,
+                                               const uint16_t *restrict azimuth,
+                                               const bc_angles *ang, const uint8_t *intensity,
+                                               const uint16_t *restrict time_offset,
+                                               const bc_keep *restrict kp, bc_points *out)
 {
+    const int own_time =
+        time_offset == kernel->toff_slot[0] || time_offset == kernel->toff_slot[1];
+    const uint16_t *tchunk = own_time && kernel->toff_pattern
+                                 ? kernel->tchunk[time_offset == kernel->toff_slot[1]]
+                                 : NULL;
+    /* intensity, laser id and time in the point loop when all three are asked for */
+    const int in_loop = out->intensity && out->laser_id && out->time_offset_100ns;
+    /* ... the intensities packed in place there (bc_pack_chunk_ilt): a decoded packet's copied
+     * first (the packet decoder wrote them into out->intensity already) */
+    if (in_loop && intensity != out->intensity) {
+        BC_COPY(out->intensity, intensity, BC_NSLOT);
+        intensity = out->intensity;
+    }
     const bc_pack_arrays pa = {
         intensity, out->intensity, out->laser_id, out->block,
         {time_offset, azimuth, range},
         {out->time_offset_100ns, out->azimuth_cdeg, out->range_raw},
+        tchunk,
     };
-    /* intensity, laser id and time in the point loop when all three are asked for */
-    const int in_loop = out->intensity && out->laser_id && out->time_offset_100ns;
     const bc_pack_arrays rest = {
         intensity, in_loop ? NULL : out->intensity, in_loop ? NULL : out->laser_id, out->block,
         {time_offset, azimuth, range},
         {in_loop ? NULL : out->time_offset_100ns, out->azimuth_cdeg, out->range_raw},
+        tchunk,
     };
-    (kernel->model_id == BC_MODEL_EQ1 ? bc_run_eq1_packed : bc_run_factory_packed)(
-        kernel, range32, ang, out->x_m, out->y_m, out->z_m, kp->keep32, in_loop ? &pa : NULL);
+    if (kernel->model_id == BC_MODEL_EQ1)
+        bc_run_eq1_packed(kernel, range32, ang, out->x_m, out->y_m, out->z_m, kp->keep32,
+                          in_loop ? &pa : NULL);
+    else
+        bc_run_factory_packed(kernel, range32, ang, out->x_m, out->y_m, out->z_m, kp->keep32,
+                              in_loop ? &pa : NULL);
     bc_pack_rest(kernel, &rest, kp->keep32);
 }
 #endif /* AVX2 */
@@ -1412,7 +1493,7 @@ static size_t bc_compact(const bc_kernel *restrict kernel, const bc_slot_arrays 
  * no duplicate, every laser enabled) is corrected straight into the output; otherwise into a
  * scratch copy, then compacted (bc_compact). time_offset == NULL: the single/dual-return
  * firing-time table. */
-BC_NO_MEMCPY static void bc_correct_slots(const bc_kernel *restrict kernel,
+BC_NO_MEMCPY static BC_ALWAYS_INLINE void bc_correct_slots(const bc_kernel *restrict kernel,
                                           const uint16_t *restrict range,
                              const uint32_t *restrict range32,
                              const uint16_t *restrict azimuth, const float *restrict frac,
@@ -1477,8 +1558,9 @@ BC_NO_MEMCPY static void bc_correct_slots(const bc_kernel *restrict kernel,
     }
 }
 
-static void bc_correct_decoded_path(const bc_kernel *kernel, const bc_decoded_packet *packet,
-                                    bc_points *out, bc_correct_counters *counters)
+BC_NO_MEMCPY static void bc_correct_decoded_path(const bc_kernel *kernel,
+                                                 const bc_decoded_packet *packet,
+                                                 bc_points *out, bc_correct_counters *counters)
 {
 #if BC_KIND_AVX2
     bc_angles angles_local;
@@ -1503,9 +1585,12 @@ static void bc_correct_decoded_path(const bc_kernel *kernel, const bc_decoded_pa
 
 /* Decode (range, epsilon, intensity only) and correct; the emit flags are computed only for
  * packets that are not clean. The arguments are checked by bc_correct_packet (bc_correct.c). */
-static bc_status bc_correct_packet_path(const bc_kernel *kernel, const uint8_t *bytes,
-                                        size_t length, bc_points *out,
-                                        bc_correct_counters *counters)
+/* (bc_correct_slots and the packed path inlined here: the decoder's ranges, angles and masks
+ * on this frame's stack, addressed from the stack pointer in the point loop) */
+BC_NO_MEMCPY static bc_status bc_correct_packet_path(const bc_kernel *kernel,
+                                                     const uint8_t *bytes, size_t length,
+                                                     bc_points *out,
+                                                     bc_correct_counters *counters)
 {
     _Alignas(64) uint16_t range[BC_NSLOT], azimuth[BC_NSLOT];
     _Alignas(64) uint8_t intensity[BC_NSLOT];
