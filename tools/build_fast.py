@@ -168,6 +168,31 @@ static double bcf_packet_time(bcf_time_state *t, uint32_t gps_us, double capture
     return t->base_s + gps_s;
 }
 
+/* The row of datagram `index` after bc_correct_packet gave st and m points (both paths below). */
+static void bcf_packet_done(bcf_packet *p, const uint8_t *bytes, uint64_t index, bc_status st,
+                            size_t m, bcf_time_state *time)
+{
+    p->index = index;
+    p->status = (uint8_t)st;
+    p->gps_us = 0;
+    p->points = 0;
+    p->dual = 0;
+    p->time_s = NAN;
+    if (st != BC_OK)
+        return;
+    p->gps_us = (uint32_t)bytes[1200] | (uint32_t)bytes[1201] << 8 |
+                (uint32_t)bytes[1202] << 16 | (uint32_t)bytes[1203] << 24;
+    p->points = (uint16_t)m;
+    /* dual return mode: block 2 repeats block 0's rotation (sensor-packet.md) */
+    p->dual = bytes[2] == bytes[202] && bytes[3] == bytes[203];
+    p->time_s = bcf_packet_time(time, p->gps_us, p->capture_s);
+    if (!time->have_time || p->time_s < time->first_s)
+        time->first_s = p->time_s;
+    if (!time->have_time || p->time_s > time->last_s)
+        time->last_s = p->time_s;
+    time->have_time = 1;
+}
+
 /* Correct `count` datagrams stored `stride` bytes apart (lengths[i] their true lengths; a
  * length above stride is refused by the kernel's length check before any read). Columns must
  * hold count * 384 points; x_m, y_m, z_m are required, any other column may be NULL (not
@@ -197,26 +222,9 @@ static size_t bcf_correct_direct(const bc_kernel *kernel, const uint8_t *data, s
         if (length > stride)
             length = stride + 1u;  /* still the wrong length; never read past the slot */
         const bc_status st = bc_correct_packet(kernel, bytes, length, &pts, counters);
-        p->index = first_index + i;
-        p->status = (uint8_t)st;
-        p->gps_us = 0;
-        p->points = 0;
-        p->dual = 0;
-        p->time_s = NAN;
-        if (st == BC_OK) {
-            p->gps_us = (uint32_t)bytes[1200] | (uint32_t)bytes[1201] << 8 |
-                        (uint32_t)bytes[1202] << 16 | (uint32_t)bytes[1203] << 24;
-            p->points = (uint16_t)pts.count;
-            /* dual return mode: block 2 repeats block 0's rotation (sensor-packet.md) */
-            p->dual = bytes[2] == bytes[202] && bytes[3] == bytes[203];
-            p->time_s = bcf_packet_time(time, p->gps_us, p->capture_s);
-            if (!time->have_time || p->time_s < time->first_s)
-                time->first_s = p->time_s;
-            if (!time->have_time || p->time_s > time->last_s)
-                time->last_s = p->time_s;
-            time->have_time = 1;
+        bcf_packet_done(p, bytes, first_index + i, st, pts.count, time);
+        if (st == BC_OK)
             n += pts.count;
-        }
     }
     return n;
 }
@@ -276,12 +284,7 @@ static size_t bcf_correct_streaming(const bc_kernel *kernel, const uint8_t *data
         if (length > stride)
             length = stride + 1u;
         const bc_status st = bc_correct_packet(kernel, bytes, length, &pts, counters);
-        p->index = first_index + i;
-        p->status = (uint8_t)st;
-        p->gps_us = 0;
-        p->points = 0;
-        p->dual = 0;
-        p->time_s = NAN;
+        bcf_packet_done(p, bytes, first_index + i, st, pts.count, time);
         if (st == BC_OK) {
             const size_t m = pts.count;
             bcf_nt_copy(out->x_m + n, sx, m * 4);
@@ -293,16 +296,6 @@ static size_t bcf_correct_streaming(const bc_kernel *kernel, const uint8_t *data
             if (out->time_offset_100ns) bcf_nt_copy(out->time_offset_100ns + n, sto, m * 2);
             if (out->azimuth_cdeg) bcf_nt_copy(out->azimuth_cdeg + n, saz, m * 2);
             if (out->range_raw) bcf_nt_copy(out->range_raw + n, sra, m * 2);
-            p->gps_us = (uint32_t)bytes[1200] | (uint32_t)bytes[1201] << 8 |
-                        (uint32_t)bytes[1202] << 16 | (uint32_t)bytes[1203] << 24;
-            p->points = (uint16_t)m;
-            p->dual = bytes[2] == bytes[202] && bytes[3] == bytes[203];
-            p->time_s = bcf_packet_time(time, p->gps_us, p->capture_s);
-            if (!time->have_time || p->time_s < time->first_s)
-                time->first_s = p->time_s;
-            if (!time->have_time || p->time_s > time->last_s)
-                time->last_s = p->time_s;
-            time->have_time = 1;
             n += m;
         }
     }
@@ -318,11 +311,14 @@ static size_t bcf_correct_streaming(const bc_kernel *kernel, const uint8_t *data
  * the tests set it to compare the two paths on the same chunks. */
 static size_t bcf_streaming_bytes = 5u << 20;
 
+/* Either path; counters are this chunk's (zeroed here: the binding keeps one struct per
+ * stream). */
 static size_t bcf_correct_chunk(const bc_kernel *kernel, const uint8_t *data, size_t stride,
                                 const uint32_t *lengths, size_t count, uint64_t first_index,
                                 bcf_columns *out, bc_correct_counters *counters,
                                 bcf_packet *packets, bcf_time_state *time)
 {
+    memset(counters, 0, sizeof *counters);   /* this chunk's counts (one struct per stream) */
     size_t bytes_per_point = 12;
     bytes_per_point += (out->intensity != NULL) + (out->laser != NULL) + (out->block != NULL);
     bytes_per_point += 2u * ((out->time_offset_100ns != NULL) + (out->azimuth_cdeg != NULL) +

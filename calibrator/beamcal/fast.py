@@ -232,12 +232,12 @@ class PointChunk:
 
     COLUMNS = POINT_DTYPE.names
 
-    def __init__(self, columns, packets: np.ndarray, packet_base: int = 0):
+    def __init__(self, columns, packets: np.ndarray, packet_base: int = 0, length=None):
         self.columns = columns if isinstance(columns, _Columns) else _Columns(columns)
         self.packets = packets
         self.packet_base = packet_base
         # every column has the length of x_m (a kernel column, never derived)
-        self._length = len(dict.__getitem__(self.columns, "x_m"))
+        self._length = len(dict.__getitem__(self.columns, "x_m")) if length is None else length
 
     def __getattr__(self, name):
         columns = self.__dict__.get("columns")
@@ -378,13 +378,25 @@ class _BufferPool:
             pointers[key] = subset
         return columns, pointers[key]
 
-    def _get(self, capacity: int) -> tuple:
+    def get_for_chunk(self, capacity: int, kernel_columns: tuple) -> tuple:
+        """get() for Corrector._chunk, which only slices the columns (new views: the chunk
+        holds the set): the pool's own dict, no copy; the subset pointers by a dict lookup."""
+        with self.lock:
+            columns, pointers = self._get(capacity, copy=False)
+        if len(kernel_columns) == len(_KERNEL_COLUMNS):
+            return columns, pointers["all"]
+        subset = pointers.get(kernel_columns)
+        if subset is None:
+            return self.get(capacity, kernel_columns)
+        return columns, subset
+
+    def _get(self, capacity: int, copy: bool = True) -> tuple:
         for raw, columns, pointers in self.sets:
             # free when only the pool refers to it: the list's tuple, `raw` here, getrefcount's
             # argument and the pool's own views (a chunk's views would add more)
             if sys.getrefcount(raw) == 3 + len(columns) and len(columns["x_m"]) >= capacity:
                 if len(columns["x_m"]) == capacity:
-                    return dict(columns), pointers
+                    return (dict(columns) if copy else columns), pointers
                 return {k: v[:capacity] for k, v in columns.items()}, pointers
         # columns 64-byte aligned and staggered by 5 cache lines: columns whose starts were equal
         # modulo 4096 (a capacity of k * 1024 points) made every store of a point hit the same
@@ -410,6 +422,41 @@ class _BufferPool:
             self.sets.pop(0)
             self.sets.append(entry)
         return columns, pointers
+
+
+class _ChunkContext:
+    """What the chunks of one stream share: the C time state (the hour count), the counters
+    (zeroed by each bcf_correct_chunk) and the packet table the chunks' ``packets`` are rows of
+    (a block of up to _PACKET_BLOCK rows at a time). Made once per stream: per chunk, these cffi
+    allocations, a structured np.empty and the from_buffer calls were a fifth of the Python
+    time of a chunk, which was itself a quarter of the binding's (tools/bench_binding.py)."""
+
+    __slots__ = ("ffi", "time_state", "counters", "counts", "block", "block_ptr", "at")
+
+    def __init__(self, ffi, reference_s: float):
+        self.ffi = ffi
+        self.time_state = ffi.new("bcf_time_state *", {"reference_s": reference_s})
+        self.counters = ffi.new("bc_correct_counters *")
+        # packets, points, no_return, disabled_laser, dual_duplicate: one unpack
+        self.counts = ffi.cast("uint64_t *", self.counters)
+        self.block = self.block_ptr = None
+        self.at = 0
+
+    def packet_rows(self, count: int) -> tuple:
+        """(rows of PACKET_DTYPE, their bcf_packet pointer) for a chunk of count datagrams."""
+        if self.block is None or self.at + count > len(self.block):
+            self.block = np.empty(max(count, min(4 * count, _PACKET_BLOCK)), PACKET_DTYPE)
+            self.block_ptr = self.ffi.from_buffer("bcf_packet[]", self.block)
+            self.at = 0
+        at = self.at
+        self.at = at + count
+        return self.block[at:at + count], self.block_ptr + at
+
+
+# rows of the packet table allocated at a time, at most (a chunk's rows are a view of one
+# block of up to 4 chunks' rows): 2048 rows are 80 KB, below malloc's mmap threshold (a larger
+# block was fresh pages, page faults, on every stream)
+_PACKET_BLOCK = 2048
 
 
 class Corrector:
@@ -466,36 +513,41 @@ class Corrector:
             self._reasons[code] = text.split(":", 1)[0] if ":" in text else text.replace(" ", "_")
 
     # --- one batch -----------------------------------------------------------------------
-    def _chunk(self, data, lengths, capture_s, stats, first_index, time_state,
-               columns=(tuple(n for n, _ in _KERNEL_COLUMNS), tuple(n for n, _ in _DERIVED_COLUMNS))
-               ) -> PointChunk:
+    def _chunk(self, data, lengths, capture_s, stats, first_index, ctx: "_ChunkContext",
+               columns=(tuple(n for n, _ in _KERNEL_COLUMNS), tuple(n for n, _ in _DERIVED_COLUMNS)),
+               data_ptr=None, lengths_ptr=None) -> PointChunk:
         """Correct the datagrams in data (count, stride) uint8 (lengths: their true lengths,
-        capture_s: their capture times or None) into one PointChunk; one call into C."""
+        capture_s: their capture times or None) into one PointChunk; one call into C.
+        data_ptr, lengths_ptr: cffi pointers to data and lengths when the caller has them (a
+        stream's reused or sliced buffers), else made here."""
         ffi, lib = self._ffi, self._lib
         kernel_columns, derived_columns = columns
         count = data.shape[0]
-        cols, out = self._buffers.get(count * POINTS_PER_PACKET, kernel_columns)
-        packets = np.empty(count, PACKET_DTYPE)
+        cols, out = self._buffers.get_for_chunk(count * POINTS_PER_PACKET, kernel_columns)
+        packets, packets_ptr = ctx.packet_rows(count)
+        time_state = ctx.time_state
         if capture_s is not None:
             packets["capture_s"] = capture_s
         time_state.capture_unknown = capture_s is None     # C sets NaN: no numpy fill
-        if not data.flags.c_contiguous:
-            data = np.ascontiguousarray(data)
-        if lengths.dtype != np.uint32 or not lengths.flags.c_contiguous:
-            lengths = np.ascontiguousarray(lengths, dtype=np.uint32)
-        counters = ffi.new("bc_correct_counters *")
+        if data_ptr is None:
+            if not data.flags.c_contiguous:
+                data = np.ascontiguousarray(data)
+            data_ptr = ffi.from_buffer("uint8_t[]", data)
+        if lengths_ptr is None:
+            if lengths.dtype != np.uint32 or not lengths.flags.c_contiguous:
+                lengths = np.ascontiguousarray(lengths, dtype=np.uint32)
+            lengths_ptr = ffi.from_buffer("uint32_t[]", lengths)
+        counters = ctx.counters                # zeroed by bcf_correct_chunk
         time_state.have_time = 0           # first / last of this call; the hour count carries on
-        n = lib.bcf_correct_chunk(self._kernel, ffi.from_buffer("uint8_t[]", data), data.shape[1],
-                                  ffi.from_buffer("uint32_t[]", lengths), count, first_index,
-                                  out, counters, ffi.from_buffer("bcf_packet[]", packets),
-                                  time_state)
-        accepted = int(counters.packets)
+        n = lib.bcf_correct_chunk(self._kernel, data_ptr, data.shape[1], lengths_ptr, count,
+                                  first_index, out, counters, packets_ptr, time_state)
+        accepted, points, no_return, disabled, duplicate = ffi.unpack(ctx.counts, 5)
         stats.datagrams += count
         stats.packets += accepted
-        stats.points += int(counters.points)
-        stats.no_return += int(counters.no_return)
-        stats.disabled_laser += int(counters.disabled_laser)
-        stats.dual_duplicate += int(counters.dual_duplicate)
+        stats.points += points
+        stats.no_return += no_return
+        stats.disabled_laser += disabled
+        stats.dual_duplicate += duplicate
         if accepted != count:
             for code, value in enumerate(ffi.unpack(counters.malformed, self._status_count)):
                 if value:
@@ -507,7 +559,7 @@ class Corrector:
             stats.last_time_s = last if stats.last_time_s is None else max(stats.last_time_s, last)
         columns = {name: cols[name][:n] for name in kernel_columns}
         if not derived_columns:
-            return PointChunk(_Columns(columns), packets, first_index)
+            return PointChunk(_Columns(columns), packets, first_index, n)
 
         def expand(name):
             result = cols[name][:n]
@@ -525,7 +577,7 @@ class Corrector:
             return result
 
         derive = {name: (lambda name=name: expand(name)) for name in derived_columns}
-        return PointChunk(_Columns(columns, derive), packets, first_index)
+        return PointChunk(_Columns(columns, derive), packets, first_index, n)
 
     # --- public API ----------------------------------------------------------------------
     def correct_packets(self, payloads, capture_s=None) -> PointChunk:
@@ -586,17 +638,19 @@ class PointStream:
         else:
             chunks = self._payload_chunks(self.source)
         index = self.skip_datagrams
-        # the hour count of GPS stamps without capture times, kept across chunks (in C)
-        time_state = self.corrector._ffi.new("bcf_time_state *", {"reference_s": self.reference_unix_s})
+        # the hour count of GPS stamps without capture times (in C), the counters and the
+        # packet table, kept across chunks
+        ctx = _ChunkContext(self.corrector._ffi, self.reference_unix_s)
         correct, columns = self.corrector._chunk, self.columns
-        for data, lengths, capture in chunks:
+        for data, lengths, capture, data_ptr, lengths_ptr in chunks:
             if self.count_range is None:            # the common case: no piece boundaries
-                yield correct(data, lengths, capture, self.stats, index, time_state, columns)
+                yield correct(data, lengths, capture, self.stats, index, ctx, columns,
+                              data_ptr, lengths_ptr)
             else:
                 for lo, hi, stats in self._pieces(index, data.shape[0]):
                     yield correct(data[lo:hi], lengths[lo:hi],
                                   None if capture is None else capture[lo:hi], stats,
-                                  index + lo, time_state, columns)
+                                  index + lo, ctx, columns)
             index += data.shape[0]
         if self.require_data and self.stats.packets + self.outside_stats.packets == 0:
             if self.stats.datagrams == 0:
@@ -637,15 +691,16 @@ class PointStream:
             data = np.empty((self.chunk_packets, stride), np.uint8)
             lengths = np.empty(self.chunk_packets, np.uint32)
             stamps = np.empty(self.chunk_packets, np.uint64)
+            data_ptr = ffi.from_buffer("uint8_t[]", data)
+            lengths_ptr = ffi.from_buffer("uint32_t[]", lengths)
             while True:
-                rc = lib.bcf_pcap_read(reader, ffi.cast("uint8_t *", data.ctypes.data), stride,
-                                       self.chunk_packets,
-                                       ffi.cast("uint32_t *", lengths.ctypes.data),
-                                       ffi.cast("uint64_t *", stamps.ctypes.data), count)
+                rc = lib.bcf_pcap_read(reader, data_ptr, stride, self.chunk_packets,
+                                       lengths_ptr, ffi.cast("uint64_t *", stamps.ctypes.data),
+                                       count)
                 n = int(count[0])
                 self._pcap_counters(reader)
                 if n:
-                    yield data[:n], lengths[:n], stamps[:n] * 1e-9
+                    yield data[:n], lengths[:n], stamps[:n] * 1e-9, data_ptr, lengths_ptr
                 if rc < 0:
                     message = _text(ffi, lib.bc_pcap_error(reader))
                     if "truncated dump file" in message:
@@ -679,9 +734,15 @@ class PointStream:
             capture = None if self.capture_s is None else np.asarray(self.capture_s, np.float64)
             # one lengths array for every chunk (read-only to the kernel)
             full = np.full(min(self.chunk_packets, len(source)), source.shape[1], np.uint32)
+            ffi = self.corrector._ffi
+            lengths_ptr = ffi.from_buffer("uint32_t[]", full)
+            if not source.flags.c_contiguous:
+                source = np.ascontiguousarray(source)
+            base, stride = ffi.from_buffer("uint8_t[]", source), source.shape[1]
             for lo in range(0, len(source), self.chunk_packets):
                 hi = min(lo + self.chunk_packets, len(source))
-                yield source[lo:hi], full[:hi - lo], None if capture is None else capture[lo:hi]
+                yield (source[lo:hi], full[:hi - lo], None if capture is None else capture[lo:hi],
+                       base + lo * stride, lengths_ptr)
             return
         capture_iter = None if self.capture_s is None else iter(np.asarray(self.capture_s, np.float64))
         batch, stamps = [], []
@@ -694,10 +755,10 @@ class PointStream:
             batch.append(bytes(payload))
             stamps.append(stamp)
             if len(batch) == self.chunk_packets:
-                yield self._pack(batch, stamps)
+                yield self._pack(batch, stamps) + (None, None)
                 batch, stamps = [], []
         if batch:
-            yield self._pack(batch, stamps)
+            yield self._pack(batch, stamps) + (None, None)
 
     @staticmethod
     def _pack(batch: list, stamps: list) -> tuple:
