@@ -20,6 +20,36 @@ import tempfile
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 MODULE = "_beamcal_fast"
 
+# The binding's own types, declared to cffi (CDEF) and defined in the extension (SOURCE) from
+# this one text.
+TYPES = r"""
+typedef struct {
+    float *x_m, *y_m, *z_m;
+    uint8_t *intensity, *laser, *block;
+    uint16_t *time_offset_100ns, *azimuth_cdeg, *range_raw;
+} bcf_columns;
+
+/* One row of fast.PACKET_DTYPE (a numpy dtype with align=True: the same layout). */
+typedef struct {
+    uint64_t index;
+    uint32_t gps_us;
+    double capture_s;   /* set by the caller: NaN when unknown */
+    double time_s;      /* absolute time of the packet's GPS stamp, NaN if refused */
+    uint8_t status, dual;
+    uint16_t points;
+} bcf_packet;
+
+/* Time of the stream: GPS us past the hour resolved against the capture time when known (the
+ * value = gps mod 1 h nearest it), else hour rollovers counted along the stream from
+ * reference_s (0: seconds since the first hour). fast.resolve_gps_time_s and
+ * fast._HourUnwrapper are the same in numpy. */
+typedef struct {
+    double reference_s, base_s, last_gps_s, first_s, last_s;
+    int started, have_time;
+    int capture_unknown;    /* set: no capture times, bcf_correct_chunk sets capture_s NaN */
+} bcf_time_state;
+"""
+
 CDEF = r"""
 typedef int... bc_status;
 typedef struct bc_kernel bc_kernel;
@@ -61,27 +91,12 @@ const bc_pcap_counters *bc_pcap_get_counters(const bc_pcap_reader *reader);
 const char *bc_pcap_error(const bc_pcap_reader *reader);
 const char *bc_pcap_reason_name(int reason);
 void bc_pcap_close(bc_pcap_reader *reader);
-
-typedef struct {
-    float *x_m, *y_m, *z_m;
-    uint8_t *intensity, *laser, *block;
-    uint16_t *time_offset_100ns, *azimuth_cdeg, *range_raw;
-} bcf_columns;
-
+""" + TYPES + r"""
 void *bcf_kernel_new(const bc_table *table, bc_kernel **kernel, bc_status *status);
 void bcf_kernel_free(void *memory);
 int bcf_pcap_read(bc_pcap_reader *reader, uint8_t *data, size_t stride, size_t max_count,
                   uint32_t *lengths, uint64_t *timestamp_ns, size_t *count);
 int64_t bcf_pcap_skip(bc_pcap_reader *reader, uint64_t count);
-typedef struct {
-    uint64_t index; uint32_t gps_us; double capture_s; double time_s;
-    uint8_t status, dual; uint16_t points;
-} bcf_packet;
-typedef struct {
-    double reference_s, base_s, last_gps_s, first_s, last_s;
-    int started, have_time;
-    int capture_unknown;    /* set: no capture times, bcf_correct_chunk sets capture_s NaN */
-} bcf_time_state;
 size_t bcf_correct_chunk(const bc_kernel *kernel, const uint8_t *data, size_t stride,
                          const uint32_t *lengths, size_t count, uint64_t first_index,
                          bcf_columns *out, bc_correct_counters *counters, bcf_packet *packets,
@@ -101,13 +116,7 @@ SOURCE = r"""
 #include "beamcal/bc_correct.h"
 #include "beamcal/bc_pcap_reader.h"
 #include <emmintrin.h>
-
-typedef struct {
-    float *x_m, *y_m, *z_m;
-    uint8_t *intensity, *laser, *block;
-    uint16_t *time_offset_100ns, *azimuth_cdeg, *range_raw;
-} bcf_columns;
-
+""" + TYPES + r"""
 static void *bcf_kernel_new(const bc_table *table, bc_kernel **kernel, bc_status *status)
 {
     void *memory = aligned_alloc(64, (bc_kernel_size() + 63u) & ~(size_t)63u);
@@ -124,26 +133,6 @@ static void *bcf_kernel_new(const bc_table *table, bc_kernel **kernel, bc_status
 }
 
 static void bcf_kernel_free(void *memory) { free(memory); }
-
-/* One row of fast.PACKET_DTYPE (a numpy dtype with align=True: the same layout). */
-typedef struct {
-    uint64_t index;
-    uint32_t gps_us;
-    double capture_s;   /* set by the caller: NaN when unknown */
-    double time_s;      /* absolute time of the packet's GPS stamp, NaN if refused */
-    uint8_t status, dual;
-    uint16_t points;
-} bcf_packet;
-
-/* Time of the stream: GPS µs past the hour resolved against the capture time when known (the
- * value ≡ gps mod 1 h nearest it), else hour rollovers counted along the stream from
- * reference_s (0: seconds since the first hour). fast.resolve_gps_time_s and
- * fast._HourUnwrapper are the same in numpy. */
-typedef struct {
-    double reference_s, base_s, last_gps_s, first_s, last_s;
-    int started, have_time;
-    int capture_unknown;    /* set: no capture times, bcf_correct_chunk sets capture_s NaN */
-} bcf_time_state;
 
 #define BCF_HOUR_S 3600.0
 
@@ -193,42 +182,6 @@ static void bcf_packet_done(bcf_packet *p, const uint8_t *bytes, uint64_t index,
     time->have_time = 1;
 }
 
-/* Correct `count` datagrams stored `stride` bytes apart (lengths[i] their true lengths; a
- * length above stride is refused by the kernel's length check before any read). Columns must
- * hold count * 384 points; x_m, y_m, z_m are required, any other column may be NULL (not
- * computed). Returns the points written. packets[i] (capture_s preset by the caller, or set
- * NaN here when time->capture_unknown) gets
- * index, status, gps_us, points (how many of the points are datagram i's, in order), dual
- * (dual return mode) and time_s; `time` keeps the hour count and the first / last time across
- * calls. One pass: the per-chunk cost from Python is one call. */
-static size_t bcf_correct_direct(const bc_kernel *kernel, const uint8_t *data, size_t stride,
-                                 const uint32_t *lengths, size_t count, uint64_t first_index,
-                                 bcf_columns *out, bc_correct_counters *counters,
-                                 bcf_packet *packets, bcf_time_state *time)
-{
-    size_t n = 0;
-    for (size_t i = 0; i < count; i++) {
-        const uint8_t *bytes = data + i * stride;
-        bcf_packet *p = &packets[i];
-        if (time->capture_unknown)
-            p->capture_s = NAN;
-#define BCF_AT(column) ((column) != NULL ? (column) + n : NULL)
-        bc_points pts = {out->x_m + n, out->y_m + n, out->z_m + n, BCF_AT(out->intensity),
-                         BCF_AT(out->laser), BCF_AT(out->time_offset_100ns),
-                         BCF_AT(out->azimuth_cdeg), BCF_AT(out->range_raw), BCF_AT(out->block),
-                         BC_PKT_POINTS_PER_PACKET, 0};
-#undef BCF_AT
-        size_t length = lengths[i];
-        if (length > stride)
-            length = stride + 1u;  /* still the wrong length; never read past the slot */
-        const bc_status st = bc_correct_packet(kernel, bytes, length, &pts, counters);
-        bcf_packet_done(p, bytes, first_index + i, st, pts.count, time);
-        if (st == BC_OK)
-            n += pts.count;
-    }
-    return n;
-}
-
 /* Streaming (non-temporal) copy: the destination's cache lines are written without being read
  * first and without filling the cache. */
 static void bcf_nt_copy(void *dst, const void *src, size_t bytes)
@@ -253,19 +206,29 @@ static void bcf_nt_copy(void *dst, const void *src, size_t bytes)
     memcpy(d, s, bytes);
 }
 
-/* bcf_correct_direct for chunks whose columns do not stay in the cache: each datagram is
- * corrected into one L1-resident 384-point set of columns and streamed from there into the
- * chunk's columns. A kernel storing straight into 6+ MB of columns reads every line before
- * writing it (the stores' read-for-ownership) through memory the other jobs share; measured on
- * 1000 packets with the bench's columns, interleaved: 549-638 Mpts/s direct, 663-758 this way. */
-static size_t bcf_correct_streaming(const bc_kernel *kernel, const uint8_t *data, size_t stride,
-                                    const uint32_t *lengths, size_t count, uint64_t first_index,
-                                    bcf_columns *out, bc_correct_counters *counters,
-                                    bcf_packet *packets, bcf_time_state *time)
+/* Correct `count` datagrams stored `stride` bytes apart (lengths[i] their true lengths; a
+ * length above stride is refused by the kernel's length check before any read). Columns must
+ * hold count * 384 points; x_m, y_m, z_m are required, any other column may be NULL (not
+ * computed). Returns the points written. packets[i] (capture_s preset by the caller, or set
+ * NaN here when time->capture_unknown) gets
+ * index, status, gps_us, points (how many of the points are datagram i's, in order), dual
+ * (dual return mode) and time_s; `time` keeps the hour count and the first / last time across
+ * calls. One pass: the per-chunk cost from Python is one call.
+ *
+ * streaming, for chunks whose columns do not stay in the cache: each datagram is corrected
+ * into one L1-resident 384-point set of columns and streamed from there into the chunk's
+ * columns. A kernel storing straight into 6+ MB of columns reads every line before writing it
+ * (the stores' read-for-ownership) through memory the other jobs share; measured on 1000
+ * packets with the bench's columns, interleaved: 549-638 Mpts/s direct, 663-758 this way. */
+static inline __attribute__((always_inline)) size_t
+bcf_correct_rows(const bc_kernel *kernel, const uint8_t *data, size_t stride,
+                 const uint32_t *lengths, size_t count, uint64_t first_index, bcf_columns *out,
+                 bc_correct_counters *counters, bcf_packet *packets, bcf_time_state *time,
+                 const int streaming)
 {
     enum { K = BC_PKT_POINTS_PER_PACKET };
-    /* on the stack (8 KB): the C call runs without the GIL, and threads (a Dask worker's, a
-     * user's) may correct chunks at the same time */
+    /* the streaming path's set, on the stack (8 KB): the C call runs without the GIL, and
+     * threads (a Dask worker's, a user's) may correct chunks at the same time */
     _Alignas(64) float sx[K], sy[K], sz[K];
     _Alignas(64) uint8_t sin_[K], sid[K], sbl[K];
     _Alignas(64) uint16_t sto[K], saz[K], sra[K];
@@ -275,18 +238,22 @@ static size_t bcf_correct_streaming(const bc_kernel *kernel, const uint8_t *data
         bcf_packet *p = &packets[i];
         if (time->capture_unknown)
             p->capture_s = NAN;
-#define BCF_S(column, s) ((out->column) != NULL ? (s) : NULL)
-        bc_points pts = {sx, sy, sz, BCF_S(intensity, sin_), BCF_S(laser, sid),
-                         BCF_S(time_offset_100ns, sto), BCF_S(azimuth_cdeg, saz),
-                         BCF_S(range_raw, sra), BCF_S(block, sbl), K, 0};
-#undef BCF_S
+        /* column c of the points: the chunk's at n, or the streaming set (NULL: not computed) */
+#define BCF_AT(column, s) ((out->column) == NULL ? NULL : streaming ? (s) : out->column + n)
+        bc_points pts = {BCF_AT(x_m, sx), BCF_AT(y_m, sy), BCF_AT(z_m, sz),
+                         BCF_AT(intensity, sin_), BCF_AT(laser, sid),
+                         BCF_AT(time_offset_100ns, sto), BCF_AT(azimuth_cdeg, saz),
+                         BCF_AT(range_raw, sra), BCF_AT(block, sbl), K, 0};
+#undef BCF_AT
         size_t length = lengths[i];
         if (length > stride)
-            length = stride + 1u;
+            length = stride + 1u;  /* still the wrong length; never read past the slot */
         const bc_status st = bc_correct_packet(kernel, bytes, length, &pts, counters);
         bcf_packet_done(p, bytes, first_index + i, st, pts.count, time);
-        if (st == BC_OK) {
-            const size_t m = pts.count;
+        if (st != BC_OK)
+            continue;
+        const size_t m = pts.count;
+        if (streaming) {
             bcf_nt_copy(out->x_m + n, sx, m * 4);
             bcf_nt_copy(out->y_m + n, sy, m * 4);
             bcf_nt_copy(out->z_m + n, sz, m * 4);
@@ -296,10 +263,11 @@ static size_t bcf_correct_streaming(const bc_kernel *kernel, const uint8_t *data
             if (out->time_offset_100ns) bcf_nt_copy(out->time_offset_100ns + n, sto, m * 2);
             if (out->azimuth_cdeg) bcf_nt_copy(out->azimuth_cdeg + n, saz, m * 2);
             if (out->range_raw) bcf_nt_copy(out->range_raw + n, sra, m * 2);
-            n += m;
         }
+        n += m;
     }
-    _mm_sfence();
+    if (streaming)
+        _mm_sfence();
     return n;
 }
 
@@ -323,11 +291,12 @@ static size_t bcf_correct_chunk(const bc_kernel *kernel, const uint8_t *data, si
     bytes_per_point += (out->intensity != NULL) + (out->laser != NULL) + (out->block != NULL);
     bytes_per_point += 2u * ((out->time_offset_100ns != NULL) + (out->azimuth_cdeg != NULL) +
                              (out->range_raw != NULL));
+    /* (two calls: each path compiled with its constant) */
     if (count * BC_PKT_POINTS_PER_PACKET * bytes_per_point > bcf_streaming_bytes)
-        return bcf_correct_streaming(kernel, data, stride, lengths, count, first_index, out,
-                                     counters, packets, time);
-    return bcf_correct_direct(kernel, data, stride, lengths, count, first_index, out, counters,
-                              packets, time);
+        return bcf_correct_rows(kernel, data, stride, lengths, count, first_index, out,
+                                counters, packets, time, 1);
+    return bcf_correct_rows(kernel, data, stride, lengths, count, first_index, out, counters,
+                            packets, time, 0);
 }
 
 /* Per-point columns from the packet table: absolute time (packet time + firing offset; needs
