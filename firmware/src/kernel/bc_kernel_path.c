@@ -1019,6 +1019,18 @@ static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
         _mm256_storeu_ps(z + at, Z);                                                           \
     }
 
+/* Block bb of the point loop, its lasers from l0bb (BC_RUN_AVX2_CHUNK's variables) */
+#define BC_RUN_AVX2_BLOCK(model, bb, l0bb, loop_pragma)                                         \
+    {                                                                                          \
+        const unsigned b = (bb), o = b * BC_PKT_LASERS_PER_BLOCK, l0 = (l0bb);                 \
+        const float *c = ang->c[rotate ? 0 : ang->src[b]];                                     \
+        const float *s = ang->s[rotate ? 0 : ang->src[b]];                                     \
+        const __m256 c0 = _mm256_broadcast_ss(ang->c0 + b);                                    \
+        const __m256 s0 = _mm256_broadcast_ss(ang->s0 + b);                                    \
+        loop_pragma for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j += 8)                  \
+            BC_RUN_AVX2_CHUNK(model)                                                           \
+    }
+
 #define BC_DEFINE_RUN_AVX2(model, clean_loop)                                                  \
     static BC_ALWAYS_INLINE void bc_run_##model##_impl(                                        \
         const bc_kernel *restrict k, const uint32_t *restrict range32,                         \
@@ -1029,22 +1041,21 @@ static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
         unsigned n = 0; /* points stored so far */                                             \
         /* the mask of chunk j (byte j % 4 of keep32[j / 4]) read as a byte: no register */     \
         const uint8_t *keep8 = (const uint8_t *)(const void *)keep32;                          \
-        for (unsigned b = 0; b < BC_PKT_BLOCK_COUNT; b++) {                                    \
-            const unsigned o = b * BC_PKT_LASERS_PER_BLOCK, l0 = o % BC_NLASER;                \
-            const float *c = ang->c[rotate ? 0 : ang->src[b]];                                 \
-            const float *s = ang->s[rotate ? 0 : ang->src[b]];                                 \
-            const __m256 c0 = _mm256_broadcast_ss(ang->c0 + b);                                \
-            const __m256 s0 = _mm256_broadcast_ss(ang->s0 + b);                                \
-            /* the 4 chunks of a block unrolled (clang; clean_loop may keep a variant rolled:  \
-             * the clean factory loop was ~6-8 % faster rolled before u, v came from bc_angles \
-             * P, Q, and is now ~4 % faster unrolled; packed rolled was ~10 % slower) */       \
-            if (packed)                                                                        \
-                for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j += 8)                      \
-                    BC_RUN_AVX2_CHUNK(model)                                                   \
-            else                                                                               \
-                clean_loop for (unsigned j = 0; j < BC_PKT_LASERS_PER_BLOCK; j += 8)           \
-                    BC_RUN_AVX2_CHUNK(model)                                                   \
-        }                                                                                      \
+        /* the 4 chunks of a block unrolled (clang; clean_loop may keep a variant rolled:      \
+         * the clean factory loop was ~6-8 % faster rolled before u, v came from bc_angles     \
+         * P, Q, and is now ~4 % faster unrolled; packed rolled was ~10 % slower). Packed: the \
+         * two blocks of a column (upper, lower bank) in one iteration, so that the laser      \
+         * index of every chunk is a constant (the per-laser tables at fixed offsets from the  \
+         * kernel and the angles, one general register fewer in that loop) */                 \
+        if (packed)                                                                            \
+            for (unsigned b2 = 0; b2 < BC_PKT_BLOCK_COUNT; b2 += 2) {                          \
+                BC_RUN_AVX2_BLOCK(model, b2, 0, )                                              \
+                BC_RUN_AVX2_BLOCK(model, b2 + 1, BC_PKT_LASERS_PER_BLOCK, )                    \
+            }                                                                                  \
+        else                                                                                   \
+            for (unsigned bi = 0; bi < BC_PKT_BLOCK_COUNT; bi++) {                             \
+                BC_RUN_AVX2_BLOCK(model, bi, bi % 2u * BC_PKT_LASERS_PER_BLOCK, clean_loop)    \
+            }                                                                                  \
     }                                                                                          \
     static void bc_run_##model(const bc_kernel *restrict k, const uint32_t *restrict range32,  \
                                const bc_angles *restrict ang, float *restrict x,               \
