@@ -1046,8 +1046,10 @@ static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
          * P, Q, and is now ~4 % faster unrolled; packed rolled was ~10 % slower). Packed: the \
          * two blocks of a column (upper, lower bank) in one iteration, so that the laser      \
          * index of every chunk is a constant (the per-laser tables at fixed offsets from the  \
-         * kernel and the angles, one general register fewer in that loop) */                 \
-        if (packed)                                                                            \
+         * kernel and the angles, one general register fewer in that loop). Only with the     \
+         * other arrays in the loop: the points alone (x1.00 -> x0.93) and the clean loop      \
+         * (x0.7: clang then kept the per-laser constants in stack slots) were slower so */    \
+        if (packed && rest != BC_REST_NONE)                                                    \
             for (unsigned b2 = 0; b2 < BC_PKT_BLOCK_COUNT; b2 += 2) {                          \
                 BC_RUN_AVX2_BLOCK(model, b2, 0, )                                              \
                 BC_RUN_AVX2_BLOCK(model, b2 + 1, BC_PKT_LASERS_PER_BLOCK, )                    \
