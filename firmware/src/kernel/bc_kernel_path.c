@@ -164,6 +164,16 @@
 #define BC_POINT_CONTRACT
 #endif
 
+/* bc_correct_slots (and through it the packed path) inlined into the packet path with clang
+ * (its ranges, angles and masks then on that frame's stack, rsp-relative in the point loop:
+ * x1.06 with 10 % empty); gcc 12 decides itself (forced, its 10 % empty set was slower:
+ * gap/clean 0.52-0.56 against 0.64-0.67, clean the same) */
+#if defined(__clang__)
+#define BC_SLOTS_INLINE BC_ALWAYS_INLINE
+#else
+#define BC_SLOTS_INLINE inline
+#endif
+
 #if defined(__clang__)
 #define BC_NO_UNROLL _Pragma("clang loop unroll(disable)")
 #elif defined(__GNUC__)
@@ -1056,7 +1066,7 @@ static BC_ALWAYS_INLINE void bc_pack_chunk_ilt(const bc_kernel *restrict k,
             }                                                                                  \
         else                                                                                   \
             for (unsigned bi = 0; bi < BC_PKT_BLOCK_COUNT; bi++) {                             \
-                BC_RUN_AVX2_BLOCK(model, bi, bi % 2u * BC_PKT_LASERS_PER_BLOCK, clean_loop)    \
+                BC_RUN_AVX2_BLOCK(model, bi, bi * BC_PKT_LASERS_PER_BLOCK % BC_NLASER, clean_loop) \
             }                                                                                  \
     }                                                                                          \
     static void bc_run_##model(const bc_kernel *restrict k, const uint32_t *restrict range32,  \
@@ -1506,7 +1516,7 @@ static size_t bc_compact(const bc_kernel *restrict kernel, const bc_slot_arrays 
  * no duplicate, every laser enabled) is corrected straight into the output; otherwise into a
  * scratch copy, then compacted (bc_compact). time_offset == NULL: the single/dual-return
  * firing-time table. */
-BC_NO_MEMCPY static BC_ALWAYS_INLINE void bc_correct_slots(const bc_kernel *restrict kernel,
+BC_NO_MEMCPY static BC_SLOTS_INLINE void bc_correct_slots(const bc_kernel *restrict kernel,
                                           const uint16_t *restrict range,
                              const uint32_t *restrict range32,
                              const uint16_t *restrict azimuth, const float *restrict frac,
