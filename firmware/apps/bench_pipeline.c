@@ -46,6 +46,8 @@ typedef struct bench_config {
     int refine;                 /* --find-max: bisection steps between the last lossless and first lossy step */
     int floor;                  /* this run: the floor stand-in (bench_floor.c) instead of beamcald */
     int no_floor;               /* --no-floor: the daemon only */
+    int monitor;                /* this run: beamcald --monitor on (the health monitor's own thread) */
+    int monitor_compare;        /* --monitor-compare: each repeat runs the daemon with the monitor off, then on */
     const char *daemon_hold_us;
     const char *daemon_max_wait_us;
     const char *daemon_path;
@@ -63,6 +65,8 @@ typedef struct run_result {
     double wakeups_per_packet;  /* receive calls that returned data / packets in */
     double load_1m;             /* /proc/loadavg at the end of the run */
     int daemon_ok;
+    int monitor;                /* -1: not asked (--monitor-compare not given), 0 off, 1 on */
+    double mon_pushed, mon_dropped, mon_processed;   /* the daemon's final "monitor" object (-1: none) */
 } run_result;
 
 static uint8_t g_templates[TEMPLATES][BC_PKT_PACKET_BYTES];
@@ -494,6 +498,7 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
     memset(&sh, 0, sizeof sh);
     memset(r, 0, sizeof *r);
     r->multiplier = multiplier;
+    r->monitor = cfg->monitor_compare || cfg->monitor ? cfg->monitor : -1;
     sh.rate = multiplier * BC_PKT_PACKETS_PER_SECOND;
     sh.seconds = cfg->seconds;
     sh.gso = cfg->gen_gso;
@@ -547,6 +552,9 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
         args[ai++] = "--realtime";
         args[ai++] = rt_arg;
     }
+    /* the monitor as on the vehicle: its own thread, bursts of 32 of every 512 packets */
+    args[ai++] = "--monitor";
+    args[ai++] = cfg->monitor ? "on" : "off";
     args[ai] = NULL;
     char floor_listen[16], floor_fwd[16], floor_table[16], floor_prio[16];
     /* the floor gets the daemon's receive coalescing and scheduling */
@@ -665,6 +673,9 @@ static int run_once(const bench_config *cfg, double multiplier, run_result *r)
         r->d_p50 = json_nested(fin, "latency_total_us", "p50");
         r->d_p99 = json_nested(fin, "latency_total_us", "p99");
         r->d_p999 = json_nested(fin, "latency_total_us", "p999");
+        r->mon_pushed = json_nested(fin, "monitor", "packets_pushed");
+        r->mon_dropped = json_nested(fin, "monitor", "packets_dropped");
+        r->mon_processed = json_nested(fin, "monitor", "packets_processed");
         double wakeups = json_number(fin, "receive_wakeups");
         r->wakeups_per_packet = wakeups >= 0 && r->daemon_in ? wakeups / (double)r->daemon_in : -1;
     }
@@ -704,9 +715,10 @@ static int lossless(const run_result *r)
 
 static void print_human(const run_result *r, size_t dgram, int floor)
 {
-    printf("%s x%.0f: input %.0f pkt/s (target %.0f), %llu sent, daemon in %llu, kernel drops %llu, "
+    printf("%s%s x%.0f: input %.0f pkt/s (target %.0f), %llu sent, daemon in %llu, kernel drops %llu, "
            "queued at exit %llu, lost packets %lld, lost points %lld\n",
-           floor ? "floor stand-in" : "pipeline", r->multiplier, r->input_pps, r->target_pps, (unsigned long long)r->sent,
+           floor ? "floor stand-in" : "pipeline", floor || r->monitor < 0 ? "" : r->monitor ? " (monitor on)" : " (monitor off)",
+           r->multiplier, r->input_pps, r->target_pps, (unsigned long long)r->sent,
            (unsigned long long)r->daemon_in, (unsigned long long)r->kernel_drops,
            (unsigned long long)r->dropped_at_exit, (long long)r->lost_packets, (long long)r->lost_points);
     printf("  output %.2f Mpts/s in %llu datagrams of <= %zu B, sequence gaps %llu, table-id errors %llu, "
@@ -722,6 +734,9 @@ static void print_human(const run_result *r, size_t dgram, int floor)
            "end-to-end p50/p99/p99.9 %.0f/%.0f/%.0f us (max %.0f)  %s\n",
            floor ? "floor" : "daemon", r->cpu_percent, r->d_p50, r->d_p99, r->d_p999, r->lat_p50, r->lat_p99, r->lat_p999, r->lat_max,
            lossless(r) ? "LOSSLESS" : "LOSS");
+    if (!floor && r->monitor > 0)
+        printf("  monitor: %.0f packets pushed to its queue, %.0f dropped (queue full), %.0f processed\n", r->mon_pushed,
+               r->mon_dropped, r->mon_processed);
     fflush(stdout);
 }
 
@@ -745,7 +760,8 @@ static void print_json(const run_result *r, const bench_config *cfg, int with_ma
            "\"daemon_gro\":%s,\"generator_gso\":%s,\"daemon_realtime\":%d,\"bench_realtime\":%d,"
            "\"daemon_max_wait_us\":%s,\"daemon_wakeups_per_packet\":%.3f,\"load_average_1m\":%.2f,"
            "\"forward_latency_p50_us\":%.0f,\"forward_latency_p99_us\":%.0f,\"forward_latency_p999_us\":%.0f,"
-           "\"steal_percent\":%.2f,\"pinned_cpu\":%d",
+           "\"steal_percent\":%.2f,\"pinned_cpu\":%d,\"monitor\":%s,\"monitor_packets_pushed\":%.0f,"
+           "\"monitor_packets_dropped\":%.0f,\"monitor_packets_processed\":%.0f",
            r->multiplier, cfg->seconds, cfg->datagram_bytes, r->target_pps, r->input_pps,
            (unsigned long long)r->sent, (unsigned long long)r->daemon_in, (long long)r->lost_packets,
            (long long)r->lost_points, (unsigned long long)r->kernel_drops, (unsigned long long)r->dropped_at_exit,
@@ -755,7 +771,8 @@ static void print_json(const run_result *r, const bench_config *cfg, int with_ma
            r->lat_p50, r->lat_p99, r->lat_p999, lossless(r) ? "true" : "false", cfg->daemon_gro ? "true" : "false",
            cfg->gen_gso ? "true" : "false", cfg->daemon_realtime, cfg->realtime,
            cfg->daemon_max_wait_us ? cfg->daemon_max_wait_us : "0", r->wakeups_per_packet, r->load_1m,
-           r->fwd_p50, r->fwd_p99, r->fwd_p999, r->steal_percent, cfg->pin);
+           r->fwd_p50, r->fwd_p99, r->fwd_p999, r->steal_percent, cfg->pin, r->monitor > 0 ? "true" : "false",
+           r->mon_pushed, r->mon_dropped, r->mon_processed);
     if (with_max)
         printf(",\"max_lossless_multiplier\":%.1f", max_lossless);
     if (fl && fl->have) {
@@ -785,7 +802,7 @@ static const char USAGE[] =
     "                              [--daemon-hold-us N] [--daemon-max-wait-us N] [--no-floor]\n"
     "                              [--repeat N (N daemon/floor pairs, then a JSON line of medians)]\n"
     "                              [--pin CPU (generator, daemon / floor and sink on that CPU)]\n"
-    "                              [--no-generator-gso] [--verbose]\n"
+    "                              [--no-generator-gso] [--verbose] [--monitor] [--monitor-compare]\n"
     "Generator -> beamcald -> sink over 127.0.0.1 at N x 3472.17 packets/s for S seconds.\n"
     "--find-max raises N (10, 20, 30, 50, 70, 100, ...) until loss, then bisects --refine times (default\n"
     "2) between the last lossless and the first lossy N, and prints the largest lossless N.\n"
@@ -797,7 +814,10 @@ static const char USAGE[] =
     "Latency: end-to-end = the generator's clock just before its send -> the sink's kernel receive\n"
     "time; forward = the daemon's kernel receive time (stream header) -> the sink's kernel receive time\n"
     "(the daemon's wake-up, work and send only). --pin puts the daemon on the CPU whose send wakes it,\n"
-    "as a NIC's interrupt affinity would on the vehicle (no cross-CPU wake-up of an idle vCPU).\n";
+    "as a NIC's interrupt affinity would on the vehicle (no cross-CPU wake-up of an idle vCPU).\n"
+    "--monitor: beamcald runs the calibration health monitor (--monitor on: its own thread, 1/16 of the\n"
+    "packets). --monitor-compare: each repeat runs beamcald with the monitor off, then on (then the\n"
+    "floor), both printed (loss, CPU, latency), and with --repeat a JSON line of the medians of both.\n";
 
 int bc_bench_pipeline_main(int argc, char **argv)
 {
@@ -807,7 +827,7 @@ int bc_bench_pipeline_main(int argc, char **argv)
     if (argc > 1 && strcmp(argv[1], "--floor-forwarder") == 0)
         return bc_bench_floor_main(argc - 1, argv + 1);
     enum { O_MULT = 256, O_SEC, O_DGRAM, O_FIND, O_DAEMON, O_GRO, O_NOGSO, O_VERBOSE, O_RT, O_ALLRT, O_HOLD, O_NOFLOOR,
-           O_NOGRO, O_MAXWAIT, O_REPEAT, O_PIN, O_REFINE, O_HELP };
+           O_NOGRO, O_MAXWAIT, O_REPEAT, O_PIN, O_REFINE, O_MONITOR, O_MONCMP, O_HELP };
     static const struct option longopts[] = {
         {"multiplier", required_argument, 0, O_MULT}, {"seconds", required_argument, 0, O_SEC},
         {"datagram-bytes", required_argument, 0, O_DGRAM}, {"find-max", no_argument, 0, O_FIND},
@@ -817,6 +837,7 @@ int bc_bench_pipeline_main(int argc, char **argv)
         {"no-floor", no_argument, 0, O_NOFLOOR}, {"daemon-no-gro", no_argument, 0, O_NOGRO},
         {"daemon-max-wait-us", required_argument, 0, O_MAXWAIT}, {"repeat", required_argument, 0, O_REPEAT},
         {"pin", required_argument, 0, O_PIN}, {"refine", required_argument, 0, O_REFINE},
+        {"monitor", no_argument, 0, O_MONITOR}, {"monitor-compare", no_argument, 0, O_MONCMP},
         {"help", no_argument, 0, O_HELP}, {0, 0, 0, 0}};
     optind = 1;
     for (;;) {
@@ -838,6 +859,8 @@ int bc_bench_pipeline_main(int argc, char **argv)
         case O_MAXWAIT: cfg.daemon_max_wait_us = optarg; break;
         case O_REPEAT: cfg.repeat = atoi(optarg); break;
         case O_PIN: cfg.pin = atoi(optarg); break;
+        case O_MONITOR: cfg.monitor = 1; break;
+        case O_MONCMP: cfg.monitor_compare = 1; break;
         case O_REFINE: cfg.refine = atoi(optarg) < 0 ? 0 : (atoi(optarg) > 6 ? 6 : atoi(optarg)); break;
         case O_ALLRT:
             cfg.realtime = atoi(optarg) < 3 ? 3 : (atoi(optarg) > 99 ? 99 : atoi(optarg));
@@ -893,8 +916,17 @@ int bc_bench_pipeline_main(int argc, char **argv)
     else
         self_path[self_n] = 0;
     cfg.self_path = self_path;
+    if (cfg.monitor_compare && cfg.find_max) {
+        fprintf(stderr, "beamcal-bench pipeline: --monitor-compare runs at one --multiplier (not with --find-max)\n");
+        return 2;
+    }
     bench_config fcfg = cfg;
     fcfg.floor = 1;
+    fcfg.monitor = 0;
+    bench_config mcfg = cfg;       /* --monitor-compare: the same daemon with the monitor on */
+    mcfg.monitor = 1;
+    if (cfg.monitor_compare)
+        cfg.monitor = 0;
     run_result r, best, fr, fbest;
     memset(&best, 0, sizeof best);
     memset(&fbest, 0, sizeof fbest);
@@ -907,10 +939,28 @@ int bc_bench_pipeline_main(int argc, char **argv)
         static double d_fwd[MAX_REPEAT], f_fwd[MAX_REPEAT], steal[MAX_REPEAT];
         int n = 0, all_lossless = 1, floor_lossless = 1;
         int pass_e2e = 0, pass_fwd = 0, floor_pass_e2e = 0, floor_pass_fwd = 0;  /* p99 <= 100 us */
+        static double m_cpu[MAX_REPEAT], m_p99[MAX_REPEAT], m_fwd[MAX_REPEAT], m_dp99[MAX_REPEAT], d_dp99[MAX_REPEAT];
+        static double m_lost[MAX_REPEAT], d_lost[MAX_REPEAT];
+        int mon_lossless = 1;
         for (int k = 0; k < cfg.repeat; k++) {
             if (run_once(&cfg, cfg.multiplier, &r) != 0)
                 return 1;
             print_human(&r, cfg.datagram_bytes, 0);
+            d_dp99[n] = r.d_p99;
+            d_lost[n] = (double)r.lost_packets;
+            if (cfg.monitor_compare) {
+                run_result mr;
+                if (run_once(&mcfg, cfg.multiplier, &mr) != 0)
+                    return 1;
+                print_human(&mr, cfg.datagram_bytes, 0);
+                print_json(&mr, &mcfg, 0, 0, NULL);
+                mon_lossless &= lossless(&mr);
+                m_cpu[n] = mr.cpu_percent;
+                m_p99[n] = mr.lat_p99;
+                m_fwd[n] = mr.fwd_p99;
+                m_dp99[n] = mr.d_p99;
+                m_lost[n] = (double)mr.lost_packets;
+            }
             fl.have = 0;
             fl.same = NULL;
             if (!cfg.no_floor && run_once(&fcfg, cfg.multiplier, &fr) == 0) {
@@ -937,6 +987,23 @@ int bc_bench_pipeline_main(int argc, char **argv)
             ratio[n] = fl.same && fr.cpu_percent > 0 ? r.cpu_percent / fr.cpu_percent : 0;
             floor_lossless &= fl.same && lossless(&fr);
             n++;
+        }
+        if (cfg.monitor_compare) {
+            /* medians before the floor's medians below sort their arrays */
+            double dc[MAX_REPEAT], dp[MAX_REPEAT], df[MAX_REPEAT];
+            memcpy(dc, d_cpu, sizeof dc);
+            memcpy(dp, d_p99, sizeof dp);
+            memcpy(df, d_fwd, sizeof df);
+            printf("{\"mode\":\"pipeline-monitor\",\"pairs\":%d,\"multiplier\":%.1f,\"datagram_bytes\":%zu,"
+                   "\"monitor_off_all_lossless\":%s,\"monitor_on_all_lossless\":%s,"
+                   "\"monitor_off_lost_packets_median\":%.0f,\"monitor_on_lost_packets_median\":%.0f,"
+                   "\"monitor_off_cpu_percent\":%.2f,\"monitor_on_cpu_percent\":%.2f,"
+                   "\"monitor_off_latency_p99_us\":%.0f,\"monitor_on_latency_p99_us\":%.0f,"
+                   "\"monitor_off_daemon_latency_p99_us\":%.0f,\"monitor_on_daemon_latency_p99_us\":%.0f,"
+                   "\"monitor_off_forward_latency_p99_us\":%.0f,\"monitor_on_forward_latency_p99_us\":%.0f}\n",
+                   n, cfg.multiplier, cfg.datagram_bytes, all_lossless ? "true" : "false", mon_lossless ? "true" : "false",
+                   median(d_lost, n), median(m_lost, n), median(dc, n), median(m_cpu, n), median(dp, n), median(m_p99, n),
+                   median(d_dp99, n), median(m_dp99, n), median(df, n), median(m_fwd, n));
         }
         if (cfg.repeat > 1) {
             double lo = load[0], hi = load[0];
