@@ -747,6 +747,31 @@ typedef struct floor_summary {
     double max_lossless;
 } floor_summary;
 
+/* One --find-max run of the daemon (cfg) or the floor (is_floor) at multiplier m into *into:
+ * lossless, *ok = m and *best = the run; else *fail = m. 1 lossless, 0 lossy, -1 not run. */
+static int find_max_step(const bench_config *cfg, int is_floor, double m, run_result *into,
+                         double *ok, double *fail, run_result *best)
+{
+    if (run_once(cfg, m, into) != 0)
+        return -1;
+    print_human(into, cfg->datagram_bytes, is_floor);
+    if (lossless(into)) {
+        *ok = m;
+        *best = *into;
+        return 1;
+    }
+    *fail = m;
+    return 0;
+}
+
+/* The bisection point between the last lossless and the first lossy multiplier, 0 when there
+ * is none (no failure yet, or the two are adjacent) */
+static double find_max_midpoint(double ok, double fail)
+{
+    const double m = floor((ok + fail) / 2);
+    return fail > 0 && m > ok && m < fail ? m : 0;
+}
+
 static void print_json(const run_result *r, const bench_config *cfg, int with_max, double max_lossless,
                        const floor_summary *fl)
 {
@@ -1039,65 +1064,40 @@ int bc_bench_pipeline_main(int argc, char **argv)
     int best_refined = 0;
     for (size_t i = 0; i < sizeof steps / sizeof steps[0] && !(daemon_done && floor_done); i++) {
         if (!daemon_done) {
-            if (run_once(&cfg, steps[i], &r) != 0)
+            const int step = find_max_step(&cfg, 0, steps[i], &r, &max_ok, &daemon_fail, &best);
+            if (step < 0)
                 return 1;
-            print_human(&r, cfg.datagram_bytes, 0);
-            if (lossless(&r)) {
-                max_ok = steps[i];
-                best = r;
+            if (step)
                 best_i = i;
-            } else {
+            else
                 daemon_done = 1;
-                daemon_fail = steps[i];
-            }
         }
         if (!floor_done) {
-            if (run_once(&fcfg, steps[i], &floor_at[i]) != 0)
+            const int step = find_max_step(&fcfg, 1, steps[i], &floor_at[i], &floor_max,
+                                           &floor_fail, &fbest);
+            if (step < 0)
                 return 1;
             floor_ran[i] = 1;
-            print_human(&floor_at[i], cfg.datagram_bytes, 1);
-            if (lossless(&floor_at[i])) {
-                floor_max = steps[i];
-                fbest = floor_at[i];
-            } else {
-                floor_done = 1;
-                floor_fail = steps[i];
-            }
+            floor_done = step == 0;
         }
     }
     /* the coarse steps are 30-43 % apart near the limit: bisect between the last lossless and
      * the first lossy multiplier, daemon and floor alternating again */
     static run_result floor_refined;
     for (int b = 0; b < cfg.refine; b++) {
-        if (daemon_fail > 0) {
-            double m = floor((max_ok + daemon_fail) / 2);
-            if (m > max_ok && m < daemon_fail) {
-                if (run_once(&cfg, m, &r) != 0)
-                    return 1;
-                print_human(&r, cfg.datagram_bytes, 0);
-                if (lossless(&r)) {
-                    max_ok = m;
-                    best = r;
-                    best_refined = 1;
-                } else {
-                    daemon_fail = m;
-                }
-            }
+        double m = find_max_midpoint(max_ok, daemon_fail);
+        if (m > 0) {
+            const int step = find_max_step(&cfg, 0, m, &r, &max_ok, &daemon_fail, &best);
+            if (step < 0)
+                return 1;
+            if (step)
+                best_refined = 1;
         }
-        if (!cfg.no_floor && floor_fail > 0) {
-            double m = floor((floor_max + floor_fail) / 2);
-            if (m > floor_max && m < floor_fail) {
-                run_result fr2;
-                if (run_once(&fcfg, m, &fr2) != 0)
-                    return 1;
-                print_human(&fr2, cfg.datagram_bytes, 1);
-                if (lossless(&fr2)) {
-                    floor_max = m;
-                    fbest = fr2;
-                } else {
-                    floor_fail = m;
-                }
-            }
+        m = cfg.no_floor ? 0 : find_max_midpoint(floor_max, floor_fail);
+        if (m > 0) {
+            run_result fr2;
+            if (find_max_step(&fcfg, 1, m, &fr2, &floor_max, &floor_fail, &fbest) < 0)
+                return 1;
         }
     }
     if (!cfg.no_floor) {
