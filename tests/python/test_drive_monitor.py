@@ -86,7 +86,9 @@ def test_monitor_json_contract_and_common_mode_detection(tmp_path):
 def laser17_drive(tmp_path_factory):
     # laser 17 (delta -1 deg: walls, cars, poles) D +4 cm from 1 s on (twice the issue's size: the
     # tests are the mechanism, tools/monitor_study.py the detection rates)
-    return simulate(tmp_path_factory.mktemp("drive"), "laser17", changes=((1.0, [17], "D", 0.04),))
+    # 10 s: a stale takes at least h_stale / max_step = 6 windows (since the CUSUM steps are
+    # clipped to 3), so the daemon's CAN frames carry it before the capture ends
+    return simulate(tmp_path_factory.mktemp("drive"), "laser17", changes=((1.0, [17], "D", 0.04),), duration_s=10.0)
 
 
 def test_one_laser_range_change_is_detected_and_named(laser17_drive):
@@ -97,6 +99,20 @@ def test_one_laser_range_change_is_detected_and_named(laser17_drive):
     assert report["worst_laser"] == 17
     assert [k for k, s in states.items() if s == "stale"] == [17]
     assert report["lasers"][17]["D_m"] == pytest.approx(0.04, abs=0.015)
+
+
+def test_third_size_change_is_measured_but_not_stale(tmp_path):
+    """A ground laser (36, -22 deg: the ground at ~5 m) with D +6.7 mm, a third of the issue's
+    detection size: the monitor measures it (its D estimate) but names no laser stale. On the
+    ground at 5 m that D change moves the returns as s +0.27 % (5.3 office sigmas of s) would,
+    which the single-parameter s channel used to take for a stale s; the bound (each channel's
+    estimate times N~_pp / |N~ e_p|, at most the office size of the change) keeps it at 1.33."""
+    folder = simulate(tmp_path, "third", changes=((1.0, [36], "D", 0.02 / 3),))
+    report = run_monitor(folder)
+    states = {entry["laser"]: entry["state"] for entry in report["lasers"]}
+    assert [k for k, s in states.items() if s == "stale"] == []
+    assert states[36] in ("ok", "suspect")
+    assert report["lasers"][36]["D_m"] == pytest.approx(0.02 / 3, abs=0.003)
 
 
 def test_static_capture(tmp_path):

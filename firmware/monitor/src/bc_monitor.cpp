@@ -8,9 +8,15 @@
 #include <atomic>
 #include <chrono>
 #include <cmath>
+#include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <mutex>
 #include <new>
+#ifdef __linux__
+#include <pthread.h>
+#include <sched.h>
+#endif
 #include <thread>
 #include <vector>
 
@@ -24,6 +30,16 @@ constexpr int kMaxLasers = BC_MAX_LASERS;
 constexpr int kColumns = BC_PKT_BLOCK_COUNT / 2;
 constexpr double kPi = 3.14159265358979323846;
 constexpr double kCdegToRad = kPi / 18000.0;
+// the common mode's CUSUM: tolerated / detected drift in office sigmas of the common delta (its
+// estimate is one parameter, no bound needed: 20/20 detected, thirds 0/20 stale at 49f014c)
+// one surface: the neighbours within kRangeGate of their median range (+ 0.2 m). It was 15 %:
+// on the ground a neighbour laser's strip near the gate's edge was kept when its own range noise
+// brought it nearer (and so higher: the beam points down), which biased the lasers whose
+// neighbours spread over ranges by up to 3.5 office sigmas of delta, the same for a whole drive
+// (seed 2: lasers 35, 36, 46; the single-parameter estimates of 36 -3.5 -> +0.1 sigma at 50 %),
+// and kept a fifth of the comparisons. The one-surface test below does the rest
+constexpr double kRangeGate = 0.5;
+constexpr double kCommonM0 = 2.0, kCommonM1 = 4.0, kCommonMaxStep = 6.0;
 // internal units of the parameters (conditioning): 0.001 deg, 0.001 deg, 1 mm, 1e-5
 constexpr double kUnit[kParams] = {kPi / 180.0 * 1e-3, kPi / 180.0 * 1e-3, 1e-3, 1e-5};
 // the sensor's motion over a burst, the nuisance: velocity (sensor frame) and yaw rate, in units
@@ -52,6 +68,8 @@ struct LaserConst {
 struct Cusum {
     double up[kParams] = {0, 0, 0, 0};
     double down[kParams] = {0, 0, 0, 0};
+    double eup[kParams] = {0, 0, 0, 0};   // the same sums without the clip (attribution)
+    double edown[kParams] = {0, 0, 0, 0};
 };
 
 struct Ewma {
@@ -73,6 +91,7 @@ struct BurstLaser {
 struct WindowLaser {
     double sb[kParams] = {0, 0, 0, 0}, sn[kParams] = {0, 0, 0, 0};
     double sbb[kParams] = {0, 0, 0, 0}, sbn[kParams] = {0, 0, 0, 0}, snn[kParams] = {0, 0, 0, 0};
+    Eigen::Matrix4d sN = Eigen::Matrix4d::Zero();   // the window's 4 x 4 normal matrix (for the bound)
     int bursts = 0;
 };
 
@@ -119,6 +138,8 @@ struct bc_monitor {
     std::mutex lock;
     bc_monitor_laser out[kMaxLasers]{};
     bc_monitor_summary summary{};
+
+    std::FILE *trace = nullptr;         // BEAMCAL_MONITOR_TRACE: per window, laser, parameter the bound y, its sigma, f
 
     std::thread thread;
     std::atomic<bool> running{false};
@@ -293,7 +314,7 @@ void process_burst(bc_monitor *m) {
                     who[n++] = iq;
                 }
             }
-            // one surface: the neighbours within 15 % (+ 0.2 m) of their median range. The gate
+            // one surface: the neighbours within kRangeGate (+ 0.2 m) of their median range. The gate
             // must not look at p's own range, whose noise it would then select (a bias of
             // millimetres measured on flat ground)
             if (n < 5) continue;
@@ -305,7 +326,7 @@ void process_burst(bc_monitor *m) {
                 int kept = 0;
                 for (int j = 0; j < n; ++j) {
                     const double rq = point(who[j]).range_raw * BC_PKT_DISTANCE_UNIT_M;
-                    if (std::fabs(rq - med) > 0.15 * med + 0.2) continue;
+                    if (std::fabs(rq - med) > kRangeGate * med + 0.2) continue;
                     pts[kept] = pts[j];
                     who[kept] = who[j];
                     dts[kept] = dts[j];
@@ -314,7 +335,12 @@ void process_burst(bc_monitor *m) {
                 }
                 n = kept;
             }
-            if (n < 5 || above == 0 || below == 0) continue;
+            // the lasers at the ends of the elevation order have neighbours on one side only:
+            // their patches are extrapolated (p up to 3 patch widths outside; noisier, but a
+            // plane is a plane). Without them a change of the lowest laser went unseen while it
+            // moved its neighbour's patches by half its size (that neighbour turned stale)
+            const bool end_laser = rank == 0 || rank == L - 1;
+            if (n < 5 || (!end_laser && (above == 0 || below == 0))) continue;
             Eigen::Vector3d c, values;
             Eigen::Matrix3d vec;
             fit_plane(pts, n, c, vec, values);
@@ -326,7 +352,8 @@ void process_burst(bc_monitor *m) {
             const double e = normal.dot(pp - c);
             const double tp1 = t1.dot(pp - c), tp2 = t2.dot(pp - c);
             // p must lie inside its neighbours' patch (interpolated, not extrapolated)
-            if (tp1 * tp1 > 4.0 * values(1) || tp2 * tp2 > 4.0 * values(2)) continue;
+            const double inside = end_laser ? 9.0 : 4.0;
+            if (tp1 * tp1 > inside * values(1) || tp2 * tp2 > inside * values(2)) continue;
             // The observation: e = n.(p - c) against p's own four parameters, -n.J_p (the
             // neighbours' parameters at the office values: a changed neighbour q moves the patch by
             // its share of the points, w_q ~ 1/n, which no neighbour test mistakes for its own
@@ -426,6 +453,7 @@ void process_burst(bc_monitor *m) {
             bl.b.noalias() -= bl.c * bn_solved;
         }
         WindowLaser &wl = m->window_laser[l];
+        wl.sN.noalias() += bl.n;
         for (int q = 0; q < kParams; ++q) {
             const double bq = bl.b(q), nq = bl.n(q, q);
             if (!(nq > 0)) continue;
@@ -466,7 +494,7 @@ void cusum_step(double x, double sd, double m0, double m1, double max_step, doub
 }
 
 bc_monitor_state state_of(double stat, bool stale, const bc_monitor_config &cfg) {
-    if (stale || stat >= cfg.h_stale) return BC_MONITOR_STALE;
+    if (stale) return BC_MONITOR_STALE;
     return stat >= cfg.h_suspect ? BC_MONITOR_SUSPECT : BC_MONITOR_OK;
 }
 
@@ -494,6 +522,18 @@ void close_window(bc_monitor *m) {
             m->total_obs[l] += m->window_obs[l];
             WindowLaser &wl = m->window_laser[l];
             bool informative = false;
+            // The bound of each channel (design.md, "Magnitude: the bound"): in office units
+            // (u_p = Delta_p / sigma_office_p, N~ = S N S) the window's b~_p = (N~ u)_p. A change
+            // c e_q of one parameter q reads c N~_pq / N~_pp in the single-parameter channel p
+            // (on the ground at 5 m a D change reads as s x 2 and delta x 1.7), so channel p's
+            // estimate times g_p = N~_pp / max_q |N~_pq| (<= 1) is at most |c|: a third-size
+            // change of any one parameter (1.33 office sigmas) cannot read larger than 1.33 in any
+            // channel; a full-size change of p (4) reads 4 g_p in its own (g ~ 0.5-1)
+            double so_int[kParams];
+            for (int p = 0; p < kParams; ++p) so_int[p] = m->office_sigma[l][p] / kUnit[p];
+            Eigen::Matrix4d nt;
+            for (int a = 0; a < kParams; ++a)
+                for (int b = 0; b < kParams; ++b) nt(a, b) = wl.sN(a, b) * so_int[a] * so_int[b];
             for (int p = 0; p < kParams; ++p) {
                 double &vif = m->vif[l][p];
                 if (vif <= 0) vif = cfg.sigma_inflation * cfg.sigma_inflation;
@@ -510,11 +550,21 @@ void close_window(bc_monitor *m) {
                 res[l].window_estimate[p] = e;
                 res[l].window_sigma[p] = sd;
                 const double so = m->office_sigma[l][p];
-                // a parameter enters the test only where the window resolves it: sigma <= the
-                // office sigma (the CUSUM's steps are then dominated by the drift, not the noise)
-                if (m->window_obs[l] >= 20 && sd > 0 && sd <= cfg.max_window_sigma * so) {
+                // g_p = N~_pp / max_q |N~_pq| (<= 1): a change c e_q of any single parameter q
+                // reads x_p = c N~_pq / N~_pp in channel p, so |x_p g_p| <= |c|
+                const double col = nt.col(p).cwiseAbs().maxCoeff();
+                const double f = col > 0 ? std::min(1.0, nt(p, p) / col) : 0.0;
+                const double y = e / so * f, sy = sd / so * f;
+                if (m->trace) std::fprintf(m->trace, "%.3f %d %d %.6g %.6g %.4f %llu %.6g %.6g\n", m->last_time, l, p, y, sy, f,
+                                           (unsigned long long)m->window_obs[l], e / so, sd / so);
+                // a parameter enters the test only where the window resolves it: its own sigma at
+                // most max_window_sigma office sigmas (not the bound's sigma, which f makes small
+                // where the parameter is nearly unobservable: beta on the ground, f ~ 0.03)
+                if (m->window_obs[l] >= 20 && sy > 0 && sd <= cfg.max_window_sigma * so) {
                     informative = true;
-                    cusum_step(e, sd, cfg.m0_sigma * so, cfg.m1_sigma * so, cfg.max_step, m->cusum[l].up[p], m->cusum[l].down[p]);
+                    Cusum &cu = m->cusum[l];
+                    cusum_step(y, sy, cfg.m0_sigma, cfg.m1_sigma, cfg.max_step, cu.up[p], cu.down[p]);
+                    cusum_step(y, sy, cfg.m0_sigma, cfg.m1_sigma, INFINITY, cu.eup[p], cu.edown[p]);
                     Ewma &w = m->ewma[l];
                     const double info = alpha * w.info[p] + 1.0 / (sd * sd);
                     w.mean[p] = (alpha * w.info[p] * w.mean[p] + e / (sd * sd)) / info;
@@ -563,7 +613,7 @@ void close_window(bc_monitor *m) {
     }
     if (std::isfinite(g) && g_sd > 0 && g_sd < 3.0 * cfg.office_sigma_common_delta_rad) {
         const double so = cfg.office_sigma_common_delta_rad;
-        cusum_step(-g, g_sd, cfg.m0_sigma * so, cfg.m1_sigma * so, cfg.max_step, m->common_up, m->common_down);
+        cusum_step(-g, g_sd, kCommonM0 * so, kCommonM1 * so, kCommonMaxStep, m->common_up, m->common_down);
         const double info = alpha * m->common_info + 1.0 / (g_sd * g_sd);
         m->common_mean = (alpha * m->common_info * m->common_mean + (-g) / (g_sd * g_sd)) / info;
         m->common_info = info;
@@ -578,6 +628,10 @@ void close_window(bc_monitor *m) {
     s.state = BC_MONITOR_NO_DATA;
     s.worst_laser = BC_MONITOR_NO_LASER;
     s.worst_statistic = 0.0;
+    double evidence[kMaxLasers] = {0};
+    for (int l = 0; l < L; ++l)
+        for (int p = 0; p < kParams; ++p)
+            evidence[l] = std::max(evidence[l], std::max(m->cusum[l].eup[p], m->cusum[l].edown[p]));
     for (int l = 0; l < L; ++l) {
         bc_monitor_laser &o = res[l];
         o.laser = l;
@@ -589,7 +643,17 @@ void close_window(bc_monitor *m) {
             o.estimate[p] = m->ewma[l].mean[p];
             o.sigma[p] = m->ewma[l].info[p] > 0 ? 1.0 / std::sqrt(m->ewma[l].info[p]) : INFINITY;
         }
-        if (stat >= cfg.h_stale) m->stale[l] = true;
+        // Attribution: a changed laser moves the patches of the lasers next to it in elevation
+        // by its share of their points (up to 1/2 next to the ends of the order); their evidence
+        // is then a fraction of its own. A laser turns stale only with the largest statistic of
+        // the lasers within neighbour_ranks of it (the ones whose patches it shares); otherwise
+        // it stays suspect. The comparison is of the unclipped sums (the clipped ones of two
+        // lasers grow alike, max_step per window, once both are well past the midpoint)
+        bool leading = true;
+        const int rank = m->rank_of[l], band = std::max(1, cfg.neighbour_ranks);
+        for (int r = std::max(0, rank - band); r <= std::min(L - 1, rank + band); ++r)
+            if (m->laser_at[r] != l && evidence[m->laser_at[r]] > evidence[l]) leading = false;
+        if (stat >= cfg.h_stale && leading) m->stale[l] = true;
         o.statistic = stat;
         o.worst_parameter = wp;
         o.worst_sign = ws;
@@ -668,12 +732,12 @@ void bc_monitor_default_config(bc_monitor_config *c) {
     c->window_s = 1.0;
     c->h_suspect = 12.0;
     c->h_stale = 18.0;
-    c->max_step = 6.0;
+    c->max_step = 3.0;
     c->sigma_inflation = 2.0;
     c->vif_windows = 30.0;
     c->max_window_sigma = 1.0;
-    c->m0_sigma = 2.0;
-    c->m1_sigma = 4.0;
+    c->m0_sigma = 1.0;
+    c->m1_sigma = 2.2;
     c->office_sigma[0] = 0.0075 * kPi / 180.0;
     c->office_sigma[1] = 0.0125 * kPi / 180.0;
     c->office_sigma[2] = 0.005;
@@ -689,7 +753,7 @@ void bc_monitor_default_config(bc_monitor_config *c) {
     c->align_azimuth = 1;
     c->burst_packets = 32;
     c->decimation = 16;
-    c->centre_stride = 2;
+    c->centre_stride = 3;
     c->patch_outlier_sigma = 4.0;
 }
 
@@ -726,6 +790,7 @@ bc_status bc_monitor_create(const bc_table *table, const bc_monitor_config *conf
         return table->vert_correction_rad[a] < table->vert_correction_rad[b];
     });
     for (int r = 0; r < m->laser_count; ++r) m->rank_of[m->laser_at[r]] = r;
+    if (const char *t = std::getenv("BEAMCAL_MONITOR_TRACE")) m->trace = std::fopen(t, "w");
     m->ground.reserve(4096);
     m->burst.reserve(std::size_t(std::max(1, cfg.burst_packets)));
     m->summary.state = BC_MONITOR_NO_DATA;
@@ -742,6 +807,7 @@ bc_status bc_monitor_create(const bc_table *table, const bc_monitor_config *conf
 void bc_monitor_destroy(bc_monitor *m) {
     if (!m) return;
     bc_monitor_stop(m);
+    if (m->trace) std::fclose(m->trace);
     delete m;
 }
 
@@ -798,6 +864,15 @@ bc_status bc_monitor_start(bc_monitor *m) {
     if (m->running.exchange(true)) return BC_OK;
     try {
         m->thread = std::thread([m] {
+#ifdef __linux__
+            // the point path first: the monitor's thread runs only on time no other thread wants
+            // (SCHED_IDLE; a full queue then drops and counts). At the normal priority it shared
+            // a loaded core with beamcald's receive thread: p99 end-to-end 0.3 -> 4.2 ms in
+            // beamcal-bench pipeline --monitor-compare at load 8 on 2 CPUs
+            sched_param idle{};
+            idle.sched_priority = 0;
+            (void)pthread_setschedparam(pthread_self(), SCHED_IDLE, &idle);
+#endif
             while (m->running.load(std::memory_order_acquire)) {
                 if (bc_monitor_process(m, 256) == 0)
                     std::this_thread::sleep_for(std::chrono::milliseconds(1));
