@@ -1,8 +1,11 @@
 /* Calibration health monitor (firmware/monitor, C++17 + Eigen behind a C API): compares each
  * laser's points with local surfaces of its neighbouring lasers in the same and nearby firing
  * columns, estimates per-laser biases of delta, beta, D, s and a common-mode delta from the ground,
- * and turns them into ok / suspect / stale with two-sided CUSUMs (design: docs/design.md,
- * "Calibration health monitor").
+ * and turns them into ok / suspect / stale with two-sided CUSUMs of each parameter's bound (the
+ * estimate times N~_pp / max_q |N~_pq|: no single-parameter change reads larger than its office
+ * size) (design: docs/design.md, "Calibration health monitor"). BEAMCAL_MONITOR_TRACE=FILE: every
+ * window's laser, parameter, bound, its sigma, the factor, comparisons, estimate and sigma in
+ * office units (diagnostics, tools/monitor_study.py's analyses).
  *
  * Threading: one producer (the point path) calls bc_monitor_push; it copies one corrected packet
  * into a bounded lock-free single-producer single-consumer queue and never blocks (a full queue
@@ -37,8 +40,9 @@ typedef enum bc_monitor_state {
 typedef struct bc_monitor_config {
     double window_s;              /* one estimate and one CUSUM step per window of data time (1 s) */
     double h_suspect, h_stale;    /* CUSUM thresholds, log likelihood ratio (12, 18) */
-    double m0_sigma, m1_sigma;    /* tolerated / detected drift in office sigmas (2, 4) */
-    double max_step;              /* largest CUSUM step of one window (6: stale takes >= 3) */
+    double m0_sigma, m1_sigma;    /* tolerated / detected drift of a channel's bound, in office
+                                     sigmas (1, 2.2; docs/design.md: the bound) */
+    double max_step;              /* largest CUSUM step of one window (3: stale takes >= 6) */
     double sigma_inflation;       /* starting window sigma x this (2: the comparisons share
                                      returns); then the measured between-burst variance ratio */
     double vif_windows;           /* windows the variance ratio is pooled over (EWMA, 30) */
@@ -63,7 +67,7 @@ typedef struct bc_monitor_config {
      * burst_packets x decimation (16: 1/16 of the packets, a burst every 0.15 s) */
     int burst_packets;
     int decimation;
-    int centre_stride;            /* comparison centres on every k-th firing column of a burst (2) */
+    int centre_stride;            /* comparison centres on every k-th firing column of a burst (3) */
     double patch_outlier_sigma;   /* a patch is one surface if every neighbour lies within this many
                                      of its own noise sigmas of the plane (4) */
 } bc_monitor_config;
