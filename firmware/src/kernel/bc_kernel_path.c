@@ -70,8 +70,10 @@
  * from the kernel (one 64-byte entry per mask, the chunk laser ids, the time bases at a fixed
  * offset per return mode: the rest variants BC_REST_*), the mask is read as a byte, the
  * intensities are packed in place, and the packed path is inlined into the packet path (its
- * ranges, angles and masks on that frame's stack, rsp-relative). Gap/clean went from 0.48-0.54
- * to 0.57-0.59 (10 % empty 764 -> 930 Mpts/s in beamcal-bench kernel at load ~7).
+ * ranges, angles and masks on that frame's stack, rsp-relative); with the other arrays in the
+ * loop, the two blocks of a column per iteration (constant laser indices). Side by side (static
+ * builds of the kernel before and after, alternated, load 8-9): 10 % empty 630-725 -> 824-868
+ * Mpts/s, gap/clean 0.46-0.53 -> 0.59-0.61 (docs/design.md).
  * Earlier: packing intensity, laser and time as one 32-bit lane with one vpermd and splitting
  * them after (8 shuffles per chunk) was no faster than three loops; the running popcounts
  * instead of the mask/position arrays gave x1.10-1.15, the packing inside the point loop
