@@ -29,6 +29,7 @@ import numpy as np
 
 from . import adjustment as adjustment_mod
 from . import manifest as manifest_io
+from . import observations as observations_mod
 from .model import CalibrationTable
 from .observations import Observations
 
@@ -82,11 +83,19 @@ class ScreeningOptions:
                                                 # plane edges are noisy, and Huber handles them)
     min_group_points: int = 20
     plane_fraction: float = 0.5                 # a plane inconsistent in more of its scans: dropped
-    cell_m: float = 3.0                         # planarity: mean misclosure per cell of this size …
+    cell_m: float = 3.0                         # planarity: mean misclosure per cell of this size
+    cell_min_m: float = 0.3                     # (a quarter of a narrow plane's width if smaller, not
+                                                # below this: a car's body and cabin sides joined) …
     cell_bias_m: float = 0.008                  # … above this (and cell_bias_sigmas σ of its mean) …
     cell_bias_sigmas: float = 6.0
     cell_fraction: float = 0.1                  # … in more than this share of a plane's cells
     min_cell_points: int = 30
+    hinge_min_share: float = 0.1                # hinge test: planes with this share of the network's returns …
+    hinge_min_gain: float = 0.02                # … split along a line when a fold there explains this share of
+                                                # their centred misclosures' sum of squares …
+    hinge_min_slope_rad: float = 0.0005         # … with a slope change of at least this (0.03°) …
+    hinge_min_side: float = 0.1                 # … and this share of the plane's returns on either side
+    hinge_points: int = 30000                   # returns the test fits (a hash-thinned subset)
     motion_m: float = 0.01                      # a plane that moves this much between revolutions
     baseline_sigmas: float = 5.0                # a surveyed distance missed by more than this many σ …
     baseline_misfit_m: float = 0.001            # … and more than this
@@ -471,6 +480,26 @@ def group_statistics(obs: Observations, result, options: ScreeningOptions) -> di
             "sigma_m": sigma}
 
 
+def cell_sizes(uv: np.ndarray, plane: np.ndarray, n_planes: int, options: ScreeningOptions) -> np.ndarray:
+    """Planarity cell size per plane [m]: cell_m, or a quarter of the plane's width (5–95 % range
+    of its points' in-plane coordinates uv (N, 2) across its narrower axis) if that is smaller,
+    not below cell_min_m. A narrow plane (a car side, a sill) needs cells across its width to show
+    two parallel surfaces joined into one."""
+    size = np.full(n_planes, float(options.cell_m))
+    if not len(plane):
+        return size
+    order = np.argsort(plane, kind="stable")
+    starts = np.searchsorted(plane[order], np.arange(n_planes + 1))
+    for k in range(n_planes):
+        mine = order[starts[k]:starts[k + 1]]
+        if len(mine) < 2:
+            continue
+        lo, hi = np.percentile(uv[mine], [5.0, 95.0], axis=0)
+        width = float(np.min(hi - lo))
+        size[k] = min(options.cell_m, max(options.cell_min_m, width / 4.0))
+    return size
+
+
 def planarity(obs: Observations, result, options: ScreeningOptions) -> dict:
     """Per plane: the share of its cells (cell_m squares in the plane) whose mean misclosure is
     both large and significant. A fold (ground facets of different slope joined into one plane)
@@ -487,8 +516,10 @@ def planarity(obs: Observations, result, options: ScreeningOptions) -> dict:
     plane = obs.plane[idx]
     n = result.planes[plane, :3]
     u, v = _in_plane_axes(n)
-    cu = np.floor(np.einsum("ij,ij->i", pts, u) / options.cell_m).astype(np.int64)
-    cv = np.floor(np.einsum("ij,ij->i", pts, v) / options.cell_m).astype(np.int64)
+    pu, pv = np.einsum("ij,ij->i", pts, u), np.einsum("ij,ij->i", pts, v)
+    size = cell_sizes(np.c_[pu, pv], plane, P, options)[plane]
+    cu = np.floor(pu / size).astype(np.int64)
+    cv = np.floor(pv / size).astype(np.int64)
     cu -= cu.min()
     cv -= cv.min()
     key = (plane * (cu.max() + 1) + cu) * (cv.max() + 1) + cv
@@ -508,6 +539,114 @@ def planarity(obs: Observations, result, options: ScreeningOptions) -> dict:
     share[n_cells < 4] = 0.0      # a plane of a few cells cannot show a fold apart from its tilt
     np.maximum.at(worst, cell_plane[present], np.abs(mean[present]))
     return {"bad_share": share, "worst_m": worst}
+
+
+def _centring(group: np.ndarray, scan: np.ndarray, uv_from_station: np.ndarray):
+    """The projection that removes from per-return values (N,) or (N, T) their mean per
+    (scan, laser) group and a linear trend over the plane per scan: what a laser's δ, D and V
+    errors (an offset along the normal, on a plane seen at a narrow band of ranges) and a scan's
+    tilt (a linear trend) put into the misclosures. What survives is the plane's own shape."""
+    import scipy.sparse as sparse
+    groups = np.unique(group, return_inverse=True)[1].ravel()
+    n = len(groups)
+    member = sparse.csr_matrix((np.ones(n), (np.arange(n), groups)), shape=(n, int(groups.max()) + 1))
+    mean_of = sparse.diags(1.0 / np.maximum(np.bincount(groups), 1)) @ member.T.tocsr()
+    order = np.argsort(scan, kind="stable")
+    bounds = np.searchsorted(scan[order], np.unique(scan))
+    bases = []
+    for rows in np.split(order, bounds[1:]):
+        if len(rows) > 2:
+            bases.append((rows, np.linalg.qr(uv_from_station[rows])[0]))
+
+    def centre(values):
+        out = values - member @ (mean_of @ values)
+        for rows, q in bases:
+            out[rows] -= q @ (q.T @ out[rows])
+        return out
+    return centre
+
+
+def hinge_test(obs: Observations, result, k: int, options: ScreeningOptions):
+    """Whether plane k is two planes meeting along a line (ground facets of slightly different
+    slope joined). The adjustment bends the lasers to make such a plane flat — a fold near the
+    stations reads as a common vertical-angle error, since the height it adds grows with range —
+    so neither the misclosures per cell nor those per scan show it. What the lasers and poses
+    cannot absorb is a kink: the misclosures, with each (scan, laser) group's mean and each scan's
+    linear trend removed, are regressed on |s − t| (s the signed distance across a candidate line
+    at offset t, direction searched over 180°). Returns None, or a dict with the line (unit normal
+    in the plane's (u, v) axes, offset t [m]), the slope change [rad], the share of the sum of
+    squares the fold explains and the side of every return of plane k (obs order, True: s > t)."""
+    mis = np.asarray(result.misclosure_after_m, dtype=np.float64)
+    on = (obs.plane == k) & np.isfinite(mis) & np.asarray(result.used, bool) & (np.asarray(result.weight) > 0)
+    if np.count_nonzero(on) < 1000:
+        return None
+    keep = on & observations_mod.thin_per_group(np.where(on, 0, -1), options.hinge_points)
+    idx = np.flatnonzero(keep)
+    sub = obs.subset(keep)
+    pts = adjustment_mod.site_points(sub, result.table, result.poses)
+    n = result.planes[k, :3]
+    (u,), (v,) = _in_plane_axes(n[None, :])
+    uv = np.c_[pts @ u, pts @ v]
+    station = result.poses[sub.scan, 3:6]
+    centre = _centring(sub.scan * 1000 + sub.laser, sub.scan, uv - np.c_[station @ u, station @ v])
+    m = centre(mis[idx])
+    base = float(m @ m)
+    if not base > 0:
+        return None
+
+    def search(angles, offsets_of):
+        """Best (gain, slope, angle, offset) over the candidate lines, one matrix per angle."""
+        top = (0.0, 0.0, 0.0, 0.0)
+        for angle in angles:
+            s = uv @ np.array([math.cos(angle), math.sin(angle)])
+            offsets = offsets_of(angle, s)
+            e = centre(np.abs(s[:, None] - offsets[None, :]))
+            den = np.einsum("ij,ij->j", e, e)
+            dot = e.T @ m
+            with np.errstate(invalid="ignore", divide="ignore"):
+                slope = np.where(den > 0, dot / den, 0.0)
+            g = slope * dot / base
+            i = int(np.argmax(g))
+            if g[i] > top[0]:
+                top = (float(g[i]), float(slope[i]), float(angle), float(offsets[i]))
+        return top
+
+    def spread(angle, s):
+        lo, hi = np.percentile(s, [100 * options.hinge_min_side, 100 * (1 - options.hinge_min_side)])
+        return np.linspace(lo, hi, 41)
+    best = search(np.radians(np.arange(0.0, 180.0, 5.0)), spread)
+    if best[0] <= 0:
+        return None
+    a0, t0 = best[2], best[3]
+    step = float(np.diff(spread(a0, uv @ np.array([math.cos(a0), math.sin(a0)])))[:1].sum()) or 1.0
+    best = max(best, search(a0 + np.radians(np.arange(-4.0, 4.5, 1.0)),
+                            lambda angle, s: t0 + step * np.linspace(-1.0, 1.0, 9)))
+    g, slope, angle, offset = best
+    line = np.array([math.cos(angle), math.sin(angle)])
+    everyone = np.flatnonzero(obs.plane == k)
+    all_pts = adjustment_mod.site_points(obs.subset(everyone), result.table, result.poses)
+    side = (np.c_[all_pts @ u, all_pts @ v] @ line) > offset
+    share = float(np.mean(side))
+    found = (g >= options.hinge_min_gain and abs(slope) >= options.hinge_min_slope_rad
+             and options.hinge_min_side <= share <= 1 - options.hinge_min_side)
+    return {"found": found, "line": line, "offset_m": float(offset), "slope_rad": float(slope), "gain": float(g),
+            "rows": everyone, "side": side}
+
+
+def split_hinged(obs, plane_ids, hinges: dict):
+    """Planes split along their fold lines (hinge_test): the returns beyond the line get a new
+    plane id. Returns (obs, plane_ids)."""
+    if not hinges:
+        return obs, plane_ids
+    obs = obs.subset(np.ones(len(obs), bool))
+    plane_ids = np.asarray(plane_ids)
+    next_id = int(plane_ids.max()) + 1
+    extra = []
+    for k, hinge in sorted(hinges.items()):
+        obs.plane[hinge["rows"][hinge["side"]]] = len(plane_ids) + len(extra)
+        extra.append(next_id)
+        next_id += 1
+    return _renumber_planes(obs, np.r_[plane_ids, extra])
 
 
 def split_folded(obs, result, plane_ids, folded, options: ScreeningOptions, max_parts: int = 4):
@@ -531,7 +670,7 @@ def split_folded(obs, result, plane_ids, folded, options: ScreeningOptions, max_
         n = result.planes[k, :3]
         (u,), (v,) = _in_plane_axes(n[None, :])
         uv = np.c_[pts @ u, pts @ v]
-        cell_key = np.floor(uv / options.cell_m).astype(np.int64)
+        cell_key = np.floor(uv / cell_sizes(uv, np.zeros(len(uv), np.int64), 1, options)[0]).astype(np.int64)
         cells, inverse = np.unique(cell_key, axis=0, return_inverse=True)
         inverse = inverse.ravel()
         count = np.bincount(inverse).astype(np.float64)
@@ -715,7 +854,7 @@ def choose_removals(obs, plane_ids, health, options: ScreeningOptions) -> tuple:
         if int(k) in drop_planes:
             continue
         removals.append(Removal("split", None, int(plane_ids[k]),
-                                f"not planar: {100 * flat['bad_share'][k]:.0f} % of its {options.cell_m:g} m cells are "
+                                f"not planar: {100 * flat['bad_share'][k]:.0f} % of its cells (≤ {options.cell_m:g} m) are "
                                 f"off the adjusted plane, by up to {1000 * flat['worst_m'][k]:.0f} mm (a fold, or "
                                 "surfaces of different slope joined): split into planar parts"))
     groups = []
@@ -880,6 +1019,7 @@ def calibrate_job(job, factory: CalibrationTable, options: Optional[PipelineOpti
         follow(index)
 
     split_done = set()
+    hinge_tested = set()
 
     def screened():
         """assess(), without asking again to split planes that were split once already (a part
@@ -891,16 +1031,50 @@ def calibrate_job(job, factory: CalibrationTable, options: Optional[PipelineOpti
             health["problems"] = [p for p in health["problems"] if "not planar" not in p]
             if folded:
                 health["problems"].append(f"{len(folded)} plane(s) are not planar")
+        health["hinges"] = {}
+        if opt.screening.enabled and result.converged:
+            share = np.bincount(obs.plane[obs.plane >= 0], minlength=len(plane_ids)) / max(len(obs), 1)
+            for k in np.flatnonzero(share >= opt.screening.hinge_min_share):
+                if int(plane_ids[k]) in hinge_tested:
+                    continue
+                hinge_tested.add(int(plane_ids[k]))
+                hinge = hinge_test(obs, result, int(k), opt.screening)
+                if hinge is not None:
+                    say(f"fold test of plane {int(plane_ids[k])} ({100 * share[k]:.0f} % of the returns): a fold "
+                        f"explains {100 * hinge['gain']:.1f} % of its centred misclosures, slope change "
+                        f"{1000 * math.degrees(2 * abs(hinge['slope_rad'])):.0f} mdeg"
+                        + (" — split" if hinge["found"] else " (no fold)"))
+                if hinge is not None and hinge["found"]:
+                    health["hinges"][int(k)] = hinge
+            if health["hinges"]:
+                health["problems"].append(f"{len(health['hinges'])} plane(s) are folded along a line")
         return health
+
+    def split_at_hinges(hinges):
+        """The round's work when planes are folded: split them (nothing else, since a fold bends the
+        lasers and so every other test's misclosures) and return the removals that say so."""
+        nonlocal obs, plane_ids
+        found = [Removal("split", None, int(plane_ids[k]),
+                         f"folded along a line: two planes of slightly different slope joined (the fold explains "
+                         f"{100 * h['gain']:.1f} % of its misclosures once each laser's offset and each scan's tilt "
+                         f"are removed; slope change {1000 * math.degrees(2 * abs(h['slope_rad'])):.0f} mdeg, "
+                         f"{100 * np.mean(h['side']):.0f} % of its returns beyond the line): split in two")
+                 for k, h in sorted(hinges.items())]
+        obs, plane_ids = split_hinged(obs, plane_ids, hinges)
+        return found
 
     health = screened()
     rounds = 0
     while opt.screening.enabled and health["problems"] and rounds < opt.screening.max_rounds:
         rounds += 1
         say(f"screening round {rounds}: " + "; ".join(health["problems"]))
-        scans, groups, planes, found = choose_removals(obs, plane_ids, health, opt.screening)
-        previous_ids = np.asarray(plane_ids).copy()
         warm_table, warm_poses = result.table, result.poses
+        if health["hinges"]:
+            scans, groups, planes, found = [], [], [], split_at_hinges(health["hinges"])
+            health["folded"] = np.zeros(0, np.int64)
+        else:
+            scans, groups, planes, found = choose_removals(obs, plane_ids, health, opt.screening)
+        previous_ids = np.asarray(plane_ids).copy()
         if not found:
             say("screening: no inconsistent scan, plane or association found to remove")
             break

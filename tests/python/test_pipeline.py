@@ -187,3 +187,109 @@ def test_group_medians_are_each_groups_upper_median():
             mine = np.sort(values[group == k])
             expected = mine[len(mine) // 2] if len(mine) else np.nan
             assert got[k] == expected or (np.isnan(expected) and np.isnan(got[k]))
+
+
+def test_cell_sizes_follow_a_narrow_planes_width():
+    rng = np.random.default_rng(5)
+    wide = np.c_[rng.uniform(0, 60, 4000), rng.uniform(0, 20, 4000)]       # a facade: 3 m cells
+    narrow = np.c_[rng.uniform(0, 4.5, 4000), rng.uniform(0, 1.4, 4000)]   # a car side: width/4
+    tiny = np.c_[rng.uniform(0, 2, 4000), rng.uniform(0, 0.4, 4000)]       # a sill: not below cell_min_m
+    uv = np.r_[wide, narrow, tiny]
+    plane = np.repeat([0, 1, 2], 4000)
+    options = pipeline.ScreeningOptions()
+    size = pipeline.cell_sizes(uv, plane, 4, options)
+    assert size[0] == options.cell_m and size[3] == options.cell_m          # plane 3 has no points
+    assert size[1] == pytest.approx(0.9 * 1.4 / 4, rel=0.05)
+    assert size[2] == options.cell_min_m
+
+
+def test_planarity_finds_two_parallel_surfaces_joined_in_a_narrow_plane(monkeypatch):
+    """A 4.5 × 1.4 m wall whose lower and upper halves are 20 mm off the adjusted plane in
+    opposite senses (a car's body and cabin sides joined), beside a 30 × 30 m floor that sets the
+    network's σ: the 3 m cells of a large plane hold the wall in two cells and cannot tell; cells
+    across its width do."""
+    from types import SimpleNamespace
+    rng = np.random.default_rng(8)
+    n, m = 20000, 200000
+    u, v = rng.uniform(0, 4.5, n), rng.uniform(0, 1.4, n)
+    step = np.where(v < 0.7, 0.02, -0.02)
+    points = np.r_[np.c_[u, np.zeros(n), v], np.c_[rng.uniform(0, 30, (m, 2)), np.zeros(m)]]
+    noise = rng.normal(0, 0.008, n + m)
+    obs = _observations(np.zeros(n + m, np.int64), np.r_[np.zeros(n, np.int64), np.ones(m, np.int64)])
+    monkeypatch.setattr(pipeline.adjustment_mod, "site_points", lambda o, t, p: points[: len(o)])
+    options = pipeline.ScreeningOptions()
+
+    def planarity(misclosure, opt=options):
+        result = SimpleNamespace(planes=np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]]),
+                                 misclosure_after_m=misclosure, used=np.ones(n + m, bool),
+                                 weight=np.ones(n + m), table=None, poses=None)
+        return pipeline.planarity(obs, result, opt)
+    joined = planarity(noise + np.r_[step, np.zeros(m)])
+    assert joined["bad_share"][0] > options.cell_fraction and joined["worst_m"][0] > 0.015
+    assert joined["bad_share"][1] == 0.0
+    assert planarity(noise)["bad_share"].tolist() == [0.0, 0.0]
+    wide = dataclasses.replace(options, cell_min_m=options.cell_m)   # 3 m cells everywhere, as before
+    assert planarity(noise + np.r_[step, np.zeros(m)], wide)["bad_share"][0] == 0.0
+
+
+def _hinge_case(fold_rad, seed=4):
+    """Returns of one 40 × 40 m ground plane from four scans (eight lasers each) with each
+    (scan, laser) group's own offset, each scan's own tilt and 8 mm noise in the misclosures,
+    plus a fold of ``fold_rad`` along the line x + y = 4 (what the joined plane's adjustment leaves)."""
+    from types import SimpleNamespace
+    rng = np.random.default_rng(seed)
+    n = 40000
+    scan = rng.integers(0, 4, n)
+    laser = rng.integers(0, 8, n)
+    stations = np.array([[-6.0, -4.0], [9.0, 3.0], [-2.0, 11.0], [4.0, -12.0]])
+    xy = stations[scan] + rng.uniform(-15, 15, (n, 2))
+    s = (xy @ np.array([1.0, 1.0]) - 4.0) / math.sqrt(2.0)
+    tilt = rng.normal(0, 2e-4, (4, 2))
+    mis = (rng.normal(0, 0.01, (4, 8))[scan, laser] + np.einsum("ij,ij->i", xy - stations[scan], tilt[scan])
+           + 0.5 * fold_rad * np.abs(s) + rng.normal(0, 0.008, n))
+    obs = _observations(scan, np.zeros(n, np.int64))
+    obs.laser = laser
+    poses = np.zeros((4, 6))
+    poses[:, 3:5] = stations
+    result = SimpleNamespace(planes=np.array([[0.0, 0.0, 1.0, 0.0]]), misclosure_after_m=mis,
+                             used=np.ones(n, bool), weight=np.ones(n), table=None, poses=poses)
+    return obs, result, np.c_[xy, np.zeros(n)], s
+
+
+import math  # noqa: E402  (used by the hinge tests)
+
+
+@pytest.mark.parametrize("fold_deg", [0.29, 0.1])
+def test_hinge_test_finds_a_fold_behind_laser_offsets_and_scan_tilts(monkeypatch, fold_deg):
+    obs, result, points, s = _hinge_case(math.radians(fold_deg))
+    monkeypatch.setattr(pipeline.adjustment_mod, "site_points", lambda o, t, p: points[: len(o)] if len(o) == len(points)
+                        else points[np.flatnonzero(keep_rows[0])])
+    keep_rows = [None]
+    real_thin = pipeline.observations_mod.thin_per_group
+
+    def thin(group, cap):
+        keep_rows[0] = real_thin(group, cap)
+        return keep_rows[0]
+    monkeypatch.setattr(pipeline.observations_mod, "thin_per_group", thin)
+    hinge = pipeline.hinge_test(obs, result, 0, pipeline.ScreeningOptions())
+    assert hinge["found"], hinge["gain"]
+    agree = np.mean(hinge["side"] == (s > 0))           # the line's direction and place
+    assert max(agree, 1 - agree) > 0.97
+    assert 2 * abs(hinge["slope_rad"]) == pytest.approx(math.radians(fold_deg), rel=0.25)
+    obs2, ids = pipeline.split_hinged(obs, np.array([7]), {0: hinge})
+    assert ids.tolist() == [7, 8] and np.array_equal(obs2.plane == 1, hinge["side"])
+
+
+def test_hinge_test_leaves_a_flat_plane_alone(monkeypatch):
+    obs, result, points, _ = _hinge_case(0.0)
+    keep_rows = [None]
+    real_thin = pipeline.observations_mod.thin_per_group
+
+    def thin(group, cap):
+        keep_rows[0] = real_thin(group, cap)
+        return keep_rows[0]
+    monkeypatch.setattr(pipeline.observations_mod, "thin_per_group", thin)
+    monkeypatch.setattr(pipeline.adjustment_mod, "site_points", lambda o, t, p: points[: len(o)] if len(o) == len(points)
+                        else points[np.flatnonzero(keep_rows[0])])
+    hinge = pipeline.hinge_test(obs, result, 0, pipeline.ScreeningOptions())
+    assert hinge is None or (not hinge["found"] and hinge["gain"] < 0.005)
