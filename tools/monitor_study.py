@@ -213,6 +213,16 @@ def false_alarm_fit(out: pathlib.Path, h_stale: float = 18.0, u: float = 3.0) ->
                     "excursions_above_u_per_h": rate_u, "false_stales_per_h": rate_u * tail,
                     "false_stales_per_h_90": [rate_u * float(np.quantile(boot, 0.05)),
                                               rate_u * float(np.quantile(boot, 0.95))]})
+        # The exponential tail (GPD shape 0): with the CUSUM steps clipped (3 per window) the
+        # peaks sit on multiples of the clip (3, 6, 9, 12) and the free-shape fit can degenerate
+        # (scale -> 0); the mean excess over u is then the estimate that uses them all
+        mean_excess = float(np.mean(above))
+        tail0 = float(np.exp(-(h_stale - u) / mean_excess))
+        boot0 = [np.exp(-(h_stale - u) / rng.exponential(mean_excess, len(above)).mean()) for _ in range(2000)]
+        res.update({"exp_mean_excess": mean_excess, "exp_tail_p": tail0,
+                    "exp_false_stales_per_h": rate_u * tail0,
+                    "exp_false_stales_per_h_90": [rate_u * float(np.quantile(boot0, 0.05)),
+                                                  rate_u * float(np.quantile(boot0, 0.95))]})
     return res
 
 
