@@ -623,14 +623,15 @@ def hinge_test(obs: Observations, result, k: int, options: ScreeningOptions):
                             lambda angle, s: t0 + step * np.linspace(-1.0, 1.0, 9)))
     g, slope, angle, offset = best
     line = np.array([math.cos(angle), math.sin(angle)])
+    out = {"found": False, "line": line, "offset_m": float(offset), "slope_rad": float(slope), "gain": float(g)}
+    if g < options.hinge_min_gain or abs(slope) < options.hinge_min_slope_rad:
+        return out
     everyone = np.flatnonzero(obs.plane == k)
     all_pts = adjustment_mod.site_points(obs.subset(everyone), result.table, result.poses)
     side = (np.c_[all_pts @ u, all_pts @ v] @ line) > offset
     share = float(np.mean(side))
-    found = (g >= options.hinge_min_gain and abs(slope) >= options.hinge_min_slope_rad
-             and options.hinge_min_side <= share <= 1 - options.hinge_min_side)
-    return {"found": found, "line": line, "offset_m": float(offset), "slope_rad": float(slope), "gain": float(g),
-            "rows": everyone, "side": side}
+    out.update(found=options.hinge_min_side <= share <= 1 - options.hinge_min_side, rows=everyone, side=side)
+    return out
 
 
 def split_hinged(obs, plane_ids, hinges: dict):
