@@ -2,6 +2,7 @@
 and the refusals of inputs no calibration can come from (through the real command line)."""
 import dataclasses
 import json
+import math
 import pathlib
 import subprocess
 import sys
@@ -256,21 +257,26 @@ def _hinge_case(fold_rad, seed=4):
     return obs, result, np.c_[xy, np.zeros(n)], s
 
 
-import math  # noqa: E402  (used by the hinge tests)
+
+
+
+def _patch_site_points(monkeypatch, points):
+    """adjustment.site_points of the (thinned) returns of _hinge_case: its points, the same rows."""
+    picked = {}
+    real_thin = pipeline.observations_mod.thin_per_group
+
+    def thin(group, cap):
+        picked["rows"] = np.flatnonzero(real_thin(group, cap))
+        return real_thin(group, cap)
+    monkeypatch.setattr(pipeline.observations_mod, "thin_per_group", thin)
+    monkeypatch.setattr(pipeline.adjustment_mod, "site_points",
+                        lambda o, t, p: points if len(o) == len(points) else points[picked["rows"]])
 
 
 @pytest.mark.parametrize("fold_deg", [0.29, 0.1])
 def test_hinge_test_finds_a_fold_behind_laser_offsets_and_scan_tilts(monkeypatch, fold_deg):
     obs, result, points, s = _hinge_case(math.radians(fold_deg))
-    monkeypatch.setattr(pipeline.adjustment_mod, "site_points", lambda o, t, p: points[: len(o)] if len(o) == len(points)
-                        else points[np.flatnonzero(keep_rows[0])])
-    keep_rows = [None]
-    real_thin = pipeline.observations_mod.thin_per_group
-
-    def thin(group, cap):
-        keep_rows[0] = real_thin(group, cap)
-        return keep_rows[0]
-    monkeypatch.setattr(pipeline.observations_mod, "thin_per_group", thin)
+    _patch_site_points(monkeypatch, points)
     hinge = pipeline.hinge_test(obs, result, 0, pipeline.ScreeningOptions())
     assert hinge["found"], hinge["gain"]
     agree = np.mean(hinge["side"] == (s > 0))           # the line's direction and place
@@ -282,14 +288,6 @@ def test_hinge_test_finds_a_fold_behind_laser_offsets_and_scan_tilts(monkeypatch
 
 def test_hinge_test_leaves_a_flat_plane_alone(monkeypatch):
     obs, result, points, _ = _hinge_case(0.0)
-    keep_rows = [None]
-    real_thin = pipeline.observations_mod.thin_per_group
-
-    def thin(group, cap):
-        keep_rows[0] = real_thin(group, cap)
-        return keep_rows[0]
-    monkeypatch.setattr(pipeline.observations_mod, "thin_per_group", thin)
-    monkeypatch.setattr(pipeline.adjustment_mod, "site_points", lambda o, t, p: points[: len(o)] if len(o) == len(points)
-                        else points[np.flatnonzero(keep_rows[0])])
+    _patch_site_points(monkeypatch, points)
     hinge = pipeline.hinge_test(obs, result, 0, pipeline.ScreeningOptions())
     assert hinge is None or (not hinge["found"] and hinge["gain"] < 0.005)
