@@ -135,6 +135,37 @@ static bc_points packet_points(packet_columns *c)
     return pts;
 }
 
+/* The capture's packets one at a time, decoded and corrected into one packet's columns. */
+typedef struct {
+    packet_columns columns;
+    bc_points points;
+    bc_correct_counters counters;   /* of every packet read, the refused ones included */
+    double time_s;                  /* capture time of the packet in points */
+} corrected_packet;
+
+static void corrected_packet_init(corrected_packet *p)
+{
+    memset(p, 0, sizeof *p);
+    p->points = packet_points(&p->columns);
+}
+
+/* 1: the next packet the kernel accepts is in *p; 0: end of the capture; < 0: a read error
+ * (bc_pcap_error). Packets the kernel refuses are skipped (and counted in p->counters). */
+static int next_corrected(bc_pcap_reader *reader, bc_kernel *kernel, corrected_packet *p)
+{
+    const uint8_t *payload;
+    size_t length;
+    uint64_t ts_ns = 0;
+    int rc;
+    while ((rc = bc_pcap_next(reader, &payload, &length, &ts_ns, NULL)) == 1) {
+        if (bc_correct_packet(kernel, payload, length, &p->points, &p->counters) == BC_OK) {
+            p->time_s = (double)ts_ns * 1e-9;
+            return 1;
+        }
+    }
+    return rc;
+}
+
 static double thread_cpu_s(void)
 {
     struct timespec t;
@@ -161,18 +192,11 @@ static int run_bench(bc_pcap_reader *reader, bc_kernel *kernel, const bc_table *
     uint16_t *ar = malloc(cap * P * 2 * sizeof(uint16_t));
     double *t = malloc(cap * sizeof(double));
     uint32_t *count = malloc(cap * sizeof(uint32_t));
-    static packet_columns columns;
-    bc_points pts = packet_points(&columns);
-    bc_correct_counters cnt;
-    memset(&cnt, 0, sizeof cnt);
-    const uint8_t *payload;
-    size_t length;
-    uint64_t ts_ns = 0;
+    static corrected_packet packet;
+    corrected_packet_init(&packet);
+    packet_columns *columns = &packet.columns;
     int ok = xyz && lb && ar && t && count;
-    while (ok && bc_pcap_next(reader, &payload, &length, &ts_ns, NULL) == 1) {
-        if (bc_correct_packet(kernel, payload, length, &pts, &cnt) != BC_OK) {
-            continue;
-        }
+    while (ok && next_corrected(reader, kernel, &packet) == 1) {
         if (n == cap) {
             cap *= 2;
             float *a = realloc(xyz, cap * P * 3 * sizeof(float));
@@ -190,15 +214,15 @@ static int run_bench(bc_pcap_reader *reader, bc_kernel *kernel, const bc_table *
                 break;
             }
         }
-        memcpy(xyz + n * P * 3, columns.x, sizeof columns.x);
-        memcpy(xyz + n * P * 3 + P, columns.y, sizeof columns.y);
-        memcpy(xyz + n * P * 3 + 2 * P, columns.z, sizeof columns.z);
-        memcpy(lb + n * P * 2, columns.laser, sizeof columns.laser);
-        memcpy(lb + n * P * 2 + P, columns.block, sizeof columns.block);
-        memcpy(ar + n * P * 2, columns.azimuth, sizeof columns.azimuth);
-        memcpy(ar + n * P * 2 + P, columns.range, sizeof columns.range);
-        t[n] = (double)ts_ns * 1e-9;
-        count[n] = (uint32_t)pts.count;
+        memcpy(xyz + n * P * 3, columns->x, sizeof columns->x);
+        memcpy(xyz + n * P * 3 + P, columns->y, sizeof columns->y);
+        memcpy(xyz + n * P * 3 + 2 * P, columns->z, sizeof columns->z);
+        memcpy(lb + n * P * 2, columns->laser, sizeof columns->laser);
+        memcpy(lb + n * P * 2 + P, columns->block, sizeof columns->block);
+        memcpy(ar + n * P * 2, columns->azimuth, sizeof columns->azimuth);
+        memcpy(ar + n * P * 2 + P, columns->range, sizeof columns->range);
+        t[n] = packet.time_s;
+        count[n] = (uint32_t)packet.points.count;
         n += 1;
     }
     double *cpu = malloc((size_t)rounds * sizeof(double));
@@ -217,8 +241,8 @@ static int run_bench(bc_pcap_reader *reader, bc_kernel *kernel, const bc_table *
         }
         const double c0 = thread_cpu_s();
         for (size_t k = 0; k < n; ++k) {
-            bc_points q = {xyz + k * P * 3, xyz + k * P * 3 + P, xyz + k * P * 3 + 2 * P, columns.intensity,
-                           lb + k * P * 2, columns.time_offset, ar + k * P * 2, ar + k * P * 2 + P, lb + k * P * 2 + P,
+            bc_points q = {xyz + k * P * 3, xyz + k * P * 3 + P, xyz + k * P * 3 + 2 * P, columns->intensity,
+                           lb + k * P * 2, columns->time_offset, ar + k * P * 2, ar + k * P * 2 + P, lb + k * P * 2 + P,
                            P, count[k]};
             (void)bc_monitor_push(m, &q, t[k]);
             bc_monitor_process(m, 0);
@@ -354,13 +378,8 @@ int main(int argc, char **argv)
               "window_beta_deg,window_D_m,window_s,window_delta_sigma_deg,window_beta_sigma_deg,"
               "window_D_sigma_m,window_s_sigma\n", hist);
     }
-    static packet_columns columns;
-    bc_points pts = packet_points(&columns);
-    bc_correct_counters cnt;
-    memset(&cnt, 0, sizeof cnt);
-    const uint8_t *payload;
-    size_t length;
-    uint64_t ts_ns = 0;
+    static corrected_packet packet;
+    corrected_packet_init(&packet);
     int rc;
     uint64_t windows = 0, packets = 0;
     if (bench > 0) {
@@ -370,12 +389,9 @@ int main(int argc, char **argv)
         free(kmem);
         return rc;
     }
-    while ((rc = bc_pcap_next(reader, &payload, &length, &ts_ns, NULL)) == 1) {
-        if (bc_correct_packet(kernel, payload, length, &pts, &cnt) != BC_OK) {
-            continue;
-        }
+    while ((rc = next_corrected(reader, kernel, &packet)) == 1) {
         packets += 1;
-        (void)bc_monitor_push(mon, &pts, (double)ts_ns * 1e-9);
+        (void)bc_monitor_push(mon, &packet.points, packet.time_s);
         bc_monitor_process(mon, 0);
         bc_monitor_summary s;
         if (hist && bc_monitor_get_summary(mon, &s) == BC_OK && s.windows != windows) {
