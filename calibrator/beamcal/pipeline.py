@@ -573,9 +573,10 @@ def hinge_test(obs: Observations, result, k: int, options: ScreeningOptions):
     so neither the misclosures per cell nor those per scan show it. What the lasers and poses
     cannot absorb is a kink: the misclosures, with each (scan, laser) group's mean and each scan's
     linear trend removed, are regressed on |s − t| (s the signed distance across a candidate line
-    at offset t, direction searched over 180°). Returns None, or a dict with the line (unit normal
-    in the plane's (u, v) axes, offset t [m]), the slope change [rad], the share of the sum of
-    squares the fold explains and the side of every return of plane k (obs order, True: s > t)."""
+    at offset t, direction searched over 180°). Returns None, or a dict with the best line (unit
+    normal in the plane's (u, v) axes, offset t [m]), its slope change [rad], the share of the sum
+    of squares it explains and whether it is ``found``; when the gain and slope pass, also the
+    rows of plane k in obs (``rows``) and their side of the line (``side``, True: s > t)."""
     mis = np.asarray(result.misclosure_after_m, dtype=np.float64)
     on = (obs.plane == k) & np.isfinite(mis) & np.asarray(result.used, bool) & (np.asarray(result.weight) > 0)
     if np.count_nonzero(on) < 1000:
@@ -618,7 +619,8 @@ def hinge_test(obs: Observations, result, k: int, options: ScreeningOptions):
     if best[0] <= 0:
         return None
     a0, t0 = best[2], best[3]
-    step = float(np.diff(spread(a0, uv @ np.array([math.cos(a0), math.sin(a0)])))[:1].sum()) or 1.0
+    coarse = spread(a0, uv @ np.array([math.cos(a0), math.sin(a0)]))
+    step = float(coarse[1] - coarse[0]) or 1.0
     best = max(best, search(a0 + np.radians(np.arange(-4.0, 4.5, 1.0)),
                             lambda angle, s: t0 + step * np.linspace(-1.0, 1.0, 9)))
     g, slope, angle, offset = best

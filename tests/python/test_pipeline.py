@@ -266,8 +266,9 @@ def _patch_site_points(monkeypatch, points):
     real_thin = pipeline.observations_mod.thin_per_group
 
     def thin(group, cap):
-        picked["rows"] = np.flatnonzero(real_thin(group, cap))
-        return real_thin(group, cap)
+        keep = real_thin(group, cap)
+        picked["rows"] = np.flatnonzero(keep)
+        return keep
     monkeypatch.setattr(pipeline.observations_mod, "thin_per_group", thin)
     monkeypatch.setattr(pipeline.adjustment_mod, "site_points",
                         lambda o, t, p: points if len(o) == len(points) else points[picked["rows"]])
