@@ -7,7 +7,8 @@ cd "$(dirname "$0")/.."
 DEBIAN_PACKAGES=(build-essential cmake ninja-build clang lld llvm libclang-rt-14-dev
                  libpcap-dev libcmocka-dev libeigen3-dev python3-venv python3-dev pkg-config iproute2
                  crossbuild-essential-arm64 crossbuild-essential-s390x qemu-user
-                 lintian)  # lintian: make test-package checks the .deb with it
+                 lintian    # lintian: make test-package checks the .deb with it
+                 libsimde-dev)  # SIMD Everywhere (headers): the emulated AVX-512 kernel test
 # make test-cross downloads the targets' cmocka packages (apt-get download libcmocka0:arm64 ...):
 # apt must know those architectures
 CROSS_ARCHITECTURES=(arm64 s390x)
