@@ -126,6 +126,19 @@
 #define BC_KIND_AVX512 (BC_PATH_KIND == BC_PATH_IS_AVX512)
 #define BC_KIND_NEON (BC_PATH_KIND == BC_PATH_IS_NEON)
 
+#if defined(BC_KERNEL_EMULATE_X86)
+/* Test only (tests/c/CMakeLists.txt, test_kernel_emulated.c): the avx512 paths compiled for any
+ * CPU with SIMD Everywhere's portable implementations of the x86 intrinsics (libsimde-dev) in
+ * place of <immintrin.h>, so that their code runs where AVX-512 does not (never in the library
+ * or the dispatch); bc_simde_shim.h adds the few intrinsics SIMDe 0.7.4 lacks.
+ * BC_KERNEL_EMULATE_VBMI2 selects the avx512vbmi2 variant. */
+#if !BC_KIND_AVX512
+#error "BC_KERNEL_EMULATE_X86 is for the avx512 paths (BC_PATH_KIND 3)"
+#endif
+#define SIMDE_ENABLE_NATIVE_ALIASES
+#include <simde/x86/avx512.h>
+#include "bc_simde_shim.h"
+#else
 #if BC_KIND_AVX2 || BC_KIND_AVX512
 #if !defined(__AVX2__) || !defined(__BMI2__)
 #error "the avx2 and avx512 paths need -mavx2 -mbmi2 (firmware/CMakeLists.txt)"
@@ -134,6 +147,13 @@
 #endif
 #if BC_KIND_AVX512 && !(defined(__AVX512F__) && defined(__AVX512BW__) && defined(__AVX512VL__))
 #error "the avx512 path needs -mavx512f -mavx512bw -mavx512vl"
+#endif
+#endif
+/* the avx512vbmi2 path's 8- and 16-bit compress */
+#if defined(__AVX512VBMI2__) || (defined(BC_KERNEL_EMULATE_X86) && defined(BC_KERNEL_EMULATE_VBMI2))
+#define BC_AVX512_VBMI2 1
+#else
+#define BC_AVX512_VBMI2 0
 #endif
 #if BC_KIND_NEON
 #if !defined(__aarch64__) || !defined(__ARM_NEON) || !defined(__ORDER_LITTLE_ENDIAN__) || \
@@ -1430,7 +1450,7 @@ static void bc_compact_xyz(const float *restrict sx, const float *restrict sy,
 static void bc_compact_u16(const uint16_t *restrict src, uint16_t *restrict dst,
                            const uint16_t *restrict keep16, const uint16_t *restrict pos)
 {
-#if defined(__AVX512VBMI2__)
+#if BC_AVX512_VBMI2
     for (unsigned j = 0; j < BC_NCHUNK; j += 2) {
         const __mmask32 m = (__mmask32)keep16[j] | ((__mmask32)keep16[j + 1] << 16);
         _mm512_storeu_si512((void *)(dst + pos[j]),
@@ -1450,7 +1470,7 @@ static void bc_compact_u16(const uint16_t *restrict src, uint16_t *restrict dst,
 static void bc_compact_u8(const uint8_t *restrict src, uint8_t *restrict dst,
                           const uint16_t *restrict keep16, const uint16_t *restrict pos)
 {
-#if defined(__AVX512VBMI2__)
+#if BC_AVX512_VBMI2
     for (unsigned j = 0; j < BC_NCHUNK; j += 4) {
         const __mmask64 m = (__mmask64)keep16[j] | ((__mmask64)keep16[j + 1] << 16) |
                             ((__mmask64)keep16[j + 2] << 32) | ((__mmask64)keep16[j + 3] << 48);
@@ -1676,4 +1696,7 @@ BC_NO_MEMCPY static bc_status bc_correct_packet_path(const bc_kernel *kernel,
     return BC_OK;
 }
 
+#if defined(BC_KERNEL_EMULATE_X86) /* declared by the test that links it, not by the library */
+extern const bc_kernel_ops BC_PATH_OPS;
+#endif
 const bc_kernel_ops BC_PATH_OPS = {BC_PATH_ID, bc_correct_packet_path, bc_correct_decoded_path};
