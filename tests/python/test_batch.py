@@ -58,6 +58,22 @@ def test_batch_outputs_failures_and_resume(tmp_path, drives):
     assert json.loads((out / "a.json").read_text())["key"]["options"]["cut_cdeg"] == 9000
 
 
+def test_files_exported_by_other_software_are_redone(tmp_path, drives, monkeypatch):
+    """The resume key holds the software's digest: after an upgrade (or a rebuilt kernel) the
+    finished files are exported again, not skipped."""
+    from beamcal.exports import batch
+    out = tmp_path / "out"
+    run_batch([drives / "a.pcap"], TABLE, "pcd", out, workers=1, processes=False)
+    recorded = json.loads((out / "a.json").read_text())["key"]["software"]
+    assert recorded == batch.software_id() and len(recorded) == 16
+    again = by_name(run_batch([drives / "a.pcap"], TABLE, "pcd", out, workers=1, processes=False))
+    assert again["a.pcap"]["status"] == "skipped"
+    monkeypatch.setattr(batch, "_SOFTWARE_ID", "0" * 16)
+    upgraded = by_name(run_batch([drives / "a.pcap"], TABLE, "pcd", out, workers=1, processes=False))
+    assert upgraded["a.pcap"]["status"] == "ok"
+    assert json.loads((out / "a.json").read_text())["key"]["software"] == "0" * 16
+
+
 def test_state_left_by_a_killed_worker_is_resumed(tmp_path, drives):
     out = tmp_path / "out"
     inputs = [drives / "a.pcap", drives / "b.pcap", drives / "day2" / "c.pcap"]

@@ -8,8 +8,8 @@ Writes OUTDIR/<pcap stem>.<ext> (rosbag2: a <stem>.rosbag2 directory) and OUTDIR
 above --split-mb: one task per piece, then one that joins them; a rosbag2 of pieces is a split
 bag, one sqlite3 file per piece). A local
 cluster by default (one worker process per core, or --workers N); --scheduler ADDR uses an
-existing cluster (its workers must import beamcal). Files already done with the same table and
-options are skipped (--force redoes them); a failing file is reported and the others go on.
+existing cluster (its workers must import beamcal). Files already done with the same table,
+options and software are skipped (--force redoes them); a failing file is reported and the others go on.
 Progress per file and a final table on stderr. Exit status 0 when every file is done, 1 if any
 failed, 2 for bad input (no captures, bad table).
 """

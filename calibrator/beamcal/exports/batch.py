@@ -8,7 +8,8 @@ For each capture (``*.pcap``, ``*.pcapng``; directories are searched recursively
 ``OUT/<stem>.<ext>`` and then ``OUT/<stem>.json`` (the export summary: packets, points, drops by
 reason, time span, table id, plus the job key), each atomically, the JSON last: a file with its
 JSON is finished. Re-running skips the files whose JSON carries the same key (table id, format,
-export options, source size and mtime) and whose output is present; anything else is redone.
+export options, source size and mtime, and the software: software_id()) and whose output is
+present; anything else is redone.
 A failing file (corrupt capture, no sensor data) is reported and the batch goes on; a killed
 worker's task is retried by Dask on another worker. The table travels to the workers as bytes,
 so ``scheduler=ADDR`` works with any cluster whose workers can import beamcal (and its built
@@ -93,10 +94,30 @@ def output_name(capture: pathlib.Path, fmt: str) -> str:
     return capture.stem + (EXTENSIONS[fmt] or ".rosbag2")
 
 
+_SOFTWARE_ID = None
+
+
+def software_id() -> str:
+    """Digest of the software that turns a capture into its export: the version, every Python
+    source of the beamcal package and the compiled kernel extension. A file exported by other
+    software (an upgrade, a rebuilt kernel) is not "done": its points may differ."""
+    global _SOFTWARE_ID
+    if _SOFTWARE_ID is None:
+        import beamcal
+        from .. import fast
+        digest = hashlib.sha256(f"beamcal {beamcal.__version__}\n".encode())
+        package = pathlib.Path(beamcal.__file__).resolve().parent
+        for path in sorted(package.rglob("*.py")):
+            digest.update(path.relative_to(package).as_posix().encode() + b"\0" + path.read_bytes())
+        digest.update(pathlib.Path(fast.extension().__file__).read_bytes())
+        _SOFTWARE_ID = digest.hexdigest()[:16]
+    return _SOFTWARE_ID
+
+
 def job_key(capture: pathlib.Path, table_id: str, fmt: str, options: ExportOptions) -> dict:
     stat = capture.stat()
     return {"table_id": table_id, "format": fmt, "options": options.key(),
-            "source_bytes": stat.st_size, "source_mtime_ns": stat.st_mtime_ns}
+            "source_bytes": stat.st_size, "source_mtime_ns": stat.st_mtime_ns, "software": software_id()}
 
 
 def is_done(out_dir: pathlib.Path, capture: pathlib.Path, key: dict, fmt: str) -> bool:
