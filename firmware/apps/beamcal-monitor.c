@@ -35,7 +35,9 @@ static void usage(FILE *f)
             "  --neighbour-ranks N, --neighbour-columns N   the local surface's lasers either side in\n"
             "                      elevation order (6) and columns either side of the aligned one (2)\n"
             "  --neighbour-beta DEG  only neighbours whose beta is within DEG of the laser's (4; 0: any)\n"
-            "  --centre-stride K   comparison centres on every K-th firing column of a burst (2)\n"
+            "  --centre-stride K   comparison centres on every K-th firing column of a burst (3)\n"
+            "  --block-windows K   beta, where one window does not resolve it, sums up to K windows (8)\n"
+            "  --steep-centres 0|1 next to a steep patch every column is a centre, for beta (1)\n"
             "  --patch-outlier-sigma K  a local surface only if every neighbour is within K of\n"
             "                      its noise sigmas of the plane (4; 1e9: off)\n"
             "  --port N            sensor data port (default %u)\n"
@@ -311,6 +313,10 @@ int main(int argc, char **argv)
             cfg.patch_outlier_sigma = atof(argv[++i]);
         } else if (strcmp(a, "--centre-stride") == 0 && has) {
             cfg.centre_stride = atoi(argv[++i]);
+        } else if (strcmp(a, "--block-windows") == 0 && has) {
+            cfg.block_windows = atoi(argv[++i]);
+        } else if (strcmp(a, "--steep-centres") == 0 && has) {
+            cfg.steep_centres = atoi(argv[++i]);
         } else if (strcmp(a, "--decimation") == 0 && has) {
             cfg.decimation = atoi(argv[++i]);
         } else if (strcmp(a, "--neighbour-beta") == 0 && has) {

@@ -115,6 +115,25 @@ def test_third_size_change_is_measured_but_not_stale(tmp_path):
     assert report["lasers"][36]["D_m"] == pytest.approx(0.02 / 3, abs=0.003)
 
 
+def test_beta_of_a_laser_without_walls_is_detected(tmp_path):
+    """Laser 57 (-10 deg: the ground at ~11 m, parked cars and a few walls) with beta +0.1 deg
+    (8 office sigmas, twice the issue's size as above) from 1 s on, 16 s: no single window
+    resolves its beta (the ground shows none: beta moves a return within a level surface), so it
+    is summed over blocks of windows and measured on extra centres next to steep patches; it turns
+    stale, named beta, alone. On the clean drive (same seed) its beta estimate stays within 0.5
+    office sigma: aligned by beta alone (without the lasers' horizontal offsets h) it read
+    +0.03 to +0.06 deg there, the sign of -h, and the blocks made that a false stale."""
+    folder = simulate(tmp_path, "beta57", duration_s=16.0, changes=((1.0, [57], "beta", 0.1),))
+    report = run_monitor(folder)
+    states = {entry["laser"]: entry["state"] for entry in report["lasers"]}
+    assert [k for k, s in states.items() if s == "stale"] == [57]
+    assert report["lasers"][57]["worst_parameter"] == "beta"
+    assert report["lasers"][57]["beta_deg"] == pytest.approx(0.1, abs=0.02)
+    clean = run_monitor(simulate(tmp_path, "clean16", duration_s=16.0))
+    assert [entry["laser"] for entry in clean["lasers"] if entry["state"] == "stale"] == []
+    assert abs(clean["lasers"][57]["beta_deg"]) < 0.5 * 0.0125
+
+
 def test_static_capture(tmp_path):
     folder = simulate(tmp_path, "parked", duration_s=3.0, v_max_m_s=0.0)
     report = run_monitor(folder)

@@ -39,6 +39,11 @@ constexpr double kCdegToRad = kPi / 18000.0;
 // (seed 2: lasers 35, 36, 46; the single-parameter estimates of 36 -3.5 -> +0.1 sigma at 50 %),
 // and kept a fifth of the comparisons. The one-surface test below does the rest
 constexpr double kRangeGate = 0.5;
+// beta's rows only from surfaces whose normal's vertical component is at most this (steeper
+// than ~45 deg: walls, poles, car sides); see process_burst
+constexpr double kBetaMaxNormalZ = 0.7;
+// the start value of each channel's variance ratio (sigma_inflation^2) counts as this many windows
+constexpr double kVifPrior = 3.0;
 constexpr double kCommonM0 = 2.0, kCommonM1 = 4.0, kCommonMaxStep = 6.0;
 // internal units of the parameters (conditioning): 0.001 deg, 0.001 deg, 1 mm, 1e-5
 constexpr double kUnit[kParams] = {kPi / 180.0 * 1e-3, kPi / 180.0 * 1e-3, 1e-3, 1e-5};
@@ -95,6 +100,16 @@ struct WindowLaser {
     int bursts = 0;
 };
 
+// One laser's window as it enters a block: per parameter the single-parameter sums and the
+// window's 4 x 4 normal matrix (for the bound), the comparisons
+struct WindowSums {
+    double sb[kParams] = {0, 0, 0, 0}, sn[kParams] = {0, 0, 0, 0};
+    Eigen::Matrix4d sN = Eigen::Matrix4d::Zero();
+    std::uint64_t obs = 0;
+};
+// the longest block of windows (block_windows is clamped to it)
+constexpr int kMaxBlock = 32;
+
 bc_monitor_state worse(bc_monitor_state a, bc_monitor_state b) {
     if (a == BC_MONITOR_NO_DATA) return b;
     if (b == BC_MONITOR_NO_DATA) return a;
@@ -120,6 +135,7 @@ struct bc_monitor {
     BurstLaser burst_laser[kMaxLasers];
     WindowLaser window_laser[kMaxLasers];
     double vif[kMaxLasers][kParams]{};  // variance inflation: between-burst / least-squares (EWMA)
+    int vif_n[kMaxLasers][kParams]{};   // windows in it
     std::vector<Eigen::Vector4d> ground;   // x, y, rho_h, z of ground points in the window
     double window_start = NAN;
     double last_time = NAN;
@@ -129,6 +145,17 @@ struct bc_monitor {
     Cusum cusum[kMaxLasers];
     Ewma ewma[kMaxLasers];
     double window_x[kMaxLasers][kParams]{}, window_sd[kMaxLasers][kParams]{};
+    // blocks: each laser's last kMaxBlock windows (a ring) and per parameter how many of the most
+    // recent ones wait in its block (not yet in a CUSUM step)
+    std::vector<WindowSums> ring;       // laser x kMaxBlock
+    int ring_next[kMaxLasers]{};
+    int steep_at[kMaxLasers]{};         // per rank: the centre column of the burst whose patch was steep
+    // per laser: beta not resolved by its last window with margin (its sigma above half of
+    // max_window_sigma office sigmas):
+    // the extra centres on steep surfaces are spent on these lasers only (the upper lasers see
+    // walls in every window and resolve beta without them: 1.2 % of a core saved)
+    bool beta_short[kMaxLasers];
+    int pending[kMaxLasers][kParams]{};
     bool judged[kMaxLasers]{};
     bool stale[kMaxLasers]{};
     double common_up = 0, common_down = 0, common_info = 0, common_mean = 0;
@@ -139,6 +166,7 @@ struct bc_monitor {
     bc_monitor_laser out[kMaxLasers]{};
     bc_monitor_summary summary{};
 
+    std::FILE *trace_n = nullptr;
     std::FILE *trace = nullptr;         // BEAMCAL_MONITOR_TRACE: per window, laser, parameter the bound y, its sigma, f
 
     std::thread thread;
@@ -265,8 +293,16 @@ void process_burst(bc_monitor *m) {
     // centres: every centre_stride-th column (each neighbour return is in many comparisons
     // anyway); the motion pass every third of those
     const int stride = std::max(1, cfg.centre_stride);
-    for (int g = first_pass ? 1 : 0; g < G; g += first_pass ? 3 * stride : stride) {
+    // beta on steep surfaces: where a centre's patch was steep (a wall, a pole, a car's side),
+    // the columns up to the next centre are centres too, for beta alone (its row and column of
+    // the normal matrix, its right-hand side): the ground lasers see beta only there
+    const bool steep_extra = !first_pass && cfg.steep_centres && stride > 1;
+    int *steep_at = m->steep_at;
+    std::fill(steep_at, steep_at + L, -1);
+    for (int g = first_pass ? 1 : 0; g < G; g += first_pass ? 3 * stride : (steep_extra ? 1 : stride)) {
+        const bool extra = !first_pass && g % stride != 0;   // (the motion pass: columns 1, 1 + 3 stride, ...)
         for (int rank = 0; rank < L; ++rank) {
+            if (extra && (steep_at[rank] != g - g % stride || !m->beta_short[m->laser_at[rank]])) continue;
             const std::int32_t ip = grid[std::size_t(g) * L + rank];
             if (ip < 0) continue;
             const Point &p = point(ip);
@@ -274,7 +310,7 @@ void process_burst(bc_monitor *m) {
             // returns of the lasers next in elevation in the same and adjacent columns rise by
             // less than 6 % of their horizontal distance from p (both sides)
             const double rho_h = std::sqrt(double(p.x) * p.x + double(p.y) * p.y);   // (hypot: 15 % of the time)
-            if (!first_pass && p.z < -1.0 && rho_h > 3.0 && rho_h < 40.0 && m->ground.size() < 200000) {
+            if (!first_pass && !extra && p.z < -1.0 && rho_h > 3.0 && rho_h < 40.0 && m->ground.size() < 200000) {
                 int level_up = 0, level_down = 0, steep = 0;
                 for (int dr = -2; dr <= 2; ++dr) {
                     if (dr == 0 || rank + dr < 0 || rank + dr >= L) continue;
@@ -298,7 +334,15 @@ void process_burst(bc_monitor *m) {
                 if (dr == 0 || rank + dr < 0 || rank + dr >= L) continue;
                 const int lq = m->laser_at[rank + dr];
                 if (std::fabs(m->lasers[lq].beta - m->lasers[p.laser].beta) > max_dbeta) continue;
-                const double shift = (m->lasers[lq].beta - m->lasers[p.laser].beta) / col_rad;
+                // q's beam hits p's spot where their returns' azimuths about the sensor agree:
+                // a return's azimuth is eps - beta - h / rho (h the laser's horizontal offset,
+                // rho the horizontal range), so q fires (beta_q - beta_p + (h_q - h_p) / rho)
+                // later. Aligned by beta alone, p sat (h_q - h_p) / rho off its patch's centre
+                // along the strips (2-4 columns on a wall at 5-10 m, the sign of h_p) and the
+                // errors-in-variables residual of the normal's tilt times that offset read as
+                // beta biases of 1-6 office sigmas with the sign of -h_p on clean drives
+                const double dh = rho_h > 0.5 ? (m->lasers[lq].h - m->lasers[p.laser].h) / rho_h : 0.0;
+                const double shift = (m->lasers[lq].beta - m->lasers[p.laser].beta + dh) / col_rad;
                 const int c0 = g + int(std::lround(shift));
                 for (int dc = -cmax; dc <= cmax; ++dc) {
                     if (c0 + dc < 0 || c0 + dc >= G || n >= kMaxN) continue;
@@ -348,6 +392,8 @@ void process_burst(bc_monitor *m) {
             // the burst moves neighbours by centimetres, but rigidly), not a line
             if (values(0) > 4.0 * sigma * sigma || values(1) < 9.0 * values(0) || values(1) < 1e-6) continue;
             const Eigen::Vector3d normal = vec.col(0), t1 = vec.col(1), t2 = vec.col(2);
+            const bool steep = std::fabs(normal(2)) <= kBetaMaxNormalZ;
+            if (extra && !steep) continue;
             const Eigen::Vector3d pp(p.x, p.y, p.z);
             const double e = normal.dot(pp - c);
             const double tp1 = t1.dot(pp - c), tp2 = t2.dot(pp - c);
@@ -363,6 +409,12 @@ void process_burst(bc_monitor *m) {
             const LaserConst &kp = m->lasers[p.laser];
             const double rp = p.range_raw * BC_PKT_DISTANCE_UNIT_M;
             jacobian(kp, p.azimuth_cdeg * kCdegToRad, rp, jac);
+            // beta only on steep surfaces: on a near-level one it moves the return within the
+            // surface, and its row is the beam's horizontal step times the normal's small tilt
+            // (the mount's, the road's) plus h times the radial tilt, second-order terms the most
+            // exposed to the errors-in-variables residual of that tilt (on the 20 beta drives the
+            // same 9 detections with and without them, 2-5 s earlier without)
+            if (!steep) jac.col(1).setZero();
             const Eigen::Matrix<double, 1, kParams> row = -(normal.transpose() * jac), row1 = -(t1.transpose() * jac),
                                                     row2 = -(t2.transpose() * jac);
             // the noise along the normal of a return: range noise along the beam, firing-angle
@@ -418,10 +470,29 @@ void process_burst(bc_monitor *m) {
             if (std::fabs(e) > 5.0 * std::sqrt(var)) continue;      // an edge, a leaf, a blunder
             const double weight = 1.0 / var;
             const double w1 = weight * v1, w2 = weight * v2;
+            if (!first_pass && !extra && steep) steep_at[rank] = g;
+            // the burst's motion from every comparison (the extra centres' too: their coupling
+            // to the motion is in beta's row below, and eliminating it against the centres'
+            // motion information alone over-eliminated: laser 21's beta read 1.4x its change)
             nnn.noalias() += weight * (nu.transpose() * nu) - w1 * (nu1.transpose() * nu1) - w2 * (nu2.transpose() * nu2);
             bn.noalias() += (weight * e) * nu.transpose() - (w1 * tp1) * nu1.transpose() - (w2 * tp2) * nu2.transpose();
             if (first_pass) continue;
             BurstLaser &bl = m->burst_laser[p.laser];
+            if (extra) {
+                // beta's row and column of the normal matrix and its right-hand side (the
+                // cross terms keep the bound exact: b_beta carries every parameter's change
+                // through them); the other channels are the centres' alone
+                const Eigen::Matrix<double, 1, kParams> nbeta = weight * row(1) * row - w1 * row1(1) * row1 - w2 * row2(1) * row2;
+                bl.n.row(1) += nbeta;
+                bl.n.col(1) += nbeta.transpose();
+                bl.n(1, 1) -= nbeta(1);
+                bl.b(1) += weight * e * row(1) - w1 * tp1 * row1(1) - w2 * tp2 * row2(1);
+                bl.c.row(1) += weight * row(1) * nu - w1 * row1(1) * nu1 - w2 * row2(1) * nu2;
+                bl.obs += 1;
+                m->window_obs[p.laser] += 1;
+                m->observations += 1;
+                continue;
+            }
             bl.n.noalias() += weight * (row.transpose() * row) - w1 * (row1.transpose() * row1) - w2 * (row2.transpose() * row2);
             bl.b.noalias() += (weight * e) * row.transpose() - (w1 * tp1) * row1.transpose() - (w2 * tp2) * row2.transpose();
             bl.c.noalias() += weight * (row.transpose() * nu) - w1 * (row1.transpose() * nu1) - w2 * (row2.transpose() * nu2);
@@ -531,36 +602,94 @@ void close_window(bc_monitor *m) {
             // channel; a full-size change of p (4) reads 4 g_p in its own (g ~ 0.5-1)
             double so_int[kParams];
             for (int p = 0; p < kParams; ++p) so_int[p] = m->office_sigma[l][p] / kUnit[p];
-            Eigen::Matrix4d nt;
-            for (int a = 0; a < kParams; ++a)
-                for (int b = 0; b < kParams; ++b) nt(a, b) = wl.sN(a, b) * so_int[a] * so_int[b];
+            if (m->trace_n) {
+                std::fprintf(m->trace_n, "%.3f %d %d %llu", m->last_time, l, wl.bursts, (unsigned long long)m->window_obs[l]);
+                for (int p = 0; p < kParams; ++p) std::fprintf(m->trace_n, " %.9g", wl.sb[p]);
+                for (int a = 0; a < kParams; ++a)
+                    for (int b = 0; b < kParams; ++b) std::fprintf(m->trace_n, " %.9g", wl.sN(a, b));
+                for (int p = 0; p < kParams; ++p) std::fprintf(m->trace_n, " %.6g", m->vif[l][p]);
+                std::fprintf(m->trace_n, "\n");
+            }
+            // the window enters the laser's ring of the last kMaxBlock windows
+            WindowSums &slot = m->ring[std::size_t(l) * kMaxBlock + m->ring_next[l]];
+            m->ring_next[l] = (m->ring_next[l] + 1) % kMaxBlock;
+            slot = WindowSums{};
+            slot.sN = wl.sN;
+            slot.obs = m->window_obs[l];
+            if (wl.bursts >= 2)
+                for (int p = 0; p < kParams; ++p) {
+                    slot.sb[p] = wl.sb[p];
+                    slot.sn[p] = wl.sn[p];
+                }
             for (int p = 0; p < kParams; ++p) {
                 double &vif = m->vif[l][p];
                 if (vif <= 0) vif = cfg.sigma_inflation * cfg.sigma_inflation;
                 res[l].window_estimate[p] = NAN;
                 res[l].window_sigma[p] = NAN;
-                if (!(wl.sn[p] > 0) || wl.bursts < 2) { m->ewma[l].info[p] *= alpha; continue; }
-                const double x = wl.sb[p] / wl.sn[p];
-                const double sandwich = (wl.sbb[p] - 2.0 * x * wl.sbn[p] + x * x * wl.snn[p]) /
-                                        (wl.sn[p] * wl.sn[p]) * wl.bursts / (wl.bursts - 1.0);
-                const double ls = 1.0 / wl.sn[p];
-                vif = beta_v * vif + (1.0 - beta_v) * std::max(sandwich / ls, 1.0);
-                const double e = x * kUnit[p];
-                const double sd = std::sqrt(ls * std::max(vif, 1.0)) * kUnit[p];
-                res[l].window_estimate[p] = e;
-                res[l].window_sigma[p] = sd;
+                if (wl.sn[p] > 0 && wl.bursts >= 2) {
+                    const double x = wl.sb[p] / wl.sn[p];
+                    const double sandwich = (wl.sbb[p] - 2.0 * x * wl.sbn[p] + x * x * wl.snn[p]) /
+                                            (wl.sn[p] * wl.sn[p]) * wl.bursts / (wl.bursts - 1.0);
+                    const double ls = 1.0 / wl.sn[p];
+                    // the pooled ratio: a running mean of the windows' ratios with the start
+                    // value worth kVifPrior windows, an EWMA over vif_windows once that many are
+                    // in (the start value weighted as 30 windows still held half the weight after
+                    // 20 s: on clean drives the estimates scattered by 0.6-0.7 of their sigma)
+                    const double gain = std::max(1.0 - beta_v, 1.0 / (++m->vif_n[l][p] + kVifPrior));
+                    vif += gain * (std::max(sandwich / ls, 1.0) - vif);
+                    res[l].window_estimate[p] = x * kUnit[p];
+                    res[l].window_sigma[p] = std::sqrt(ls * std::max(vif, 1.0)) * kUnit[p];
+                }
+                // (half the gate: the extra centres bring a short laser's sigma down by up to
+                // ~1.7x, and a flag on the gate itself switched them off and on every window)
+                if (p == 1)
+                    m->beta_short[l] = !(res[l].window_sigma[p] <= 0.5 * cfg.max_window_sigma * m->office_sigma[l][p]);
+                // Blocks (design.md): the channel's estimate sums the normal equations of the
+                // windows waiting in its block, this one included: one window where it resolves
+                // the parameter (the block is this window), else up to block_windows
+                // consecutive ones (the oldest drops out of a full block). It enters the CUSUM
+                // when the block's sigma is at most max_window_sigma office sigmas; the
+                // decision looks at the information (sum N), never at the estimate. The windows
+                // of a step are then out of the block: no window is in two steps.
+                // Blocks for beta only: delta, D and s of a laser are resolved in one window
+                // wherever they are observable at all; delta of a nearly unobservable laser
+                // (laser 9, 5.7 office-sigma^-2 of delta per drive) summed over blocks read
+                // +4 to +6 office sigmas on a clean drive (a model error of that weak signal
+                // the window gate had kept out) and turned stale
+                const int kb = p == 1 ? std::max(1, std::min(kMaxBlock, cfg.block_windows)) : 1;
+                int &np = m->pending[l][p];
+                np = std::min(np + 1, kb);
+                double sb = 0.0, sn = 0.0;
+                std::uint64_t obs = 0;
+                Eigen::Vector4d col_n = Eigen::Vector4d::Zero();
+                for (int k = 0; k < np; ++k) {
+                    const WindowSums &w = m->ring[std::size_t(l) * kMaxBlock + (m->ring_next[l] + kMaxBlock - 1 - k) % kMaxBlock];
+                    sb += w.sb[p];
+                    sn += w.sn[p];
+                    obs += w.obs;
+                    col_n += w.sN.col(p);
+                }
+                if (!(sn > 0)) {
+                    m->ewma[l].info[p] *= alpha;
+                    continue;
+                }
+                const double e = sb / sn * kUnit[p];
+                const double sd = std::sqrt(std::max(vif, 1.0) / sn) * kUnit[p];
                 const double so = m->office_sigma[l][p];
-                // g_p = N~_pp / max_q |N~_pq| (<= 1): a change c e_q of any single parameter q
-                // reads x_p = c N~_pq / N~_pp in channel p, so |x_p g_p| <= |c|
-                const double col = nt.col(p).cwiseAbs().maxCoeff();
-                const double f = col > 0 ? std::min(1.0, nt(p, p) / col) : 0.0;
+                // g_p = N~_pp / max_q |N~_pq| (<= 1) over the block: a change c e_q of any single
+                // parameter q reads x_p = c N~_pq / N~_pp in channel p, so |x_p g_p| <= |c|
+                double col = 0.0;
+                for (int q = 0; q < kParams; ++q) col = std::max(col, std::fabs(col_n(q)) * so_int[q] * so_int[p]);
+                const double npp = col_n(p) * so_int[p] * so_int[p];
+                const double f = col > 0 ? std::min(1.0, npp / col) : 0.0;
                 const double y = e / so * f, sy = sd / so * f;
-                if (m->trace) std::fprintf(m->trace, "%.3f %d %d %.6g %.6g %.4f %llu %.6g %.6g\n", m->last_time, l, p, y, sy, f,
-                                           (unsigned long long)m->window_obs[l], e / so, sd / so);
-                // a parameter enters the test only where the window resolves it: its own sigma at
+                // a parameter enters the test only where the block resolves it: its own sigma at
                 // most max_window_sigma office sigmas (not the bound's sigma, which f makes small
                 // where the parameter is nearly unobservable: beta on the ground, f ~ 0.03)
-                if (m->window_obs[l] >= 20 && sy > 0 && sd <= cfg.max_window_sigma * so) {
+                const bool enters = obs >= 20 && sy > 0 && sd <= cfg.max_window_sigma * so;
+                if (m->trace) std::fprintf(m->trace, "%.3f %d %d %.6g %.6g %.4f %llu %.6g %.6g %d %d\n", m->last_time, l, p, y, sy, f,
+                                           (unsigned long long)obs, e / so, sd / so, np, enters ? 1 : 0);
+                if (enters) {
                     informative = true;
                     Cusum &cu = m->cusum[l];
                     cusum_step(y, sy, cfg.m0_sigma, cfg.m1_sigma, cfg.max_step, cu.up[p], cu.down[p]);
@@ -569,6 +698,7 @@ void close_window(bc_monitor *m) {
                     const double info = alpha * w.info[p] + 1.0 / (sd * sd);
                     w.mean[p] = (alpha * w.info[p] * w.mean[p] + e / (sd * sd)) / info;
                     w.info[p] = info;
+                    np = 0;
                 } else {
                     m->ewma[l].info[p] *= alpha;
                 }
@@ -642,6 +772,18 @@ void close_window(bc_monitor *m) {
             if (m->cusum[l].down[p] > stat) { stat = m->cusum[l].down[p]; wp = p; ws = -1; }
             o.estimate[p] = m->ewma[l].mean[p];
             o.sigma[p] = m->ewma[l].info[p] > 0 ? 1.0 / std::sqrt(m->ewma[l].info[p]) : INFINITY;
+        }
+        // the parameter named: of the CUSUMs within one clipped step of the largest (the clipped
+        // sums of two parameters that both read a change grow alike, max_step per window: D and
+        // s of a laser that sees walls at one range), the one with the most unclipped evidence
+        {
+            double best = -1.0;
+            for (int p = 0; p < kParams; ++p)
+                for (int side = 0; side < 2; ++side) {
+                    const double c = side ? m->cusum[l].down[p] : m->cusum[l].up[p];
+                    const double u = side ? m->cusum[l].edown[p] : m->cusum[l].eup[p];
+                    if (stat > 0 && c >= stat - cfg.max_step && u > best) { best = u; wp = p; ws = side ? -1 : 1; }
+                }
         }
         // Attribution: a changed laser moves the patches of the lasers next to it in elevation
         // by its share of their points (up to 1/2 next to the ends of the order); their evidence
@@ -755,6 +897,8 @@ void bc_monitor_default_config(bc_monitor_config *c) {
     c->decimation = 16;
     c->centre_stride = 3;
     c->patch_outlier_sigma = 4.0;
+    c->block_windows = 8;
+    c->steep_centres = 1;
 }
 
 bc_status bc_monitor_create(const bc_table *table, const bc_monitor_config *config, const double *office_sigma,
@@ -791,7 +935,10 @@ bc_status bc_monitor_create(const bc_table *table, const bc_monitor_config *conf
     });
     for (int r = 0; r < m->laser_count; ++r) m->rank_of[m->laser_at[r]] = r;
     if (const char *t = std::getenv("BEAMCAL_MONITOR_TRACE")) m->trace = std::fopen(t, "w");
+    if (const char *t = std::getenv("BEAMCAL_MONITOR_TRACE_N")) m->trace_n = std::fopen(t, "w");
     m->ground.reserve(4096);
+    m->ring.assign(std::size_t(kMaxLasers) * kMaxBlock, WindowSums{});
+    std::fill(std::begin(m->beta_short), std::end(m->beta_short), true);
     m->burst.reserve(std::size_t(std::max(1, cfg.burst_packets)));
     m->summary.state = BC_MONITOR_NO_DATA;
     m->summary.common_state = BC_MONITOR_NO_DATA;
@@ -808,6 +955,7 @@ void bc_monitor_destroy(bc_monitor *m) {
     if (!m) return;
     bc_monitor_stop(m);
     if (m->trace) std::fclose(m->trace);
+    if (m->trace_n) std::fclose(m->trace_n);
     delete m;
 }
 

@@ -4,8 +4,11 @@
  * and turns them into ok / suspect / stale with two-sided CUSUMs of each parameter's bound (the
  * estimate times N~_pp / max_q |N~_pq|: no single-parameter change reads larger than its office
  * size) (design: docs/design.md, "Calibration health monitor"). BEAMCAL_MONITOR_TRACE=FILE: every
- * window's laser, parameter, bound, its sigma, the factor, comparisons, estimate and sigma in
- * office units (diagnostics, tools/monitor_study.py's analyses).
+ * window's time, laser, parameter, bound, its sigma, the factor, comparisons, estimate and sigma in
+ * office units, windows in the block and whether it entered the CUSUM (1/0) (for beta these are the
+ * block's values; diagnostics). BEAMCAL_MONITOR_TRACE_N=FILE: every window's time, laser, bursts,
+ * comparisons, the four right-hand sides, the 4 x 4 normal matrix (row-major; internal units 0.001
+ * deg, 0.001 deg, 1 mm, 1e-5) and the four variance ratios.
  *
  * Threading: one producer (the point path) calls bc_monitor_push; it copies one corrected packet
  * into a bounded lock-free single-producer single-consumer queue and never blocks (a full queue
@@ -70,6 +73,12 @@ typedef struct bc_monitor_config {
     int centre_stride;            /* comparison centres on every k-th firing column of a burst (3) */
     double patch_outlier_sigma;   /* a patch is one surface if every neighbour lies within this many
                                      of its own noise sigmas of the plane (4) */
+    int block_windows;            /* beta, where its window sigma exceeds max_window_sigma, sums
+                                     the normal equations of up to this many consecutive windows
+                                     into one CUSUM step (8; 1: every window alone; delta, D, s
+                                     are tested per window; docs/design.md: blocks) */
+    int steep_centres;            /* 1: next to a centre whose patch is steep (a wall, a pole, a
+                                     car's side) every column is a centre, for beta only (1) */
 } bc_monitor_config;
 
 typedef struct bc_monitor_laser {
