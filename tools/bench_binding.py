@@ -91,7 +91,7 @@ def chunk_call(corrector, payloads):
     ffi, lib = corrector._ffi, corrector._lib
     count = len(payloads)
     kernel_columns = fast._column_set(BENCH_COLUMNS)[0]
-    columns, out = corrector._buffers.get(count * 384, kernel_columns)
+    columns, out = corrector._buffers().get(count * 384, kernel_columns)
     packets = np.empty(count, fast.PACKET_DTYPE)
     packets["capture_s"] = np.nan
     lengths = np.full(count, payloads.shape[1], np.uint32)

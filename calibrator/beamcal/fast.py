@@ -466,7 +466,7 @@ class Corrector:
     def __init__(self, table, azimuth: str = AZIMUTH_INTERPOLATED):
         if azimuth not in AZIMUTH_MODES:
             raise ValueError(f"azimuth must be one of {', '.join(AZIMUTH_MODES)}, not {azimuth!r}")
-        self._buffers = _BufferPool()
+        self._pools = threading.local()
         ext = extension()
         self._ffi, self._lib = ext.ffi, ext.lib
         data, parsed, name = _table_bytes(table)
@@ -513,6 +513,14 @@ class Corrector:
             self._reasons[code] = text.split(":", 1)[0] if ":" in text else text.replace(" ", "_")
 
     # --- one batch -----------------------------------------------------------------------
+    def _buffers(self) -> _BufferPool:
+        """This thread's output buffers: a pool shared by threads would hand one free set to two
+        of them (a set counts as taken only once the chunk's views of it exist)."""
+        pool = getattr(self._pools, "pool", None)
+        if pool is None:
+            pool = self._pools.pool = _BufferPool()
+        return pool
+
     def _chunk(self, data, lengths, capture_s, stats, first_index, ctx: "_ChunkContext",
                columns=(tuple(n for n, _ in _KERNEL_COLUMNS), tuple(n for n, _ in _DERIVED_COLUMNS)),
                data_ptr=None, lengths_ptr=None) -> PointChunk:
@@ -523,7 +531,7 @@ class Corrector:
         ffi, lib = self._ffi, self._lib
         kernel_columns, derived_columns = columns
         count = data.shape[0]
-        cols, out = self._buffers.get_for_chunk(count * POINTS_PER_PACKET, kernel_columns)
+        cols, out = self._buffers().get_for_chunk(count * POINTS_PER_PACKET, kernel_columns)
         packets, packets_ptr = ctx.packet_rows(count)
         time_state = ctx.time_state
         if capture_s is not None:

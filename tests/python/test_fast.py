@@ -256,7 +256,7 @@ def test_reused_buffers_never_overwrite_a_kept_chunk(simulated):
     for chunk in corrector.stream(capture, chunk_packets=64):   # each dropped: buffers reused
         xs.append(chunk.x_m.copy())
     assert all(np.array_equal(a, b) for a, b in zip(first, xs))
-    assert len(corrector._buffers.sets) <= corrector._buffers.keep
+    assert len(corrector._buffers().sets) <= corrector._buffers().keep
 
 
 def test_a_capture_cut_short_keeps_everything_before_the_cut(simulated, tmp_path):
@@ -269,6 +269,40 @@ def test_a_capture_cut_short_keeps_everything_before_the_cut(simulated, tmp_path
     whole, _ = fast.correct_pcap(simulated / "factory.bcal", capture)
     n = stats.datagrams
     assert np.array_equal(chunk.xyz_m, whole.xyz_m[whole.packet < n])
+
+
+def test_one_corrector_shared_by_threads_gives_each_its_own_points(simulated):
+    """One Corrector used from several threads at once: each thread streams into its own output
+    buffers (a shared pool could hand one free set to two threads) and gets the single-threaded
+    points."""
+    import threading
+    table = simulated / "factory.bcal"
+    captures = sorted((simulated / "scans").glob("*.pcap"))[:2]
+    corrector = fast.Corrector(table)
+    expected = {c: corrector.correct_pcap(c) for c in captures}
+    results, errors, pools = {}, [], {}
+
+    def work(capture, key):
+        try:
+            for _ in range(3):
+                chunk = fast.PointChunk.concatenate(corrector.stream(capture, chunk_packets=4096))
+                results.setdefault(key, []).append(chunk)
+            pools[key] = corrector._buffers()
+        except Exception as error:  # noqa: BLE001 - re-raised in the test thread
+            errors.append(error)
+
+    threads = [threading.Thread(target=work, args=(c, (c, k))) for k in range(2) for c in captures]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    assert len({id(pool) for pool in pools.values()}) == len(threads)
+    assert corrector._buffers() not in pools.values()
+    for (capture, _), chunks in results.items():
+        for chunk in chunks:
+            for name in ("x_m", "y_m", "z_m", "intensity", "laser", "time_offset_100ns"):
+                assert np.array_equal(getattr(chunk, name), getattr(expected[capture], name)), name
 
 
 def test_threads_correcting_at_the_same_time_get_their_own_points(simulated):
