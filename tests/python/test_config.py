@@ -1,6 +1,7 @@
 """beamcald --config FILE and --check-config: every option as a key, flags override the file,
 each kind of error refused at start naming the file, the line and the key."""
 import os
+import pathlib
 import subprocess
 
 import pytest
@@ -173,3 +174,48 @@ def test_check_config_only_notes_a_port_in_use(tmp_path):
     assert p.returncode == 0, p.stderr
     assert f"{conf}:3: key 'listen': port of 127.0.0.1:{port} in use now" in p.stderr
     assert "configuration OK" in p.stdout
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="--check-as takes another user's identity: needs root")
+def test_check_as_names_what_the_service_user_cannot_open(tmp_path):
+    """Run as root, --check-config reads everything; --check-as USER checks the files the daemon
+    opens with USER's identity (nobody here) and names the key of each one USER cannot open."""
+    import shutil
+    import tempfile
+    public = pathlib.Path(tempfile.mkdtemp(prefix="beamcal-check-as-", dir="/tmp"))
+    try:
+        public.chmod(0o755)
+        table = public / "front.bcal"
+        shutil.copy(TABLES / "identity.bcal", table)
+        table.chmod(0o644)
+        conf = _write(public / "front.conf", f"table = {table}", "forward = 127.0.0.1:9",
+                      f"out-pcap = {public}/out.pcap")
+        conf.chmod(0o644)
+        p = _run("--config", conf, "--check-config", "--check-as", "nobody")
+        assert p.returncode == 2, p.stderr       # root's directory: nobody cannot write the capture
+        assert f"{conf}:3: key 'out-pcap': user nobody cannot write into the directory" in p.stderr, p.stderr
+        assert "configuration OK" not in p.stdout
+        public.chmod(0o777)
+        p = _run("--config", conf, "--check-config", "--check-as", "nobody")
+        assert p.returncode == 0, p.stderr
+        assert "files checked as user nobody" in p.stderr and "configuration OK" in p.stdout
+        table.chmod(0o600)                        # readable by root only
+        p = _run("--config", conf, "--check-config")
+        assert p.returncode == 0, p.stderr       # root alone sees no problem ...
+        p = _run("--config", conf, "--check-config", "--check-as", "nobody")
+        assert p.returncode == 2                  # ... the service user would not start
+        assert f"{conf}:1: key 'table': user nobody cannot read the table: Permission denied" in p.stderr, p.stderr
+    finally:
+        shutil.rmtree(public, ignore_errors=True)
+
+
+def test_check_as_needs_check_config_and_a_user(tmp_path):
+    args = ["--table", TABLES / "identity.bcal", "--forward", "127.0.0.1:9"]
+    p = _run(*args, "--check-as", "nobody")
+    assert p.returncode == 2 and "--check-as only applies with --check-config" in p.stderr
+    p = _run(*args, "--check-config", "--check-as", "beamcal-no-such-user")
+    assert p.returncode == 2 and "--check-as beamcal-no-such-user: no such user" in p.stderr
+    conf = _write(tmp_path / "as.conf", f"table = {TABLES / 'identity.bcal'}", "forward = 127.0.0.1:9",
+                  "check-as = nobody")
+    p = _run("--config", conf, "--check-config")
+    assert p.returncode == 2 and f"{conf}:3: key 'check-as' is a command-line option only" in p.stderr

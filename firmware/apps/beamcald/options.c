@@ -12,7 +12,11 @@
 #include <stdlib.h>
 #include <string.h>
 #include <sys/socket.h>
+#include <pwd.h>
+#include <grp.h>
+#include <sys/types.h>
 #include <sys/un.h>
+#include <sys/wait.h>
 #include <unistd.h>
 
 #include "beamcal/bc_protocol.h"
@@ -46,6 +50,10 @@ static const char USAGE[] =
     "                        that the listen address is this host's and its port bindable, the\n"
     "                        CAN interface exists, --pcap is readable, --out-pcap's directory\n"
     "                        writable (a port in use is only noted)\n"
+    "  --check-as USER       with --check-config: check that USER can read the table, the\n"
+    "                        config and --pcap and write the --out-pcap and --evidence-dir\n"
+    "                        directories (root only; run as root, the service user 'beamcal'\n"
+    "                        is checked when it exists, since root itself reads everything)\n"
     "  --table PATH          calibration table (.bcal); refused at start if invalid\n"
     "  --listen ADDR:PORT    receive address (default 0.0.0.0:2368)\n"
     "  --source ADDR[:PORT]  only datagrams sent from ADDR (and PORT if given): two sensors\n"
@@ -158,7 +166,7 @@ enum { O_TABLE = 256, O_LISTEN, O_FORWARD, O_DGRAM, O_STATS, O_PCAP, O_SPEED, O_
        O_FWD_POS, O_POS_LISTEN, O_POS_PORT, O_WATCH, O_GRO, O_NO_GSO, O_BATCH, O_TTL, O_RCVBUF,
        O_MAX_SECONDS, O_REALTIME, O_HOLD, O_MCIF, O_CAN, O_CAN_INTERVAL, O_KERNEL_PATH, O_SOURCE,
        O_NO_GRO, O_MAX_WAIT, O_MONITOR, O_MONITOR_DECIMATION, O_EVIDENCE_DIR, O_CONFIG, O_CHECK_CONFIG,
-       O_VERSION, O_HELP };
+       O_CHECK_AS, O_VERSION, O_HELP };
 
 static const struct option longopts[] = {
     {"table", required_argument, 0, O_TABLE},
@@ -194,6 +202,7 @@ static const struct option longopts[] = {
     {"evidence-dir", required_argument, 0, O_EVIDENCE_DIR},
     {"config", required_argument, 0, O_CONFIG},
     {"check-config", no_argument, 0, O_CHECK_CONFIG},
+    {"check-as", required_argument, 0, O_CHECK_AS},
     {"version", no_argument, 0, O_VERSION},
     {"help", no_argument, 0, O_HELP},
     {0, 0, 0, 0},
@@ -474,7 +483,8 @@ static int load_config(const char *path, bcd_options *opt, parse_state *ps)
                     "see beamcald --help)\n", path, line_no, key);
             return 2;
         }
-        if (o->val == O_CONFIG || o->val == O_CHECK_CONFIG || o->val == O_VERSION || o->val == O_HELP) {
+        if (o->val == O_CONFIG || o->val == O_CHECK_CONFIG || o->val == O_CHECK_AS || o->val == O_VERSION ||
+            o->val == O_HELP) {
             bcd_log(LOG_ERR, "beamcald: %s:%u: key '%s' is a command-line option only\n", path, line_no, key);
             return 2;
         }
@@ -576,6 +586,97 @@ static int check_environment(const bcd_options *opt)
     return rc;
 }
 
+/* 0 if the current identity has mode (access(2) bits) on path, else 1 with the problem logged,
+ * naming where the path came from. A path that does not exist is left to the checks that name it
+ * for every user (the table loader, check_environment). */
+static int denied(const char *path, int mode, const char *what, const char *where, const char *user)
+{
+    if (access(path, mode) == 0 || errno == ENOENT)
+        return 0;
+    bcd_log(LOG_ERR, "beamcald: %s: user %s cannot %s %s: %s\n", where, user,
+            mode & W_OK ? "write into" : "read", what, strerror(errno));
+    return 1;
+}
+
+/* The directory part of path (".", "/" or the text before the last '/'). */
+static void directory_of(const char *path, char *dir, size_t cap)
+{
+    snprintf(dir, cap, "%s", path);
+    char *slash = strrchr(dir, '/');
+    if (!slash)
+        snprintf(dir, cap, ".");
+    else if (slash == dir)
+        dir[1] = 0;
+    else
+        *slash = 0;
+}
+
+/* The service runs as its unit's User=, but a check run by root reads everything: the files the
+ * daemon opens are checked again with the identity of --check-as USER (or, as root, of the service
+ * user if it exists), in a child process that drops to it. 0 or 2. */
+static int check_as_user(const bcd_options *opt)
+{
+    const char *name = opt->check_as;
+    int implicit = 0;
+    if (!name) {
+        if (geteuid() != 0 || !getpwnam(BCD_SERVICE_USER))
+            return 0;
+        name = BCD_SERVICE_USER;
+        implicit = 1;
+    }
+    const struct passwd *pw = getpwnam(name);
+    if (!pw) {
+        bcd_log(LOG_ERR, "beamcald: --check-as %s: no such user\n", name);
+        return 2;
+    }
+    uid_t uid = pw->pw_uid;
+    gid_t gid = pw->pw_gid;
+    if (geteuid() != 0 && uid != geteuid()) {
+        bcd_log(LOG_ERR, "beamcald: --check-as %s: checking as another user needs root\n", name);
+        return 2;
+    }
+    fflush(stdout);
+    fflush(stderr);
+    pid_t pid = fork();
+    if (pid < 0) {
+        bcd_log(LOG_ERR, "beamcald: --check-as %s: fork: %s\n", name, strerror(errno));
+        return 2;
+    }
+    if (pid == 0) {
+        if (geteuid() == 0 && (initgroups(name, gid) != 0 || setgid(gid) != 0 || setuid(uid) != 0))
+            _exit(3);
+        char where[BCD_CONFIG_PATH_MAX + 64], dir[BCD_CONFIG_PATH_MAX];
+        int bad = denied(opt->table_path, R_OK, "the table", origin_of(O_TABLE, where, sizeof where), name);
+        if (opt->config_path) {
+            snprintf(where, sizeof where, "--config %s", opt->config_path);
+            bad |= denied(opt->config_path, R_OK, "the config file", where, name);
+        }
+        if (opt->pcap_in)
+            bad |= denied(opt->pcap_in, R_OK, "the capture", origin_of(O_PCAP, where, sizeof where), name);
+        if (opt->pcap_out) {
+            directory_of(opt->pcap_out, dir, sizeof dir);
+            bad |= denied(dir, W_OK | X_OK, "the directory", origin_of(O_OUT_PCAP, where, sizeof where), name);
+        }
+        if (opt->evidence_dir)
+            bad |= denied(opt->evidence_dir, W_OK | X_OK, "the directory",
+                          origin_of(O_EVIDENCE_DIR, where, sizeof where), name);
+        fflush(stderr);
+        _exit(bad ? 2 : 0);
+    }
+    int status = 0;
+    while (waitpid(pid, &status, 0) < 0 && errno == EINTR) {
+    }
+    if (!WIFEXITED(status) || WEXITSTATUS(status) == 3) {
+        bcd_log(LOG_ERR, "beamcald: --check-as %s: could not take the user's identity\n", name);
+        return 2;
+    }
+    if (WEXITSTATUS(status) != 0)
+        return 2;
+    bcd_log(LOG_INFO, "beamcald: files checked as user %s%s\n", name,
+            implicit ? " (the service user; --check-as USER for another)" : "");
+    return 0;
+}
+
 int bcd_parse_options(int argc, char **argv, bcd_options *opt)
 {
     memset(opt, 0, sizeof *opt);
@@ -626,6 +727,10 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
             continue;
         if (c == O_CHECK_CONFIG) {
             opt->check_config = 1;
+            continue;
+        }
+        if (c == O_CHECK_AS) {
+            opt->check_as = optarg;
             continue;
         }
         if (c == O_VERSION) {
@@ -691,7 +796,11 @@ int bcd_parse_options(int argc, char **argv, bcd_options *opt)
         bcd_log(LOG_ERR, "beamcald: --source applies to network input, not --pcap%s\n", in);
         return 2;
     }
-    if (opt->check_config && check_environment(opt) != 0)
+    if (opt->check_as && !opt->check_config) {
+        bcd_log(LOG_ERR, "beamcald: --check-as only applies with --check-config\n");
+        return 2;
+    }
+    if (opt->check_config && (check_environment(opt) | check_as_user(opt)) != 0)
         return 2;
     if (ps.have_max)
         opt->speed = 0.0;

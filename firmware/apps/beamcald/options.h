@@ -10,6 +10,7 @@
 
 #define BCD_MAX_FORWARD 8
 #define BCD_CONFIG_PATH_MAX 4096
+#define BCD_SERVICE_USER "beamcal"   /* User= of packaging/systemd/beamcald@.service */
 
 /* --monitor (config key 'monitor'); UNSET: the environment decides (BEAMCALD_MONITOR) */
 enum { BCD_MONITOR_UNSET = -1, BCD_MONITOR_OFF = 0, BCD_MONITOR_THREAD = 1, BCD_MONITOR_SYNC = 2 };
@@ -46,6 +47,8 @@ typedef struct bcd_options {
     const char *config_path;     /* --config FILE, or NULL */
     const char *table_origin;    /* "FILE:LINE: key 'table'" when the table came from the file */
     int check_config;            /* --check-config: validate options and table, then exit */
+    const char *check_as;        /* --check-as USER: --check-config's file access as USER (NULL: as
+                                    root, the service user BCD_SERVICE_USER if it exists) */
     int monitor_mode;            /* --monitor off|on|sync (BCD_MONITOR_*; UNSET: BEAMCALD_MONITOR) */
     unsigned monitor_decimation; /* --monitor-decimation N (0: BEAMCALD_MONITOR_DECIMATION, else 16) */
     const char *evidence_dir;    /* --evidence-dir DIR (NULL: BEAMCALD_EVIDENCE_DIR, else none) */
