@@ -116,4 +116,36 @@ static double compare_packet(bc_kernel *kref, bc_kernel *k, int config, const ch
     return w > worst ? w : worst;
 }
 
+/* The table cases both kernel tests run through their check (check_paths, check_emulated): the
+ * fixed factory and eq1 tables, then random tables with disabled lasers and a short table. */
+typedef void (*t_table_check)(const bc_table *t, unsigned packets, const char *what);
+
+static void t_case_factory_fixed(t_table_check check)
+{
+    bc_table t;
+    t_make_table(&t, BC_MODEL_FACTORY_TWO_POINT, 0);
+    check(&t, 600, "factory table");
+}
+
+static void t_case_eq1_fixed(t_table_check check)
+{
+    bc_table t;
+    t_make_table(&t, BC_MODEL_EQ1, 0);
+    check(&t, 600, "eq1 table");
+}
+
+static void t_case_random_tables_disabled_lasers(t_table_check check)
+{
+    bc_table t;
+    for (int round = 0; round < 6; round++) {
+        t_make_table(&t, round % 2 ? BC_MODEL_EQ1 : BC_MODEL_FACTORY_TWO_POINT, 1);
+        for (int l = 0; l < 64; l++)
+            if (t_rng() % 9 == 0)
+                t.flags[l] |= BC_TABLE_RECORD_FLAG_DISABLED;
+        if (round == 4)
+            t.laser_count = 40;
+        check(&t, 150, round % 2 ? "random eq1 table" : "random factory table");
+    }
+}
+
 #endif

@@ -113,32 +113,19 @@ static void check_emulated(const bc_table *t, unsigned packets, const char *what
 static void test_factory_fixed(void **state)
 {
     (void)state;
-    bc_table t;
-    t_make_table(&t, BC_MODEL_FACTORY_TWO_POINT, 0);
-    check_emulated(&t, 600, "factory table");
+    t_case_factory_fixed(check_emulated);
 }
 
 static void test_eq1_fixed(void **state)
 {
     (void)state;
-    bc_table t;
-    t_make_table(&t, BC_MODEL_EQ1, 0);
-    check_emulated(&t, 600, "eq1 table");
+    t_case_eq1_fixed(check_emulated);
 }
 
 static void test_random_tables_disabled_lasers(void **state)
 {
     (void)state;
-    bc_table t;
-    for (int round = 0; round < 6; round++) {
-        t_make_table(&t, round % 2 ? BC_MODEL_EQ1 : BC_MODEL_FACTORY_TWO_POINT, 1);
-        for (int l = 0; l < 64; l++)
-            if (t_rng() % 9 == 0)
-                t.flags[l] |= BC_TABLE_RECORD_FLAG_DISABLED;
-        if (round == 4)
-            t.laser_count = 40;
-        check_emulated(&t, 150, round % 2 ? "random eq1 table" : "random factory table");
-    }
+    t_case_random_tables_disabled_lasers(check_emulated);
 }
 
 /* The shims (emulated/bc_simde_shim.h) against hand-made cases of the Intel definitions and
