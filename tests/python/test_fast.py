@@ -271,19 +271,15 @@ def test_a_capture_cut_short_keeps_everything_before_the_cut(simulated, tmp_path
     assert np.array_equal(chunk.xyz_m, whole.xyz_m[whole.packet < n])
 
 
-def test_one_corrector_shared_by_threads_gives_each_its_own_points(simulated):
-    """One Corrector used from several threads at once: each thread streams into its own output
-    buffers (a shared pool could hand one free set to two threads) and gets the single-threaded
-    points."""
+def _stream_on_threads(corrector_of, captures, expected):
+    """Two threads per capture, each streaming it three times through corrector_of(key): every
+    chunk equals the single-threaded points. Returns {key: the thread's buffer pool}."""
     import threading
-    table = simulated / "factory.bcal"
-    captures = sorted((simulated / "scans").glob("*.pcap"))[:2]
-    corrector = fast.Corrector(table)
-    expected = {c: corrector.correct_pcap(c) for c in captures}
     results, errors, pools = {}, [], {}
 
     def work(capture, key):
         try:
+            corrector = corrector_of(key)
             for _ in range(3):
                 chunk = fast.PointChunk.concatenate(corrector.stream(capture, chunk_packets=4096))
                 results.setdefault(key, []).append(chunk)
@@ -297,40 +293,31 @@ def test_one_corrector_shared_by_threads_gives_each_its_own_points(simulated):
     for t in threads:
         t.join()
     assert not errors, errors
-    assert len({id(pool) for pool in pools.values()}) == len(threads)
-    assert corrector._buffers() not in pools.values()
+    assert len(results) == len(threads)
     for (capture, _), chunks in results.items():
         for chunk in chunks:
             for name in ("x_m", "y_m", "z_m", "intensity", "laser", "time_offset_100ns"):
                 assert np.array_equal(getattr(chunk, name), getattr(expected[capture], name)), name
+    return pools
+
+
+def test_one_corrector_shared_by_threads_gives_each_its_own_points(simulated):
+    """One Corrector used from several threads at once: each thread streams into its own output
+    buffers (a shared pool could hand one free set to two threads) and gets the single-threaded
+    points."""
+    corrector = fast.Corrector(simulated / "factory.bcal")
+    captures = sorted((simulated / "scans").glob("*.pcap"))[:2]
+    expected = {c: corrector.correct_pcap(c) for c in captures}
+    pools = _stream_on_threads(lambda key: corrector, captures, expected)
+    assert len({id(pool) for pool in pools.values()}) == len(pools)
+    assert corrector._buffers() not in pools.values()
 
 
 def test_threads_correcting_at_the_same_time_get_their_own_points(simulated):
     """The C call runs without the GIL: two threads streaming large chunks (the streaming path,
     > 2 MiB of columns) at once each get exactly the single-threaded points (the path's
     per-datagram buffer is per call, not shared)."""
-    import threading
     table = simulated / "factory.bcal"
     captures = sorted((simulated / "scans").glob("*.pcap"))
     expected = {c: fast.Corrector(table).correct_pcap(c) for c in captures}
-    results, errors = {}, []
-
-    def work(capture, key):
-        try:
-            corrector = fast.Corrector(table)
-            for _ in range(3):
-                chunk = fast.PointChunk.concatenate(corrector.stream(capture, chunk_packets=4096))
-                results.setdefault(key, []).append(chunk)
-        except Exception as error:  # noqa: BLE001 - re-raised in the test thread
-            errors.append(error)
-
-    threads = [threading.Thread(target=work, args=(c, (c, k))) for k in range(2) for c in captures]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert not errors, errors
-    for (capture, _), chunks in results.items():
-        for chunk in chunks:
-            for name in ("x_m", "y_m", "z_m", "intensity", "laser", "time_offset_100ns"):
-                assert np.array_equal(getattr(chunk, name), getattr(expected[capture], name)), name
+    _stream_on_threads(lambda key: fast.Corrector(table), captures, expected)
