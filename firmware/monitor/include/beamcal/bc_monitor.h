@@ -49,8 +49,9 @@ typedef struct bc_monitor_config {
     double sigma_inflation;       /* starting window sigma x this (2: the comparisons share
                                      returns); then the measured between-burst variance ratio */
     double vif_windows;           /* windows the variance ratio is pooled over (EWMA, 30) */
-    double max_window_sigma;      /* a parameter is tested in windows whose sigma is at most
-                                     this x its office sigma (1) */
+    double max_window_sigma;      /* a parameter is tested in windows (beta: blocks of windows,
+                                     block_windows) whose sigma is at most this x its office
+                                     sigma (1) */
     /* office calibration sigma per parameter when the table carries none (documented default):
      * delta 0.0075 deg, beta 0.0125 deg, D 5 mm, s 0.05 %; common delta 0.025 deg */
     double office_sigma[BC_MONITOR_PARAMETERS];
