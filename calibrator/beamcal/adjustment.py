@@ -87,8 +87,9 @@ class AdjustmentOptions:
     coarse_points: int = 125000            # large jobs start on a subsample of this size (0 = off)
     max_points_per_group: Optional[int] = None   # thin (plane, scan, laser) groups to about this many
     # the initial values are an adjusted solution of (nearly) this network, e.g. after a screening
-    # removed a few groups: no coarse subsample, and the robust weights start from the initial
-    # misclosures instead of 1 (unit weights would first pull the solution to the outliers)
+    # removed a few groups: no coarse subsample, the observation corrections start from that
+    # solution's, and the robust weights from its misclosures instead of 1 (unit weights would
+    # first pull the solution to the outliers)
     warm_start: bool = False
     # stop once the coarse subsample has converged (large jobs only): a preliminary solution for a
     # caller that selects points again and adjusts once more (the pipeline's reselect); its
@@ -744,6 +745,10 @@ def adjust(observations: Observations, initial_table: CalibrationTable, initial_
     it_round = 0
     full = solver
     coarse = None if opt.warm_start else _coarse_solver(full, obs, dat, opt, rvf)
+    if opt.warm_start:
+        # the warm solution's observation corrections too: from v = 0 (another linearisation
+        # point) the first step went tens of σ away and the second came back
+        solver.init_corrections()
     if opt.warm_start and opt.robust == "huber":
         _robust_weights(solver, solver.start_misclosures(), opt)
         robust_on, robust_updates = True, 1

@@ -268,3 +268,19 @@ def test_gauss_helmert_is_scale_invariant_but_plain_weighted_lsq_is_not(site):
             means[gh, k] = r.table.dist_scale.mean()
     assert abs(means[True, 1.0] - means[True, 10.0]) < 1e-8
     assert abs(means[False, 1.0] - means[False, 10.0]) > 3e-5
+
+
+def test_a_warm_start_from_its_own_solution_takes_no_step(net):
+    """Started at its converged solution (warm_start), the adjustment starts from that solution's
+    observation corrections too, so its first step is a small fraction of σ and the second is
+    below the tolerance; from v = 0 the first step went 2.4σ away here (tens of σ on the hall's
+    millions of returns) and the second came back."""
+    options = adj.AdjustmentOptions(robust=None)
+    first = adj.adjust(net.observations, net.factory_table, net.approx_poses, None, options)
+    lines = []
+    again = adj.adjust(net.observations, first.table, first.poses, first.planes,
+                       dataclasses.replace(options, warm_start=True, progress=lines.append))
+    steps = [float(line.split("max step ")[1].split("σ")[0]) for line in lines if line.startswith("iteration")]
+    assert again.converged and again.iterations <= 2, steps
+    assert steps[0] < 0.1
+    assert abs(again.variance_factor - first.variance_factor) < 0.01   # points selected at its incidences
