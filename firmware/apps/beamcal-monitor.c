@@ -51,6 +51,34 @@ static void usage(FILE *f)
             "Exit 0 (whatever the health), 1 bad input, 2 usage.\n", BC_PKT_DATA_PORT);
 }
 
+/* The option's value as a finite number in [lo, hi] (the whole text), else 0 with the option,
+ * the value and the range named on stderr (the caller exits 2). */
+static int number_arg(const char *option, const char *text, double lo, double hi, double *out)
+{
+    char *end = NULL;
+    errno = 0;
+    const double v = strtod(text, &end);
+    if (end == text || *end != '\0' || errno == ERANGE || !isfinite(v) || v < lo || v > hi) {
+        fprintf(stderr, "beamcal-monitor: %s '%s': expected a number in [%g, %g]\n", option, text, lo, hi);
+        return 0;
+    }
+    *out = v;
+    return 1;
+}
+
+static int int_arg(const char *option, const char *text, long lo, long hi, int *out)
+{
+    char *end = NULL;
+    errno = 0;
+    const long v = strtol(text, &end, 10);
+    if (end == text || *end != '\0' || errno == ERANGE || v < lo || v > hi) {
+        fprintf(stderr, "beamcal-monitor: %s '%s': expected an integer in [%ld, %ld]\n", option, text, lo, hi);
+        return 0;
+    }
+    *out = (int)v;
+    return 1;
+}
+
 static uint8_t *read_file(const char *path, size_t *size)
 {
     FILE *f = fopen(path, "rb");
@@ -288,17 +316,26 @@ int main(int argc, char **argv)
         } else if (strcmp(a, "--history") == 0 && has) {
             history_path = argv[++i];
         } else if (strcmp(a, "--window") == 0 && has) {
-            cfg.window_s = atof(argv[++i]);
+            if (!number_arg("--window", argv[++i], 0.05, 3600, &cfg.window_s))
+                return 2;
         } else if (strcmp(a, "--h-stale") == 0 && has) {
-            cfg.h_stale = atof(argv[++i]);
+            if (!number_arg("--h-stale", argv[++i], 0.1, 1e6, &cfg.h_stale))
+                return 2;
         } else if (strcmp(a, "--h-suspect") == 0 && has) {
-            cfg.h_suspect = atof(argv[++i]);
+            if (!number_arg("--h-suspect", argv[++i], 0.1, 1e6, &cfg.h_suspect))
+                return 2;
         } else if (strcmp(a, "--port") == 0 && has) {
-            port = (unsigned)atoi(argv[++i]);
+            int p = 0;
+            if (!int_arg("--port", argv[++i], 1, 65535, &p))
+                return 2;
+            port = (unsigned)p;
         } else if (strcmp(a, "--office-sigma") == 0 && has) {
             double v[4];
-            if (sscanf(argv[++i], "%lf,%lf,%lf,%lf", &v[0], &v[1], &v[2], &v[3]) != 4) {
-                usage(stderr);
+            char tail = 0;
+            if (sscanf(argv[++i], "%lf,%lf,%lf,%lf%c", &v[0], &v[1], &v[2], &v[3], &tail) != 4 ||
+                !(v[0] > 0 && v[1] > 0 && v[2] > 0 && v[3] > 0) || !isfinite(v[0] + v[1] + v[2] + v[3])) {
+                fprintf(stderr, "beamcal-monitor: --office-sigma '%s': expected four positive numbers "
+                        "DELTA_DEG,BETA_DEG,D_M,S\n", argv[i]);
                 return 2;
             }
             cfg.office_sigma[0] = v[0] / RAD2DEG;
@@ -306,23 +343,34 @@ int main(int argc, char **argv)
             cfg.office_sigma[2] = v[2];
             cfg.office_sigma[3] = v[3];
         } else if (strcmp(a, "--neighbour-ranks") == 0 && has) {
-            cfg.neighbour_ranks = atoi(argv[++i]);
+            if (!int_arg("--neighbour-ranks", argv[++i], 1, 63, &cfg.neighbour_ranks))
+                return 2;
         } else if (strcmp(a, "--neighbour-columns") == 0 && has) {
-            cfg.neighbour_columns = atoi(argv[++i]);
+            if (!int_arg("--neighbour-columns", argv[++i], 0, 32, &cfg.neighbour_columns))
+                return 2;
         } else if (strcmp(a, "--patch-outlier-sigma") == 0 && has) {
-            cfg.patch_outlier_sigma = atof(argv[++i]);
+            if (!number_arg("--patch-outlier-sigma", argv[++i], 0.5, 100, &cfg.patch_outlier_sigma))
+                return 2;
         } else if (strcmp(a, "--centre-stride") == 0 && has) {
-            cfg.centre_stride = atoi(argv[++i]);
+            if (!int_arg("--centre-stride", argv[++i], 1, 64, &cfg.centre_stride))
+                return 2;
         } else if (strcmp(a, "--block-windows") == 0 && has) {
-            cfg.block_windows = atoi(argv[++i]);
+            if (!int_arg("--block-windows", argv[++i], 1, 1000, &cfg.block_windows))
+                return 2;
         } else if (strcmp(a, "--steep-centres") == 0 && has) {
-            cfg.steep_centres = atoi(argv[++i]);
+            if (!int_arg("--steep-centres", argv[++i], 0, 1, &cfg.steep_centres))
+                return 2;
         } else if (strcmp(a, "--decimation") == 0 && has) {
-            cfg.decimation = atoi(argv[++i]);
+            if (!int_arg("--decimation", argv[++i], 1, 1000000, &cfg.decimation))
+                return 2;
         } else if (strcmp(a, "--neighbour-beta") == 0 && has) {
-            cfg.neighbour_beta_rad = atof(argv[++i]) / RAD2DEG;
+            double deg = 0.0;
+            if (!number_arg("--neighbour-beta", argv[++i], 0.0, 180.0, &deg))
+                return 2;
+            cfg.neighbour_beta_rad = deg / RAD2DEG;
         } else if (strcmp(a, "--bench") == 0 && has) {
-            bench = atoi(argv[++i]);
+            if (!int_arg("--bench", argv[++i], 1, 1000, &bench))
+                return 2;
         } else if (strcmp(a, "--quiet") == 0) {
             quiet = 1;
         } else if (a[0] != '-' && pcap_path == NULL) {
@@ -334,6 +382,10 @@ int main(int argc, char **argv)
     }
     if (pcap_path == NULL || table_path == NULL) {
         usage(stderr);
+        return 2;
+    }
+    if (cfg.h_suspect > cfg.h_stale) {
+        fprintf(stderr, "beamcal-monitor: --h-suspect %g is above --h-stale %g\n", cfg.h_suspect, cfg.h_stale);
         return 2;
     }
     size_t table_size = 0;

@@ -227,3 +227,19 @@ def test_recast_from_a_clean_base_is_the_full_simulation():
     assert not np.array_equal(base.payloads, full.payloads)
     with pytest.raises(ValueError):
         drive.simulate_drive(config, seed=5, base=base)
+
+
+@pytest.mark.parametrize("args,text", [
+    (["--window", "abc"], "--window 'abc': expected a number in [0.05, 3600]"),
+    (["--window", "0"], "--window '0': expected a number in [0.05, 3600]"),
+    (["--port", "70000"], "--port '70000': expected an integer in [1, 65535]"),
+    (["--decimation", "16x"], "--decimation '16x': expected an integer"),
+    (["--office-sigma", "0.01,0.01,0.005"], "--office-sigma '0.01,0.01,0.005': expected four positive numbers"),
+    (["--office-sigma", "0.01,0.01,0.005,-1"], "expected four positive numbers"),
+    (["--h-suspect", "20", "--h-stale", "18"], "--h-suspect 20 is above --h-stale 18"),
+])
+def test_monitor_refuses_bad_option_values_naming_them(tmp_path, args, text):
+    """A bad number is refused (exit 2) with the option and the accepted range, not read as 0."""
+    p = subprocess.run([str(monitor_binary()), str(tmp_path / "drive.pcap"), "--table", str(tmp_path / "t.bcal"),
+                        *args], capture_output=True, text=True, timeout=30)
+    assert p.returncode == 2 and text in p.stderr, p.stderr
