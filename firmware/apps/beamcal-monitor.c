@@ -460,6 +460,22 @@ int main(int argc, char **argv)
     if (rc < 0) {
         fprintf(stderr, "beamcal-monitor: %s: %s\n", pcap_path, bc_pcap_error(reader));
     }
+    /* nothing read is lost uncounted: frames that gave no datagram, datagrams the kernel refused */
+    const bc_pcap_counters pc = *bc_pcap_get_counters(reader);
+    uint64_t refused = 0;
+    for (int r = 0; r < BC_STATUS_COUNT; ++r)
+        refused += packet.counters.malformed[r];
+    if (pc.skipped + pc.malformed + refused > 0) {
+        fprintf(stderr, "beamcal-monitor: %s: %llu frames, %llu sensor packets used; %llu frames skipped, "
+                "%llu malformed, %llu datagrams refused by the decoder", pcap_path,
+                (unsigned long long)pc.frames, (unsigned long long)packets, (unsigned long long)pc.skipped,
+                (unsigned long long)pc.malformed, (unsigned long long)refused);
+        for (int r = 0; r < BC_STATUS_COUNT; ++r)
+            if (packet.counters.malformed[r])
+                fprintf(stderr, "; %s: %llu", bc_strerror((bc_status)r),
+                        (unsigned long long)packet.counters.malformed[r]);
+        fputc('\n', stderr);
+    }
     bc_pcap_close(reader);
     bc_monitor_flush(mon);
     if (hist) {
@@ -504,9 +520,12 @@ int main(int argc, char **argv)
                 bc_monitor_parameter_name(s.worst_parameter));
         json_number(f, s.worst_statistic);
         fprintf(f, ",\n \"windows\": %llu, \"packets\": %llu, \"packets_dropped\": %llu, "
-                   "\"observations\": %llu, \"time_s\": ",
+                   "\"observations\": %llu, \"frames\": %llu, \"frames_skipped\": %llu, "
+                   "\"frames_malformed\": %llu, \"datagrams_refused\": %llu, \"time_s\": ",
                 (unsigned long long)s.windows, (unsigned long long)packets,
-                (unsigned long long)s.packets_dropped, (unsigned long long)s.observations);
+                (unsigned long long)s.packets_dropped, (unsigned long long)s.observations,
+                (unsigned long long)pc.frames, (unsigned long long)pc.skipped, (unsigned long long)pc.malformed,
+                (unsigned long long)refused);
         json_number(f, s.time_s);
         fprintf(f, ",\n \"thresholds\": {\"h_suspect\": %g, \"h_stale\": %g, \"m0_sigma\": %g, \"m1_sigma\": %g},",
                 cfg.h_suspect, cfg.h_stale, cfg.m0_sigma, cfg.m1_sigma);

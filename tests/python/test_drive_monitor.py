@@ -243,3 +243,25 @@ def test_monitor_refuses_bad_option_values_naming_them(tmp_path, args, text):
     p = subprocess.run([str(monitor_binary()), str(tmp_path / "drive.pcap"), "--table", str(tmp_path / "t.bcal"),
                         *args], capture_output=True, text=True, timeout=30)
     assert p.returncode == 2 and text in p.stderr, p.stderr
+
+
+def test_monitor_counts_what_it_could_not_use(tmp_path):
+    """Frames that are not sensor datagrams and datagrams the decoder refuses are counted in the
+    JSON and named on stderr, not dropped silently."""
+    folder = simulate(tmp_path, "drive", duration_s=1.0)
+    good = list(pcap.read_udp_payloads(folder / "drive.pcap").payloads)[:200]
+    broken = bytearray(good[5])
+    broken[0] ^= 0xFF                             # block id of the first block
+    payloads = good[:10] + [bytes(100), bytes(broken)] + good[10:]
+    pcap.write_pcap(folder / "drive.pcap", payloads)
+    pcap.write_pcap(tmp_path / "other.pcap", [bytes(1206)], dst_port=9)
+    with open(folder / "drive.pcap", "ab") as handle:       # one frame to another port, appended
+        handle.write((tmp_path / "other.pcap").read_bytes()[24:])
+    out = folder / "monitor.json"
+    p = subprocess.run([str(monitor_binary()), str(folder / "drive.pcap"), "--table", str(folder / "office.bcal"),
+                        "--json", str(out), "--quiet"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(out.read_text())
+    assert doc["packets"] == len(good) and doc["datagrams_refused"] == 2
+    assert doc["frames"] == len(good) + 3 and doc["frames_skipped"] == 1 and doc["frames_malformed"] == 0
+    assert "2 datagrams refused by the decoder" in p.stderr and "1 frames skipped" in p.stderr, p.stderr
