@@ -512,6 +512,19 @@ static int load_config(const char *path, bcd_options *opt, parse_state *ps)
     return 0;
 }
 
+/* The directory part of path (".", "/" or the text before the last '/'). */
+static void directory_of(const char *path, char *dir, size_t cap)
+{
+    snprintf(dir, cap, "%s", path);
+    char *slash = strrchr(dir, '/');
+    if (!slash)
+        snprintf(dir, cap, ".");
+    else if (slash == dir)
+        dir[1] = 0;
+    else
+        *slash = 0;
+}
+
 /* --check-config: what only this host can tell. The listen address must be one of this host's
  * (or a multicast group) and its port bindable (in use is only noted: the running instance of the
  * same configuration holds it); a SocketCAN interface must exist; the pcap input must be readable
@@ -569,14 +582,7 @@ static int check_environment(const bcd_options *opt)
     }
     if (opt->pcap_out) {
         char dir[BCD_CONFIG_PATH_MAX];
-        snprintf(dir, sizeof dir, "%s", opt->pcap_out);
-        char *slash = strrchr(dir, '/');
-        if (!slash)
-            snprintf(dir, sizeof dir, ".");
-        else if (slash == dir)
-            dir[1] = 0;
-        else
-            *slash = 0;
+        directory_of(opt->pcap_out, dir, sizeof dir);
         if (access(dir, W_OK | X_OK) != 0) {
             bcd_log(LOG_ERR, "beamcald: %s: %s: directory %s: %s\n", origin_of(O_OUT_PCAP, where, sizeof where),
                     opt->pcap_out, dir, strerror(errno));
@@ -596,19 +602,6 @@ static int denied(const char *path, int mode, const char *what, const char *wher
     bcd_log(LOG_ERR, "beamcald: %s: user %s cannot %s %s: %s\n", where, user,
             mode & W_OK ? "write into" : "read", what, strerror(errno));
     return 1;
-}
-
-/* The directory part of path (".", "/" or the text before the last '/'). */
-static void directory_of(const char *path, char *dir, size_t cap)
-{
-    snprintf(dir, cap, "%s", path);
-    char *slash = strrchr(dir, '/');
-    if (!slash)
-        snprintf(dir, cap, ".");
-    else if (slash == dir)
-        dir[1] = 0;
-    else
-        *slash = 0;
 }
 
 /* The service runs as its unit's User=, but a check run by root reads everything: the files the
