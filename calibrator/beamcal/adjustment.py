@@ -10,8 +10,10 @@ Gauss-Helmert iteration: linearise at the adjusted observations l0 = l + v and c
     A·dx + B·v + w = 0,   w = f(x0, l0) + B·(l − l0),
 
 each condition has its own two observations, so the equivalent weight is the scalar
-W_i = 1 / (B_i·Q_i·B_iᵀ). The normal equations are accumulated per (laser, scan, plane) group,
-the plane blocks (3×3 each) are eliminated by Schur complement, and the reduced laser+pose system
+W_i = 1 / (B_i·Q_i·B_iᵀ). The normal equations are accumulated per (laser, scan, plane) group:
+within a group every column of A is linear in z = (r·sinθ, r·cosθ, r, sinθ, cosθ, 1) (r = s·R + D,
+θ = ε − β), so a point costs its condition, B and the 18 distinct weighted monomials of z·zᵀ, and
+the group's 15 × 15 block is C_gᵀ·(Σ W·z·zᵀ)·C_g (_Solver.group_tables). The plane blocks (3×3 each) are eliminated by Schur complement, and the reduced laser+pose system
 (dense, 6L + 6S, whose inverse is the wanted covariance anyway) is solved with the datum.
 Then k = −W·(A·dx + w), v = Q·Bᵀ·k. Cost per iteration is linear in the number of points.
 Large jobs take their first (large) steps on a stratified subsample and carry the observation
@@ -35,13 +37,12 @@ import time
 from typing import Callable, Optional
 
 import numpy as np
-import scipy.sparse as sp
 
 from . import datum as datum_mod
 from . import jacobians as jac
 from .datum import AdjustmentError
 from .model import CalibrationTable, table_points
-from .observations import AdjustmentResult, Observations, every_kth_per_group
+from .observations import AdjustmentResult, Observations, every_kth_per_group, stable_argsort
 
 __all__ = ["AdjustmentOptions", "AdjustmentError", "adjust", "initial_planes_from_points", "misclosures",
            "incidence_angles", "site_points"]
@@ -101,31 +102,56 @@ class AdjustmentOptions:
 
 # --- helpers usable without an adjustment -------------------------------------------------
 
+def _by_scan(scan: np.ndarray, n_scans: int):
+    """(order, bounds): the positions of ``scan`` in scan order (None if it is in scan order
+    already, as loaded returns are) and the n_scans + 1 bounds of each scan's run in that order."""
+    order = None
+    if len(scan) > 1 and np.any(scan[1:] < scan[:-1]):
+        order = stable_argsort(scan)
+        scan = scan[order]
+    return order, np.searchsorted(scan, np.arange(n_scans + 1))
+
+
+def _points_by_scan(observations: Observations, table: CalibrationTable, poses: np.ndarray, sel: np.ndarray):
+    """(rows, points): the rows ``sel`` in scan order and their site-frame points (len(sel), 3),
+    scan by scan (one pass over the rows, no mask over all observations per scan)."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 6)
+    order, bounds = _by_scan(observations.scan[sel], len(poses))
+    if order is not None:
+        sel = sel[order]
+    if bounds[0] != 0 or bounds[-1] != len(sel):
+        raise IndexError(f"observations of scans outside 0..{len(poses) - 1} (the poses given)")
+    rot, _ = jac.rotations(poses)
+    out = np.empty((len(sel), 3))
+    for j in np.flatnonzero(np.diff(bounds)):
+        rows = sel[bounds[j]:bounds[j + 1]]
+        l = table_points(table, observations.laser[rows], observations.range_m[rows], observations.encoder_rad[rows])
+        out[bounds[j]:bounds[j + 1]] = l @ rot[j].T + poses[j, 3:6]
+    return sel, out
+
+
 def site_points(observations: Observations, table: CalibrationTable, poses: np.ndarray,
                 mask: Optional[np.ndarray] = None) -> np.ndarray:
     """Site-frame points (N, 3) of the observations (NaN outside mask), the table's own model."""
     n = len(observations)
-    mask = np.ones(n, bool) if mask is None else mask
     out = np.full((n, 3), np.nan)
-    rot, _ = jac.rotations(poses)
-    for j in np.unique(observations.scan[mask]):
-        sel = np.flatnonzero(mask & (observations.scan == j))
-        l = table_points(table, observations.laser[sel], observations.range_m[sel], observations.encoder_rad[sel])
-        out[sel] = l @ rot[j].T + poses[j, 3:6]
+    sel = np.arange(n) if mask is None else np.flatnonzero(mask)
+    if len(sel):
+        sel, pts = _points_by_scan(observations, table, poses, sel)
+        out[sel] = pts
     return out
 
 
-def fit_planes(points: np.ndarray, label: np.ndarray, n_planes: int) -> np.ndarray:
-    """Least-squares planes (P, 4) per label (NaN rows for labels with < 3 points)."""
-    ok = (label >= 0) & np.all(np.isfinite(points), axis=1)
-    p, lab = points[ok], label[ok]
-    cnt = np.bincount(lab, minlength=n_planes).astype(float)
-    c = np.stack([np.bincount(lab, p[:, k], n_planes) for k in range(3)], 1) / np.maximum(cnt, 1)[:, None]
-    d = p - c[lab]
+def _fit_planes(points: np.ndarray, label: np.ndarray, n_planes: int) -> np.ndarray:
+    """fit_planes on rows that are all labelled (label ≥ 0) and finite."""
+    cnt = np.bincount(label, minlength=n_planes).astype(float)
+    cols = [np.ascontiguousarray(points[:, k]) for k in range(3)]
+    c = np.stack([np.bincount(label, x, n_planes) for x in cols], 1) / np.maximum(cnt, 1)[:, None]
+    d = [x - np.ascontiguousarray(c[:, k])[label] for k, x in enumerate(cols)]
     cov = np.empty((n_planes, 3, 3))
     for a in range(3):
         for b in range(a, 3):
-            cov[:, a, b] = cov[:, b, a] = np.bincount(lab, d[:, a] * d[:, b], n_planes)
+            cov[:, a, b] = cov[:, b, a] = np.bincount(label, d[a] * d[b], n_planes)
     good = cnt >= 3
     out = np.full((n_planes, 4), np.nan)
     if np.any(good):
@@ -134,6 +160,16 @@ def fit_planes(points: np.ndarray, label: np.ndarray, n_planes: int) -> np.ndarr
         out[good, :3] = normal
         out[good, 3] = -np.einsum("pi,pi->p", normal, c[good])
     return out
+
+
+def _finite_rows(points: np.ndarray) -> np.ndarray:
+    return np.isfinite(points[:, 0] + points[:, 1] + points[:, 2])
+
+
+def fit_planes(points: np.ndarray, label: np.ndarray, n_planes: int) -> np.ndarray:
+    """Least-squares planes (P, 4) per label (NaN rows for labels with < 3 points)."""
+    ok = np.flatnonzero((label >= 0) & _finite_rows(points))
+    return _fit_planes(points[ok], label[ok], n_planes)
 
 
 #: starting planes are fitted to at most this many returns of each (scan, plane) group (every
@@ -150,13 +186,13 @@ def initial_planes_from_points(observations: Observations, table: CalibrationTab
     if n_planes is None:
         n_planes = int(label.max()) + 1 if np.any(label >= 0) else 0
     keep = label >= 0 if mask is None else (mask & (label >= 0))
-    if max_points_per_group is not None and np.count_nonzero(keep) > max_points_per_group:
-        idx = np.flatnonzero(keep)
+    idx = np.flatnonzero(keep)
+    if max_points_per_group is not None and len(idx) > max_points_per_group:
         key = observations.scan[idx].astype(np.int64) * max(n_planes, 1) + label[idx]
-        keep = np.zeros(len(label), bool)
-        keep[idx[every_kth_per_group(key, max_points_per_group)]] = True
-    pts = site_points(observations, table, poses, keep)
-    return fit_planes(pts, np.where(keep, label, -1), n_planes)
+        idx = idx[every_kth_per_group(key, max_points_per_group)]
+    idx, pts = _points_by_scan(observations, table, poses, idx)
+    ok = _finite_rows(pts)
+    return _fit_planes(pts[ok], label[idx[ok]], n_planes)
 
 
 def misclosures(observations: Observations, table: CalibrationTable, poses: np.ndarray,
@@ -164,14 +200,22 @@ def misclosures(observations: Observations, table: CalibrationTable, poses: np.n
     """Point-to-plane distance per observation (NaN if unlabelled); planes refitted if None."""
     label = observations.plane
     keep = label >= 0 if mask is None else (mask & (label >= 0))
-    pts = site_points(observations, table, poses, keep)
-    if planes is None:
-        planes = fit_planes(pts, np.where(keep, label, -1), int(label.max()) + 1 if np.any(keep) else 0)
     out = np.full(len(observations), np.nan)
     sel = np.flatnonzero(keep)
-    pl = planes[label[sel]]
-    out[sel] = np.einsum("ni,ni->n", pts[sel], pl[:, :3]) + pl[:, 3]
+    if not len(sel):
+        return out
+    sel, pts = _points_by_scan(observations, table, poses, sel)
+    lab = label[sel]
+    if planes is None:
+        ok = _finite_rows(pts)
+        planes = _fit_planes(pts[ok], lab[ok], int(label.max()) + 1)
+    pl = np.ascontiguousarray(np.asarray(planes, dtype=np.float64).T)
+    out[sel] = pts[:, 0] * pl[0][lab] + pts[:, 1] * pl[1][lab] + pts[:, 2] * pl[2][lab] + pl[3][lab]
     return out
+
+
+#: rows per pass of the helpers that go over every return (temporaries that stay in the cache)
+CHUNK_ROWS = 262144
 
 
 def incidence_angles(observations: Observations, table: CalibrationTable, poses: np.ndarray,
@@ -179,19 +223,24 @@ def incidence_angles(observations: Observations, table: CalibrationTable, poses:
     """Angle between each beam and its plane's normal [rad] (NaN if unlabelled)."""
     label = observations.plane
     keep = (label >= 0) if mask is None else (mask & (label >= 0))
-    keep &= np.all(np.isfinite(planes[np.maximum(label, 0)]), axis=1)
+    planes = np.asarray(planes, dtype=np.float64)
+    finite = np.isfinite(planes).all(axis=1)
+    keep &= finite[np.maximum(label, 0)]
     sel = np.flatnonzero(keep)
     out = np.full(len(observations), np.nan)
     if len(sel):
         rot, _ = jac.rotations(poses)
         m = np.einsum("sji,pj->spi", rot, np.nan_to_num(planes[:, :3])).reshape(-1, 3)
-        laser = observations.laser[sel]
-        cd = np.cos(table.vert_correction_rad)[laser]
-        sd = np.sin(table.vert_correction_rad)[laser]
-        theta = observations.encoder_rad[sel] - table.rot_correction_rad[laser]
-        pair = observations.scan[sel] * len(planes) + label[sel]
-        cos_inc = np.abs(cd * (m[pair, 0] * np.sin(theta) + m[pair, 1] * np.cos(theta)) + m[pair, 2] * sd)
-        out[sel] = np.arccos(np.clip(cos_inc, 0.0, 1.0))
+        mx, my, mz = (np.ascontiguousarray(m[:, k]) for k in range(3))
+        cos_d, sin_d = np.cos(table.vert_correction_rad), np.sin(table.vert_correction_rad)
+        for c0 in range(0, len(sel), CHUNK_ROWS):
+            rows = sel[c0:c0 + CHUNK_ROWS]
+            laser = observations.laser[rows]
+            theta = observations.encoder_rad[rows] - table.rot_correction_rad[laser]
+            pair = observations.scan[rows] * len(planes) + label[rows]
+            cos_inc = np.abs(cos_d[laser] * (mx[pair] * np.sin(theta) + my[pair] * np.cos(theta))
+                             + mz[pair] * sin_d[laser])
+            out[rows] = np.arccos(np.clip(cos_inc, 0.0, 1.0))
     return out
 
 
@@ -211,7 +260,9 @@ def _check_structure(obs, labelled, used, n_planes, opt, inc_rejected):
         raise AdjustmentError(f"plane {k} has only {n_used[k]} usable points of {n_lab[k]} labelled{why} "
                               f"(at least {opt.min_points_per_plane} needed): drop its labels or relax the limits",
                               plane=int(k))
-    pairs = np.unique(plane[used] * len(obs.scans) + scan[used])
+    # the (plane, scan) pairs that have points, in order (a bincount: no sort of the points)
+    pairs = np.flatnonzero(np.bincount(plane[used] * len(obs.scans) + scan[used],
+                                       minlength=n_planes * len(obs.scans)))
     scans_per_plane = np.bincount(pairs // len(obs.scans), minlength=n_planes)
     for k in np.flatnonzero((n_used > 0) & (scans_per_plane < 2)):
         j = int(pairs[pairs // len(obs.scans) == k][0] % len(obs.scans))
@@ -227,6 +278,34 @@ def _check_structure(obs, labelled, used, n_planes, opt, inc_rejected):
                               "non-parallel planes are needed to fix its pose", scan=int(j))
 
 
+#: z = (r·sinθ, r·cosθ, r, sinθ, cosθ, 1): the index of z_i·z_j among the 18 distinct monomials
+#: of _moments (r²·{s², sc, c², s, c, 1}, r·{…}, {…} for s = sinθ, c = cosθ)
+_MOMENT_OF_ZZ = np.array([[0, 1, 3, 6, 7, 9],
+                          [1, 2, 4, 7, 8, 10],
+                          [3, 4, 5, 9, 10, 11],
+                          [6, 7, 9, 12, 13, 15],
+                          [7, 8, 10, 13, 14, 16],
+                          [9, 10, 11, 15, 16, 17]])
+
+
+def _moments(out, weight, w, r, st, ct):
+    """Per point into the rows of out (18, n) or (24, n): weight × the 18 distinct monomials of
+    z·zᵀ (see _MOMENT_OF_ZZ) and, with w, weight·w·z (6 more rows)."""
+    np.multiply(weight, st, out=out[15])
+    np.multiply(weight, ct, out=out[16])
+    out[17] = weight
+    np.multiply(out[15], st, out=out[12])
+    np.multiply(out[15], ct, out=out[13])
+    np.multiply(out[16], ct, out=out[14])
+    np.multiply(out[12:18], r, out=out[6:12])
+    np.multiply(out[6:12], r, out=out[0:6])
+    if w is not None:
+        np.multiply(weight, w, out=out[23])
+        np.multiply(out[23], st, out=out[21])
+        np.multiply(out[23], ct, out=out[22])
+        np.multiply(out[21:24], r, out=out[18:21])
+
+
 class _Solver:
     """State of one Gauss-Helmert adjustment on the used points (sorted by group)."""
 
@@ -237,11 +316,12 @@ class _Solver:
         self.params, self.poses, self.planes = params, poses, planes
         self.datum = datum
         key = (obs.plane[idx].astype(np.int64) * self.S + obs.scan[idx]) * self.L + obs.laser[idx]
-        order = np.argsort(key, kind="stable")
+        order = stable_argsort(key)
         self.idx = idx[order]
         key = key[order]
-        gkeys, self.gid = np.unique(key, return_inverse=True)
-        self.gid = self.gid.astype(np.intp).ravel()
+        first = np.r_[True, key[1:] != key[:-1]] if len(key) else np.zeros(0, bool)
+        gkeys = key[first]
+        self.gid = (np.cumsum(first) - 1).astype(np.intp)
         self.G = len(gkeys)
         self.g_laser = (gkeys % self.L).astype(np.intp)
         self.g_scan = ((gkeys // self.L) % self.S).astype(np.intp)
@@ -256,7 +336,11 @@ class _Solver:
         self.v_r = np.zeros(n)
         self.v_e = np.zeros(n)
         self.rw = np.ones(n)
-        self.Y = np.empty((n, 9))
+        # per point, set by accumulate: the point basis z = (r·sinθ, r·cosθ, r, sinθ, cosθ, 1) is
+        # kept as r, sinθ, cosθ; w, W, B, the range share of B·Q·Bᵀ and B·Q·Bᵀ itself
+        self.r = np.empty(n)
+        self.st = np.empty(n)
+        self.ct = np.empty(n)
         self.w = np.empty(n)
         self.W = np.empty(n)
         self.b = np.empty((n, 2))
@@ -268,17 +352,29 @@ class _Solver:
         self.cols_x = np.concatenate([6 * self.g_laser[:, None] + np.arange(6),
                                       6 * self.L + 6 * self.g_scan[:, None] + np.arange(6)], axis=1)
         self.cols_p = 3 * self.g_plane[:, None] + np.arange(3)
-        seg = np.flatnonzero(np.r_[True, self.gid[1:] != self.gid[:-1]])
-        self.seg_start = seg
+        self.seg_start = np.flatnonzero(first)
+        # the chunks' group segments (the points are sorted by group, so every group is one run
+        # of points): fixed for the solver, used by every pass over the points
+        self.chunks = []
+        for c0 in range(0, n, opt.chunk_points):
+            c1 = min(n, c0 + opt.chunk_points)
+            gid = self.gid[c0:c1]
+            start = np.flatnonzero(np.r_[True, gid[1:] != gid[:-1]])
+            self.chunks.append((slice(c0, c1), gid[start], start, np.diff(np.r_[start, c1 - c0])))
+        self._flat_index = None
 
     def group_tables(self):
-        """Per group (laser, scan, plane) the map T_g (9 → 15) from the point basis
-        y = (m·∂l/∂s, ∂D, ∂δ, ∂β, ∂H, l_x, l_y, l_z, 1) to the 15 columns of A: all columns but the
-        five laser ones are linear in l with coefficients constant in the group."""
+        """Per group (laser, scan, plane): C_g (6 × 15), the map from the point basis
+        z = (r·sinθ, r·cosθ, r, sinθ, cosθ, 1) to the 15 columns of A (r = s·R + D, θ = ε − β at
+        the adjusted observations; every column is linear in z with coefficients constant in the
+        group), and the coefficients (9, G) of the point kernel (_point_terms)."""
         self.tangent = jac.tangent_basis(self.planes[:, :3])
         tab = jac.pair_tables(self.poses, self.planes, self.tangent)
         pair = self.g_scan * self.P + self.g_plane
-        t = np.zeros((self.G, 9, NG))
+        G = self.G
+        # T_g (9 → 15) from y = (m·∂l/∂s, ∂D, ∂δ, ∂β, ∂H, l_x, l_y, l_z, 1): the five laser columns
+        # are y itself, the pose and plane columns linear in l
+        t = np.zeros((G, 9, NG))
         t[:, np.arange(5), np.arange(5)] = 1.0
         m = tab.m[pair]
         t[:, 8, 5] = m[:, 2]
@@ -287,113 +383,125 @@ class _Solver:
         t[:, 5:8, 12:14] = np.transpose(tab.te[pair], (0, 2, 1))
         t[:, 8, 12:14] = tab.te0[pair]
         t[:, 8, 14] = 1.0
-        self.T = t
-        return m, tab.c0[pair]
+        # K_g (6 → 9): y = z·K_g (jacobians.point_partials, written in z)
+        s, d_off, delta, h, v = (self.params[self.g_laser, k] for k in (0, 1, 2, 4, 5))
+        cd, sd = np.cos(delta), np.sin(delta)
+        mx, my, mz = m[:, 0], m[:, 1], m[:, 2]
+        k = np.zeros((G, 6, 9))
+        mu = np.stack([cd * mx, cd * my, mz * sd], 1)          # m·u = mu·(sinθ, cosθ, 1)
+        k[:, 0:3, 0] = mu / s[:, None]                          # R·m·u, R = (r − D)/s
+        k[:, 3:6, 0] = -mu * (d_off / s)[:, None]
+        k[:, 3:6, 1] = mu                                       # m·u
+        k[:, 0, 2], k[:, 1, 2], k[:, 2, 2] = -sd * mx, -sd * my, mz * cd
+        k[:, 0, 3], k[:, 1, 3], k[:, 3, 3], k[:, 4, 3] = cd * my, -cd * mx, -h * mx, -h * my   # −m·∂l/∂θ
+        k[:, 3, 4], k[:, 4, 4] = my, -mx
+        k[:, 0, 5], k[:, 4, 5] = cd, -h                         # l_x
+        k[:, 1, 6], k[:, 3, 6] = cd, h                          # l_y
+        k[:, 2, 7], k[:, 5, 7] = sd, v                          # l_z
+        k[:, 5, 8] = 1.0
+        self.C = k @ t
+        self.coef = np.stack([s, d_off, self.params[self.g_laser, 3], cd * mx, cd * my, mz * sd, h * mx, h * my,
+                              mz * v + tab.c0[pair]])
+
+    def _point_terms(self, chunk, corrected: bool):
+        """For one chunk: f, ∂f/∂R, ∂f/∂ε and r, sinθ, cosθ at the current unknowns and the
+        observations l + v (corrected) or l (a handful of multiply-adds per point; the group's
+        coefficients are repeated along its run of points)."""
+        sl, ids, _, counts = chunk
+        s, d_off, beta, cmx, cmy, mzsd, hmx, hmy, k0 = np.repeat(self.coef[:, ids], counts, axis=1)
+        rng, enc = self.range_m[sl], self.enc[sl]
+        if corrected:
+            rng = rng + self.v_r[sl]
+            enc = enc + self.v_e[sl]
+        theta = enc - beta
+        st, ct = np.sin(theta), np.cos(theta)
+        r = s * rng + d_off
+        mu = cmx * st + cmy * ct + mzsd                        # m·u (beam direction)
+        f = r * mu + hmy * st - hmx * ct + k0                  # m·l + n·t + d
+        mt = r * (cmx * ct - cmy * st) + hmx * st + hmy * ct   # m·∂l/∂θ
+        return f, s * mu, mt, r, st, ct
 
     # one pass: linearise, misclosures, weights, accumulated normal blocks
     def accumulate(self, with_components: bool):
-        m_g, c0_g = self.group_tables()
-        m = np.zeros((self.G, 9, 9))
-        rhs = np.zeros((self.G, 9))
-        mr = np.zeros((self.G, 9, 9)) if with_components else None
-        n = len(self.idx)
-        step = self.opt.chunk_points
-        for c0 in range(0, n, step):
-            sl = slice(c0, min(n, c0 + step))
-            gid = self.gid[sl]
-            l, ml, b, a, _ = jac.point_partials(self.params, self.laser[sl], self.range_m[sl] + self.v_r[sl],
-                                                self.enc[sl] + self.v_e[sl], m_g[gid])
-            w = ml + c0_g[gid] - b[:, 0] * self.v_r[sl] - b[:, 1] * self.v_e[sl]
-            qr = self.var_r * self.rvf[sl] * b[:, 0] ** 2
-            qq = qr + self.var_e * b[:, 1] ** 2
+        """Per group Σ W·aᵀa (15 × 15) and Σ W·w·a (15), from the 18 distinct weighted moments
+        of z per group (z·zᵀ has 36 entries but only 18 distinct monomials in r, sinθ, cosθ),
+        transformed by C_g; with_components also the range-share-weighted Σ c_r·W·aᵀa."""
+        self.group_tables()
+        n_mom = 24 + (18 if with_components else 0)
+        mom = np.zeros((self.G, n_mom))
+        for chunk in self.chunks:
+            sl, ids, start, _ = chunk
+            f, b0, b1, r, st, ct = self._point_terms(chunk, True)
+            w = f - b0 * self.v_r[sl] - b1 * self.v_e[sl]
+            qr = self.var_r * self.rvf[sl] * b0 ** 2
+            qq = qr + self.var_e * b1 ** 2
             W = self.rw[sl] / qq
-            y = self.Y[sl]
-            y[:, :5] = a[:, :5]
-            y[:, 5:8] = l
-            y[:, 8] = 1.0
-            self.w[sl], self.W[sl], self.b[sl], self.c_r[sl], self.qq[sl] = w, W, b, qr / qq, qq
-            seg = np.flatnonzero(np.r_[True, gid[1:] != gid[:-1]])
-            ids = gid[seg]
-            # per-group sums Σ W·y·yᵀ as sparse (group × point) products: much faster than reduceat
-            nn = len(gid)
-            cols = np.arange(nn)
-            indptr = np.r_[seg, nn]
-            yw = y * W[:, None]
-            for k in range(9):
-                e = sp.csr_matrix((yw[:, k], cols, indptr), shape=(len(seg), nn))
-                m[ids, k] += e @ y
-                if with_components:
-                    e.data *= self.c_r[sl]
-                    mr[ids, k] += e @ y
-            e = sp.csr_matrix((W * w, cols, indptr), shape=(len(seg), nn))
-            rhs[ids] += e @ y
-        rhs = np.einsum("gji,gj->gi", self.T, rhs)
-        m = self._expand(m)
-        if with_components:
-            mr = self._expand(mr)
+            self.w[sl], self.W[sl], self.c_r[sl], self.qq[sl] = w, W, qr / qq, qq
+            self.b[sl, 0], self.b[sl, 1] = b0, b1
+            self.r[sl], self.st[sl], self.ct[sl] = r, st, ct
+            x = np.empty((n_mom, len(w)))
+            _moments(x[:24], W, w, r, st, ct)
+            if with_components:
+                _moments(x[24:], W * self.c_r[sl], None, r, st, ct)
+            mom[ids] += np.add.reduceat(x, start, axis=1).T
+        m = self._expand(mom[:, :18])
+        rhs = np.einsum("gzi,gz->gi", self.C, mom[:, 18:24])
+        mr = self._expand(mom[:, 24:]) if with_components else None
         return m, rhs, mr
 
     def start_misclosures(self) -> np.ndarray:
         """Misclosure of every point at the current unknowns and v = 0 (and qq, its variance, as
         accumulate sets it)."""
-        m_g, c0_g = self.group_tables()
+        self.group_tables()
         out = np.empty(len(self.idx))
-        step = self.opt.chunk_points
-        for c0 in range(0, len(self.idx), step):
-            sl = slice(c0, min(len(self.idx), c0 + step))
-            gid = self.gid[sl]
-            _, ml, b, _, _ = jac.point_partials(self.params, self.laser[sl], self.range_m[sl],
-                                                self.enc[sl], m_g[gid])
-            self.qq[sl] = self.var_r * self.rvf[sl] * b[:, 0] ** 2 + self.var_e * b[:, 1] ** 2
-            out[sl] = ml + c0_g[gid]
+        for chunk in self.chunks:
+            sl = chunk[0]
+            f, b0, b1, _, _, _ = self._point_terms(chunk, False)
+            self.qq[sl] = self.var_r * self.rvf[sl] * b0 ** 2 + self.var_e * b1 ** 2
+            out[sl] = f
         return out
 
     def init_corrections(self, passes: int = 1):
         """Observation corrections for the current unknowns (dx = 0 steps of the GH iteration):
         v = −Q·Bᵀ·(B·Q·Bᵀ)⁻¹·w, so that a switch from the coarse subsample does not restart at v = 0."""
-        m_g, c0_g = self.group_tables()
-        n = len(self.idx)
-        step = self.opt.chunk_points
+        self.group_tables()
         for _ in range(passes):
-            for c0 in range(0, n, step):
-                sl = slice(c0, min(n, c0 + step))
-                gid = self.gid[sl]
-                _, ml, b, _, _ = jac.point_partials(self.params, self.laser[sl], self.range_m[sl] + self.v_r[sl],
-                                                    self.enc[sl] + self.v_e[sl], m_g[gid])
-                w = ml + c0_g[gid] - b[:, 0] * self.v_r[sl] - b[:, 1] * self.v_e[sl]
-                qr = self.var_r * self.rvf[sl] * b[:, 0] ** 2
-                k = -w / (qr + self.var_e * b[:, 1] ** 2)
-                self.v_r[sl] = self.var_r * self.rvf[sl] * b[:, 0] * k
-                self.v_e[sl] = self.var_e * b[:, 1] * k
+            for chunk in self.chunks:
+                sl = chunk[0]
+                f, b0, b1, _, _, _ = self._point_terms(chunk, True)
+                w = f - b0 * self.v_r[sl] - b1 * self.v_e[sl]
+                qr = self.var_r * self.rvf[sl] * b0
+                k = -w / (qr * b0 + self.var_e * b1 ** 2)
+                self.v_r[sl] = qr * k
+                self.v_e[sl] = self.var_e * b1 * k
 
-    def _expand(self, m9):
-        """Tᵀ·M'·T per group, using the block structure of T: the five laser columns are the
-        identity, the other ten are C·z with z = (l, 1) (einsum, not stacked BLAS calls)."""
-        c = self.T[:, 5:9, 5:]                                   # (G, 4, 10)
-        out = np.empty((self.G, NG, NG))
-        out[:, :5, :5] = m9[:, :5, :5]
-        lz = np.einsum("gaz,gzj->gaj", m9[:, :5, 5:9], c)          # (G, 5, 10)
-        out[:, :5, 5:] = lz
-        out[:, 5:, :5] = np.transpose(lz, (0, 2, 1))
-        zz = np.einsum("gzy,gyj->gzj", m9[:, 5:9, 5:9], c)         # (G, 4, 10)
-        out[:, 5:, 5:] = np.einsum("gzi,gzj->gij", c, zz)
-        return out
+    def _expand(self, mom):
+        """C_gᵀ·M_g·C_g per group, M_g = Σ W·z·zᵀ (6 × 6) from its 18 distinct moments."""
+        return np.einsum("gzi,gzy,gyj->gij", self.C, mom[:, _MOMENT_OF_ZZ], self.C, optimize=True)
 
     def misclosure_after_step(self, dx, dp):
-        """A·dx + w per point, with A·dx = y·(T_g·dx_g)."""
+        """A·dx + w per point, with A·dx = z·(C_g·dx_g)."""
         dxg = np.concatenate([dx[self.cols_x], dp[self.g_plane]], axis=1)
-        tdx = np.einsum("gij,gj->gi", self.T, dxg)
-        return np.einsum("ni,ni->n", self.Y, tdx[self.gid]) + self.w
+        cdx = np.einsum("gzi,gi->zg", self.C, dxg)              # (6, G)
+        out = np.empty(len(self.idx))
+        for sl, ids, _, counts in self.chunks:
+            k = np.repeat(cdx[:, ids], counts, axis=1)
+            out[sl] = (self.r[sl] * (k[0] * self.st[sl] + k[1] * self.ct[sl] + k[2])
+                       + k[3] * self.st[sl] + k[4] * self.ct[sl] + k[5] + self.w[sl])
+        return out
 
     def assemble(self, m):
         q, P3 = self.q, 3 * self.P
-        cx, cp = self.cols_x, self.cols_p
-        nxx = np.bincount((cx[:, :, None] * q + cx[:, None, :]).ravel(), m[:, :12, :12].ravel(),
-                          minlength=q * q).reshape(q, q)
-        nxp = np.bincount((cx[:, :, None] * P3 + cp[:, None, :]).ravel(), m[:, :12, 12:].ravel(),
-                          minlength=q * P3).reshape(q, P3)
-        npp = np.bincount((self.g_plane[:, None] * 9 + np.arange(9)).ravel(), m[:, 12:, 12:].reshape(-1, 9).ravel(),
-                          minlength=self.P * 9).reshape(self.P, 3, 3)
+        if self._flat_index is None:
+            # where each group's blocks go in N_xx, N_xp and the plane blocks: fixed per solver
+            cx, cp = self.cols_x, self.cols_p
+            self._flat_index = ((cx[:, :, None] * q + cx[:, None, :]).ravel(),
+                                (cx[:, :, None] * P3 + cp[:, None, :]).ravel(),
+                                (self.g_plane[:, None] * 9 + np.arange(9)).ravel())
+        ixx, ixp, ipp = self._flat_index
+        nxx = np.bincount(ixx, m[:, :12, :12].ravel(), minlength=q * q).reshape(q, q)
+        nxp = np.bincount(ixp, m[:, :12, 12:].ravel(), minlength=q * P3).reshape(q, P3)
+        npp = np.bincount(ipp, m[:, 12:, 12:].ravel(), minlength=self.P * 9).reshape(self.P, 3, 3)
         return nxx, nxp, npp
 
     def assemble_rhs(self, rhs):

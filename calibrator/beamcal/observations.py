@@ -82,13 +82,30 @@ class AdjustmentResult:
 def every_kth_per_group(key: np.ndarray, cap: int) -> np.ndarray:
     """Sorted positions into ``key`` that keep about ``cap`` elements of each group (equal keys):
     every k-th of a group, k = ⌈size / cap⌉, in the original order; smaller groups whole."""
-    order = np.argsort(key, kind="stable")
+    order = stable_argsort(key)
     sorted_key = key[order]
     start = np.r_[0, np.flatnonzero(sorted_key[1:] != sorted_key[:-1]) + 1] if len(key) else np.zeros(0, np.int64)
     size = np.diff(np.r_[start, len(key)])
     rank = np.arange(len(key)) - np.repeat(start, size)
     stride = np.repeat(np.maximum(1, -(-size // cap)), size)
-    return np.sort(order[rank % stride == 0])
+    kept = np.zeros(len(key), bool)
+    kept[order[rank % stride == 0]] = True
+    return np.flatnonzero(kept)
+
+
+def stable_argsort(key: np.ndarray) -> np.ndarray:
+    """np.argsort(key, kind="stable") of integer keys; keys in 0 … 2³² − 1 by two 16-bit radix
+    passes (numpy sorts 16-bit keys by radix: linear time, where int64 keys take a merge sort)."""
+    key = np.asarray(key)
+    if len(key) < 2 or key.dtype.kind not in "iu":
+        return np.argsort(key, kind="stable")
+    low, high = int(key.min()), int(key.max())
+    if low < 0 or high >= 1 << 32:
+        return np.argsort(key, kind="stable")
+    order = np.argsort((key & 0xFFFF).astype(np.uint16), kind="stable")
+    if high >= 1 << 16:
+        order = order[np.argsort((key[order] >> 16).astype(np.uint16), kind="stable")]
+    return order
 
 
 def thin_per_group(group: np.ndarray, cap: int) -> np.ndarray:

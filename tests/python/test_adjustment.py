@@ -206,6 +206,43 @@ def test_initial_planes_from_points(net):
     assert np.allclose(planes[seen, 3] * sign, true[:, 3], atol=0.01)
 
 
+
+def test_site_points_misclosures_and_incidence_in_any_row_order(net):
+    """The helpers go scan by scan over runs of rows; rows out of scan order (a shuffled copy)
+    give the same values per row as the plain per-point formulas (geometry.transform, Eq. (2))."""
+    from beamcal import geometry
+    from beamcal.model import table_points
+    o = net.observations
+    rng = np.random.default_rng(11)
+    perm = rng.permutation(len(o))
+    shuffled = o.subset(perm)
+    mask = (shuffled.plane >= 0) & (rng.random(len(o)) < 0.7)
+    pts = adj.site_points(shuffled, net.true_table, net.true_poses, mask)
+    assert np.all(np.isnan(pts[~mask]))
+    for j in range(len(net.true_poses)):
+        rows = np.flatnonzero(mask & (shuffled.scan == j))
+        l = table_points(net.true_table, shuffled.laser[rows], shuffled.range_m[rows], shuffled.encoder_rad[rows])
+        np.testing.assert_allclose(pts[rows], geometry.transform(net.true_poses[j], l), rtol=0, atol=1e-12)
+    planes = net.true_planes[:int(o.plane.max()) + 1]
+    mis = adj.misclosures(shuffled, net.true_table, net.true_poses, planes, mask)
+    rows = np.flatnonzero(mask)
+    want = np.einsum("ni,ni->n", pts[rows], planes[shuffled.plane[rows], :3]) + planes[shuffled.plane[rows], 3]
+    np.testing.assert_allclose(mis[rows], want, rtol=0, atol=1e-12)
+    assert np.all(np.isnan(mis[~mask]))
+    # refitted planes: the same in any row order
+    in_order = adj.misclosures(o, net.true_table, net.true_poses, None, mask[np.argsort(perm)])
+    np.testing.assert_allclose(adj.misclosures(shuffled, net.true_table, net.true_poses, None, mask),
+                               in_order[perm], rtol=0, atol=1e-10, equal_nan=True)
+    inc = adj.incidence_angles(shuffled, net.true_table, net.true_poses, planes, mask)
+    theta = shuffled.encoder_rad[rows] - net.true_table.rot_correction_rad[shuffled.laser[rows]]
+    delta = net.true_table.vert_correction_rad[shuffled.laser[rows]]
+    u = np.c_[np.cos(delta) * np.sin(theta), np.cos(delta) * np.cos(theta), np.sin(delta)]
+    rot = np.stack([geometry.rotation_matrix(*p[:3]) for p in net.true_poses])
+    u_site = np.einsum("nij,nj->ni", rot[shuffled.scan[rows]], u)
+    cos_inc = np.abs(np.einsum("ni,ni->n", u_site, planes[shuffled.plane[rows], :3]))
+    np.testing.assert_allclose(inc[rows], np.arccos(np.clip(cos_inc, 0, 1)), rtol=0, atol=1e-7)
+    assert np.all(np.isnan(inc[~mask]))
+
 # --- the simulator's small site --------------------------------------------------------------
 
 @pytest.fixture(scope="module")

@@ -35,3 +35,17 @@ def test_thin_per_group_keeps_small_groups_whole_and_about_cap_of_large_ones():
         assert abs(int(np.count_nonzero(keep[group == k])) - 2000) < 4 * np.sqrt(2000)
     assert np.array_equal(keep, thin_per_group(group, 2000))          # the same rows every time
     assert not thin_per_group(np.full(5, -1), 10).any() and len(thin_per_group(np.zeros(0, np.int64), 3)) == 0
+
+
+@given(st.lists(st.integers(0, 2 ** 20), max_size=400), st.sampled_from([np.int64, np.int32, np.uint32]))
+def test_stable_argsort_is_numpys_stable_order(keys, dtype):
+    from beamcal.observations import stable_argsort
+    key = np.asarray(keys, dtype)
+    np.testing.assert_array_equal(stable_argsort(key), np.argsort(key, kind="stable"))
+
+
+def test_stable_argsort_outside_the_radix_range_falls_back():
+    from beamcal.observations import stable_argsort
+    rng = np.random.default_rng(2)
+    for key in (rng.integers(-5, 5, 1000), rng.integers(0, 2 ** 40, 1000), rng.normal(size=50)):
+        np.testing.assert_array_equal(stable_argsort(key), np.argsort(key, kind="stable"))
