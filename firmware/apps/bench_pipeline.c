@@ -44,6 +44,7 @@ typedef struct bench_config {
     int repeat;                 /* --repeat N: N daemon/floor pairs, then a line of medians */
     int pin;                    /* --pin CPU: generator, daemon (or floor) and sink on that CPU (-1: no) */
     int refine;                 /* --find-max: bisection steps between the last lossless and first lossy step */
+    int retries;                /* --find-max: runs again at a lossy multiplier before calling it lossy */
     int floor;                  /* this run: the floor stand-in (bench_floor.c) instead of beamcald */
     int no_floor;               /* --no-floor: the daemon only */
     int monitor;                /* this run: beamcald --monitor on (the health monitor's own thread) */
@@ -747,18 +748,26 @@ typedef struct floor_summary {
     double max_lossless;
 } floor_summary;
 
-/* One --find-max run of the daemon (cfg) or the floor (is_floor) at multiplier m into *into:
- * lossless, *ok = m and *best = the run; else *fail = m. 1 lossless, 0 lossy, -1 not run. */
+/* One --find-max step of the daemon (cfg) or the floor (is_floor) at multiplier m into *into:
+ * lossless, *ok = m and *best = the run; else *fail = m. 1 lossless, 0 lossy, -1 not run.
+ * A lossy run is repeated up to cfg->retries times and the step is lossy only if every run
+ * loses: on a shared machine one burst of another job's work ends a search that is otherwise
+ * well below the limit (the same rule for the daemon and the floor). */
 static int find_max_step(const bench_config *cfg, int is_floor, double m, run_result *into,
                          double *ok, double *fail, run_result *best)
 {
-    if (run_once(cfg, m, into) != 0)
-        return -1;
-    print_human(into, cfg->datagram_bytes, is_floor);
-    if (lossless(into)) {
-        *ok = m;
-        *best = *into;
-        return 1;
+    for (int attempt = 0; attempt <= cfg->retries; attempt++) {
+        if (run_once(cfg, m, into) != 0)
+            return -1;
+        print_human(into, cfg->datagram_bytes, is_floor);
+        if (lossless(into)) {
+            *ok = m;
+            *best = *into;
+            return 1;
+        }
+        if (attempt < cfg->retries)
+            printf("  %s lost at x%.0f: running it again (--retries %d)\n", is_floor ? "floor" : "daemon", m,
+                   cfg->retries);
     }
     *fail = m;
     return 0;
@@ -799,7 +808,7 @@ static void print_json(const run_result *r, const bench_config *cfg, int with_ma
            r->fwd_p50, r->fwd_p99, r->fwd_p999, r->steal_percent, cfg->pin, r->monitor > 0 ? "true" : "false",
            r->mon_pushed, r->mon_dropped, r->mon_processed);
     if (with_max)
-        printf(",\"max_lossless_multiplier\":%.1f", max_lossless);
+        printf(",\"max_lossless_multiplier\":%.1f,\"find_max_retries\":%d", max_lossless, cfg->retries);
     if (fl && fl->have) {
         /* the floor stand-in in the same invocation: the network stack's cost for the same bytes */
         if (fl->same) {
@@ -828,9 +837,12 @@ static const char USAGE[] =
     "                              [--repeat N (N daemon/floor pairs, then a JSON line of medians)]\n"
     "                              [--pin CPU (generator, daemon / floor and sink on that CPU)]\n"
     "                              [--no-generator-gso] [--verbose] [--monitor] [--monitor-compare]\n"
+    "                              [--refine K] [--retries R]\n"
     "Generator -> beamcald -> sink over 127.0.0.1 at N x 3472.17 packets/s for S seconds.\n"
     "--find-max raises N (10, 20, 30, 50, 70, 100, ...) until loss, then bisects --refine times (default\n"
-    "2) between the last lossless and the first lossy N, and prints the largest lossless N.\n"
+    "2) between the last lossless and the first lossy N, and prints the largest lossless N. A run that\n"
+    "loses is run again up to --retries times (default 1, 0..3) and N counts as lossy only if each\n"
+    "loses: one burst of another job on a shared machine does not end the search (daemon and floor alike).\n"
     "In the same invocation (unless --no-floor) the floor stand-in runs in the daemon's place with the\n"
     "same load: the same socket options (UDP_GRO unless --daemon-no-gro), receive batches, scheduling\n"
     "(--daemon-realtime), output bytes and GSO sends, no decoding or\n"
@@ -847,12 +859,12 @@ static const char USAGE[] =
 int bc_bench_pipeline_main(int argc, char **argv)
 {
     bench_config cfg = {.multiplier = 1, .seconds = 5, .datagram_bytes = BC_STREAM_DEFAULT_DATAGRAM_BYTES,
-                        .gen_gso = 1, .daemon_gro = 1, .repeat = 1, .pin = -1, .refine = 2};
+                        .gen_gso = 1, .daemon_gro = 1, .repeat = 1, .pin = -1, .refine = 2, .retries = 1};
     static char daemon_default[4096];
     if (argc > 1 && strcmp(argv[1], "--floor-forwarder") == 0)
         return bc_bench_floor_main(argc - 1, argv + 1);
     enum { O_MULT = 256, O_SEC, O_DGRAM, O_FIND, O_DAEMON, O_GRO, O_NOGSO, O_VERBOSE, O_RT, O_ALLRT, O_HOLD, O_NOFLOOR,
-           O_NOGRO, O_MAXWAIT, O_REPEAT, O_PIN, O_REFINE, O_MONITOR, O_MONCMP, O_HELP };
+           O_NOGRO, O_MAXWAIT, O_REPEAT, O_PIN, O_REFINE, O_RETRIES, O_MONITOR, O_MONCMP, O_HELP };
     static const struct option longopts[] = {
         {"multiplier", required_argument, 0, O_MULT}, {"seconds", required_argument, 0, O_SEC},
         {"datagram-bytes", required_argument, 0, O_DGRAM}, {"find-max", no_argument, 0, O_FIND},
@@ -862,6 +874,7 @@ int bc_bench_pipeline_main(int argc, char **argv)
         {"no-floor", no_argument, 0, O_NOFLOOR}, {"daemon-no-gro", no_argument, 0, O_NOGRO},
         {"daemon-max-wait-us", required_argument, 0, O_MAXWAIT}, {"repeat", required_argument, 0, O_REPEAT},
         {"pin", required_argument, 0, O_PIN}, {"refine", required_argument, 0, O_REFINE},
+        {"retries", required_argument, 0, O_RETRIES},
         {"monitor", no_argument, 0, O_MONITOR}, {"monitor-compare", no_argument, 0, O_MONCMP},
         {"help", no_argument, 0, O_HELP}, {0, 0, 0, 0}};
     optind = 1;
@@ -886,6 +899,7 @@ int bc_bench_pipeline_main(int argc, char **argv)
         case O_PIN: cfg.pin = atoi(optarg); break;
         case O_MONITOR: cfg.monitor = 1; break;
         case O_MONCMP: cfg.monitor_compare = 1; break;
+        case O_RETRIES: cfg.retries = atoi(optarg) < 0 ? 0 : (atoi(optarg) > 3 ? 3 : atoi(optarg)); break;
         case O_REFINE: cfg.refine = atoi(optarg) < 0 ? 0 : (atoi(optarg) > 6 ? 6 : atoi(optarg)); break;
         case O_ALLRT:
             cfg.realtime = atoi(optarg) < 3 ? 3 : (atoi(optarg) > 99 ? 99 : atoi(optarg));
