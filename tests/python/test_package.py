@@ -125,6 +125,25 @@ def test_unit_verifies(debs, tmp_path):
         assert line in unit, line
 
 
+def test_unit_exposure(debs, tmp_path):
+    """systemd's own review of the installed unit's sandboxing (systemd-analyze security, offline):
+    the overall exposure stays at or below 3.0 ("OK"; 2.4 at 0.9.0, 9.6 for a unit without any
+    hardening), so a hardening line lost from the unit fails here."""
+    if not shutil.which("systemd-analyze") or \
+            "--offline" not in _run("systemd-analyze", "security", "--help", check=False).stdout:
+        pytest.skip("no systemd-analyze security --offline (systemd < 250)")
+    root = tmp_path / "exposure"
+    _run("dpkg-deb", "-x", debs[0], root)
+    unit = root / "lib/systemd/system/beamcald@.service"
+    p = _run("systemd-analyze", "security", "--offline=yes", "--threshold=30", unit, check=False)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr
+    assert "Overall exposure level" in p.stdout, p.stdout[-500:]
+    bare = tmp_path / "bare@.service"
+    bare.write_text("[Service]\nExecStart=/usr/bin/beamcald\n")
+    q = _run("systemd-analyze", "security", "--offline=yes", "--threshold=30", bare, check=False)
+    assert q.returncode != 0, "the threshold must refuse a unit without hardening: " + q.stdout[-300:]
+
+
 @pytest.fixture
 def world_tmp():
     """A temporary directory the package user can traverse (pytest's are 0700 root)."""
