@@ -126,7 +126,13 @@ def _points_by_scan(observations: Observations, table: CalibrationTable, poses: 
     for j in np.flatnonzero(np.diff(bounds)):
         rows = sel[bounds[j]:bounds[j + 1]]
         l = table_points(table, observations.laser[rows], observations.range_m[rows], observations.encoder_rad[rows])
-        out[bounds[j]:bounds[j + 1]] = l @ rot[j].T + poses[j, 3:6]
+        # R·l + t column by column: a (n, 3) @ (3, 3) product goes to BLAS, several times slower
+        seg = out[bounds[j]:bounds[j + 1]]
+        for k in range(3):
+            np.multiply(l[:, 0], rot[j, k, 0], out=seg[:, k])
+            seg[:, k] += l[:, 1] * rot[j, k, 1]
+            seg[:, k] += l[:, 2] * rot[j, k, 2]
+            seg[:, k] += poses[j, 3 + k]
     return sel, out
 
 

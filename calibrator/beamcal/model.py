@@ -113,7 +113,7 @@ def factory_points(table: CalibrationTable, laser, range_m, encoder_rad) -> np.n
     dz = dx.copy()
     near = table.two_point[laser] & (range_m < FAR_M)
     if np.any(near):
-        xy = (range_m + d) * np.cos(table.vert_correction_rad[laser])
+        xy = (range_m + d) * np.cos(table.vert_correction_rad)[laser]
         kx = (np.abs(xy * np.sin(theta)) - NEAR_X_M) / (FAR_M - NEAR_X_M)
         ky = (np.abs(xy * np.cos(theta)) - NEAR_Y_M) / (FAR_M - NEAR_Y_M)
         dx_near = kx * d + (1.0 - kx) * table.dist_correction_x_m[laser]
@@ -132,8 +132,9 @@ def table_points(table: CalibrationTable, laser, range_m, encoder_rad) -> np.nda
 
 
 def _assemble(table, laser, theta, rx, ry, rz) -> np.ndarray:
-    cos_d = np.cos(table.vert_correction_rad[laser])
-    sin_d = np.sin(table.vert_correction_rad[laser])
+    # the vertical angles' sine and cosine per laser, then per point (a gather, not two sines)
+    cos_d = np.cos(table.vert_correction_rad)[laser]
+    sin_d = np.sin(table.vert_correction_rad)[laser]
     sin_t, cos_t = np.sin(theta), np.cos(theta)
     h = table.horiz_offset_m[laser]
     out = np.empty(np.shape(theta) + (3,))
