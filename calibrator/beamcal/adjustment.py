@@ -84,7 +84,7 @@ class AdjustmentOptions:
     min_points_per_plane: int = 20
     min_points_per_scan: int = 100
     raise_on_nonconvergence: bool = True
-    chunk_points: int = 262144
+    chunk_points: int = 65536               # points per pass of the kernel (temporaries stay in the cache)
     coarse_points: int = 125000            # large jobs start on a subsample of this size (0 = off)
     max_points_per_group: Optional[int] = None   # thin (plane, scan, laser) groups to about this many
     # the initial values are an adjusted solution of (nearly) this network, e.g. after a screening
@@ -349,9 +349,15 @@ class _Solver:
         self.ct = np.empty(n)
         self.w = np.empty(n)
         self.W = np.empty(n)
-        self.b = np.empty((n, 2))
+        self.b0 = np.empty(n)         # ∂f/∂R
+        self.b1 = np.empty(n)         # ∂f/∂ε
         self.c_r = np.empty(n)
         self.qq = np.empty(n)
+        # A·dx + w of the last step, and two scratch rows: every pass over the points writes into
+        # these (fresh arrays of millions of rows cost page faults, i.e. system time, each time)
+        self.e = np.empty(n)
+        self.scratch = (np.empty(n), np.empty(n))
+        self._moment_rows = None
         self.var_r = opt.range_sigma_m ** 2
         self.var_e = opt.encoder_sigma_rad ** 2
         # column indices per group: laser and pose columns into x (q), plane columns into p (3P)
@@ -443,9 +449,9 @@ class _Solver:
             qq = qr + self.var_e * b1 ** 2
             W = self.rw[sl] / qq
             self.w[sl], self.W[sl], self.c_r[sl], self.qq[sl] = w, W, qr / qq, qq
-            self.b[sl, 0], self.b[sl, 1] = b0, b1
+            self.b0[sl], self.b1[sl] = b0, b1
             self.r[sl], self.st[sl], self.ct[sl] = r, st, ct
-            x = np.empty((n_mom, len(w)))
+            x = self._moments_buffer(n_mom)[:, :len(w)]
             _moments(x[:24], W, w, r, st, ct)
             if with_components:
                 _moments(x[24:], W * self.c_r[sl], None, r, st, ct)
@@ -454,6 +460,12 @@ class _Solver:
         rhs = np.einsum("gzi,gz->gi", self.C, mom[:, 18:24])
         mr = self._expand(mom[:, 24:]) if with_components else None
         return m, rhs, mr
+
+    def _moments_buffer(self, rows: int) -> np.ndarray:
+        """(rows, chunk) scratch for the per-point moments, kept between chunks and iterations."""
+        if self._moment_rows is None or len(self._moment_rows) < rows:
+            self._moment_rows = np.empty((rows, min(len(self.idx), self.opt.chunk_points)))
+        return self._moment_rows[:rows]
 
     def start_misclosures(self) -> np.ndarray:
         """Misclosure of every point at the current unknowns and v = 0 (and qq, its variance, as
@@ -489,7 +501,7 @@ class _Solver:
         """A·dx + w per point, with A·dx = z·(C_g·dx_g)."""
         dxg = np.concatenate([dx[self.cols_x], dp[self.g_plane]], axis=1)
         cdx = np.einsum("gzi,gi->zg", self.C, dxg)              # (6, G)
-        out = np.empty(len(self.idx))
+        out = self.e
         for sl, ids, _, counts in self.chunks:
             k = np.repeat(cdx[:, ids], counts, axis=1)
             out[sl] = (self.r[sl] * (k[0] * self.st[sl] + k[1] * self.ct[sl] + k[2])
@@ -741,14 +753,22 @@ def _gh_step(solver, active_planes, fidx, free, active_x, names, with_components
     qxx[np.ix_(fidx, fidx)] = kinv[:nf, :nf]
     dp = -np.einsum("pij,pj->pi", npp_inv, bp + (nxp.T @ dx).reshape(solver.P, 3))
     e = solver.misclosure_after_step(dx, dp)
-    k = -solver.W * e
-    solver.v_r = solver.var_r * solver.rvf * solver.b[:, 0] * k
-    solver.v_e = solver.var_e * solver.b[:, 1] * k
+    # k = −W·e, v = Q·Bᵀ·k, Ω = Σ W·e², in place (the same operations in the same order)
+    k, e2 = solver.scratch
+    np.multiply(solver.W, e, out=k)
+    np.negative(k, out=k)
+    np.multiply(solver.rvf, solver.var_r, out=solver.v_r)
+    solver.v_r *= solver.b0
+    solver.v_r *= k
+    np.multiply(solver.b1, solver.var_e, out=solver.v_e)
+    solver.v_e *= k
     if not solver.opt.observation_corrections:
         # the naive alternative: linearise at the raw observations every time (not Gauss-Helmert)
         solver.v_r[:] = 0.0
         solver.v_e[:] = 0.0
-    omega = float(np.sum(solver.W * e ** 2)) + sum(wb * (a @ dx + mis) ** 2 for a, mis, wb, _ in brows)
+    np.multiply(e, e, out=e2)
+    e2 *= solver.W
+    omega = float(np.sum(e2)) + sum(wb * (a @ dx + mis) ** 2 for a, mis, wb, _ in brows)
     return _Step(dx=dx, dp=dp, e=e, omega=omega, qxx=qxx, reduced=reduced,
                  blocks=(z, npp_inv, mr, nxx - nb, nxp, npp), null_check=check)
 
@@ -767,13 +787,21 @@ def _apply_step(solver, step, n_lasers, n_scans):
 def _robust_weights(solver, e, opt) -> float:
     """Phase 4: Huber weights from the normalised misclosures (MAD scale), weight 0 beyond
     robust_reject_sigma; returns the largest change of a weight."""
-    zn = e / np.sqrt(solver.qq)
-    scale = 1.4826 * np.median(np.abs(zn))
-    new = np.minimum(1.0, opt.huber_k * scale / np.maximum(np.abs(zn), 1e-300))
+    az, new = solver.scratch                      # |zn| and the new weights, in place
+    np.sqrt(solver.qq, out=az)
+    np.divide(e, az, out=az)
+    np.abs(az, out=az)
+    np.copyto(new, az)
+    scale = 1.4826 * float(np.median(new, overwrite_input=True))
+    np.maximum(az, 1e-300, out=new)
+    np.divide(opt.huber_k * scale, new, out=new)
+    np.minimum(new, 1.0, out=new)
     if opt.robust_reject_sigma is not None:
-        new[np.abs(zn) > opt.robust_reject_sigma * scale] = 0.0
-    changed = float(np.max(np.abs(new - solver.rw)))
-    solver.rw = new
+        new[az > opt.robust_reject_sigma * scale] = 0.0
+    np.subtract(new, solver.rw, out=az)
+    changed = float(np.max(np.abs(az, out=az)))
+    # the old weights' row becomes scratch
+    solver.rw, solver.scratch = new, (solver.rw, solver.scratch[0])
     return changed
 
 
