@@ -38,6 +38,7 @@ from .observations import Observations
 CLEAN_SIGMAS = 4.0
 CLEAN_PASSES = 1
 CLEAN_MIN_M = 0.02
+CLEAN_GROUP_POINTS = 50
 
 #: a scan that moves more than this from its plane registration is suspect (its planes do not
 #: fix it, or they are associated wrongly)
@@ -96,6 +97,13 @@ class ScreeningOptions:
     hinge_min_slope_rad: float = 0.0005         # … with a slope change of at least this (0.03°) …
     hinge_min_side: float = 0.1                 # … and this share of the plane's returns on either side
     hinge_points: int = 30000                   # returns the test fits (a hash-thinned subset)
+    step_min_gain: float = 0.25                 # step test: a plane whose centred misclosures are explained
+                                                # this much by a step across a line …
+    step_min_m: float = 0.02                    # … of at least this (two parallel surfaces joined) …
+    step_min_side: float = 0.1                  # … with this share of its returns on either side is split
+    step_min_points: int = 500                  # (planes with fewer used returns are not tested)
+    step_points: int = 10000                    # returns the test fits (a hash-thinned subset)
+    step_split: bool = False                    # split such a plane at the step instead of dropping it
     motion_m: float = 0.01                      # a plane that moves this much between revolutions
     baseline_sigmas: float = 5.0                # a surveyed distance missed by more than this many σ …
     baseline_misfit_m: float = 0.001            # … and more than this
@@ -407,19 +415,44 @@ def clean_limit(result) -> float:
     return max(CLEAN_SIGMAS * 1.4826 * float(np.median(np.abs(mis[used]))), CLEAN_MIN_M)
 
 
-def reselect(candidates, plane_ids, result):
-    """The candidate returns of the kept planes within clean_limit of their adjusted plane, with
-    the adjusted table and poses (same scans as the adjustment). Returns (observations renumbered
-    0..P−1, plane ids, counts)."""
+def clean_limits(obs: Observations, result, n_planes: int) -> np.ndarray:
+    """Per (scan, plane) group (S·P,): CLEAN_SIGMAS robust σ of the misclosures of the group's
+    returns in the adjustment (``obs``), at least CLEAN_MIN_M; clean_limit() for groups of fewer
+    than CLEAN_GROUP_POINTS returns. The misclosure's σ differs by a factor of several between
+    groups — 15 mm on a wall seen square on, 6 mm on ground beyond 65° incidence, more at 100 m
+    where the encoder's noise adds — so one pooled limit cut the square-on walls at ≈ 2 of their
+    own σ, and that truncation about a first solution holds its errors (yard seed 1: 3.4 mm end
+    to end at 4 pooled σ, 1.7 at 8)."""
+    S = len(obs.scans)
+    mis = np.asarray(result.misclosure_after_m, dtype=np.float64)
+    use = np.asarray(result.used, bool) & np.isfinite(mis) & (np.asarray(result.weight) > 0) & (obs.plane >= 0)
+    g = obs.scan[use] * n_planes + obs.plane[use]
+    count = np.bincount(g, minlength=S * n_planes)
+    sigma = 1.4826 * group_medians(np.abs(mis[use]), g, S * n_planes)
+    limit = np.maximum(CLEAN_SIGMAS * sigma, CLEAN_MIN_M)
+    return np.where(count >= CLEAN_GROUP_POINTS, limit, clean_limit(result))
+
+
+def reselect(candidates, plane_ids, result, obs=None):
+    """The candidate returns of the kept planes within the clean limit of their adjusted plane,
+    with the adjusted table and poses (same scans as the adjustment): per (scan, plane) group of
+    the adjustment ``obs`` (clean_limits) if given, else clean_limit(). Returns (observations
+    renumbered 0..P−1, plane ids, counts)."""
     kept_ids = np.asarray(plane_ids)
     pool = candidates.subset(np.isin(candidates.plane, kept_ids))
     pool.plane = np.searchsorted(kept_ids, pool.plane)
     mis = adjustment_mod.misclosures(pool, result.table, result.poses, result.planes)
     limit = clean_limit(result)
-    keep = np.isfinite(mis) & (np.abs(mis) <= limit)
+    if obs is not None:
+        per_group = clean_limits(obs, result, len(kept_ids))[pool.scan * len(kept_ids) + pool.plane]
+    else:
+        per_group = limit
+    keep = np.isfinite(mis) & (np.abs(mis) <= per_group)
     obs = pool.subset(keep)
     obs, ids = _renumber_planes(obs, kept_ids)
-    return obs, ids, {"candidates": len(pool), "reselected": int(np.count_nonzero(keep)), "limit_m": limit}
+    return obs, ids, {"candidates": len(pool), "reselected": int(np.count_nonzero(keep)), "limit_m": limit,
+                      "group_limits_m": (float(np.min(per_group)), float(np.median(per_group)),
+                                         float(np.max(per_group))) if len(pool) else None}
 
 
 # ----------------------------------------------------------------------------- step 5: screen
@@ -566,6 +599,46 @@ def _centring(group: np.ndarray, scan: np.ndarray, uv_from_station: np.ndarray):
     return centre
 
 
+def _line_search(uv, m, centre, regressor, min_side):
+    """The line in a plane (direction over 180° in 5° steps, 41 offsets between the min_side and
+    1 − min_side quantiles, then ±4° × ±1 offset step around the best) whose regressor
+    ``regressor(s, offsets)`` (s the signed distance across the line, (N, T) out), centred by
+    ``centre``, explains most of the centred values m. Returns (share of m·m explained, its
+    coefficient, angle [rad], offset [m]) or None."""
+    base = float(m @ m)
+    if not base > 0:
+        return None
+
+    def search(angles, offsets_of):
+        """Best (gain, coefficient, angle, offset) over the candidate lines, one matrix per angle."""
+        top = (0.0, 0.0, 0.0, 0.0)
+        for angle in angles:
+            s = uv @ np.array([math.cos(angle), math.sin(angle)])
+            offsets = offsets_of(angle, s)
+            e = centre(regressor(s, offsets))
+            den = np.einsum("ij,ij->j", e, e)
+            dot = e.T @ m
+            with np.errstate(invalid="ignore", divide="ignore"):
+                slope = np.where(den > 0, dot / den, 0.0)
+            g = slope * dot / base
+            i = int(np.argmax(g))
+            if g[i] > top[0]:
+                top = (float(g[i]), float(slope[i]), float(angle), float(offsets[i]))
+        return top
+
+    def spread(angle, s):
+        lo, hi = np.percentile(s, [100 * min_side, 100 * (1 - min_side)])
+        return np.linspace(lo, hi, 41)
+    best = search(np.radians(np.arange(0.0, 180.0, 5.0)), spread)
+    if best[0] <= 0:
+        return None
+    a0, t0 = best[2], best[3]
+    coarse = spread(a0, uv @ np.array([math.cos(a0), math.sin(a0)]))
+    step = float(coarse[1] - coarse[0]) or 1.0
+    return max(best, search(a0 + np.radians(np.arange(-4.0, 4.5, 1.0)),
+                            lambda angle, s: t0 + step * np.linspace(-1.0, 1.0, 9)))
+
+
 def hinge_test(obs: Observations, result, k: int, options: ScreeningOptions):
     """Whether plane k is two planes meeting along a line (ground facets of slightly different
     slope joined). The adjustment bends the lasers to make such a plane flat — a fold near the
@@ -591,38 +664,9 @@ def hinge_test(obs: Observations, result, k: int, options: ScreeningOptions):
     station = result.poses[sub.scan, 3:6]
     centre = _centring(sub.scan * 1000 + sub.laser, sub.scan, uv - np.c_[station @ u, station @ v])
     m = centre(mis[idx])
-    base = float(m @ m)
-    if not base > 0:
+    best = _line_search(uv, m, centre, lambda s, t: np.abs(s[:, None] - t[None, :]), options.hinge_min_side)
+    if best is None:
         return None
-
-    def search(angles, offsets_of):
-        """Best (gain, slope, angle, offset) over the candidate lines, one matrix per angle."""
-        top = (0.0, 0.0, 0.0, 0.0)
-        for angle in angles:
-            s = uv @ np.array([math.cos(angle), math.sin(angle)])
-            offsets = offsets_of(angle, s)
-            e = centre(np.abs(s[:, None] - offsets[None, :]))
-            den = np.einsum("ij,ij->j", e, e)
-            dot = e.T @ m
-            with np.errstate(invalid="ignore", divide="ignore"):
-                slope = np.where(den > 0, dot / den, 0.0)
-            g = slope * dot / base
-            i = int(np.argmax(g))
-            if g[i] > top[0]:
-                top = (float(g[i]), float(slope[i]), float(angle), float(offsets[i]))
-        return top
-
-    def spread(angle, s):
-        lo, hi = np.percentile(s, [100 * options.hinge_min_side, 100 * (1 - options.hinge_min_side)])
-        return np.linspace(lo, hi, 41)
-    best = search(np.radians(np.arange(0.0, 180.0, 5.0)), spread)
-    if best[0] <= 0:
-        return None
-    a0, t0 = best[2], best[3]
-    coarse = spread(a0, uv @ np.array([math.cos(a0), math.sin(a0)]))
-    step = float(coarse[1] - coarse[0]) or 1.0
-    best = max(best, search(a0 + np.radians(np.arange(-4.0, 4.5, 1.0)),
-                            lambda angle, s: t0 + step * np.linspace(-1.0, 1.0, 9)))
     g, slope, angle, offset = best
     line = np.array([math.cos(angle), math.sin(angle)])
     out = {"found": False, "line": line, "offset_m": float(offset), "slope_rad": float(slope), "gain": float(g)}
@@ -634,6 +678,73 @@ def hinge_test(obs: Observations, result, k: int, options: ScreeningOptions):
     share = float(np.mean(side))
     out.update(found=options.hinge_min_side <= share <= 1 - options.hinge_min_side, rows=everyone, side=side)
     return out
+
+
+def step_test(obs: Observations, result, k: int, options: ScreeningOptions):
+    """Whether plane k is two parallel surfaces a step apart joined into one (a car's body and
+    cabin sides 10 cm apart): the plane fitted through both leans against each, and its
+    misclosures are a two-level sawtooth across the step line, which a (scan, laser) group's
+    offset can only partly absorb (a laser sees the step at another place from every station).
+    The misclosures, with each scan's mean and linear trend over the plane removed, are regressed
+    on the step H(s − t) over candidate lines (as hinge_test). Returns None, or a dict with the
+    line (unit normal in the plane's (u, v) axes, offset t [m]), the step [m], the share of the
+    sum of squares it explains and whether it is ``found`` (share ≥ step_min_gain and above the
+    share the best fold |s − t| explains, step ≥ step_min_m, step_min_side of the returns on either
+    side); then also the rows of plane k in
+    obs (``rows``), their side (``side``) and whether they are farther than the step's size from
+    the line (``clear``: the returns at the step itself belong to neither surface)."""
+    mis = np.asarray(result.misclosure_after_m, dtype=np.float64)
+    on = (obs.plane == k) & np.isfinite(mis) & np.asarray(result.used, bool) & (np.asarray(result.weight) > 0)
+    if np.count_nonzero(on) < options.step_min_points:
+        return None
+    keep = on & observations_mod.thin_per_group(np.where(on, 0, -1), options.step_points)
+    idx = np.flatnonzero(keep)
+    sub = obs.subset(keep)
+    pts = adjustment_mod.site_points(sub, result.table, result.poses)
+    n = result.planes[k, :3]
+    (u,), (v,) = _in_plane_axes(n[None, :])
+    uv = np.c_[pts @ u, pts @ v]
+    station = result.poses[sub.scan, 3:6]
+    # per scan: its mean and linear trend (the constant among the columns: an exact projection)
+    centre = _centring(sub.scan, sub.scan, np.c_[np.ones(len(uv)), uv - np.c_[station @ u, station @ v]])
+    m = centre(mis[idx])
+    best = _line_search(uv, m, centre, lambda s, t: (s[:, None] > t[None, :]).astype(np.float64),
+                        options.step_min_side)
+    if best is None:
+        return None
+    g, step, angle, offset = best
+    line = np.array([math.cos(angle), math.sin(angle)])
+    out = {"found": False, "line": line, "offset_m": float(offset), "step_m": float(step), "gain": float(g)}
+    if g < options.step_min_gain or abs(step) < options.step_min_m:
+        return out
+    # a fold (two slopes meeting along a line) leaves a step-like sawtooth too: a step it is only
+    # if it explains more than the best fold does
+    fold = _line_search(uv, m, centre, lambda s, t: np.abs(s[:, None] - t[None, :]), options.step_min_side)
+    out["fold_gain"] = float(fold[0]) if fold is not None else 0.0
+    if out["fold_gain"] >= g:
+        return out
+    everyone = np.flatnonzero(obs.plane == k)
+    all_pts = adjustment_mod.site_points(obs.subset(everyone), result.table, result.poses)
+    s_all = np.c_[all_pts @ u, all_pts @ v] @ line - offset
+    side = s_all > 0
+    share = float(np.mean(side))
+    out.update(found=options.step_min_side <= share <= 1 - options.step_min_side, rows=everyone, side=side,
+               clear=np.abs(s_all) > abs(step))
+    return out
+
+
+def split_stepped(obs, plane_ids, steps: dict):
+    """Planes split at their step lines (step_test): the returns beyond the line get a new plane
+    id, those within the step's size of the line none. Returns (obs, plane_ids)."""
+    if not steps:
+        return obs, plane_ids
+    obs = obs.subset(np.ones(len(obs), bool))
+    for k, step in steps.items():
+        obs.plane[step["rows"][~step["clear"]]] = -1
+    obs, plane_ids = split_hinged(obs, plane_ids, {k: dict(step, rows=step["rows"][step["clear"]],
+                                                            side=step["side"][step["clear"]])
+                                                    for k, step in steps.items()})
+    return _renumber_planes(obs.subset(obs.plane >= 0), plane_ids)
 
 
 def split_hinged(obs, plane_ids, hinges: dict):
@@ -1003,12 +1114,14 @@ def calibrate_job(job, factory: CalibrationTable, options: Optional[PipelineOpti
         # unevenly (a biased selection). Select again among all candidates of the extracted
         # planes, symmetrically about the adjusted planes with the adjusted table, and adjust again.
         before = len(obs)
-        obs, plane_ids, counts = reselect(network["candidates"], plane_ids, result)
+        obs, plane_ids, counts = reselect(network["candidates"], plane_ids, result, obs)
         extraction.setdefault("reselected_points", []).append(counts["reselected"])
         extraction.setdefault("clean_limit_m", []).append(counts["limit_m"])
+        spread = counts["group_limits_m"] or (counts["limit_m"],) * 3
         say(f"extracted planes, pass {clean_pass + 1}/{opt.reselect_passes}: {counts['reselected']} of "
-            f"{counts['candidates']} candidate returns within {counts['limit_m'] * 1000:.1f} mm of their adjusted "
-            f"plane (were {before}); adjusting again")
+            f"{counts['candidates']} candidate returns within {CLEAN_SIGMAS:g} robust σ of their scan's returns on "
+            f"their adjusted plane ({spread[0] * 1000:.1f} / {spread[1] * 1000:.1f} / {spread[2] * 1000:.1f} mm "
+            f"min / median / max; were {before}); adjusting again")
         planes0 = initial_planes(obs, start_table, poses0)
         if not opt.strict_planes:
             obs, plane_ids, planes0, more = drop_weak_planes(
@@ -1023,6 +1136,7 @@ def calibrate_job(job, factory: CalibrationTable, options: Optional[PipelineOpti
 
     split_done = set()
     hinge_tested = set()
+    step_tested = set()
 
     def screened():
         """assess(), without asking again to split planes that were split once already (a part
@@ -1051,6 +1165,20 @@ def calibrate_job(job, factory: CalibrationTable, options: Optional[PipelineOpti
                     health["hinges"][int(k)] = hinge
             if health["hinges"]:
                 health["problems"].append(f"{len(health['hinges'])} plane(s) are folded along a line")
+        health["steps"] = {}
+        if opt.screening.enabled and result.converged and not health["hinges"]:
+            used = np.bincount(obs.plane[obs.plane >= 0], minlength=len(plane_ids))
+            for k in np.flatnonzero(used >= opt.screening.step_min_points):
+                if int(plane_ids[k]) in step_tested:
+                    continue
+                step_tested.add(int(plane_ids[k]))
+                step = step_test(obs, result, int(k), opt.screening)
+                if step is not None and step["found"]:
+                    say(f"step test of plane {int(plane_ids[k])}: a step of {1000 * abs(step['step_m']):.0f} mm "
+                        f"explains {100 * step['gain']:.0f} % of its misclosures — split")
+                    health["steps"][int(k)] = step
+            if health["steps"]:
+                health["problems"].append(f"{len(health['steps'])} plane(s) are two surfaces a step apart")
         return health
 
     def split_at_hinges(hinges):
@@ -1066,6 +1194,18 @@ def calibrate_job(job, factory: CalibrationTable, options: Optional[PipelineOpti
         obs, plane_ids = split_hinged(obs, plane_ids, hinges)
         return found
 
+    def split_at_steps(steps):
+        """Like split_at_hinges, for planes that are two parallel surfaces a step apart."""
+        nonlocal obs, plane_ids
+        found = [Removal("split", None, int(plane_ids[k]),
+                         f"two parallel surfaces a step apart joined (a step of {1000 * abs(h['step_m']):.0f} mm "
+                         f"across a line explains {100 * h['gain']:.0f} % of its misclosures; "
+                         f"{100 * np.mean(h['side']):.0f} % of its returns beyond the line): split in two, "
+                         f"the {int(np.count_nonzero(~h['clear']))} returns at the step dropped")
+                 for k, h in sorted(steps.items())]
+        obs, plane_ids = split_stepped(obs, plane_ids, steps)
+        return found
+
     health = screened()
     rounds = 0
     while opt.screening.enabled and health["problems"] and rounds < opt.screening.max_rounds:
@@ -1074,6 +1214,18 @@ def calibrate_job(job, factory: CalibrationTable, options: Optional[PipelineOpti
         warm_table, warm_poses = result.table, result.poses
         if health["hinges"]:
             scans, groups, planes, found = [], [], [], split_at_hinges(health["hinges"])
+            health["folded"] = np.zeros(0, np.int64)
+        elif health["steps"] and opt.screening.step_split:
+            scans, groups, planes, found = [], [], [], split_at_steps(health["steps"])
+            health["folded"] = np.zeros(0, np.int64)
+        elif health["steps"]:
+            # a joined pair is dropped, not split: what else the extraction joined there (a car's
+            # glass, its bonnet) is unknown, and its parts bent the same lasers (yard seed 1)
+            scans, groups, planes = [], [], sorted(health["steps"])
+            found = [Removal("plane", None, int(plane_ids[k]),
+                             f"two parallel surfaces a step apart joined (a step of {1000 * abs(h['step_m']):.0f} mm "
+                             f"across a line explains {100 * h['gain']:.0f} % of its misclosures)")
+                     for k, h in sorted(health["steps"].items())]
             health["folded"] = np.zeros(0, np.int64)
         else:
             scans, groups, planes, found = choose_removals(obs, plane_ids, health, opt.screening)
@@ -1131,7 +1283,8 @@ def calibrate_job(job, factory: CalibrationTable, options: Optional[PipelineOpti
                  + _capture_advice(health, obs))
     elif opt.screening.enabled and health["problems"]:
         # a network the screening could not mend: its table would be wrong without saying so
-        severe = [p for p in health["problems"] if "scan-plane group" not in p and "not planar" not in p]
+        severe = [p for p in health["problems"]
+                  if "scan-plane group" not in p and "not planar" not in p and "a step apart" not in p]
         if severe:
             error = ("the adjusted network is not consistent" + removed_text + ": " + "; ".join(severe)
                      + ". " + _capture_advice(health, obs)

@@ -292,3 +292,90 @@ def test_hinge_test_leaves_a_flat_plane_alone(monkeypatch):
     _patch_site_points(monkeypatch, points)
     hinge = pipeline.hinge_test(obs, result, 0, pipeline.ScreeningOptions())
     assert hinge is None or (not hinge["found"] and hinge["gain"] < 0.005)
+
+
+def _step_case(step_m, seed=6):
+    """Returns of a 4.5 × 1.4 m vertical face from three scans (eight lasers each) that is two
+    parallel surfaces: 0–0.8 m up at y = 0, above at y = step_m (a car's body and cabin sides);
+    the misclosures about the one plane fitted through both, 8 mm noise and each (scan, laser)
+    group's own 2 mm offset."""
+    from types import SimpleNamespace
+    rng = np.random.default_rng(seed)
+    n = 20000
+    scan, laser = rng.integers(0, 3, n), rng.integers(0, 8, n)
+    x, z = rng.uniform(0, 4.5, n), rng.uniform(0, 1.4, n)
+    y = np.where(z > 0.8, step_m, 0.0)
+    fit = np.polyval(np.polyfit(z, y, 1), z)
+    mis = y - fit + rng.normal(0, 0.002, (3, 8))[scan, laser] + rng.normal(0, 0.008, n)
+    obs = _observations(scan, np.zeros(n, np.int64))
+    obs.laser = laser
+    poses = np.zeros((3, 6))
+    poses[:, 3:6] = [[2.0, -7.0, 1.8], [-3.0, -6.0, 1.8], [6.0, -5.0, 1.8]]
+    result = SimpleNamespace(planes=np.array([[0.0, 1.0, 0.0, 0.0]]), misclosure_after_m=mis,
+                             used=np.ones(n, bool), weight=np.ones(n), table=None, poses=poses)
+    return obs, result, np.c_[x, y, z], z
+
+
+def test_step_test_splits_two_parallel_surfaces_joined(monkeypatch):
+    obs, result, points, z = _step_case(0.10)
+    _patch_site_points(monkeypatch, points)
+    step = pipeline.step_test(obs, result, 0, pipeline.ScreeningOptions())
+    assert step["found"] and step["gain"] > 0.5, step["gain"]
+    assert abs(step["step_m"]) == pytest.approx(0.10, rel=0.1)
+    agree = np.mean(step["side"] == (z > 0.8))
+    assert max(agree, 1 - agree) > 0.99
+    # the returns within the step's size of the line belong to neither surface
+    assert np.mean(~step["clear"] == (np.abs(z - 0.8) <= 0.1)) > 0.99
+    obs2, ids = pipeline.split_stepped(obs, np.array([4]), {0: step})
+    assert ids.tolist() == [4, 5] and len(obs2) == np.count_nonzero(step["clear"])
+    kept_z = z[step["clear"]]
+    assert np.array_equal(obs2.plane == 1, step["side"][step["clear"]]) and \
+        np.all((kept_z > 0.8) == step["side"][step["clear"]])
+
+
+@pytest.mark.parametrize("step_m", [0.0, 0.01])
+def test_step_test_leaves_one_plane_alone(monkeypatch, step_m):
+    # one surface (or a step of 1 cm: what a laser offset or a plane's own shape may leave)
+    obs, result, points, _ = _step_case(step_m)
+    _patch_site_points(monkeypatch, points)
+    step = pipeline.step_test(obs, result, 0, pipeline.ScreeningOptions())
+    assert step is None or not step["found"]
+
+
+def test_step_test_takes_a_fold_for_a_fold(monkeypatch):
+    # two slopes 1° apart leave a sawtooth a step explains in part (30 %); a fold explains more
+    obs, result, points, _ = _hinge_case(math.radians(1.0))
+    _patch_site_points(monkeypatch, points)
+    step = pipeline.step_test(obs, result, 0, pipeline.ScreeningOptions())
+    assert step["gain"] > pipeline.ScreeningOptions().step_min_gain and not step["found"]
+    assert step["fold_gain"] > step["gain"]
+
+
+def test_reselection_limits_follow_each_groups_own_spread(monkeypatch):
+    """A wall seen square on (misclosure σ 15 mm) and ground beyond 65° incidence (6 mm) in one
+    scan: the pooled limit (4 robust σ of both) cut the wall's returns at ≈ 2 of their own σ; each
+    (scan, plane) group's limit is 4 of its own."""
+    from types import SimpleNamespace
+    rng = np.random.default_rng(9)
+    n_wall, n_ground = 20000, 60000
+    plane = np.r_[np.zeros(n_wall, np.int64), np.ones(n_ground, np.int64)]
+    mis = np.r_[rng.normal(0, 0.015, n_wall), rng.normal(0, 0.006, n_ground)]
+    obs = _observations(np.zeros(len(plane), np.int64), plane)
+    result = SimpleNamespace(misclosure_after_m=mis, used=np.ones(len(mis), bool), weight=np.ones(len(mis)),
+                             table=None, poses=None, planes=np.zeros((2, 4)))
+    pooled = pipeline.clean_limit(result)
+    limits = pipeline.clean_limits(obs, result, 2)
+    assert limits[0] == pytest.approx(4 * 0.015, rel=0.05) and limits[1] == pytest.approx(4 * 0.006, rel=0.05)
+    assert pooled < 2.5 * 0.015                                     # the pooled one: ≈ 2 σ of the wall
+    # reselect keeps a wall return 45 mm off (3 σ) and drops a ground return 30 mm off (5 σ)
+    candidates = _observations(np.zeros(4, np.int64), np.array([0, 0, 1, 1]))
+    monkeypatch.setattr(pipeline.adjustment_mod, "misclosures", lambda *a, **k: np.array([0.045, 0.0, 0.030, 0.0]))
+    kept, ids, counts = pipeline.reselect(candidates, np.array([0, 1]), result, obs)
+    assert kept.plane.tolist() == [0, 0, 1] and counts["reselected"] == 3
+    kept, _, _ = pipeline.reselect(candidates, np.array([0, 1]), result)       # the pooled limit
+    assert kept.plane.tolist() == [0, 1]
+    # a group with too few returns takes the pooled limit
+    small = _observations(np.r_[np.zeros(len(plane), np.int64), [1] * 10], np.r_[plane, [0] * 10])
+    res2 = SimpleNamespace(misclosure_after_m=np.r_[mis, np.full(10, 0.1)], used=np.ones(len(mis) + 10, bool),
+                           weight=np.ones(len(mis) + 10), planes=np.zeros((2, 4)))
+    assert pipeline.clean_limits(small, res2, 2)[2] == pytest.approx(pipeline.clean_limit(res2))
