@@ -2,6 +2,7 @@
 captures: real pcaps of a moving sensor, the JSON contract, common-mode detection, a static capture. Deterministic seeds; a few seconds of driving each."""
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 import os
@@ -132,6 +133,29 @@ def test_beta_of_a_laser_without_walls_is_detected(tmp_path):
     clean = run_monitor(simulate(tmp_path, "clean16", duration_s=16.0))
     assert [entry["laser"] for entry in clean["lasers"] if entry["state"] == "stale"] == []
     assert abs(clean["lasers"][57]["beta_deg"]) < 0.5 * 0.0125
+
+
+def test_a_laser_with_two_neighbour_strips_is_not_biased(tmp_path):
+    """Laser 9 (beta 9 deg) has within 4 deg of its beta only lasers 8 (0.2 deg below) and 23
+    (3.3 deg above). Two strips are two nearly parallel lines and always lie on one plane, so where
+    23 met something standing on the ground at ~30 m and 8 the ground at ~16 m, the patch through
+    them passed every planarity test tilted by 0.7-4 deg, and laser 9's ground returns next to 8's
+    strip read delta too high: on this drive (the first 30 s of study seed 33, clean) the version
+    before entered 6 delta windows at +3.2 office sigmas on average (+3.7 over the 62 s; laser 9
+    stale in 18 of 140 clean 62 s drives). A patch now needs three lasers and laser 9 takes more
+    neighbours: its entered delta windows average within 1 office sigma of 0, no laser stale."""
+    config = drive.DriveConfig(duration_s=30.0, v_max_m_s=18.6, start_arc_m=159.2)
+    result = drive.simulate_drive(config, seed=33)
+    drive.write_drive(result, tmp_path / "clean33")
+    report = run_monitor(tmp_path / "clean33")
+    assert [entry["laser"] for entry in report["lasers"] if entry["state"] == "stale"] == []
+    office_sigma_deg = 0.0075
+    entered = [float(r["window_delta_deg"]) / office_sigma_deg
+               for r in csv.DictReader(open(tmp_path / "clean33" / "history.csv"))
+               if r["laser"] == "9" and r["window_delta_sigma_deg"] != "nan"
+               and float(r["window_delta_sigma_deg"]) <= office_sigma_deg]
+    assert abs(np.mean(entered)) < 1.0, entered
+    assert len(entered) >= 10
 
 
 def test_static_capture(tmp_path):

@@ -18,6 +18,7 @@
 #include <sched.h>
 #endif
 #include <thread>
+#include <utility>
 #include <vector>
 
 #include "beamcal/bc_protocol.h"
@@ -44,6 +45,15 @@ constexpr double kRangeGate = 0.5;
 constexpr double kBetaMaxNormalZ = 0.7;
 // the start value of each channel's variance ratio (sigma_inflation^2) counts as this many windows
 constexpr double kVifPrior = 3.0;
+// A patch holds the returns of at least this many neighbour lasers. Two lasers' strips are two
+// nearly parallel lines, and two such lines always lie on one plane: the planarity and one-surface
+// tests cannot see a break between surfaces in them. Laser 9 (beta 9 deg) had only lasers 8
+// (0.2 deg below) and 23 (3.3 deg above) within 4 deg of its beta: where 23 met the foot of a car
+// or a wall at 30 m and 8 the ground at 16 m, the "plane" through them rose 0.2-0.3 m over 14 m
+// (tilted 0.7-4 deg, where the ground is within 0.4 deg of the sensor's level) and laser 9's
+// ground returns next to 8's strip read delta +2..+4.5 office sigmas: stale in 18 of 140 clean
+// 62 s drives. Each laser's neighbour set is widened to this many lasers (bc_monitor_create)
+constexpr int kMinPatchLasers = 3;
 constexpr double kCommonM0 = 2.0, kCommonM1 = 4.0, kCommonMaxStep = 6.0;
 // internal units of the parameters (conditioning): 0.001 deg, 0.001 deg, 1 mm, 1e-5
 constexpr double kUnit[kParams] = {kPi / 180.0 * 1e-3, kPi / 180.0 * 1e-3, 1e-3, 1e-5};
@@ -124,6 +134,10 @@ struct bc_monitor {
     LaserConst lasers[kMaxLasers]{};
     int rank_of[kMaxLasers]{};          // elevation rank of each laser
     int laser_at[kMaxLasers]{};         // laser of each rank
+    // each laser's neighbour lasers, as rank offsets (ascending): see bc_monitor_create
+    std::vector<int> nbr_dr;            // laser x nbr_stride
+    int nbr_stride = 0;
+    int nbr_count[kMaxLasers]{};
     double office_sigma[kMaxLasers][kParams]{};
     beamcal::SpscQueue<Packet> queue;
     std::vector<Packet> burst;          // consecutive packets being collected
@@ -263,13 +277,13 @@ void process_burst(bc_monitor *m) {
     };
     const double sigma = cfg.range_sigma_m;
     const double az_sigma = cfg.azimuth_sigma_rad;
-    const double max_dbeta = cfg.neighbour_beta_rad > 0 ? cfg.neighbour_beta_rad : 1e9;
-    const int rmax = std::max(1, cfg.neighbour_ranks), cmax = std::max(0, cfg.neighbour_columns);
+    const int cmax = std::max(0, cfg.neighbour_columns);
     constexpr int kMaxN = 96;
     Eigen::Vector3d pts[kMaxN];
     std::int32_t who[kMaxN];
     double dts[kMaxN];
     bool side[kMaxN];
+    int strip[kMaxN];           // the neighbour's rank offset (its laser)
     Eigen::Matrix<double, kNuisance, kNuisance> nnn = Eigen::Matrix<double, kNuisance, kNuisance>::Zero();
     Eigen::Matrix<double, kNuisance, 1> bn = Eigen::Matrix<double, kNuisance, 1>::Zero();
     // Two passes: the first (every third column) estimates the burst's motion with the table as
@@ -330,10 +344,10 @@ void process_burst(bc_monitor *m) {
                 if (level_up > 0 && level_down > 0 && steep == 0) m->ground.emplace_back(p.x, p.y, rho_h, p.z);
             }
             int n = 0, above = 0, below = 0;
-            for (int dr = -rmax; dr <= rmax; ++dr) {
-                if (dr == 0 || rank + dr < 0 || rank + dr >= L) continue;
+            const int *nbr = &m->nbr_dr[std::size_t(p.laser) * m->nbr_stride];
+            for (int k = 0; k < m->nbr_count[p.laser]; ++k) {
+                const int dr = nbr[k];
                 const int lq = m->laser_at[rank + dr];
-                if (std::fabs(m->lasers[lq].beta - m->lasers[p.laser].beta) > max_dbeta) continue;
                 // q's beam hits p's spot where their returns' azimuths about the sensor agree:
                 // a return's azimuth is eps - beta - h / rho (h the laser's horizontal offset,
                 // rho the horizontal range), so q fires (beta_q - beta_p + (h_q - h_p) / rho)
@@ -354,6 +368,7 @@ void process_burst(bc_monitor *m) {
                     pts[n] = Eigen::Vector3d(q.x - dt * (vel(0) - yaw_rate * q.y), q.y - dt * (vel(1) + yaw_rate * q.x),
                                              q.z - dt * vel(2));
                     side[n] = dr > 0;
+                    strip[n] = dr;
                     dts[n] = dt;
                     who[n++] = iq;
                 }
@@ -362,12 +377,13 @@ void process_burst(bc_monitor *m) {
             // must not look at p's own range, whose noise it would then select (a bias of
             // millimetres measured on flat ground)
             if (n < 5) continue;
+            int strips = 0;             // neighbour lasers in the patch
             {
                 double ranges[kMaxN];
                 for (int j = 0; j < n; ++j) ranges[j] = point(who[j]).range_raw * BC_PKT_DISTANCE_UNIT_M;
                 std::nth_element(ranges, ranges + n / 2, ranges + n);
                 const double med = ranges[n / 2];
-                int kept = 0;
+                int kept = 0, prev = 0;
                 for (int j = 0; j < n; ++j) {
                     const double rq = point(who[j]).range_raw * BC_PKT_DISTANCE_UNIT_M;
                     if (std::fabs(rq - med) > kRangeGate * med + 0.2) continue;
@@ -375,6 +391,8 @@ void process_burst(bc_monitor *m) {
                     who[kept] = who[j];
                     dts[kept] = dts[j];
                     (side[j] ? above : below) += 1;
+                    if (kept == 0 || strip[j] != prev) strips += 1;   // (the points come grouped by laser)
+                    prev = strip[j];
                     ++kept;
                 }
                 n = kept;
@@ -384,7 +402,7 @@ void process_burst(bc_monitor *m) {
             // plane is a plane). Without them a change of the lowest laser went unseen while it
             // moved its neighbour's patches by half its size (that neighbour turned stale)
             const bool end_laser = rank == 0 || rank == L - 1;
-            if (n < 5 || (!end_laser && (above == 0 || below == 0))) continue;
+            if (n < 5 || strips < kMinPatchLasers || (!end_laser && (above == 0 || below == 0))) continue;
             Eigen::Vector3d c, values;
             Eigen::Matrix3d vec;
             fit_plane(pts, n, c, vec, values);
@@ -934,6 +952,35 @@ bc_status bc_monitor_create(const bc_table *table, const bc_monitor_config *conf
         return table->vert_correction_rad[a] < table->vert_correction_rad[b];
     });
     for (int r = 0; r < m->laser_count; ++r) m->rank_of[m->laser_at[r]] = r;
+    // Each laser's neighbours: the lasers within neighbour_ranks in elevation order whose beta is
+    // within neighbour_beta_rad of its own (their aligned firing is near in time), and where those
+    // are fewer than kMinPatchLasers, the next nearest in beta among the ranks searched until there
+    // are that many (in the 140 tables of the study about six lasers each had two: 9, 11, 56, 58
+    // one on each side, 3, 32 and in 40 tables 53 both on one side; 9 gains 22, beta 4.5 deg away,
+    // 58 gains 45 at 4.6 deg, 56 62 at 5.3, 32 38, 3 29, 11 5 at 5.3-5.6 deg)
+    {
+        const int rmax = std::max(1, std::min(cfg.neighbour_ranks, m->laser_count - 1));
+        const double max_dbeta = cfg.neighbour_beta_rad > 0 ? cfg.neighbour_beta_rad : INFINITY;
+        m->nbr_stride = 2 * rmax;
+        m->nbr_dr.assign(std::size_t(m->laser_count) * m->nbr_stride, 0);
+        for (int l = 0; l < m->laser_count; ++l) {
+            const int rank = m->rank_of[l];
+            std::vector<std::pair<double, int>> cand;      // (|beta difference|, rank offset)
+            for (int dr = -rmax; dr <= rmax; ++dr) {
+                if (dr == 0 || rank + dr < 0 || rank + dr >= m->laser_count) continue;
+                const int q = m->laser_at[rank + dr];
+                if (!m->lasers[q].used) continue;
+                cand.emplace_back(std::fabs(m->lasers[q].beta - m->lasers[l].beta), dr);
+            }
+            std::stable_sort(cand.begin(), cand.end());
+            std::vector<int> use;
+            for (const auto &c : cand)
+                if (c.first <= max_dbeta || int(use.size()) < kMinPatchLasers) use.push_back(c.second);
+            std::sort(use.begin(), use.end());
+            m->nbr_count[l] = int(use.size());
+            std::copy(use.begin(), use.end(), m->nbr_dr.begin() + std::ptrdiff_t(l) * m->nbr_stride);
+        }
+    }
     if (const char *t = std::getenv("BEAMCAL_MONITOR_TRACE")) m->trace = std::fopen(t, "w");
     if (const char *t = std::getenv("BEAMCAL_MONITOR_TRACE_N")) m->trace_n = std::fopen(t, "w");
     m->ground.reserve(4096);

@@ -60,11 +60,14 @@ typedef struct bc_monitor_config {
     double ewma_tau_s;            /* time constant of the reported estimates (20 s) */
     double azimuth_sigma_rad;     /* firing-angle noise of one return (0.01 deg) */
     uint32_t queue_capacity;      /* packets (128) */
-    int neighbour_ranks;          /* lasers above and below in elevation order searched (4) */
-    int neighbour_columns;        /* firing columns either side of the aligned one (1) */
+    int neighbour_ranks;          /* lasers above and below in elevation order searched (6) */
+    int neighbour_columns;        /* firing columns either side of the aligned one (2) */
     int align_azimuth;            /* unused (neighbours are always aligned in azimuth) */
     double neighbour_beta_rad;    /* only lasers whose beta is within this of p's (4 deg: their
-                                     aligned firing is <= 1.1 ms away; 0: any) */
+                                     aligned firing is <= 1.1 ms away; 0: any); a laser with fewer
+                                     than three such takes the next nearest in beta among the
+                                     ranks searched until it has three: a patch needs the returns
+                                     of three lasers (two strips always lie on one plane) */
     /* Bursts: the comparisons need consecutive packets (a neighbour's beam points the same way
      * up to ~100 firing columns, 17 packets, later). burst_packets: the longest burst (32);
      * bc_monitor_offer pushes burst_packets consecutive packets of every
