@@ -312,6 +312,30 @@ def _moments(out, weight, w, r, st, ct):
         np.multiply(out[21:24], r, out=out[18:21])
 
 
+#: |turn| up to which _turned's series are exact in float64 (next terms below 1e-20)
+TURN_SERIES_MAX_RAD = 0.02
+
+
+def _turned(sin0, cos0, turn):
+    """sin and cos of θ0 + turn from those of θ0, for |turn| ≤ TURN_SERIES_MAX_RAD by the
+    series of sin and cos of the turn to the 7th and 6th power; (None, None) if a turn is larger."""
+    if len(turn) and float(np.max(np.abs(turn))) > TURN_SERIES_MAX_RAD:
+        return None, None
+    t2 = turn * turn
+    sin_t = 1.0 - t2 * (1.0 / 42.0)
+    sin_t *= t2 * (1.0 / 20.0)
+    np.subtract(1.0, sin_t, out=sin_t)
+    sin_t *= t2 * (1.0 / 6.0)
+    np.subtract(1.0, sin_t, out=sin_t)
+    sin_t *= turn
+    cos_t = 1.0 - t2 * (1.0 / 30.0)
+    cos_t *= t2 * (1.0 / 12.0)
+    np.subtract(1.0, cos_t, out=cos_t)
+    cos_t *= t2 * 0.5
+    np.subtract(1.0, cos_t, out=cos_t)
+    return sin0 * cos_t + cos0 * sin_t, cos0 * cos_t - sin0 * sin_t
+
+
 class _Solver:
     """State of one Gauss-Helmert adjustment on the used points (sorted by group)."""
 
@@ -337,6 +361,12 @@ class _Solver:
         self.plane = obs.plane[self.idx].astype(np.intp)
         self.range_m = obs.range_m[self.idx].astype(np.float64)
         self.enc = obs.encoder_rad[self.idx].astype(np.float64)
+        # sin, cos of θ = ε − β at the starting β: each pass turns them by the small angle
+        # v_ε − (β − β_start) (a few multiply-adds per point instead of two sines)
+        self.beta_start = params[:, 3].copy()
+        theta = self.enc - self.beta_start[obs.laser[self.idx]]
+        self.sin_start, self.cos_start = np.sin(theta), np.cos(theta)
+        del theta
         self.rvf = range_var_factor[self.idx]
         n = len(self.idx)
         self.v_r = np.zeros(n)
@@ -412,21 +442,22 @@ class _Solver:
         k[:, 2, 7], k[:, 5, 7] = sd, v                          # l_z
         k[:, 5, 8] = 1.0
         self.C = k @ t
-        self.coef = np.stack([s, d_off, self.params[self.g_laser, 3], cd * mx, cd * my, mz * sd, h * mx, h * my,
-                              mz * v + tab.c0[pair]])
+        beta = self.params[self.g_laser, 3]
+        self.coef = np.stack([s, d_off, beta, cd * mx, cd * my, mz * sd, h * mx, h * my, mz * v + tab.c0[pair],
+                              beta - self.beta_start[self.g_laser]])
 
     def _point_terms(self, chunk, corrected: bool):
         """For one chunk: f, ∂f/∂R, ∂f/∂ε and r, sinθ, cosθ at the current unknowns and the
         observations l + v (corrected) or l (a handful of multiply-adds per point; the group's
         coefficients are repeated along its run of points)."""
         sl, ids, _, counts = chunk
-        s, d_off, beta, cmx, cmy, mzsd, hmx, hmy, k0 = np.repeat(self.coef[:, ids], counts, axis=1)
-        rng, enc = self.range_m[sl], self.enc[sl]
-        if corrected:
-            rng = rng + self.v_r[sl]
-            enc = enc + self.v_e[sl]
-        theta = enc - beta
-        st, ct = np.sin(theta), np.cos(theta)
+        s, d_off, beta, cmx, cmy, mzsd, hmx, hmy, k0, d_beta = np.repeat(self.coef[:, ids], counts, axis=1)
+        rng = self.range_m[sl] + self.v_r[sl] if corrected else self.range_m[sl]
+        turn = self.v_e[sl] - d_beta if corrected else -d_beta
+        st, ct = _turned(self.sin_start[sl], self.cos_start[sl], turn)
+        if st is None:              # a turn too large for the series: θ itself
+            theta = (self.enc[sl] + self.v_e[sl] if corrected else self.enc[sl]) - beta
+            st, ct = np.sin(theta), np.cos(theta)
         r = s * rng + d_off
         mu = cmx * st + cmy * ct + mzsd                        # m·u (beam direction)
         f = r * mu + hmy * st - hmx * ct + k0                  # m·l + n·t + d

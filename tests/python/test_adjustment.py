@@ -62,8 +62,11 @@ def test_invariant_to_joint_scaling_of_sigmas(net, result):
     assert np.allclose(scaled.covariance, result.covariance, rtol=1e-5, atol=1e-18)
 
 
-def test_normal_matrix_equals_dense_AtWA(net):
-    """The grouped 9-column accumulation equals the plain dense AᵀWA from jacobians.linearise."""
+@pytest.mark.parametrize("v_e", [0.0, 4e-3, 0.03])
+def test_normal_matrix_equals_dense_AtWA(net, v_e):
+    """The grouped moment accumulation equals the plain dense AᵀWA from jacobians.linearise, at
+    the raw observations and at corrected encoder angles (a small turn of the starting sines, and
+    one beyond the series, where the kernel takes sin θ itself)."""
     o = net.observations
     idx = np.flatnonzero(o.plane >= 0)[::7]
     params, poses = net.factory_table.parameters(), net.approx_poses.copy()
@@ -71,10 +74,11 @@ def test_normal_matrix_equals_dense_AtWA(net):
     d = datum_mod.build_datum("minimal", o, params, np.ones(len(params), bool))
     opt = _opts()
     s = adj._Solver(o, idx, params.copy(), poses, planes.copy(), d, opt, np.ones(len(o)))
+    s.v_e[:] = v_e * np.sin(np.arange(len(s.idx)))
     m, rhs, _ = s.accumulate(False)
     nxx, nxp, npp = s.assemble(m)
     bx, bp = s.assemble_rhs(rhs)
-    lin = jac.linearise(params, poses, planes, s.laser, s.scan, s.plane, s.range_m, s.enc, tangent=s.tangent)
+    lin = jac.linearise(params, poses, planes, s.laser, s.scan, s.plane, s.range_m, s.enc + s.v_e, tangent=s.tangent)
     L, S, P = len(params), len(poses), len(planes)
     a = np.zeros((len(s.idx), 6 * L + 6 * S + 3 * P))
     rows = np.arange(len(s.idx))
@@ -90,7 +94,7 @@ def test_normal_matrix_equals_dense_AtWA(net):
     assert np.allclose(nxp, n[:q, q:], rtol=1e-9, atol=1e-6)
     for k in range(P):
         assert np.allclose(npp[k], n[q + 3 * k:q + 3 * k + 3, q + 3 * k:q + 3 * k + 3], rtol=1e-9, atol=1e-6)
-    b = a.T @ (w * lin.f)
+    b = a.T @ (w * (lin.f - lin.b[:, 1] * s.v_e))      # w = f(x, l + v) + B·(l − (l + v))
     assert np.allclose(bx, b[:q], rtol=1e-9, atol=1e-6)
     assert np.allclose(bp.ravel(), b[q:], rtol=1e-9, atol=1e-6)
 
@@ -242,6 +246,19 @@ def test_site_points_misclosures_and_incidence_in_any_row_order(net):
     cos_inc = np.abs(np.einsum("ni,ni->n", u_site, planes[shuffled.plane[rows], :3]))
     np.testing.assert_allclose(inc[rows], np.arccos(np.clip(cos_inc, 0, 1)), rtol=0, atol=1e-7)
     assert np.all(np.isnan(inc[~mask]))
+
+
+def test_turned_sines_match_numpy_and_refuse_large_turns():
+    """The kernel turns the starting sin θ, cos θ by v_ε − Δβ with a series: float64-exact up to
+    TURN_SERIES_MAX_RAD, and it declines (the caller then takes sin θ itself) beyond."""
+    rng = np.random.default_rng(4)
+    theta = rng.uniform(-7.0, 7.0, 100000)
+    turn = rng.uniform(-1, 1, len(theta)) * adj.TURN_SERIES_MAX_RAD
+    s, c = adj._turned(np.sin(theta), np.cos(theta), turn)
+    np.testing.assert_allclose(s, np.sin(theta + turn), rtol=0, atol=2e-15)
+    np.testing.assert_allclose(c, np.cos(theta + turn), rtol=0, atol=2e-15)
+    assert adj._turned(np.sin(theta), np.cos(theta), 1.01 * turn / np.max(np.abs(turn))
+                       * adj.TURN_SERIES_MAX_RAD) == (None, None)
 
 # --- the simulator's small site --------------------------------------------------------------
 
