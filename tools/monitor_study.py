@@ -153,10 +153,11 @@ def main(argv=None) -> int:
     return 0
 
 
-def excursion_peaks(history: pathlib.Path) -> tuple:
+def excursion_peaks(history: pathlib.Path, by_laser: dict | None = None) -> tuple:
     """(peaks, laser-windows, windows): per laser the peak of every excursion of its CUSUM
     statistic (the largest of its eight one-sided CUSUMs) above 0, from 0 back to 0 (or to the
-    end of the drive), and how many laser-windows and windows were watched."""
+    end of the drive), and how many laser-windows and windows were watched; by_laser (if given)
+    collects each laser's peaks."""
     rows = list(csv.DictReader(open(history)))
     per_laser: dict = {}
     for r in rows:
@@ -172,6 +173,16 @@ def excursion_peaks(history: pathlib.Path) -> tuple:
             elif peak > 0:
                 peaks.append(peak)
                 peak = 0.0
+    if by_laser is not None:
+        for k, series in per_laser.items():
+            run, mine = 0.0, []
+            for v in series + [0.0]:
+                if v > 0:
+                    run = max(run, v)
+                elif run > 0:
+                    mine.append(run)
+                    run = 0.0
+            by_laser.setdefault(k, []).extend(mine)
     windows = len({r["time_s"] for r in rows})
     return peaks, sum(len(v) for v in per_laser.values()), windows
 
@@ -185,10 +196,10 @@ def false_alarm_fit(out: pathlib.Path, h_stale: float = 18.0, u: float = 3.0) ->
     a 90 % interval of the fitted tail from a parametric bootstrap. Per hour of driving: all the
     monitor's lasers together."""
     from scipy import stats
-    peaks, laser_windows, windows = [], 0, 0
+    peaks, laser_windows, windows, by_laser = [], 0, 0, {}
     drives = sorted(out.glob("clean_0_*/history.csv"))
     for h in drives:
-        p, lw, w = excursion_peaks(h)
+        p, lw, w = excursion_peaks(h, by_laser)
         peaks += p
         laser_windows += lw
         windows += w
@@ -223,6 +234,20 @@ def false_alarm_fit(out: pathlib.Path, h_stale: float = 18.0, u: float = 3.0) ->
                     "exp_false_stales_per_h": rate_u * tail0,
                     "exp_false_stales_per_h_90": [rate_u * float(np.quantile(boot0, 0.05)),
                                                   rate_u * float(np.quantile(boot0, 0.95))]})
+    # Per laser (a pooled tail hides one laser driven by a bias: laser 9 at 564120a, 7.5 stales per
+    # hour observed against 0.021 from the pooled fit): each laser's own exponential tail, the rate
+    # the sum over lasers; a laser with fewer than 5 peaks above u takes the pooled mean excess
+    per_laser = {}
+    for k, ps in sorted(by_laser.items()):
+        ps = np.array(ps)
+        ab = ps[ps >= u] - u
+        me = float(np.mean(ab)) if len(ab) >= 5 else res.get("exp_mean_excess", float("nan"))
+        per_laser[int(k)] = {"excursions": int(len(ps)), "above_u": int(len(ab)), "max_peak": float(ps.max()) if len(ps) else 0.0,
+                             "mean_excess": me, "stales_per_h": len(ab) / hours * float(np.exp(-(h_stale - u) / me)) if len(ab) and me > 0 else 0.0}
+    res["per_laser_max_peak"] = {k: round(v["max_peak"], 2) for k, v in per_laser.items()}
+    res["per_laser_false_stales_per_h"] = float(sum(v["stales_per_h"] for v in per_laser.values()))
+    worst = sorted(per_laser.items(), key=lambda kv: -kv[1]["stales_per_h"])[:5]
+    res["per_laser_worst"] = {k: v for k, v in worst}
     return res
 
 

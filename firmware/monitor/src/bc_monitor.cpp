@@ -54,6 +54,10 @@ constexpr double kVifPrior = 3.0;
 // ground returns next to 8's strip read delta +2..+4.5 office sigmas: stale in 18 of 140 clean
 // 62 s drives. Each laser's neighbour set is widened to this many lasers (bc_monitor_create)
 constexpr int kMinPatchLasers = 3;
+// ... and to this many on each side in elevation: on the ground the range gate drops the strip of
+// a neighbour far up or down the order (laser 14 of seed 4: 0 at 12.5 m, 15 at 19.6 m, 12 at 44 m),
+// and with only one laser left on that side the patch had two strips (delta of 14 went unseen)
+constexpr int kMinSideLasers = 2;
 constexpr double kCommonM0 = 2.0, kCommonM1 = 4.0, kCommonMaxStep = 6.0;
 // internal units of the parameters (conditioning): 0.001 deg, 0.001 deg, 1 mm, 1e-5
 constexpr double kUnit[kParams] = {kPi / 180.0 * 1e-3, kPi / 180.0 * 1e-3, 1e-3, 1e-5};
@@ -953,11 +957,11 @@ bc_status bc_monitor_create(const bc_table *table, const bc_monitor_config *conf
     });
     for (int r = 0; r < m->laser_count; ++r) m->rank_of[m->laser_at[r]] = r;
     // Each laser's neighbours: the lasers within neighbour_ranks in elevation order whose beta is
-    // within neighbour_beta_rad of its own (their aligned firing is near in time), and where those
-    // are fewer than kMinPatchLasers, the next nearest in beta among the ranks searched until there
-    // are that many (in the 140 tables of the study about six lasers each had two: 9, 11, 56, 58
-    // one on each side, 3, 32 and in 40 tables 53 both on one side; 9 gains 22, beta 4.5 deg away,
-    // 58 gains 45 at 4.6 deg, 56 62 at 5.3, 32 38, 3 29, 11 5 at 5.3-5.6 deg)
+    // within neighbour_beta_rad of its own (their aligned firing is near in time); where a side
+    // has fewer than kMinSideLasers of those, the next nearest in beta on that side among the ranks
+    // searched, and at least kMinPatchLasers in all (the ends of the order). In the 140 tables of
+    // the study about six lasers had only two within 4 deg: 9, 11, 56, 58 one on each side, 3, 32
+    // and in 40 tables 53 both on one side (9 gains 22, 4.5 deg away in beta, 58 gains 45)
     {
         const int rmax = std::max(1, std::min(cfg.neighbour_ranks, m->laser_count - 1));
         const double max_dbeta = cfg.neighbour_beta_rad > 0 ? cfg.neighbour_beta_rad : INFINITY;
@@ -974,8 +978,20 @@ bc_status bc_monitor_create(const bc_table *table, const bc_monitor_config *conf
             }
             std::stable_sort(cand.begin(), cand.end());
             std::vector<int> use;
+            int side[2] = {0, 0};       // below, above
             for (const auto &c : cand)
-                if (c.first <= max_dbeta || int(use.size()) < kMinPatchLasers) use.push_back(c.second);
+                if (c.first <= max_dbeta) {
+                    use.push_back(c.second);
+                    side[c.second > 0] += 1;
+                }
+            for (const auto &c : cand)
+                if (c.first > max_dbeta && side[c.second > 0] < kMinSideLasers) {
+                    use.push_back(c.second);
+                    side[c.second > 0] += 1;
+                }
+            for (const auto &c : cand)      // (the ends of the order: one side only)
+                if (int(use.size()) < kMinPatchLasers && std::find(use.begin(), use.end(), c.second) == use.end())
+                    use.push_back(c.second);
             std::sort(use.begin(), use.end());
             m->nbr_count[l] = int(use.size());
             std::copy(use.begin(), use.end(), m->nbr_dr.begin() + std::ptrdiff_t(l) * m->nbr_stride);
