@@ -64,10 +64,11 @@ typedef struct bc_monitor_config {
     int neighbour_columns;        /* firing columns either side of the aligned one (2) */
     int align_azimuth;            /* unused (neighbours are always aligned in azimuth) */
     double neighbour_beta_rad;    /* only lasers whose beta is within this of p's (4 deg: their
-                                     aligned firing is <= 1.1 ms away; 0: any); a laser with fewer
-                                     than three such takes the next nearest in beta among the
-                                     ranks searched until it has three: a patch needs the returns
-                                     of three lasers (two strips always lie on one plane) */
+                                     aligned firing is <= 1.1 ms away; 0: any); where a side in
+                                     elevation has fewer than two such, the next nearest in beta
+                                     on that side among the ranks searched, three in all at least:
+                                     a patch needs the returns of three lasers (two strips always
+                                     lie on one plane) */
     /* Bursts: the comparisons need consecutive packets (a neighbour's beam points the same way
      * up to ~100 firing columns, 17 packets, later). burst_packets: the longest burst (32);
      * bc_monitor_offer pushes burst_packets consecutive packets of every
