@@ -1175,7 +1175,8 @@ def calibrate_job(job, factory: CalibrationTable, options: Optional[PipelineOpti
                 step = step_test(obs, result, int(k), opt.screening)
                 if step is not None and step["found"]:
                     say(f"step test of plane {int(plane_ids[k])}: a step of {1000 * abs(step['step_m']):.0f} mm "
-                        f"explains {100 * step['gain']:.0f} % of its misclosures — split")
+                        f"explains {100 * step['gain']:.0f} % of its misclosures — "
+                        + ("split" if opt.screening.step_split else "dropped"))
                     health["steps"][int(k)] = step
             if health["steps"]:
                 health["problems"].append(f"{len(health['steps'])} plane(s) are two surfaces a step apart")
