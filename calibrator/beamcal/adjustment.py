@@ -102,6 +102,10 @@ class AdjustmentOptions:
 
 # --- helpers usable without an adjustment -------------------------------------------------
 
+#: rows per pass of the helpers that go over every return (temporaries that stay in the cache)
+CHUNK_ROWS = 262144
+
+
 def _by_scan(scan: np.ndarray, n_scans: int):
     """(order, bounds): the positions of ``scan`` in scan order (None if it is in scan order
     already, as loaded returns are) and the n_scans + 1 bounds of each scan's run in that order."""
@@ -149,15 +153,26 @@ def site_points(observations: Observations, table: CalibrationTable, poses: np.n
 
 
 def _fit_planes(points: np.ndarray, label: np.ndarray, n_planes: int) -> np.ndarray:
-    """fit_planes on rows that are all labelled (label ≥ 0) and finite."""
+    """fit_planes on rows that are all labelled (label ≥ 0) and finite: centroids, then the
+    centred second moments, both summed over chunks of rows (temporaries that stay small)."""
     cnt = np.bincount(label, minlength=n_planes).astype(float)
-    cols = [np.ascontiguousarray(points[:, k]) for k in range(3)]
-    c = np.stack([np.bincount(label, x, n_planes) for x in cols], 1) / np.maximum(cnt, 1)[:, None]
-    d = [x - np.ascontiguousarray(c[:, k])[label] for k, x in enumerate(cols)]
-    cov = np.empty((n_planes, 3, 3))
+    chunks = [slice(c0, c0 + CHUNK_ROWS) for c0 in range(0, len(label), CHUNK_ROWS)]
+    total = np.zeros((3, n_planes))
+    for sl in chunks:
+        for k in range(3):
+            total[k] += np.bincount(label[sl], points[sl, k], n_planes)
+    centre = total / np.maximum(cnt, 1)                          # (3, P)
+    cov = np.zeros((n_planes, 3, 3))
+    for sl in chunks:
+        lab = label[sl]
+        d = [points[sl, k] - centre[k][lab] for k in range(3)]
+        for a in range(3):
+            for b in range(a, 3):
+                cov[:, a, b] += np.bincount(lab, d[a] * d[b], n_planes)
     for a in range(3):
-        for b in range(a, 3):
-            cov[:, a, b] = cov[:, b, a] = np.bincount(label, d[a] * d[b], n_planes)
+        for b in range(a):
+            cov[:, a, b] = cov[:, b, a]
+    c = centre.T
     good = cnt >= 3
     out = np.full((n_planes, 4), np.nan)
     if np.any(good):
@@ -166,6 +181,12 @@ def _fit_planes(points: np.ndarray, label: np.ndarray, n_planes: int) -> np.ndar
         out[good, :3] = normal
         out[good, 3] = -np.einsum("pi,pi->p", normal, c[good])
     return out
+
+
+def _finite(points: np.ndarray, label: np.ndarray):
+    """The rows of (points, label) with finite points (no copy when all are)."""
+    ok = _finite_rows(points)
+    return (points, label) if ok.all() else (points[ok], label[ok])
 
 
 def _finite_rows(points: np.ndarray) -> np.ndarray:
@@ -197,8 +218,7 @@ def initial_planes_from_points(observations: Observations, table: CalibrationTab
         key = observations.scan[idx].astype(np.int64) * max(n_planes, 1) + label[idx]
         idx = idx[every_kth_per_group(key, max_points_per_group)]
     idx, pts = _points_by_scan(observations, table, poses, idx)
-    ok = _finite_rows(pts)
-    return _fit_planes(pts[ok], label[idx[ok]], n_planes)
+    return _fit_planes(*_finite(pts, label[idx]), n_planes)
 
 
 def misclosures(observations: Observations, table: CalibrationTable, poses: np.ndarray,
@@ -213,15 +233,10 @@ def misclosures(observations: Observations, table: CalibrationTable, poses: np.n
     sel, pts = _points_by_scan(observations, table, poses, sel)
     lab = label[sel]
     if planes is None:
-        ok = _finite_rows(pts)
-        planes = _fit_planes(pts[ok], lab[ok], int(label.max()) + 1)
+        planes = _fit_planes(*_finite(pts, lab), int(label.max()) + 1)
     pl = np.ascontiguousarray(np.asarray(planes, dtype=np.float64).T)
     out[sel] = pts[:, 0] * pl[0][lab] + pts[:, 1] * pl[1][lab] + pts[:, 2] * pl[2][lab] + pl[3][lab]
     return out
-
-
-#: rows per pass of the helpers that go over every return (temporaries that stay in the cache)
-CHUNK_ROWS = 262144
 
 
 def incidence_angles(observations: Observations, table: CalibrationTable, poses: np.ndarray,

@@ -260,6 +260,32 @@ def test_turned_sines_match_numpy_and_refuse_large_turns():
     assert adj._turned(np.sin(theta), np.cos(theta), 1.01 * turn / np.max(np.abs(turn))
                        * adj.TURN_SERIES_MAX_RAD) == (None, None)
 
+
+def test_fit_planes_over_several_chunks_equals_one_fit_per_plane():
+    """fit_planes sums its moments over chunks of rows (adj.CHUNK_ROWS): with more rows than one
+    chunk, each plane is still the least-squares plane of its own points (smallest principal axis
+    through the centroid), labels interleaved, NaN rows and unlabelled rows left out."""
+    rng = np.random.default_rng(6)
+    n = 2 * adj.CHUNK_ROWS + 1000
+    label = rng.integers(-1, 3, n)
+    normals = np.array([[0.0, 0.0, 1.0], [0.6, 0.8, 0.0], [0.0, 0.6, -0.8]])
+    uv = rng.uniform(-20, 20, (n, 2))
+    base = np.stack([jac.tangent_basis(normals)[k] for k in range(3)])      # (3, 2, 3)
+    lab = np.maximum(label, 0)
+    pts = (np.einsum("na,nai->ni", uv, base[lab]) + normals[lab] * (np.array([1.5, -4.0, 7.0])[lab]
+                                                                    + rng.normal(0, 0.01, n))[:, None])
+    pts[5] = np.nan
+    planes = adj.fit_planes(pts, label, 4)
+    assert np.all(np.isnan(planes[3]))
+    for k in range(3):
+        rows = (label == k) & np.all(np.isfinite(pts), axis=1)
+        p = pts[rows]
+        c = p.mean(axis=0)
+        normal = np.linalg.svd(p - c, full_matrices=False)[2][-1]
+        sign = np.sign(normal @ planes[k, :3])
+        np.testing.assert_allclose(planes[k, :3] * sign, normal, rtol=0, atol=1e-10)
+        assert planes[k, 3] * sign == pytest.approx(-normal @ c, abs=1e-9)
+
 # --- the simulator's small site --------------------------------------------------------------
 
 @pytest.fixture(scope="module")
