@@ -415,14 +415,17 @@ def clean_limit(result) -> float:
     return max(CLEAN_SIGMAS * 1.4826 * float(np.median(np.abs(mis[used]))), CLEAN_MIN_M)
 
 
-def clean_limits(obs: Observations, result, n_planes: int) -> np.ndarray:
+def clean_limits(obs: Observations, result, n_planes: int, max_spread_ratio: Optional[float] = None) -> np.ndarray:
     """Per (scan, plane) group (S·P,): CLEAN_SIGMAS robust σ of the misclosures of the group's
     returns in the adjustment (``obs``), at least CLEAN_MIN_M; clean_limit() for groups of fewer
     than CLEAN_GROUP_POINTS returns. The misclosure's σ differs by a factor of several between
     groups — 15 mm on a wall seen square on, 6 mm on ground beyond 65° incidence, more at 100 m
     where the encoder's noise adds — so one pooled limit cut the square-on walls at ≈ 2 of their
     own σ, and that truncation about a first solution holds its errors (yard seed 1: 3.4 mm end
-    to end at 4 pooled σ, 1.7 at 8)."""
+    to end at 4 pooled σ, 1.7 at 8). A group whose robust σ exceeds ``max_spread_ratio`` times the
+    pooled one (what the screening's spread test takes for mixed surfaces) gets the pooled limit:
+    its spread is not noise, and a limit that wide kept the mix for the screening to find, one
+    group per plane and round."""
     S = len(obs.scans)
     mis = np.asarray(result.misclosure_after_m, dtype=np.float64)
     use = np.asarray(result.used, bool) & np.isfinite(mis) & (np.asarray(result.weight) > 0) & (obs.plane >= 0)
@@ -430,10 +433,13 @@ def clean_limits(obs: Observations, result, n_planes: int) -> np.ndarray:
     count = np.bincount(g, minlength=S * n_planes)
     sigma = 1.4826 * group_medians(np.abs(mis[use]), g, S * n_planes)
     limit = np.maximum(CLEAN_SIGMAS * sigma, CLEAN_MIN_M)
-    return np.where(count >= CLEAN_GROUP_POINTS, limit, clean_limit(result))
+    own = count >= CLEAN_GROUP_POINTS
+    if max_spread_ratio is not None and np.any(use):
+        own &= ~(sigma > max_spread_ratio * 1.4826 * float(np.median(np.abs(mis[use]))))
+    return np.where(own, limit, clean_limit(result))
 
 
-def reselect(candidates, plane_ids, result, obs=None):
+def reselect(candidates, plane_ids, result, obs=None, max_spread_ratio: Optional[float] = None):
     """The candidate returns of the kept planes within the clean limit of their adjusted plane,
     with the adjusted table and poses (same scans as the adjustment): per (scan, plane) group of
     the adjustment ``obs`` (clean_limits) if given, else clean_limit(). Returns (observations
@@ -444,7 +450,8 @@ def reselect(candidates, plane_ids, result, obs=None):
     mis = adjustment_mod.misclosures(pool, result.table, result.poses, result.planes)
     limit = clean_limit(result)
     if obs is not None:
-        per_group = clean_limits(obs, result, len(kept_ids))[pool.scan * len(kept_ids) + pool.plane]
+        per_group = clean_limits(obs, result, len(kept_ids), max_spread_ratio)[pool.scan * len(kept_ids)
+                                                                               + pool.plane]
     else:
         per_group = limit
     keep = np.isfinite(mis) & (np.abs(mis) <= per_group)
@@ -1114,7 +1121,8 @@ def calibrate_job(job, factory: CalibrationTable, options: Optional[PipelineOpti
         # unevenly (a biased selection). Select again among all candidates of the extracted
         # planes, symmetrically about the adjusted planes with the adjusted table, and adjust again.
         before = len(obs)
-        obs, plane_ids, counts = reselect(network["candidates"], plane_ids, result, obs)
+        obs, plane_ids, counts = reselect(network["candidates"], plane_ids, result, obs,
+                                          opt.screening.group_spread_ratio)
         extraction.setdefault("reselected_points", []).append(counts["reselected"])
         extraction.setdefault("clean_limit_m", []).append(counts["limit_m"])
         spread = counts["group_limits_m"] or (counts["limit_m"],) * 3

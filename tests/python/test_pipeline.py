@@ -379,3 +379,12 @@ def test_reselection_limits_follow_each_groups_own_spread(monkeypatch):
     res2 = SimpleNamespace(misclosure_after_m=np.r_[mis, np.full(10, 0.1)], used=np.ones(len(mis) + 10, bool),
                            weight=np.ones(len(mis) + 10), planes=np.zeros((2, 4)))
     assert pipeline.clean_limits(small, res2, 2)[2] == pytest.approx(pipeline.clean_limit(res2))
+    # a group of mixed surfaces (σ 60 mm, far beyond the spread test's 3 pooled σ) gets the pooled
+    # limit when the spread test's ratio is given, its own 4 σ otherwise
+    mixed = _observations(np.r_[np.zeros(len(plane), np.int64), np.ones(5000, np.int64)],
+                          np.r_[plane, np.zeros(5000, np.int64)])
+    res3 = SimpleNamespace(misclosure_after_m=np.r_[mis, rng.normal(0, 0.06, 5000)],
+                           used=np.ones(len(mis) + 5000, bool), weight=np.ones(len(mis) + 5000), planes=np.zeros((2, 4)))
+    assert pipeline.clean_limits(mixed, res3, 2)[2] == pytest.approx(4 * 0.06, rel=0.05)
+    capped = pipeline.clean_limits(mixed, res3, 2, max_spread_ratio=3.0)
+    assert capped[2] == pytest.approx(pipeline.clean_limit(res3)) and capped[0] == pytest.approx(4 * 0.015, rel=0.05)
