@@ -8,6 +8,8 @@ ROOT = pathlib.Path(__file__).resolve().parent
 
 def _run() -> int:
     try:
+        from beamcal.runtime import tune_process
+        tune_process()          # before numpy is imported: one BLAS thread, glibc keeps freed memory
         from beamcal.cli import main
         return main()
     except ModuleNotFoundError as error:

@@ -1,5 +1,8 @@
 import sys
 
-from .cli import main
+from .runtime import tune_process
+
+tune_process()          # before numpy is imported (see beamcal.runtime)
+from .cli import main  # noqa: E402
 
 sys.exit(main())
