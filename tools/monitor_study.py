@@ -153,6 +153,18 @@ def main(argv=None) -> int:
     return 0
 
 
+def _series_peaks(series: list) -> list:
+    """The peak of every excursion of a statistic above 0 (from 0 back to 0, or to the end)."""
+    peaks, peak = [], 0.0
+    for v in series + [0.0]:
+        if v > 0:
+            peak = max(peak, v)
+        elif peak > 0:
+            peaks.append(peak)
+            peak = 0.0
+    return peaks
+
+
 def excursion_peaks(history: pathlib.Path, by_laser: dict | None = None) -> tuple:
     """(peaks, laser-windows, windows): per laser the peak of every excursion of its CUSUM
     statistic (the largest of its eight one-sided CUSUMs) above 0, from 0 back to 0 (or to the
@@ -165,23 +177,10 @@ def excursion_peaks(history: pathlib.Path, by_laser: dict | None = None) -> tupl
         if k >= 0 and r["state"] != "no_data":
             per_laser.setdefault(k, []).append(float(r["statistic"]))
     peaks = []
-    for series in per_laser.values():
-        peak = 0.0
-        for v in series + [0.0]:
-            if v > 0:
-                peak = max(peak, v)
-            elif peak > 0:
-                peaks.append(peak)
-                peak = 0.0
-    if by_laser is not None:
-        for k, series in per_laser.items():
-            run, mine = 0.0, []
-            for v in series + [0.0]:
-                if v > 0:
-                    run = max(run, v)
-                elif run > 0:
-                    mine.append(run)
-                    run = 0.0
+    for k, series in per_laser.items():
+        mine = _series_peaks(series)
+        peaks.extend(mine)
+        if by_laser is not None:
             by_laser.setdefault(k, []).extend(mine)
     windows = len({r["time_s"] for r in rows})
     return peaks, sum(len(v) for v in per_laser.values()), windows
