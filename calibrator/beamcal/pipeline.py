@@ -646,6 +646,23 @@ def _line_search(uv, m, centre, regressor, min_side):
                             lambda angle, s: t0 + step * np.linspace(-1.0, 1.0, 9)))
 
 
+def _plane_sample(obs: Observations, result, k: int, min_points: int, points: int):
+    """The used returns of plane k (None if fewer than min_points), thinned by a fixed hash to
+    about ``points``: (their observations, site (u, v) in the plane's axes, u, v, (u, v) from
+    their scan's station, their misclosures after the adjustment)."""
+    mis = np.asarray(result.misclosure_after_m, dtype=np.float64)
+    on = (obs.plane == k) & np.isfinite(mis) & np.asarray(result.used, bool) & (np.asarray(result.weight) > 0)
+    if np.count_nonzero(on) < min_points:
+        return None
+    keep = on & observations_mod.thin_per_group(np.where(on, 0, -1), points)
+    sub = obs.subset(keep)
+    pts = adjustment_mod.site_points(sub, result.table, result.poses)
+    (u,), (v,) = _in_plane_axes(result.planes[k, :3][None, :])
+    uv = np.c_[pts @ u, pts @ v]
+    station = result.poses[sub.scan, 3:6]
+    return sub, uv, u, v, uv - np.c_[station @ u, station @ v], mis[keep]
+
+
 def hinge_test(obs: Observations, result, k: int, options: ScreeningOptions):
     """Whether plane k is two planes meeting along a line (ground facets of slightly different
     slope joined). The adjustment bends the lasers to make such a plane flat — a fold near the
@@ -657,20 +674,12 @@ def hinge_test(obs: Observations, result, k: int, options: ScreeningOptions):
     normal in the plane's (u, v) axes, offset t [m]), its slope change [rad], the share of the sum
     of squares it explains and whether it is ``found``; when the gain and slope pass, also the
     rows of plane k in obs (``rows``) and their side of the line (``side``, True: s > t)."""
-    mis = np.asarray(result.misclosure_after_m, dtype=np.float64)
-    on = (obs.plane == k) & np.isfinite(mis) & np.asarray(result.used, bool) & (np.asarray(result.weight) > 0)
-    if np.count_nonzero(on) < 1000:
+    sample = _plane_sample(obs, result, k, 1000, options.hinge_points)
+    if sample is None:
         return None
-    keep = on & observations_mod.thin_per_group(np.where(on, 0, -1), options.hinge_points)
-    idx = np.flatnonzero(keep)
-    sub = obs.subset(keep)
-    pts = adjustment_mod.site_points(sub, result.table, result.poses)
-    n = result.planes[k, :3]
-    (u,), (v,) = _in_plane_axes(n[None, :])
-    uv = np.c_[pts @ u, pts @ v]
-    station = result.poses[sub.scan, 3:6]
-    centre = _centring(sub.scan * 1000 + sub.laser, sub.scan, uv - np.c_[station @ u, station @ v])
-    m = centre(mis[idx])
+    sub, uv, u, v, uv_station, mis = sample
+    centre = _centring(sub.scan * 1000 + sub.laser, sub.scan, uv_station)
+    m = centre(mis)
     best = _line_search(uv, m, centre, lambda s, t: np.abs(s[:, None] - t[None, :]), options.hinge_min_side)
     if best is None:
         return None
@@ -700,21 +709,13 @@ def step_test(obs: Observations, result, k: int, options: ScreeningOptions):
     side); then also the rows of plane k in
     obs (``rows``), their side (``side``) and whether they are farther than the step's size from
     the line (``clear``: the returns at the step itself belong to neither surface)."""
-    mis = np.asarray(result.misclosure_after_m, dtype=np.float64)
-    on = (obs.plane == k) & np.isfinite(mis) & np.asarray(result.used, bool) & (np.asarray(result.weight) > 0)
-    if np.count_nonzero(on) < options.step_min_points:
+    sample = _plane_sample(obs, result, k, options.step_min_points, options.step_points)
+    if sample is None:
         return None
-    keep = on & observations_mod.thin_per_group(np.where(on, 0, -1), options.step_points)
-    idx = np.flatnonzero(keep)
-    sub = obs.subset(keep)
-    pts = adjustment_mod.site_points(sub, result.table, result.poses)
-    n = result.planes[k, :3]
-    (u,), (v,) = _in_plane_axes(n[None, :])
-    uv = np.c_[pts @ u, pts @ v]
-    station = result.poses[sub.scan, 3:6]
+    sub, uv, u, v, uv_station, mis = sample
     # per scan: its mean and linear trend (the constant among the columns: an exact projection)
-    centre = _centring(sub.scan, sub.scan, np.c_[np.ones(len(uv)), uv - np.c_[station @ u, station @ v]])
-    m = centre(mis[idx])
+    centre = _centring(sub.scan, sub.scan, np.c_[np.ones(len(uv)), uv_station])
+    m = centre(mis)
     best = _line_search(uv, m, centre, lambda s, t: (s[:, None] > t[None, :]).astype(np.float64),
                         options.step_min_side)
     if best is None:
