@@ -16,7 +16,6 @@ left as the user set it.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 import sys
 
@@ -29,15 +28,14 @@ _MALLOC_SETTINGS = ((_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2**31 - 1), (_M_TOP_PA
 
 
 def tune_process() -> dict:
-    """Apply the settings above to this process; returns what was applied (for tests and -v)."""
+    """Apply the settings above to this process; returns what was applied."""
     applied = {}
     if "numpy" not in sys.modules and "OPENBLAS_NUM_THREADS" not in os.environ:
         os.environ["OPENBLAS_NUM_THREADS"] = "1"
         applied["OPENBLAS_NUM_THREADS"] = "1"
     if sys.platform.startswith("linux") and not any(k.startswith("MALLOC_") for k in os.environ):
         try:
-            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-            mallopt = libc.mallopt
+            mallopt = ctypes.CDLL(None).mallopt     # the malloc this process runs on
         except (OSError, AttributeError):
             return applied          # not glibc (musl has no mallopt): its defaults stay
         mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
